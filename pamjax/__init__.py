@@ -1,0 +1,22 @@
+"""pamjax: a differentiable JAX simulator of a pneumatic-muscle parallel manipulator and its POARC.
+
+The public surface is re-exported here; implementation lives in modules named after the paper's
+concepts (kinematics, dynamics, muscle, pneumatics, plant, sensors, controllers, reference,
+simulate, metrics).
+"""
+
+from . import controllers, dynamics, kinematics, metrics, muscle, params, plant, pneumatics, reference, sensors
+from .controllers import PID, Measurement, OpenLoop, OpenLoopGains, PIDGains, default_pid_gains
+from .metrics import metrics as compute_metrics
+from .params import ParameterError, Rig, nominal_rig, with_overrides
+from .plant import PlantState, SimConfig
+from .reference import Samples, Sinusoid, SmoothStep, paper_sine, paper_step
+from .simulate import Trace, simulate
+
+__all__ = [
+    "PID", "Measurement", "OpenLoop", "OpenLoopGains", "PIDGains", "ParameterError", "PlantState", "Rig",
+    "Samples", "SimConfig", "Sinusoid", "SmoothStep", "Trace", "compute_metrics", "default_pid_gains",
+    "nominal_rig", "paper_sine", "paper_step", "simulate", "with_overrides",
+    "controllers", "dynamics", "kinematics", "metrics", "muscle", "params", "plant", "pneumatics",
+    "reference", "sensors",
+]

@@ -1,0 +1,4 @@
+"""Controllers with the optax-shaped ``init`` / ``step`` interface (see :mod:`.common`)."""
+
+from .common import FilterState, Measurement, filter_init, filter_update, project, saturate
+from .simple import PID, OpenLoop, OpenLoopGains, PIDGains, default_pid_gains

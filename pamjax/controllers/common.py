@@ -1,0 +1,93 @@
+"""Pieces shared by the controllers: the measurement, the differential filter, saturation, projection.
+
+Interface (optax-shaped, adaptive estimates live in the returned state, never on ``self``)::
+
+    state = controller.init(gains, model, measurement)
+    u, state, diagnostics = controller.step(gains, model, state, measurement, reference)
+
+``model`` is the controller's own (nominal) copy of the rig, never the true plant. A controller is
+a frozen, hashable dataclass holding only static options (``period``, ``smooth``, variants), so it
+can be a static argument of ``jit``; ``gains`` is a pytree of arrays, traced and vmappable.
+``init`` also takes the first measurement so filters start at the measured posture instead of
+ringing from zero (a deviation from the optax signature worth its one argument).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ..params import pytree_dataclass
+
+
+@pytree_dataclass
+class Measurement:
+    """What a controller sees at a sample: t (s), theta (2,) rad, pressure (3,) Pa gauge.
+
+    ``pressure`` comes from the pressure sensors; only controllers documented to use pressure
+    sensors (ARC, the PID's common-mode term) may read it.
+    """
+
+    t: jax.Array
+    theta: jax.Array
+    pressure: jax.Array
+
+
+@pytree_dataclass
+class FilterState:
+    """Second-order differential filter of θ: y ≈ θ (2,) rad, y_dot ≈ θ̇ (2,) rad/s."""
+
+    y: jax.Array
+    y_dot: jax.Array
+
+
+def filter_init(theta) -> FilterState:
+    return FilterState(theta, jnp.zeros_like(theta))
+
+
+def _filter_matrices(bandwidth, period):
+    """Exact ZOH discretisation of ÿ = ω²(θ − y) − 2ζω ẏ (ζ = 1/√2), via a 3×3 matrix exponential."""
+    w = bandwidth
+    zeta = 1.0 / jnp.sqrt(2.0)
+    zero = jnp.zeros_like(w)
+    a = jnp.array([[zero, 1.0 + zero, zero], [-(w**2), -2.0 * zeta * w, w**2], [zero, zero, zero]])
+    phi = jax.scipy.linalg.expm(a * period)
+    return phi[:2, :2], phi[:2, 2]
+
+
+def filter_update(state: FilterState, theta, bandwidth, period):
+    """Advance the filter by one sample; return (new state, θ̂, θ̂̇, θ̂̈) with θ̂̈ from the filter ODE.
+
+    The outputs belong to the *current* sample: the state is first corrected towards the new
+    measurement, so the derivative estimate lags by the filter's group delay only.
+    """
+    ad, bd = _filter_matrices(bandwidth, period)
+    zeta = 1.0 / jnp.sqrt(2.0)
+    stacked = jnp.stack([state.y, state.y_dot])  # (2, 2): rows y, y_dot; columns axes
+    new = ad @ stacked + bd[:, None] * theta[None, :]
+    y, y_dot = new[0], new[1]
+    y_ddot = bandwidth**2 * (theta - y) - 2.0 * zeta * bandwidth * y_dot
+    return FilterState(y, y_dot), y, y_dot, y_ddot
+
+
+def saturate(u, smooth: bool, width: float = 0.02):
+    """Clip to [−1, 1]; the smooth form rounds the corners over ``width``."""
+    if not smooth:
+        return jnp.clip(u, -1.0, 1.0)
+    sp = lambda x: width * jax.nn.softplus(x / width)
+    return -1.0 + sp(u + 1.0) - sp(u - 1.0)
+
+
+def project(beta, rate, beta_min, beta_max, dt, smooth: bool, width_frac: float = 1e-3):
+    """Discrete discontinuous projection, Eqs. (9)–(10): Euler step of β̂̇ = Γσ, then clip to the box.
+
+    The clipped Euler step is the discrete counterpart of Eq. (9): the update is zeroed exactly
+    when it would push an estimate through a bound. The smooth form replaces the clip by a
+    softplus-rounded clip whose corner width is ``width_frac`` of the box, so gradients exist.
+    """
+    new = beta + dt * rate
+    if not smooth:
+        return jnp.clip(new, beta_min, beta_max)
+    w = width_frac * (beta_max - beta_min)
+    sp = lambda x: w * jax.nn.softplus(x / w)
+    return beta_min + sp(new - beta_min) - sp(new - beta_max)

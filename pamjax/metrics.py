@@ -1,0 +1,82 @@
+"""Metrics of a rollout, as in Yao's papers and PHYSICS.md §7 (degrees at this edge).
+
+* ``L2_deg``  = √((1/T)∫₀ᵀ e² dt) per axis, e = θ − θ_d (true posture, not the measurement)
+* ``eM_deg``  = max |e| per axis;  ``eF_deg`` = max |e| over the last 2 s
+* ``u_tv_per_s`` = Σ_i Σ_k |u_i,k+1 − u_i,k| / T — chattering on the command, which the PWM edges
+  cannot show (every period with 0 < |u| < 1 opens and closes a valve)
+* ``u_reversals_per_s`` = inlet ↔ exhaust reversals per second, summed over muscles: sign changes
+  of u counted only outside the ±0.02 band
+* ``valve_switches_per_s`` = valve open + close transitions per second (a period whose pulse
+  exceeds t_on opens and closes one valve), summed over muscles
+* ``pressure_rmse_kpa`` = RMS of the pressure estimate error (observer controllers), else NaN
+* ``diverged``, ``diverged_time_s``
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .params import Rig
+
+REVERSAL_BAND = 0.02
+FINAL_WINDOW_S = 2.0
+
+
+def _reversals(u):
+    """Sign changes of u (T,) outside the ±band: the last sign outside the band is carried."""
+
+    def body(last, ui):
+        s = jnp.where(ui > REVERSAL_BAND, 1.0, jnp.where(ui < -REVERSAL_BAND, -1.0, 0.0))
+        flip = (s != 0) & (last != 0) & (s != last)
+        return jnp.where(s != 0, s, last), flip
+
+    _, flips = jax.lax.scan(body, jnp.zeros((), u.dtype), u)
+    return jnp.sum(flips)
+
+
+def metrics(trace, rig: Rig, period: float) -> dict:
+    """Dict of metric arrays for one trace (jittable, vmappable)."""
+    steps = trace.t.shape[0]
+    duration = steps * period
+    e = jnp.rad2deg(trace.theta - trace.theta_ref)
+    final = max(1, min(steps, int(round(FINAL_WINDOW_S / period))))
+    u = trace.u
+    tv = jnp.sum(jnp.abs(jnp.diff(u, axis=0))) / duration
+    reversals = sum(_reversals(u[:, i]) for i in range(u.shape[1])) / duration
+    opened = jnp.abs(u) * period > rig.valve.t_on
+    switches = 2.0 * jnp.sum(opened) / duration
+    p_hat = trace.diagnostics.get("p_hat") if isinstance(trace.diagnostics, dict) else None
+    if p_hat is None:
+        p_rmse = jnp.full((), jnp.nan)
+    else:
+        p_rmse = jnp.sqrt(jnp.mean((p_hat - trace.p) ** 2)) / 1e3
+    return {
+        "L2_deg": jnp.sqrt(jnp.mean(e**2, axis=0)),
+        "eM_deg": jnp.max(jnp.abs(e), axis=0),
+        "eF_deg": jnp.max(jnp.abs(e[-final:]), axis=0),
+        "u_tv_per_s": tv,
+        "u_reversals_per_s": reversals,
+        "valve_switches_per_s": switches,
+        "pressure_rmse_kpa": p_rmse,
+        "diverged": trace.diverged,
+        "diverged_time_s": trace.diverged_time,
+    }
+
+
+def to_json(m: dict) -> dict:
+    """Plain-Python form for ``metrics.json``: lists for axes, ``None`` for NaN/inf/not applicable."""
+
+    def conv(v):
+        a = np.asarray(v)
+        if a.dtype == bool:
+            return bool(a) if a.ndim == 0 else a.tolist()
+        if a.ndim == 0:
+            x = float(a)
+            return x if math.isfinite(x) else None
+        return [float(x) if math.isfinite(float(x)) else None for x in a]
+
+    return {k: conv(v) for k, v in m.items()}

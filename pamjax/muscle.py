@@ -1,0 +1,67 @@
+"""The pneumatic muscle: static force Eq. (2), inner volume V(l) and friction F_f of Eq. (1).
+
+Notation (PHYSICS.md §3): contraction ε = l / L0, gauge pressure p (Pa), tensile force positive (N).
+
+* Tondu–Lopez area  A(ε) = (π D0²/4) [a (1 − k ε)² − b],  a = 3/tan²α0,  b = 1/sin²α0  (m²)
+* elastic force     F_r(ε) = c1 ε + c2 ε²                                                (N)
+* static force      F_m = A p + F_r, Eq. (2); outside 0 ≤ ε ≤ ε_max a stiff end stop is added
+  (the plant must not silently extrapolate the fitted curve).
+* volume (Chou–Hannaford) V(ε) = s (π D0² L0/4)(1 − ε)[1 − cos²α0 (1 − ε)²]/sin²α0 · (1 + κ ε²) + V_dead
+  with the fitted scale s = ``volume_scale`` and curvature κ = ``volume_curvature``   (m³)
+* friction          F_f = (f_c0 + f_c1 p) tanh(l̇ / v_s) + f_v l̇, opposing contraction velocity (N)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .params import Muscle
+
+
+def area(l: jax.Array, muscle: Muscle) -> jax.Array:
+    """Equivalent piston area A(l) (m²)."""
+    eps = l / muscle.rest_length
+    a = 3.0 / jnp.tan(muscle.alpha0) ** 2
+    b = 1.0 / jnp.sin(muscle.alpha0) ** 2
+    return jnp.pi * muscle.diameter**2 / 4.0 * (a * (1.0 - muscle.k * eps) ** 2 - b)
+
+
+def elastic_force(l: jax.Array, muscle: Muscle) -> jax.Array:
+    """Rubber elastic force F_r(l) (N)."""
+    eps = l / muscle.rest_length
+    return muscle.c1 * eps + muscle.c2 * eps**2
+
+
+def static_force(l: jax.Array, p: jax.Array, muscle: Muscle) -> jax.Array:
+    """F_m(l, p) = A(l) p + F_r(l), Eq. (2) (N), without end stops."""
+    return area(l, muscle) * p + elastic_force(l, muscle)
+
+
+def end_stop_force(l: jax.Array, muscle: Muscle) -> jax.Array:
+    """Force of the end stops (N): pulls back when stretched past ε = 0, pushes when past ε_max."""
+    over = jnp.maximum(l - muscle.contraction_max * muscle.rest_length, 0.0)
+    under = jnp.maximum(-l, 0.0)
+    return muscle.stop_stiffness * (under - over)
+
+
+def volume(l: jax.Array, muscle: Muscle) -> jax.Array:
+    """Inner volume V(l) including the dead volume (m³)."""
+    eps = l / muscle.rest_length
+    s = 1.0 - eps
+    ca2 = jnp.cos(muscle.alpha0) ** 2
+    sa2 = jnp.sin(muscle.alpha0) ** 2
+    v0 = jnp.pi * muscle.diameter**2 * muscle.rest_length / 4.0
+    body = v0 * s * (1.0 - ca2 * s**2) / sa2
+    return muscle.volume_scale * body * (1.0 + muscle.volume_curvature * eps**2) + muscle.dead_volume
+
+
+def volume_and_slope(l: jax.Array, muscle: Muscle) -> tuple[jax.Array, jax.Array]:
+    """V(l) (m³) and ∂V/∂l (m²), elementwise, by forward-mode autodiff."""
+    return jax.jvp(lambda x: volume(x, muscle), (l,), (jnp.ones_like(l),))
+
+
+def friction(l_dot: jax.Array, p: jax.Array, muscle: Muscle) -> jax.Array:
+    """Friction force F_f (N), same sign as the contraction velocity l̇ (it opposes it)."""
+    coulomb = muscle.friction_coulomb + muscle.friction_coulomb_per_pa * jnp.maximum(p, 0.0)
+    return coulomb * jnp.tanh(l_dot / muscle.friction_vs) + muscle.friction_viscous * l_dot

@@ -1,0 +1,260 @@
+"""Parameters of the rig: frozen dataclass pytrees, nominal values, overrides by dotted path.
+
+Every leaf is a float (or an array) and therefore traced, differentiable and vmappable; the
+structure of a simulation (valve mode, substeps, horizon) lives in :class:`pamjax.SimConfig`
+instead. Each field carries metadata: its SI unit, an allowed range used to validate overrides,
+and its origin in ``shared/design/PHYSICS.md``:
+
+* ``datasheet`` — Festo MAS-40-N600 / MHE2 datasheets,
+* ``fit`` — least-squares fit to the manufacturer's 40 mm force curves (PHYSICS.md §3),
+* ``est`` — an engineering estimate, kept a parameter on purpose.
+
+Pressures are *gauge* (relative to ``gas.p_atm``) unless a name says ``_abs``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+
+
+def _f(default: float, unit: str, lo: float, hi: float, origin: str, doc: str):
+    """A float field with unit, allowed closed range [lo, hi], origin and a one-line meaning."""
+    return dataclasses.field(
+        default=default,
+        metadata=dict(unit=unit, lo=lo, hi=hi, origin=origin, doc=doc),
+    )
+
+
+def pytree_dataclass(cls):
+    """Frozen dataclass registered as a pytree whose fields are all data (traced) leaves."""
+    return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
+
+
+@pytree_dataclass
+class Geometry:
+    """Attachment geometry (PHYSICS.md §1). R(θ) = Rx(θx)·Ry(θy), rotation about z constrained."""
+
+    r_base: float = _f(0.12, "m", 1e-3, 2.0, "est", "radius of the base attachment circle")
+    r_platform: float = _f(0.12, "m", 1e-3, 2.0, "est", "radius of the platform attachment circle")
+    platform_offset: float = _f(0.0, "m", -1.0, 1.0, "est", "d: platform points at z = -d in the platform frame")
+    pole_height: float = _f(0.70, "m", 0.05, 5.0, "est", "h: height of the spherical joint above the base")
+    fitting_length: float = _f(0.148, "m", 0.0, 2.0, "est", "L_fit: fittings and ball joints in series with the muscle")
+    posture_limit: float = _f(math.radians(15.0), "rad", 1e-3, 1.5, "est", "|θ| beyond which a run is flagged diverged")
+
+
+@pytree_dataclass
+class Body:
+    """Moving platform with payload, about the spherical joint (PHYSICS.md §2)."""
+
+    mass: float = _f(8.0, "kg", 1e-3, 1e3, "est", "platform + payload mass")
+    com_x: float = _f(0.0, "m", -1.0, 1.0, "est", "centre of mass, platform frame x")
+    com_y: float = _f(0.0, "m", -1.0, 1.0, "est", "centre of mass, platform frame y")
+    com_z: float = _f(0.03, "m", -1.0, 1.0, "est", "centre of mass, platform frame z (above the joint)")
+    inertia_xx: float = _f(0.08, "kg m^2", 1e-5, 1e3, "est", "inertia about the joint, body x")
+    inertia_yy: float = _f(0.08, "kg m^2", 1e-5, 1e3, "est", "inertia about the joint, body y")
+    inertia_zz: float = _f(0.12, "kg m^2", 1e-5, 1e3, "est", "inertia about the joint, body z")
+    gravity: float = _f(9.81, "m/s^2", 0.0, 100.0, "est", "gravitational acceleration")
+
+
+@pytree_dataclass
+class Muscle:
+    """Festo MAS-40-N600: Tondu–Lopez force, Chou–Hannaford volume, friction (PHYSICS.md §3)."""
+
+    diameter: float = _f(0.040, "m", 1e-3, 0.5, "datasheet", "D0: nominal inner diameter")
+    rest_length: float = _f(0.600, "m", 0.01, 10.0, "datasheet", "L0: nominal (rest) length")
+    alpha0: float = _f(0.4386, "rad", 0.05, 1.2, "fit", "α0: braid angle at rest")
+    k: float = _f(1.035, "1", 0.5, 2.0, "fit", "Tondu–Lopez contraction correction k")
+    c1: float = _f(-5729.0, "N", -1e6, 1e6, "fit", "elastic force F_r = c1 ε + c2 ε², linear coefficient")
+    c2: float = _f(16686.0, "N", -1e7, 1e7, "fit", "elastic force, quadratic coefficient")
+    volume_scale: float = _f(1.0, "1", 0.1, 10.0, "est", "scale of the Chou–Hannaford volume (fitted from logs)")
+    volume_curvature: float = _f(0.0, "1", -100.0, 100.0, "est", "volume factor (1 + curvature·ε²) (fitted from logs)")
+    dead_volume: float = _f(5e-5, "m^3", 0.0, 1e-2, "est", "tubing dead volume")
+    friction_coulomb: float = _f(10.0, "N", 0.0, 1e4, "est", "f_c0: Coulomb friction at zero pressure")
+    friction_coulomb_per_pa: float = _f(1e-4, "N/Pa", 0.0, 1.0, "est", "f_c1: pressure-dependent Coulomb friction")
+    friction_vs: float = _f(5e-3, "m/s", 1e-6, 1.0, "est", "v_s: tanh velocity scale of the Coulomb term")
+    friction_viscous: float = _f(300.0, "N s/m", 0.0, 1e6, "est", "f_v: viscous friction")
+    contraction_max: float = _f(0.25, "1", 0.01, 0.5, "datasheet", "maximum contraction (stroke 25 %)")
+    stop_stiffness: float = _f(2e6, "N/m", 0.0, 1e9, "est", "stiffness of the end stops outside 0 ≤ ε ≤ ε_max")
+
+
+@pytree_dataclass
+class Valve:
+    """Festo MHE2-MS1H-3/2G-M7-K, 100 L/min, ISO 6358 (PHYSICS.md §4). One inlet + one exhaust per muscle."""
+
+    conductance: float = _f(0.38e-8, "m^3/(s Pa)", 1e-12, 1e-5, "est", "C: sonic conductance (from the 100 L/min rating)")
+    critical_ratio: float = _f(0.35, "1", 0.01, 0.95, "est", "b: critical pressure ratio")
+    rho0: float = _f(1.185, "kg/m^3", 0.1, 10.0, "datasheet", "ρ0: reference (ANR) density")
+    t_ref: float = _f(293.15, "K", 100.0, 600.0, "datasheet", "T0: reference temperature")
+    laminar_ratio: float = _f(0.999, "1", 0.9, 0.99999, "est", "r above which ψ is linear (laminar), finite slope at r = 1")
+    t_on: float = _f(1.0e-3, "s", 0.0, 0.1, "est", "opening delay after the command edge")
+    t_off: float = _f(1.5e-3, "s", 0.0, 0.1, "est", "closing delay after the command ends")
+
+
+@pytree_dataclass
+class Gas:
+    """Thermodynamics of the muscle chamber, Eq. (5) (PHYSICS.md §4)."""
+
+    supply: float = _f(0.6e6, "Pa (gauge)", 1e4, 2e6, "est", "p_s: supply pressure")
+    p_atm: float = _f(101325.0, "Pa", 5e4, 2e5, "datasheet", "p0: atmospheric pressure")
+    temperature: float = _f(293.15, "K", 150.0, 500.0, "est", "T: air temperature (supply and chamber)")
+    gas_constant: float = _f(287.05, "J/(kg K)", 100.0, 1000.0, "datasheet", "R: specific gas constant of air")
+    lambda_a: float = _f(1.2, "1", 1.0, 1.67, "est", "λa: polytropic exponent of the volume term")
+    lambda_b_charge: float = _f(1.4, "1", 1.0, 1.67, "est", "λb while charging")
+    lambda_b_exhaust: float = _f(1.2, "1", 1.0, 1.67, "est", "λb while exhausting")
+
+
+@pytree_dataclass
+class Sensors:
+    """Posture and pressure sensors and the measurement dither of Fig. 8 (PHYSICS.md §5)."""
+
+    angle_quantum: float = _f(math.radians(0.005), "rad", 0.0, 0.1, "est", "angle sensor quantization step")
+    angle_noise: float = _f(math.radians(0.003), "rad", 0.0, 0.1, "est", "angle sensor white-noise σ")
+    pressure_quantum: float = _f(1000.0, "Pa", 0.0, 1e5, "est", "pressure sensor quantization (ARC only)")
+    pressure_noise: float = _f(500.0, "Pa", 0.0, 1e5, "est", "pressure sensor noise σ (ARC only)")
+    dither_amplitude: float = _f(0.0, "rad", -0.5, 0.5, "est", "dither added to both measured angles (0 = off)")
+    dither_start: float = _f(12.0, "s", 0.0, 1e5, "est", "dither start time")
+    dither_duration: float = _f(0.2, "s", 0.0, 1e5, "est", "dither length")
+
+
+@pytree_dataclass
+class Disturbance:
+    """Constant task-space disturbance torque d_t of Eq. (1)."""
+
+    torque_x: float = _f(0.0, "N m", -1e3, 1e3, "est", "d_t about x")
+    torque_y: float = _f(0.0, "N m", -1e3, 1e3, "est", "d_t about y")
+
+
+@pytree_dataclass
+class Rig:
+    """The whole rig. Build the nominal one with :func:`nominal_rig`."""
+
+    geometry: Geometry = dataclasses.field(default_factory=Geometry)
+    body: Body = dataclasses.field(default_factory=Body)
+    muscle: Muscle = dataclasses.field(default_factory=Muscle)
+    valve: Valve = dataclasses.field(default_factory=Valve)
+    gas: Gas = dataclasses.field(default_factory=Gas)
+    sensors: Sensors = dataclasses.field(default_factory=Sensors)
+    disturbance: Disturbance = dataclasses.field(default_factory=Disturbance)
+
+
+def nominal_rig() -> Rig:
+    """The nominal rig of PHYSICS.md, every value with its origin.
+
+    Geometry [est]: r_b = r_p = 0.12 m, d = 0, h = 0.70 m, L_fit = 0.148 m, so every muscle sits at
+    ε = 8 % at θ = 0. Body [est]: 8 kg, centre of mass 0.03 m above the joint, I = diag(0.08, 0.08,
+    0.12) kg·m². Muscle: D0 = 0.04 m, L0 = 0.6 m [datasheet]; α0 = 0.4386 rad, k = 1.035,
+    c1 = −5729 N, c2 = 16686 N [fit]; V_dead = 5e-5 m³, friction f_c0 = 10 N, f_c1 = 1e-4 N/Pa,
+    v_s = 5 mm/s, f_v = 300 N·s/m [est]. Valves: C = 0.38e-8 m³/(s·Pa), b = 0.35, t_on = 1 ms,
+    t_off = 1.5 ms [est]; ρ0 = 1.185 kg/m³, T0 = 293.15 K [datasheet]. Gas: p_s = 0.6 MPa,
+    T = 293.15 K, λa = 1.2, λb = 1.4 / 1.2 [est]. Sensors [est]: 0.005° quantum, 0.003° noise;
+    pressure 1 kPa quantum, 0.5 kPa noise.
+    """
+    return Rig()
+
+
+# --------------------------------------------------------------------------------------------
+# Introspection, validation and overrides by dotted path
+# --------------------------------------------------------------------------------------------
+
+
+class ParameterError(ValueError):
+    """A parameter path or value is invalid; the message names the field and the allowed range."""
+
+
+def field_specs(obj: Any = None, prefix: str = "") -> dict[str, dataclasses.Field]:
+    """All leaf fields of a parameter tree by dotted path, e.g. ``"muscle.alpha0"``."""
+    obj = Rig() if obj is None else obj
+    out: dict[str, dataclasses.Field] = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        path = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            out.update(field_specs(value, path + "."))
+        else:
+            out[path] = f
+    return out
+
+
+def get_path(obj: Any, path: str) -> Any:
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _replace_path(obj: Any, parts: list[str], value: Any) -> Any:
+    if len(parts) == 1:
+        return dataclasses.replace(obj, **{parts[0]: value})
+    child = getattr(obj, parts[0])
+    return dataclasses.replace(obj, **{parts[0]: _replace_path(child, parts[1:], value)})
+
+
+def check_path(path: str, specs: Mapping[str, dataclasses.Field], what: str = "parameter") -> None:
+    if path not in specs:
+        close = difflib.get_close_matches(path, list(specs), n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else f"; known {what}s: {', '.join(sorted(specs)[:8])}, ..."
+        raise ParameterError(f"unknown {what} '{path}'{hint}")
+
+
+def check_value(path: str, value: Any, spec: dataclasses.Field) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{path}: value {value!r} is not a number") from None
+    lo, hi = spec.metadata.get("lo", -math.inf), spec.metadata.get("hi", math.inf)
+    if not math.isfinite(x) or not (lo <= x <= hi):
+        unit = spec.metadata.get("unit", "")
+        raise ParameterError(f"{path} = {x!r} is outside the allowed range [{lo:g}, {hi:g}] {unit}".rstrip())
+    return x
+
+
+def with_overrides(obj: Any, overrides: Mapping[str, Any]) -> Any:
+    """Return ``obj`` with the dotted-path ``overrides`` applied, validated against each field's range."""
+    specs = field_specs(obj)
+    for path, value in overrides.items():
+        check_path(path, specs)
+        x = check_value(path, value, specs[path])
+        obj = _replace_path(obj, path.split("."), x)
+    validate(obj)
+    return obj
+
+
+def validate(rig: Rig) -> None:
+    """Cross-field checks that single-field ranges cannot express."""
+    if not isinstance(rig, Rig):
+        return
+    v = rig.valve
+    if not float(v.laminar_ratio) > float(v.critical_ratio):
+        raise ParameterError(
+            f"valve.laminar_ratio = {float(v.laminar_ratio)} must exceed valve.critical_ratio = {float(v.critical_ratio)}"
+        )
+
+
+def parse_assignment(text: str) -> tuple[str, str]:
+    """Split ``"muscle.alpha0=0.45"`` into path and value text."""
+    if "=" not in text:
+        raise ParameterError(f"--set expects path=value, got {text!r}")
+    path, value = text.split("=", 1)
+    return path.strip(), value.strip()
+
+
+def flatten_table(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Flatten a nested TOML table into dotted paths."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten_table(value, path + "."))
+        else:
+            out[path] = value
+    return out
+
+
+def to_table(obj: Any) -> dict[str, float]:
+    """Dotted path -> float for every leaf (for reports, TOML and CSV headers)."""
+    return {path: float(np.asarray(get_path(obj, path))) for path in field_specs(obj)}

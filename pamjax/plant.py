@@ -1,0 +1,168 @@
+"""The full MIMO plant: state derivative and one control period of integration.
+
+State x = (θ (2,) rad, θ̇ (2,) rad/s, p (3,) Pa gauge). The derivative is assembled from named
+stages, as MJX does: kinematics (l, J, l̇ = Jθ̇) → muscle forces (Eq. (2) + end stops − friction)
+→ rigid body (Eq. (1): M θ̈ + C θ̇ + G + d_t = Jᵀ F) → chamber volumes and pressures (Eq. (5)).
+
+One control period is a zero-order hold of the command u. In ``pwm`` mode the period is cut at
+the valve switching instants (t_on, and each muscle's closing time, sorted), and each segment is
+integrated with a fixed number of RK4 substeps of its own length; the segment lengths depend on
+u, so the result is still differentiable in u. In ``average`` mode one segment spans the period
+and every valve is open by its effective duty (the paper's "average flow rate" simplification).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+from . import dynamics, kinematics, muscle as muscle_model, pneumatics
+from .params import Rig, pytree_dataclass
+
+
+@pytree_dataclass
+class PlantState:
+    """Plant state. theta (2,) rad, theta_dot (2,) rad/s, p (3,) Pa gauge."""
+
+    theta: jax.Array
+    theta_dot: jax.Array
+    p: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static structure of a simulation (hashable; changing it recompiles).
+
+    control_period: s, 1–10 ms; the PWM period equals it.
+    substeps: RK4 substeps per integration segment (pwm: 5 segments per period; average: 1).
+      The friction's tanh slope makes explicit RK4 unstable above ≈ 1.3 ms steps (PHYSICS.md §3).
+    valve_mode: ``"pwm"`` (exact switching) or ``"average"`` (duty-scaled flow).
+    smooth: use the smooth forms of the non-smooth parts (valve minimum pulse, saturations).
+    measurement_delay: control periods between sampling θ and the controller seeing it.
+    chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
+    """
+
+    control_period: float = 5e-3
+    substeps: int = 4
+    valve_mode: Literal["pwm", "average"] = "pwm"
+    smooth: bool = False
+    measurement_delay: int = 1
+    chunk: int = 100
+
+    def __post_init__(self):
+        if not 1e-3 <= self.control_period <= 10e-3:
+            raise ValueError(f"control_period = {self.control_period} s is outside the allowed range [0.001, 0.01] s")
+        if self.valve_mode not in ("pwm", "average"):
+            raise ValueError(f"valve_mode = {self.valve_mode!r}; allowed: 'pwm', 'average'")
+        if not 1 <= self.substeps <= 1000:
+            raise ValueError(f"substeps = {self.substeps} is outside the allowed range [1, 1000]")
+        if not 0 <= self.measurement_delay <= 100:
+            raise ValueError(f"measurement_delay = {self.measurement_delay} is outside the allowed range [0, 100]")
+        if not 1 <= self.chunk <= 100000:
+            raise ValueError(f"chunk = {self.chunk} is outside the allowed range [1, 100000]")
+
+
+# ---- stages ---------------------------------------------------------------------------------
+
+
+def muscle_forces(rig: Rig, l, l_dot, p, friction_on: bool = True):
+    """Net tensile force of each muscle on the platform (N), (3,)."""
+    m = rig.muscle
+    force = muscle_model.static_force(l, p, m) + muscle_model.end_stop_force(l, m)
+    if friction_on:
+        force = force - muscle_model.friction(l_dot, p, m)
+    return force
+
+
+def derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool = True) -> PlantState:
+    """ẋ of the full MIMO plant for valve openings ``open_in``, ``open_out`` ∈ [0, 1], (3,) each."""
+    g, m = rig.geometry, rig.muscle
+    l, l_dot = jax.jvp(lambda th: kinematics.lengths(th, g, m), (x.theta,), (x.theta_dot,))
+    jac = kinematics.jacobian(x.theta, g, m)
+    force = muscle_forces(rig, l, l_dot, x.p, friction_on)
+    torque = jac.T @ force - jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])
+    theta_ddot = dynamics.forward_dynamics(x.theta, x.theta_dot, torque, rig.body)
+    vol, dvol = muscle_model.volume_and_slope(l, m)
+    p_dot = pneumatics.pressure_rate(x.p, vol, dvol * l_dot, open_in, open_out, rig.valve, rig.gas)
+    return PlantState(x.theta_dot, theta_ddot, p_dot)
+
+
+def _axpy(a, x: PlantState, y: PlantState) -> PlantState:
+    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def rk4_step(f, x: PlantState, h) -> PlantState:
+    """One classical RK4 step of ẋ = f(x) with step h."""
+    k1 = f(x)
+    k2 = f(_axpy(h / 2, k1, x))
+    k3 = f(_axpy(h / 2, k2, x))
+    k4 = f(_axpy(h, k3, x))
+    return jax.tree.map(lambda x0, a, b, c, d: x0 + h / 6 * (a + 2 * b + 2 * c + d), x, k1, k2, k3, k4)
+
+
+def integrate(f, x: PlantState, duration, substeps: int) -> PlantState:
+    """Integrate ẋ = f(x) over ``duration`` with ``substeps`` equal RK4 steps."""
+    h = duration / substeps
+    return jax.lax.fori_loop(0, substeps, lambda _, y: rk4_step(f, y, h), x)
+
+
+def segments(u, rig: Rig, config: SimConfig):
+    """Integration segments of one period: (lengths (S,), open_in (S, 3), open_out (S, 3))."""
+    period = config.control_period
+    close, inlet = pneumatics.valve_timing(u, period, rig.valve, config.smooth)
+    if config.valve_mode == "average":
+        duty = (close - rig.valve.t_on) / period
+        return jnp.full((1,), period), (duty * inlet)[None], (duty * (1.0 - inlet))[None]
+    t_on = jnp.asarray(rig.valve.t_on, close.dtype)
+    bounds = jnp.concatenate([jnp.zeros(1, close.dtype), t_on[None], jnp.sort(close), jnp.full((1,), period, close.dtype)])
+    lengths_ = bounds[1:] - bounds[:-1]
+    mid = jax.lax.stop_gradient(0.5 * (bounds[1:] + bounds[:-1]))
+    # a valve is open in a segment iff the segment lies in [t_on, close_i]
+    open_ = ((mid[:, None] > t_on) & (mid[:, None] < jax.lax.stop_gradient(close)[None, :])).astype(close.dtype)
+    return lengths_, open_ * inlet, open_ * (1.0 - inlet)
+
+
+def step_period(rig: Rig, x: PlantState, u, config: SimConfig, friction_on: bool = True) -> PlantState:
+    """Advance the plant by one control period under the held command u (3,)."""
+    seg_len, open_in, open_out = segments(u, rig, config)
+
+    def seg(y, inputs):
+        dt, oi, oo = inputs
+        return integrate(lambda s: derivative(rig, s, oi, oo, friction_on), y, dt, config.substeps), None
+
+    x, _ = jax.lax.scan(seg, x, (seg_len, open_in, open_out))
+    return x
+
+
+# ---- equilibrium ----------------------------------------------------------------------------
+
+
+def static_residual(theta, rig: Rig, p):
+    """Jᵀ F_m − G − d_t at rest (N·m), (2,): zero at a static equilibrium."""
+    g, m = rig.geometry, rig.muscle
+    l = kinematics.lengths(theta, g, m)
+    force = muscle_forces(rig, l, jnp.zeros_like(l), p, friction_on=False)
+    jac = kinematics.jacobian(theta, g, m)
+    d_t = jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])
+    return jac.T @ force - dynamics.gravity(theta, rig.body) - d_t
+
+
+def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30):
+    """Posture θ (2,) at which the platform rests under pressures p (3,): Newton on the residual."""
+    p = jnp.asarray(p)
+    theta = jnp.zeros(2, p.dtype) if theta_guess is None else jnp.asarray(theta_guess, p.dtype)
+
+    def newton(_, th):
+        r = static_residual(th, rig, p)
+        jac = jax.jacfwd(static_residual)(th, rig, p)
+        return th - jnp.linalg.solve(jac, r)
+
+    return jax.lax.fori_loop(0, iterations, newton, theta)
+
+
+def energy(rig: Rig, x: PlantState):
+    """Mechanical energy T + U (J) of the platform (the muscles' work is accounted by the caller)."""
+    return dynamics.kinetic_energy(x.theta, x.theta_dot, rig.body) + dynamics.potential_energy(x.theta, rig.body)

@@ -1,0 +1,191 @@
+"""The sampled-data closed loop as one ``lax.scan``, and the :class:`Trace` it returns.
+
+At each sample k (t_k = k·T, T the control period): the angle sensors sample θ(t_k) (noise,
+quantization, dither), the controller sees the sample from ``measurement_delay`` periods earlier,
+computes u_k, and the plant integrates one period under the held u_k (:func:`pamjax.plant.step_period`).
+
+Divergence — a non-finite state, a pressure below vacuum or above 1.5 p_s, or |θ| past
+``geometry.posture_limit`` — is *flagged*, never raised: from that period on the state is frozen
+and the command is zero, so a batch member that diverges leaves the others untouched.
+
+For reverse-mode memory the scan runs over chunks of ``config.chunk`` periods, each wrapped in
+``jax.checkpoint``: the tape holds one state per chunk plus one chunk's intermediates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from . import kinematics, plant, sensors as sensor_model
+from .controllers.common import Measurement
+from .params import Rig, pytree_dataclass
+from .plant import PlantState, SimConfig
+
+DIVERGED_NONE, DIVERGED_NAN, DIVERGED_PRESSURE, DIVERGED_POSTURE = 0, 1, 2, 3
+
+
+@pytree_dataclass
+class Trace:
+    """A rollout. Leading axis T = number of control periods (samples at t_k, before step k).
+
+    t (T,) s; theta, theta_ref, theta_meas (T, 2) rad (true, reference, what the controller saw);
+    theta_dot (T, 2) rad/s; l, l_ref (T, 3) m; p (T, 3) Pa gauge; u (T, 3) duty in [−1, 1];
+    diagnostics: the controller's dict of (T, ...) arrays; diverged () bool; diverged_time () s
+    (inf if never); diverged_cause () int (0 none, 1 NaN/inf, 2 pressure, 3 posture).
+    """
+
+    t: jax.Array
+    theta: jax.Array
+    theta_ref: jax.Array
+    theta_meas: jax.Array
+    theta_dot: jax.Array
+    l: jax.Array
+    l_ref: jax.Array
+    p: jax.Array
+    u: jax.Array
+    diagnostics: Any
+    diverged: jax.Array
+    diverged_time: jax.Array
+    diverged_cause: jax.Array
+
+
+@pytree_dataclass
+class _Carry:
+    x: PlantState
+    ctrl: Any
+    buffer: jax.Array  # (delay + 1, 2) most recent angle samples, oldest first
+    diverged: jax.Array
+    diverged_time: jax.Array
+    cause: jax.Array
+
+
+def _where(cond, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def divergence_cause(x: PlantState, rig: Rig):
+    finite = jnp.all(jnp.isfinite(jnp.concatenate([x.theta, x.theta_dot, x.p])))
+    p_bad = jnp.any(x.p < -rig.gas.p_atm) | jnp.any(x.p > 1.5 * rig.gas.supply)
+    posture_bad = jnp.any(jnp.abs(x.theta) > rig.geometry.posture_limit)
+    return jnp.where(~finite, DIVERGED_NAN, jnp.where(p_bad, DIVERGED_PRESSURE, jnp.where(posture_bad, DIVERGED_POSTURE, DIVERGED_NONE)))
+
+
+def initial_state(rig: Rig, p_init, theta_guess=None) -> PlantState:
+    """Rest at the static equilibrium J(θ)ᵀF = G(θ) + d_t for the initial pressures (3,)."""
+    theta0 = plant.equilibrium(rig, p_init, theta_guess)
+    return PlantState(theta0, jnp.zeros_like(theta0), jnp.asarray(p_init, theta0.dtype))
+
+
+def _configure(controller, config: SimConfig):
+    """The controller's static period and smoothing follow the simulation's config."""
+    return dataclasses.replace(controller, period=config.control_period, smooth=config.smooth)
+
+
+def n_periods(duration: float, config: SimConfig) -> int:
+    if not duration > 0:
+        raise ValueError(f"duration = {duration} s must be positive")
+    return max(1, int(round(duration / config.control_period)))
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config", "steps"))
+def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: Rig, reference, key, p_init):
+    period = config.control_period
+    dtype = jnp.asarray(p_init).dtype
+    x0 = initial_state(rig, p_init, reference.posture(jnp.zeros((), dtype)))
+    key_init, key_run = jax.random.split(key)
+    k_a, k_p = jax.random.split(key_init)
+    t0 = jnp.zeros((), dtype)
+    theta0 = sensor_model.measure_angles(x0.theta, t0, k_a, rig.sensors)
+    meas0 = Measurement(t0, theta0, sensor_model.measure_pressures(x0.p, k_p, rig.sensors))
+    carry = _Carry(
+        x=x0,
+        ctrl=controller.init(gains, model, meas0),
+        buffer=jnp.tile(theta0, (config.measurement_delay + 1, 1)),
+        diverged=jnp.zeros((), bool),
+        diverged_time=jnp.full((), jnp.inf, dtype),
+        cause=jnp.zeros((), jnp.int32),
+    )
+
+    def one_period(c: _Carry, k):
+        t = k.astype(dtype) * period
+        ka, kp = jax.random.split(jax.random.fold_in(key_run, k))
+        sample = sensor_model.measure_angles(c.x.theta, t, ka, rig.sensors)
+        buffer = jnp.concatenate([c.buffer[1:], sample[None]], axis=0)
+        meas = Measurement(t, buffer[0], sensor_model.measure_pressures(c.x.p, kp, rig.sensors))
+        u, ctrl, diag = controller.step(gains, model, c.ctrl, meas, reference)
+        u = jnp.where(c.diverged, 0.0, u)
+        x_new = plant.step_period(rig, c.x, u, config)
+        cause = divergence_cause(x_new, rig)
+        newly = (cause != DIVERGED_NONE) & ~c.diverged
+        diverged = c.diverged | newly
+        out = dict(
+            t=t,
+            theta=c.x.theta,
+            theta_ref=reference.posture(t),
+            theta_meas=meas.theta,
+            theta_dot=c.x.theta_dot,
+            l=kinematics.lengths(c.x.theta, rig.geometry, rig.muscle),
+            l_ref=kinematics.lengths(reference.posture(t), rig.geometry, rig.muscle),
+            p=c.x.p,
+            u=u,
+            diagnostics=diag,
+        )
+        new = _Carry(
+            x=_where(diverged, c.x, x_new),
+            ctrl=_where(diverged, c.ctrl, ctrl),
+            buffer=buffer,
+            diverged=diverged,
+            diverged_time=jnp.where(newly, t + period, c.diverged_time),
+            cause=jnp.where(newly, cause, c.cause),
+        )
+        return new, out
+
+    @jax.checkpoint
+    def chunk(c, ks):
+        return jax.lax.scan(one_period, c, ks)
+
+    n_chunks, rest = divmod(steps, config.chunk)
+    ks = jnp.arange(steps)
+    pieces = []
+    if n_chunks:
+        carry, out = jax.lax.scan(chunk, carry, ks[: n_chunks * config.chunk].reshape(n_chunks, config.chunk))
+        pieces.append(jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), out))
+    if rest:
+        carry, out = chunk(carry, ks[n_chunks * config.chunk :])
+        pieces.append(out)
+    out = jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *pieces) if len(pieces) > 1 else pieces[0]
+    return Trace(**out, diverged=carry.diverged, diverged_time=carry.diverged_time, diverged_cause=carry.cause)
+
+
+def simulate(
+    controller,
+    gains,
+    rig: Rig,
+    reference,
+    *,
+    duration: float,
+    model: Rig | None = None,
+    config: SimConfig = SimConfig(),
+    key: jax.Array | None = None,
+    p_init=None,
+) -> Trace:
+    """Run the closed loop for ``duration`` seconds and return its :class:`Trace`.
+
+    controller: a controller object (``init``/``step``), e.g. ``pamjax.POARC()``.
+    gains: its gains pytree. rig: the true plant. model: the controller's copy (default: ``rig``,
+    i.e. a matched model; pass ``nominal_rig()`` to keep the controller nominal while the plant
+    varies). reference: a posture reference. key: PRNG key for sensor noise (default key 0).
+    p_init: initial gauge pressures (3,) Pa (default 300 kPa each); the platform starts at rest at
+    the static equilibrium for them. Jitted; batch with ``jax.vmap`` over rig, model or gains.
+    """
+    steps = n_periods(duration, config)
+    dtype = jnp.result_type(float)
+    p_init = jnp.full(3, 3e5, dtype) if p_init is None else jnp.asarray(p_init, dtype)
+    key = jax.random.PRNGKey(0) if key is None else key
+    model = rig if model is None else model
+    return _rollout(_configure(controller, config), config, steps, gains, rig, model, reference, key, p_init)
