@@ -1,0 +1,237 @@
+"""POARC: the pressure-observer-based adaptive robust controller of Zhu, Tao and Cao (2007).
+
+One SISO unit per muscle (i = 1, 2, 3), all three computed together because the model terms of
+:mod:`.siso` depend on the whole posture θ. Notation follows the paper:
+
+Pressure observer (Eqs. (12)–(21)). ω(x1, x2) = n_a⁻¹ [g_b x2²/2 + k x2] makes A_ζ = −k.
+Four filters, Eq. (18), with inputs (Eq. (14))
+    ζη01 = g_a u,  ζη02 = −k ω + g_c x2 − (∂ω/∂x1) x2 − (∂ω/∂x2) f_b,  ζη1 = −∂ω/∂x2,  ζη2 = 1,
+discretised exactly (zero-order hold of the inputs, rate −k): ζ⁺ = e^{−kT} ζ + (1 − e^{−kT})/k · η.
+Estimate, Eq. (19)–(20): x̂3 = ζθ01 + ζθ02 + ζθ1 d̂x0 + ζθ2 d̂p0 + ω.
+
+Backstepping ARC (Eqs. (22)–(31)). z1 = x1 − x1d, z2 = ż1 + k_c z1, φ2 = [n_a ζθ1 + 1, n_a ζθ2],
+    v_d = v_da + v_ds,  v_da = −ζθ02 − ω + n_a⁻¹[−f_b + ẍ1d − k_c ė − φ2ᵀ β̂2]        (24b)
+    v_ds = −n_a⁻¹ (k2 + h2²/(4 ε2)) z2                                                  (25), (26)
+    z3 = ζθ01 − v_d,  u = g_a⁻¹ [k ζθ01 + v̇_dc − n_a z2 + d̂v0 − (k3 + h3²/(4 ε3)) z3]  (29)–(31)
+The robust terms are Yao's −h² z/(4ε): with h2 ≥ |φ2ᵀ β̃2| + n_a |ζ̃| (h2 = Σ_j |φ2,j| (β_max − β_min)_j
++ n_a ζ̃_max) condition (26) holds since −h²z²/(4ε) + h|z| ≤ ε; likewise (31) with
+h3 = (β3,max − β3,min) + d̃v,max. They are linear in z, hence smooth: no chattering, and the
+smooth path for gradients needs nothing extra.
+
+**Erratum, Eq. (29):** u_da contains −n_a z2 (not −n_a z3): only −n_a z2 cancels the cross term
+n_a z2 z3 of V̇2, Eq. (27), and yields Eq. (32) (PHYSICS.md §6).
+
+v̇_dc, the calculable part of v̇_d (Eq. (28)), is one ``jax.jvp`` of v_d along (θ̂̇, θ̂̈, ζ̇θ02,
+ζ̇θ1, ζ̇θ2, β̂̇2, ∂/∂t = 1): the filtered posture derivatives stand in for (x̂2, x̂̇2) through the
+kinematics (ẋ1 = J θ̂̇, ẋ2 = J θ̂̈ + J̇ θ̂̇). The differential filter runs on θ rather than on
+each x1, which keeps x̂2 = J θ̂̇ kinematically consistent across the three muscles.
+
+Adaptation (Eq. (10)): β̂2 = [d̂x0, d̂p0] with σ2 = φ2 z2, β̂3 = d̂v0 with σ3 = −z3, through the
+discrete projection of :func:`.common.project`. d̂x0 starts at the nominal MIMO coupling
+Σ_{j≠i}(H_a)_ij A_j p_ref (a legitimate prior, PHYSICS.md §6).
+
+Variant ``cocontraction=True`` (off in the paper-faithful default): the three lengths have only
+two degrees of freedom, so the common mode of the pressures is not set by tracking and drifts.
+The variant adds −k_cm (mean x̂3 − p_ref) to the pressure target v_d of every unit, a
+co-contraction regulation that acts only on the mean pressure the kinematics cannot see.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .. import kinematics
+from ..params import Rig, pytree_dataclass
+from ..reference import muscle_reference
+from .common import FilterState, Measurement, filter_init, filter_update, project, saturate
+from .siso import coupling_prior, flow_gain, siso_terms
+
+
+@pytree_dataclass
+class POARCGains:
+    """Gains of the POARC (all SI; the paper gives no values, these are ours on the nominal rig).
+
+    k: observer rate (1/s), A_ζ = −k. kc: z2 = ż1 + kc z1 (1/s). k2, k3: feedback gains (1/s).
+    gamma2 (2,): adaptation rates of [d̂x0, d̂p0]. gamma3: of d̂v0. eps2, eps3: robust-term
+    bounds ε2, ε3. bandwidth: differential filter ω_f (rad/s). beta2_min, beta2_max (2,):
+    bounds of [d_x0 (m/s²), d_p0 (Pa/s)]. beta3_min, beta3_max: bounds of d_v0 (Pa/s).
+    zeta_err_max: bound of the pressure-estimate error |ζ̃| (Pa) in h2. dv_max: bound of d̃v (Pa/s)
+    in h3. p_ref: reference pressure (Pa) for χ and the priors. k_cm: co-contraction gain (1), used
+    only by the ``cocontraction`` variant.
+    """
+
+    k: jax.Array
+    kc: jax.Array
+    k2: jax.Array
+    k3: jax.Array
+    gamma2: jax.Array
+    gamma3: jax.Array
+    eps2: jax.Array
+    eps3: jax.Array
+    bandwidth: jax.Array
+    beta2_min: jax.Array
+    beta2_max: jax.Array
+    beta3_min: jax.Array
+    beta3_max: jax.Array
+    zeta_err_max: jax.Array
+    dv_max: jax.Array
+    p_ref: jax.Array
+    k_cm: jax.Array
+
+
+def default_poarc_gains() -> POARCGains:
+    """Defaults chosen on the nominal rig (see README, "Choosing the POARC gains")."""
+    f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))
+    return POARCGains(
+        k=f(80.0), kc=f(60.0), k2=f(60.0), k3=f(80.0),
+        gamma2=f([20.0, 2e6]), gamma3=f(500.0),
+        eps2=f(1e3), eps3=f(1e12),
+        bandwidth=f(150.0),
+        beta2_min=f([-3000.0, -2e6]), beta2_max=f([3000.0, 2e6]),
+        beta3_min=f(-5e6), beta3_max=f(5e6),
+        zeta_err_max=f(5e4), dv_max=f(1e6),
+        p_ref=f(3e5), k_cm=f(0.0),
+    )
+
+
+@pytree_dataclass
+class POARCState:
+    """filt: θ filter; zeta01, zeta02, zeta1, zeta2 (3,) (Pa, Pa, Pa·s²/m, s); eta01, eta02, eta1
+    (3,): the filter inputs held over the coming period; beta2 (3, 2); beta3 (3,)."""
+
+    filt: FilterState
+    zeta01: jax.Array
+    zeta02: jax.Array
+    zeta1: jax.Array
+    zeta2: jax.Array
+    eta01: jax.Array
+    eta02: jax.Array
+    eta1: jax.Array
+    beta2: jax.Array
+    beta3: jax.Array
+
+
+def _omega(terms, k):
+    """ω(x1, x2), Eq. (21), and ∂ω/∂x2."""
+    omega = (terms.g_b * terms.x2**2 / 2 + k * terms.x2) / terms.n_a
+    return omega, (terms.g_b * terms.x2 + k) / terms.n_a
+
+
+@dataclasses.dataclass(frozen=True)
+class POARC:
+    """The paper's controller. ``cocontraction`` selects the named variant (module docstring)."""
+
+    period: float = 5e-3
+    smooth: bool = False
+    cocontraction: bool = False
+    name: str = "poarc"
+
+    # -- pieces ------------------------------------------------------------------------------
+
+    def _observer_inputs(self, gains, model, chi, theta, theta_dot):
+        """(ζη02, ζη1) at the current state; ∂ω/∂x1·x2 by jvp of ω in θ with x2 held."""
+        terms = siso_terms(model, theta, theta_dot, chi)
+        omega, domega_dx2 = _omega(terms, gains.k)
+
+        def omega_at(th):
+            t2 = siso_terms(model, th, theta_dot, chi)
+            t2 = dataclasses.replace(t2, x2=terms.x2)
+            return _omega(t2, gains.k)[0]
+
+        _, domega_dx1_x2 = jax.jvp(omega_at, (theta,), (theta_dot,))
+        eta02 = -gains.k * omega + terms.g_c * terms.x2 - domega_dx1_x2 - domega_dx2 * terms.f_b
+        return eta02, -domega_dx2
+
+    def _virtual(self, gains, model, chi, reference, theta, theta_dot, zeta02, zeta1, zeta2, beta2, t, p_mean):
+        """v_d of Eq. (24) for the three units, with (z2, φ2, ω, terms) as aux."""
+        terms = siso_terms(model, theta, theta_dot, chi)
+        omega, _ = _omega(terms, gains.k)
+        l_d, l_d_dot, l_d_ddot = muscle_reference(reference, t, model)
+        z1 = terms.x1 - l_d
+        e_dot = terms.x2 - l_d_dot
+        z2 = e_dot + gains.kc * z1
+        phi2 = jnp.stack([terms.n_a * zeta1 + 1.0, terms.n_a * zeta2], axis=-1)
+        v_da = -zeta02 - omega + (-terms.f_b + l_d_ddot - gains.kc * e_dot - jnp.sum(phi2 * beta2, -1)) / terms.n_a
+        h2 = jnp.sum(jnp.abs(phi2) * (gains.beta2_max - gains.beta2_min), -1) + terms.n_a * gains.zeta_err_max
+        v_ds = -(gains.k2 + h2**2 / (4.0 * gains.eps2)) * z2 / terms.n_a
+        v_d = v_da + v_ds
+        if self.cocontraction:
+            v_d = v_d - gains.k_cm * (p_mean - gains.p_ref)
+        return v_d, (z2, phi2, omega, terms)
+
+    # -- interface ---------------------------------------------------------------------------
+
+    def init(self, gains: POARCGains, model: Rig, measurement: Measurement) -> POARCState:
+        """Filters start at their steady state for x2 = 0 and with x̂3 = p_ref; d̂x0 at the coupling prior."""
+        theta = measurement.theta
+        chi = flow_gain(model, gains.p_ref)
+        terms = siso_terms(model, theta, jnp.zeros_like(theta), chi)
+        omega, domega_dx2 = _omega(terms, gains.k)
+        p_ref = jnp.full(3, gains.p_ref)
+        beta2 = jnp.stack([coupling_prior(terms, p_ref), jnp.zeros(3)], axis=-1)
+        beta2 = jnp.clip(beta2, gains.beta2_min, gains.beta2_max)
+        zeta1 = -domega_dx2 / gains.k
+        zeta2 = jnp.ones(3) / gains.k
+        zeta02 = p_ref - omega - zeta1 * beta2[:, 0] - zeta2 * beta2[:, 1]
+        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, jnp.zeros_like(theta))
+        zero = jnp.zeros(3)
+        return POARCState(filter_init(theta), zero, zeta02, zeta1, zeta2, zero, eta02, eta1, beta2, zero)
+
+    def step(self, gains: POARCGains, model: Rig, state: POARCState, measurement: Measurement, reference):
+        dt = self.period
+        chi = flow_gain(model, gains.p_ref)
+        filt, _, theta_dot, theta_ddot = filter_update(state.filt, measurement.theta, gains.bandwidth, dt)
+        theta = measurement.theta
+
+        # observer filters, Eq. (18), over the period that just ended
+        a = jnp.exp(-gains.k * dt)
+        b = (1.0 - a) / gains.k
+        zeta01 = a * state.zeta01 + b * state.eta01
+        zeta02 = a * state.zeta02 + b * state.eta02
+        zeta1 = a * state.zeta1 + b * state.eta1
+        zeta2 = a * state.zeta2 + b
+        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, theta_dot)
+        dzeta02 = -gains.k * zeta02 + eta02
+        dzeta1 = -gains.k * zeta1 + eta1
+        dzeta2 = -gains.k * zeta2 + 1.0
+
+        # x̂3 at this sample, Eq. (20); its mean is what the co-contraction variant regulates,
+        # held constant in the jvp below (it is a closure constant, not a primal).
+        omega_now, _ = _omega(siso_terms(model, theta, theta_dot, chi), gains.k)
+        p_hat = zeta01 + zeta02 + zeta1 * state.beta2[:, 0] + zeta2 * state.beta2[:, 1] + omega_now
+        p_mean = jnp.mean(p_hat)
+
+        t = measurement.t
+        vd = lambda th, thd, z02, z1_, z2_, b2, tt: self._virtual(
+            gains, model, chi, reference, th, thd, z02, z1_, z2_, b2, tt, p_mean
+        )
+        # parameter adaptation: σ2 = φ2 z2 (needs z2 and φ2 first), projected Euler step
+        _, (z2, phi2, _, terms) = vd(theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
+        beta2 = project(state.beta2, gains.gamma2 * phi2 * z2[:, None], gains.beta2_min, gains.beta2_max, dt, self.smooth)
+        dbeta2 = (beta2 - state.beta2) / dt
+        primals = (theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
+        tangents = (theta_dot, theta_ddot, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
+        v_d, vdot_dc, _ = jax.jvp(vd, primals, tangents, has_aux=True)
+
+        z3 = zeta01 - v_d
+        h3 = (gains.beta3_max - gains.beta3_min) + gains.dv_max
+        u_da = (gains.k * zeta01 + vdot_dc - terms.n_a * z2 + state.beta3) / terms.g_a
+        u_ds = -(gains.k3 + h3**2 / (4.0 * gains.eps3)) * z3 / terms.g_a
+        u = saturate(u_da + u_ds, self.smooth)
+        beta3 = project(state.beta3, -gains.gamma3 * z3, gains.beta3_min, gains.beta3_max, dt, self.smooth)
+
+        new = POARCState(filt, zeta01, zeta02, zeta1, zeta2, terms.g_a * u, eta02, eta1, beta2, beta3)
+        diag = {
+            "p_hat": p_hat,
+            "d_hat_x": state.beta2[:, 0],
+            "d_hat_p": state.beta2[:, 1],
+            "d_hat_v": state.beta3,
+            "z2": z2,
+            "z3": z3,
+            "v_d": v_d,
+            "vdot_dc": vdot_dc,
+        }
+        return u, new, diag

@@ -1,0 +1,72 @@
+"""The SISO decoupled model of the paper, Eqs. (4), (7), (8), computed from the controller's model.
+
+For unit i with x = [l_i, l̇_i, p_i]:  ẋ2 = f_a A(x1) x3 + f_b + d_x,
+ẋ3 = g_a u + g_b x2 x3 + g_c x2 + d_p, where (Eqs. (3), (4), (7))
+
+* H_a = J M⁻¹ Jᵀ,  f_a = (H_a)_ii,  n_a = f_a A(l_i)
+* H_b = H_a F_r(l) + J̇θ̇ − J M⁻¹ [C θ̇ + G + Jᵀ F_f]; F_f here is only the viscous part f_v l̇:
+  the Coulomb part depends on the unmeasured pressure and on sign(l̇), so it is left to d_x
+* g_a = λb R T χ / V,  g_b = −λa V'/V,  g_c = −λa p0 V'/V, with a constant flow gain χ (kg/s):
+  the mean of the nominal inlet and exhaust flows at the reference pressure ``p_ref``
+  (the paper's "average flow rate characteristics"); λb is the mean of its two values.
+
+Everything here is a function of (θ, θ̇) and the *model* rig, never of the true plant.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import dynamics, kinematics, muscle as muscle_model, pneumatics
+from ..params import Rig, pytree_dataclass
+
+
+@pytree_dataclass
+class SisoTerms:
+    """All (3,) arrays: x1 (m), x2 (m/s), n_a (m/(s² Pa)), f_b (m/s²), g_a (Pa/s), g_b (1/m),
+    g_c (Pa/m), coupling (m/s²) = Σ_{j≠i} (H_a)_ij A_j (the off-diagonal pressure gain, for priors)."""
+
+    x1: jax.Array
+    x2: jax.Array
+    n_a: jax.Array
+    f_b: jax.Array
+    g_a: jax.Array
+    g_b: jax.Array
+    g_c: jax.Array
+    h_a: jax.Array
+    area: jax.Array
+
+
+def flow_gain(model: Rig, p_ref) -> jax.Array:
+    """Constant flow gain χ (kg/s): mean of the open inlet and exhaust flows at ``p_ref``."""
+    q_in, q_out = pneumatics.valve_flows(jnp.asarray(p_ref), model.valve, model.gas)
+    return 0.5 * (q_in + q_out)
+
+
+def siso_terms(model: Rig, theta, theta_dot, chi) -> SisoTerms:
+    g, m, body, gas = model.geometry, model.muscle, model.body, model.gas
+    lengths = lambda th: kinematics.lengths(th, g, m)
+    l = lengths(theta)
+    jac = kinematics.jacobian(theta, g, m)
+    x2 = jac @ theta_dot
+    # J̇θ̇ = d/dt (J θ̇) at θ̈ = 0: the second directional derivative of l(θ) along θ̇
+    _, jdot_qdot = jax.jvp(lambda th: jax.jvp(lengths, (th,), (theta_dot,))[1], (theta,), (theta_dot,))
+    m_inv = jnp.linalg.inv(dynamics.mass_matrix(theta, body))
+    h_a = jac @ m_inv @ jac.T
+    area = muscle_model.area(l, m)
+    f_r = muscle_model.elastic_force(l, m)
+    friction = m.friction_viscous * x2
+    bias = dynamics.coriolis(theta, theta_dot, body) + dynamics.gravity(theta, body) + jac.T @ friction
+    f_b = h_a @ f_r + jdot_qdot - jac @ (m_inv @ bias)
+    vol, dvol = muscle_model.volume_and_slope(l, m)
+    lam_b = 0.5 * (gas.lambda_b_charge + gas.lambda_b_exhaust)
+    g_a = lam_b * gas.gas_constant * gas.temperature * chi / vol
+    g_b = -gas.lambda_a * dvol / vol
+    return SisoTerms(l, x2, jnp.diag(h_a) * area, f_b, g_a, g_b, g_b * gas.p_atm, h_a, area)
+
+
+def coupling_prior(terms: SisoTerms, p) -> jax.Array:
+    """Σ_{j≠i} (H_a)_ij A_j p_j (m/s²): the MIMO coupling the SISO model lumps into d_x (PHYSICS.md §6)."""
+    off = terms.h_a - jnp.diag(jnp.diag(terms.h_a))
+    return off @ (terms.area * p)
