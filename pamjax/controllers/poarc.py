@@ -97,6 +97,11 @@ def default_poarc_gains() -> POARCGains:
     )
 
 
+def default_cocontraction_gains() -> POARCGains:
+    """Defaults of the ``cocontraction`` variant: the paper's gains plus k_cm = 0.5."""
+    return dataclasses.replace(default_poarc_gains(), k_cm=jnp.asarray(0.5, dtype=jnp.result_type(float)))
+
+
 @pytree_dataclass
 class POARCState:
     """filt: θ filter; zeta01, zeta02, zeta1, zeta2 (3,) (Pa, Pa, Pa·s²/m, s); eta01, eta02, eta1

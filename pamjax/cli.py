@@ -1,0 +1,358 @@
+"""The ``pamjax`` command: parses, validates, dispatches (the composition root).
+
+Every subcommand takes ``--out DIR`` (refuses a non-empty DIR unless ``--force``), ``--seed N``,
+``--config FILE.toml`` and repeatable ``--set path=value``. Paths name rig parameters
+(``muscle.alpha0``), controller gains (``gains.k``; vectors as ``gains.gamma2=20,2e6``) or the
+simulation (``sim.substeps``, ``sim.control_period``, ...). Bad input → one line on stderr
+naming the field, exit code 2, and nothing written: outputs are built in a hidden sibling folder
+and moved into place only when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit code 2."""
+
+
+# ---- configuration ---------------------------------------------------------------------------
+
+SIM_FIELDS = {"control_period": float, "substeps": int, "measurement_delay": int, "chunk": int}
+
+
+def _load_toml(path: str) -> dict:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise UsageError(f"--config: file not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"--config {path}: invalid TOML: {e}") from None
+
+
+def collect_overrides(args) -> dict[str, str]:
+    """Dotted path -> value (text or number), from --config first, then --set (which wins)."""
+    from .params import ParameterError, flatten_table, parse_assignment
+
+    out: dict = {}
+    if getattr(args, "config", None):
+        out.update(flatten_table(_load_toml(args.config)))
+    for item in getattr(args, "set", None) or []:
+        try:
+            path, value = parse_assignment(item)
+        except ParameterError as e:
+            raise UsageError(str(e)) from None
+        out[path] = value
+    return out
+
+
+def split_overrides(overrides: dict):
+    rig, gains, sim = {}, {}, {}
+    for path, value in overrides.items():
+        if path.startswith("gains."):
+            gains[path[6:]] = value
+        elif path.startswith("sim."):
+            sim[path[4:]] = value
+        else:
+            rig[path] = value
+    return rig, gains, sim
+
+
+def apply_gain_overrides(gains, overrides: dict):
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .params import check_path
+
+    names = {f"gains.{f.name}": f for f in dataclasses.fields(gains)}
+    for name, value in overrides.items():
+        try:
+            check_path(f"gains.{name}", names, what="gain")
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        current = np.asarray(getattr(gains, name))
+        text = value if isinstance(value, str) else None
+        try:
+            if isinstance(value, (list, tuple)):
+                arr = np.asarray([float(v) for v in value])
+            elif text is not None:
+                arr = np.asarray([float(v) for v in text.split(",")])
+            else:
+                arr = np.asarray(float(value))
+        except (TypeError, ValueError):
+            raise UsageError(f"gains.{name}: value {value!r} is not a number (or comma-separated numbers)") from None
+        arr = arr.reshape(current.shape) if arr.size == current.size else None
+        if arr is None:
+            raise UsageError(f"gains.{name}: expected {current.size} value(s), shape {current.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise UsageError(f"gains.{name}: value {value!r} is not finite")
+        gains = dataclasses.replace(gains, **{name: jnp.asarray(arr, dtype=current.dtype)})
+    return gains
+
+
+def build_sim_config(base, overrides: dict):
+    from .params import check_path
+
+    kwargs = {}
+    for name, value in overrides.items():
+        try:
+            check_path(f"sim.{name}", {f"sim.{k}": v for k, v in SIM_FIELDS.items()}, what="sim setting")
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        try:
+            kwargs[name] = SIM_FIELDS[name](value)
+        except (TypeError, ValueError):
+            raise UsageError(f"sim.{name}: value {value!r} is not a valid {SIM_FIELDS[name].__name__}") from None
+    try:
+        return dataclasses.replace(base, **kwargs)
+    except ValueError as e:
+        raise UsageError(f"sim.{e}") from None
+
+
+def build_rig(overrides: dict):
+    from .params import ParameterError, nominal_rig, with_overrides
+
+    try:
+        return with_overrides(nominal_rig(), overrides)
+    except ParameterError as e:
+        raise UsageError(str(e)) from None
+
+
+# ---- output folder ---------------------------------------------------------------------------
+
+
+def check_out(out: str, force: bool) -> Path:
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    if path.is_dir() and any(path.iterdir()) and not force:
+        raise UsageError(f"--out {out}: directory is not empty (use --force to replace its contents)")
+    return path
+
+
+@contextlib.contextmanager
+def staged_output(path: Path):
+    """Yield a temporary folder; move it to ``path`` only if the block finishes."""
+    parent = path.resolve().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if path.exists():
+        shutil.rmtree(path)
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, obj) -> None:
+    with open(path, "w") as fh:
+        json.dump(obj, fh, indent=2, allow_nan=False)
+        fh.write("\n")
+
+
+# ---- subcommands -----------------------------------------------------------------------------
+
+
+def _setup_jax():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    return jax
+
+
+def make_reference(spec: str):
+    from . import reference
+
+    if spec == "step":
+        return reference.paper_step()
+    if spec == "sine":
+        return reference.paper_sine()
+    if not Path(spec).is_file():
+        raise UsageError(f"--reference: file not found: {spec} (or use 'step' / 'sine')")
+    try:
+        return reference.load_samples(spec)
+    except ValueError as e:
+        raise UsageError(f"--reference {e}") from None
+
+
+def default_open_loop_commands(steps: int, period: float):
+    """An identification pattern: each muscle alternates inlet and exhaust at its own rate."""
+    import numpy as np
+
+    t = np.arange(steps) * period
+    rates = np.array([0.5, 0.7, 0.9])  # Hz
+    return 0.6 * np.sign(np.sin(2 * np.pi * rates[None, :] * t[:, None] + np.array([0.0, 1.0, 2.0])))
+
+
+def controller_and_gains(name: str, steps: int, period: float, commands_file: str | None):
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import controllers as c
+
+    if name == "open-loop":
+        if commands_file:
+            from .logs import LogError, read_csv_columns
+
+            try:
+                cols = read_csv_columns(commands_file, ["u1", "u2", "u3"])
+            except LogError as e:
+                raise UsageError(str(e)) from None
+            cmds = np.column_stack([cols["u1"], cols["u2"], cols["u3"]])
+            if np.any(np.abs(cmds) > 1):
+                raise UsageError(f"{commands_file}: commands u1..u3 must lie in [-1, 1]")
+        else:
+            cmds = default_open_loop_commands(steps, period)
+        return c.OpenLoop(), c.OpenLoopGains(jnp.asarray(cmds, float))
+    table = {
+        "poarc": (c.POARC(), c.default_poarc_gains),
+        "poarc-cc": (c.POARC(cocontraction=True), c.default_cocontraction_gains),
+        "arc": (c.ARC(), c.default_arc_gains),
+        "smc": (c.SMC(), c.default_smc_gains),
+        "pid": (c.PID(), c.default_pid_gains),
+    }
+    ctrl, gains = table[name]
+    return ctrl, gains()
+
+
+def run_simulation(args, out_tmp: Path, log=print):
+    jax = _setup_jax()
+    import numpy as np
+
+    from . import metrics as metrics_mod
+    from .logs import write_trace_csv
+    from .params import nominal_rig
+    from .plant import SimConfig
+    from .plotting import plot_trace
+    from .simulate import n_periods, simulate
+
+    rig_over, gain_over, sim_over = split_overrides(collect_overrides(args))
+    rig = build_rig(rig_over)
+    config = build_sim_config(SimConfig(valve_mode=args.valve_mode), sim_over)
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise UsageError(f"--duration {args.duration}: must be a positive number of seconds")
+    if args.duration > 3600:
+        raise UsageError(f"--duration {args.duration}: must be at most 3600 s")
+    reference = make_reference(args.reference)
+    steps = n_periods(args.duration, config)
+    ctrl, gains = controller_and_gains(args.controller, steps, config.control_period, args.commands)
+    gains = apply_gain_overrides(gains, gain_over)
+    key = jax.random.PRNGKey(args.seed)
+    log(f"simulating {args.controller}, {args.duration:g} s, {config.valve_mode} valves ...")
+    t0 = time.perf_counter()
+    trace = simulate(ctrl, gains, rig, reference, duration=args.duration, model=nominal_rig(), config=config, key=key)
+    trace.t.block_until_ready()
+    elapsed = time.perf_counter() - t0
+    m = metrics_mod.to_json(metrics_mod.metrics(trace, rig, config.control_period))
+    write_trace_csv(out_tmp / "trace.csv", trace, comment=f"pamjax simulate --controller {args.controller} --seed {args.seed}")
+    write_json(out_tmp / "metrics.json", m)
+    plot_trace(trace, out_tmp / "trace.png", title=f"{args.controller}, {config.valve_mode} valves")
+    log(f"done in {elapsed:.1f} s: L2[e] = {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°; "
+        f"e_M = {m['eM_deg'][0]:.4f}°, {m['eM_deg'][1]:.4f}°; diverged: {m['diverged']}")
+    return m
+
+
+def cmd_simulate(args):
+    out = check_out(args.out, args.force)
+    with staged_output(out) as tmp:
+        run_simulation(args, tmp)
+    print(f"wrote {out}/trace.csv, metrics.json, trace.png")
+
+
+def cmd_reproduce(args):
+    out = Path(args.out) if args.out else Path("results") / time.strftime("reproduce-%Y%m%d-%H%M%S")
+    out = check_out(str(out), args.force)
+    _setup_jax()
+    from experiments import reproduce
+
+    overrides = collect_overrides(args)
+    rig_over, gain_over, sim_over = split_overrides(overrides)
+    rig = build_rig(rig_over)
+    with staged_output(out) as tmp:
+        table = reproduce.run(
+            tmp,
+            rig=rig,
+            quick=args.quick,
+            seed=args.seed,
+            gain_overrides=lambda g: apply_gain_overrides(g, gain_over),
+            sim_config=lambda c: build_sim_config(c, sim_over),
+        )
+    print(table)
+    print(f"wrote {out}/ (metrics.json, report.md, fig2..fig8 PNGs)")
+
+
+# ---- parser ----------------------------------------------------------------------------------
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's own code, without the usage dump)
+        raise UsageError(message)
+
+
+def _common(p):
+    p.add_argument("--out", help="output directory (created; must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="replace the contents of a non-empty --out")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--config", help="TOML file of overrides (rig paths, [gains], [sim])")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override one parameter (repeatable)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="pamjax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+    s = sub.add_parser("simulate", help="one closed-loop run: trace.csv, metrics.json, trace.png")
+    _common(s)
+    s.add_argument("--controller", choices=["poarc", "poarc-cc", "arc", "smc", "pid", "open-loop"], default="poarc")
+    s.add_argument("--reference", default="sine", help="step | sine | FILE.csv (t_s, theta_x_deg, theta_y_deg)")
+    s.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
+    s.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm")
+    s.add_argument("--commands", help="open-loop only: CSV with columns u1, u2, u3, one row per control period")
+    s.set_defaults(func=cmd_simulate)
+    r = sub.add_parser("reproduce", help="the paper's experiments on the nominal rig (main job)")
+    _common(r)
+    r.add_argument("--quick", action="store_true", help="short runs, same files (under a minute)")
+    r.set_defaults(func=cmd_reproduce)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if not getattr(args, "command", None):
+            parser.print_help()
+            return EXIT_USAGE
+        if args.command == "simulate" and not args.out:
+            raise UsageError("--out DIR is required")
+        args.func(args)
+    except UsageError as e:
+        print(f"pamjax: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("pamjax: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
