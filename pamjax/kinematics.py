@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .params import Geometry, Muscle
 
-ANGLES = jnp.deg2rad(jnp.array([90.0, 210.0, 330.0]))
+# numpy, not jnp: a module-level jnp array would be created before x64 can be enabled
+ANGLES = np.deg2rad(np.array([90.0, 210.0, 330.0]))
 
 
 def rotation(theta: jax.Array) -> jax.Array:

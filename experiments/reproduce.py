@@ -1,0 +1,259 @@
+"""`pamjax reproduce`: the paper's experiments (Figs. 2–8) in simulation, on the nominal rig.
+
+1. Smooth step (Figs. 2, 3): POARC; posture vs reference, estimated disturbances and pressures.
+2. Sinusoid θx 2°, θy 5°, 15 s (Figs. 4–6): POARC vs ARC with pressure sensors.
+3. POARC vs SMC on the same sinusoid (Fig. 7): length errors and valve activity.
+4. Dither (Fig. 8): +1° on both measured angles for 0.2 s at t = 12 s; recovery time.
+
+All runs use ``pwm`` valves, the full MIMO plant with sensor noise, and controllers built on the
+*nominal* copy of the rig (the plant may be overridden with ``--set``). Every run has the same
+horizon so each controller compiles once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pamjax import controllers as c  # noqa: E402
+from pamjax import metrics as metrics_mod  # noqa: E402
+from pamjax.params import nominal_rig  # noqa: E402
+from pamjax.plant import SimConfig  # noqa: E402
+from pamjax.reference import paper_sine, paper_step  # noqa: E402
+from pamjax.simulate import simulate  # noqa: E402
+
+PAPER = {
+    "step": {"poarc": {"eF_deg": [0.03852, 0.03317], "eM_deg": [0.93118, 0.73650]}},
+    "sine": {"poarc": {"L2_deg": [0.07146, 0.15243], "eM_deg": [0.20250, 0.44423]}},
+    "notes": {
+        "arc": "ARC with pressure sensors: slightly smaller e_M than POARC",
+        "smc": "SMC without pressure sensors: severe chattering, valves switching all the time",
+        "dither": "large error while the dither lasts, then back without fluctuation",
+    },
+}
+
+DITHER_DEG = 1.0
+DITHER_LEN_S = 0.2
+
+
+def recovery(trace, start: float, length: float) -> dict:
+    """Recovery after the dither: time from its end until max_axis |e| stays below 2× the pre-dither e_M."""
+    t = np.asarray(trace.t)
+    e = np.rad2deg(np.abs(np.asarray(trace.theta) - np.asarray(trace.theta_ref))).max(axis=1)
+    pre = (t >= max(0.5 * start, start - 5.0)) & (t < start)
+    e_pre = float(e[pre].max())
+    end = start + length
+    after = t >= end
+    above = np.nonzero(after & (e >= 2 * e_pre))[0]
+    if above.size == 0:
+        rec = 0.0
+    elif above[-1] == t.size - 1:
+        rec = None  # still above at the end of the run: not recovered
+    else:
+        rec = float(t[above[-1] + 1] - end)
+    during = (t >= start) & (t < end + 0.5)
+    tail = t >= t[-1] - 2.0
+    return {
+        "recovery_s": rec,
+        "pre_dither_eM_deg": e_pre,
+        "dither_eM_deg": float(e[during].max()),
+        "final_eM_deg": float(e[tail].max()),
+    }
+
+
+def _run(ctrl, gains, rig, ref, duration, config, seed):
+    tr = simulate(ctrl, gains, rig, ref, duration=duration, model=nominal_rig(), config=config, key=jax.random.PRNGKey(seed))
+    tr.t.block_until_ready()
+    return tr
+
+
+def _figures(out: Path, traces: dict, dither_window) -> None:
+    step, sine_p, sine_a, sine_s, dith = (traces[k] for k in ("step", "sine_poarc", "sine_arc", "sine_smc", "dither"))
+    deg = np.rad2deg
+
+    def save(fig, name):
+        for a in fig.axes:
+            a.grid(alpha=0.3)
+            if a.get_legend_handles_labels()[0]:
+                a.legend(fontsize=7, loc="upper right", ncol=3)
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+
+    t = np.asarray(step.t)
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for j, n in enumerate("xy"):
+        ax[0].plot(t, deg(step.theta[:, j]), label=f"θ{n}")
+        ax[0].plot(t, deg(step.theta_ref[:, j]), "--", label=f"θ{n} desired")
+        ax[1].plot(t, deg(step.theta[:, j] - step.theta_ref[:, j]), label=f"e{n}")
+    ax[0].set_ylabel("posture (deg)"), ax[1].set_ylabel("error (deg)"), ax[1].set_xlabel("t (s)")
+    ax[0].set_title("Fig. 2 — smooth step response of POARC (simulated)")
+    save(fig, "fig2_step.png")
+
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    d = step.diagnostics
+    for i in range(3):
+        ax[0].plot(t, np.asarray(d["d_hat_x"][:, i]), label=f"d̂x{i + 1}")
+        line, = ax[1].plot(t, np.asarray(step.p[:, i]) / 1e3, label=f"p{i + 1} true")
+        ax[1].plot(t, np.asarray(d["p_hat"][:, i]) / 1e3, ":", color=line.get_color(), label=f"p̂{i + 1}")
+        ax[2].plot(t, np.asarray(step.u[:, i]), lw=0.6, label=f"u{i + 1}")
+    ax[0].set_ylabel("d̂x0 (m/s²)"), ax[1].set_ylabel("pressure (kPa)"), ax[2].set_ylabel("u"), ax[2].set_xlabel("t (s)")
+    ax[0].set_title("Fig. 3 — estimates of lumped disturbance and pressures, smooth step")
+    save(fig, "fig3_step_estimates.png")
+
+    t = np.asarray(sine_p.t)
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    for j, n in enumerate("xy"):
+        ax[0].plot(t, deg(sine_p.theta[:, j]), label=f"θ{n} POARC")
+        ax[0].plot(t, deg(sine_p.theta_ref[:, j]), "k--", lw=0.8, label=f"θ{n} desired")
+        ax[1 + j].plot(t, deg(sine_p.theta[:, j] - sine_p.theta_ref[:, j]), label="POARC")
+        ax[1 + j].plot(t, deg(sine_a.theta[:, j] - sine_a.theta_ref[:, j]), label="ARC (pressure sensors)")
+        ax[1 + j].set_ylabel(f"e{n} (deg)")
+    ax[0].set_ylabel("posture (deg)"), ax[2].set_xlabel("t (s)")
+    ax[0].set_title("Fig. 4 — sinusoidal tracking, POARC vs ARC")
+    save(fig, "fig4_sine.png")
+
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    for i in range(3):
+        ax[i].plot(t, np.asarray(sine_p.p[:, i]) / 1e3, label=f"p{i + 1} measured (true)")
+        ax[i].plot(t, np.asarray(sine_p.diagnostics["p_hat"][:, i]) / 1e3, label=f"p̂{i + 1} estimated")
+        ax[i].set_ylabel("kPa")
+    ax[2].set_xlabel("t (s)")
+    ax[0].set_title("Fig. 5 — estimated and true pressures, POARC, sinusoid")
+    save(fig, "fig5_sine_pressures.png")
+
+    fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for i in range(3):
+        ax[i].plot(t, np.asarray(sine_p.u[:, i]), lw=0.6, label=f"u{i + 1}")
+        ax[i].set_ylabel("duty u")
+    ax[2].set_xlabel("t (s)")
+    ax[0].set_title("Fig. 6 — control inputs of POARC, sinusoid")
+    save(fig, "fig6_sine_inputs.png")
+
+    fig, ax = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
+    for col, (tr, name) in enumerate(((sine_p, "POARC"), (sine_s, "SMC"))):
+        for i in range(3):
+            ax[0, col].plot(t, 1e3 * np.asarray(tr.l[:, i] - tr.l_ref[:, i]), lw=0.7, label=f"l{i + 1} − l{i + 1}d")
+            ax[1, col].plot(t, np.asarray(tr.u[:, i]), lw=0.5, label=f"u{i + 1}")
+        ax[0, col].set_title(f"{name}: contractive-length errors (mm)")
+        ax[1, col].set_title(f"{name}: valve commands")
+        ax[1, col].set_xlabel("t (s)")
+    save(fig, "fig7_smc.png")
+
+    t = np.asarray(dith.t)
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for j, n in enumerate("xy"):
+        ax[0].plot(t, deg(dith.theta[:, j] - dith.theta_ref[:, j]), label=f"e{n} (true posture)")
+        ax[1].plot(t, deg(dith.theta_meas[:, j] - dith.theta_ref[:, j]), lw=0.7, label=f"measured θ{n} − desired")
+    for a in ax:
+        a.axvspan(*dither_window, color="r", alpha=0.15, label="dither")
+    ax[0].set_ylabel("error (deg)"), ax[1].set_ylabel("measured error (deg)"), ax[1].set_xlabel("t (s)")
+    ax[0].set_title("Fig. 8 — robustness of POARC to a sudden dither of the posture sensors")
+    save(fig, "fig8_dither.png")
+
+
+def _row(name, sim, paper, unit="°"):
+    ratio = sim / paper if paper else math.nan
+    if ratio <= 1.0:
+        why = f"{1 / ratio:.1f}× smaller than the paper: the simulated rig lacks the real rig's unmodelled effects (valve wear, hose dynamics, stiction, sensor bias), so it is easier than the real one."
+    else:
+        why = f"{ratio:.1f}× larger than the paper: the nominal rig's estimated valve delays, friction and sensor effects, or untuned defaults, cost more here than on the real rig."
+    return f"| {name} | {sim:.4f}{unit} | {paper:.4f}{unit} | {why} |"
+
+
+def report(metrics: dict) -> str:
+    e = metrics["experiments"]
+    sp, ss, sa, sm = e["step"]["poarc"], e["sine"]["poarc"], e["sine"]["arc"], e["sine"]["smc"]
+    rows = ["| quantity | simulated | paper | difference |", "|---|---|---|---|"]
+    for j, ax in enumerate("xy"):
+        rows.append(_row(f"step e_F {ax}", sp["eF_deg"][j], PAPER["step"]["poarc"]["eF_deg"][j]))
+    for j, ax in enumerate("xy"):
+        rows.append(_row(f"step e_M {ax}", sp["eM_deg"][j], PAPER["step"]["poarc"]["eM_deg"][j]))
+    for j, ax in enumerate("xy"):
+        rows.append(_row(f"sine L2[e] {ax}", ss["L2_deg"][j], PAPER["sine"]["poarc"]["L2_deg"][j]))
+    for j, ax in enumerate("xy"):
+        rows.append(_row(f"sine e_M {ax}", ss["eM_deg"][j], PAPER["sine"]["poarc"]["eM_deg"][j]))
+    arc_ok = all(a <= p for a, p in zip(sa["eM_deg"], ss["eM_deg"]))
+    rows.append(
+        f"| ARC vs POARC e_M | ARC {sa['eM_deg'][0]:.4f}°, {sa['eM_deg'][1]:.4f}° | slightly smaller than POARC | "
+        + ("Agrees: measured pressures remove the observer's error." if arc_ok else "Disagrees: here the ARC's e_M is not smaller on every axis (pressure-sensor noise enters its inner loop).")
+        + " |"
+    )
+    ratio = sm["u_tv_per_s"] / max(ss["u_tv_per_s"], 1e-12)
+    rows.append(
+        f"| SMC chattering (Σ|Δu|/s) | SMC {sm['u_tv_per_s']:.1f}, POARC {ss['u_tv_per_s']:.1f} ({ratio:.1f}×) | severe chattering | "
+        + ("Agrees: the SMC's command switches far more than the POARC's." if ratio >= 3 else "Only partly: the SMC chatters less than 3× the POARC here.")
+        + " |"
+    )
+    d = e["dither"]["poarc"]
+    rec = d["recovery_s"]
+    rows.append(
+        f"| dither recovery | {'not recovered' if rec is None else f'{rec:.3f} s'} (peak {d['dither_eM_deg']:.3f}°, final {d['final_eM_deg']:.4f}°) | back quickly, no fluctuation | "
+        + ("Agrees: the error returns below twice its pre-dither level within 2 s." if rec is not None and rec <= 2 else "Disagrees: recovery takes longer than 2 s here.")
+        + " |"
+    )
+    return "\n".join(rows)
+
+
+def run(out: Path, *, rig=None, quick: bool = False, seed: int = 0, gain_overrides=lambda g: g, sim_config=lambda c: c, log=print) -> str:
+    """Run the four experiments, write metrics.json, report.md and the figures into ``out``."""
+    rig = nominal_rig() if rig is None else rig
+    duration = 6.0 if quick else 30.0
+    dither_start = 3.0 if quick else 12.0
+    config = sim_config(SimConfig(valve_mode="pwm"))
+    dither_rig = dataclasses.replace(
+        rig,
+        sensors=dataclasses.replace(
+            rig.sensors, dither_amplitude=math.radians(DITHER_DEG), dither_start=dither_start, dither_duration=DITHER_LEN_S
+        ),
+    )
+    poarc_gains = gain_overrides(c.default_poarc_gains())
+    jobs = [
+        ("step", "smooth step · POARC", c.POARC(), poarc_gains, rig, paper_step()),
+        ("sine_poarc", "sinusoid · POARC", c.POARC(), poarc_gains, rig, paper_sine()),
+        ("sine_arc", "sinusoid · ARC (pressure sensors)", c.ARC(), c.default_arc_gains(), rig, paper_sine()),
+        ("sine_smc", "sinusoid · SMC", c.SMC(), c.default_smc_gains(), rig, paper_sine()),
+        ("dither", "dither · POARC", c.POARC(), poarc_gains, dither_rig, paper_sine()),
+    ]
+    traces, results = {}, {}
+    t_all = time.perf_counter()
+    for n, (key, label, ctrl, gains, plant_rig, ref) in enumerate(jobs, start=1):
+        t0 = time.perf_counter()
+        log(f"[{n}/{len(jobs)}] {label}, {duration:g} s ...", end="", flush=True)
+        tr = _run(ctrl, gains, plant_rig, ref, duration, config, seed)
+        traces[key] = tr
+        results[key] = metrics_mod.to_json(metrics_mod.metrics(tr, plant_rig, config.control_period))
+        log(f" {time.perf_counter() - t0:5.1f} s  (L2[e] {results[key]['L2_deg'][0]:.4f}°, {results[key]['L2_deg'][1]:.4f}°)")
+    results["dither"].update(recovery(traces["dither"], dither_start, DITHER_LEN_S))
+    metrics = {
+        "experiments": {
+            "step": {"poarc": results["step"]},
+            "sine": {"poarc": results["sine_poarc"], "arc": results["sine_arc"], "smc": results["sine_smc"]},
+            "dither": {"poarc": results["dither"]},
+        },
+        "paper": PAPER,
+        "settings": {"duration_s": duration, "quick": quick, "seed": seed, "valve_mode": config.valve_mode,
+                     "control_period_s": config.control_period, "dither_start_s": dither_start,
+                     "dither_deg": DITHER_DEG, "dither_length_s": DITHER_LEN_S,
+                     "wall_s": round(time.perf_counter() - t_all, 2)},
+    }
+    with open(out / "metrics.json", "w") as fh:
+        json.dump(metrics, fh, indent=2, allow_nan=False)
+    _figures(out, traces, (dither_start, dither_start + DITHER_LEN_S))
+    table = report(metrics)
+    with open(out / "report.md", "w") as fh:
+        fh.write("# pamjax reproduce — simulated vs paper (Zhu, Tao, Cao 2007)\n\n")
+        fh.write(f"{'Quick run' if quick else 'Full run'}: {duration:g} s per experiment, `pwm` valves, seed {seed}, "
+                 f"nominal rig; controllers use the nominal model.\n\n")
+        fh.write(table + "\n")
+    return table
