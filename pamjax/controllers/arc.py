@@ -22,6 +22,7 @@ from .. import kinematics
 from ..params import Rig, pytree_dataclass
 from ..reference import muscle_reference
 from .common import FilterState, Measurement, filter_init, filter_update, project, saturate
+from .poarc import robust_gain
 from .siso import coupling_prior, flow_gain, siso_terms
 
 
@@ -73,7 +74,7 @@ class ARC:
         e_dot = terms.x2 - l_d_dot
         z2 = e_dot + gains.kc * z1
         h2 = gains.beta_max[0] - gains.beta_min[0]
-        alpha = (-terms.f_b - beta[:, 0] + l_d_ddot - gains.kc * e_dot - (gains.k2 + h2**2 / (4 * gains.eps2)) * z2) / terms.n_a
+        alpha = (-terms.f_b - beta[:, 0] + l_d_ddot - gains.kc * e_dot - (gains.k2 + robust_gain(h2, gains.eps2)) * z2) / terms.n_a
         return alpha, (z2, terms)
 
     def init(self, gains: ARCGains, model: Rig, measurement: Measurement) -> ARCState:
@@ -100,7 +101,7 @@ class ARC:
         h3 = gains.beta_max[1] - gains.beta_min[1]
         u = (
             -terms.g_b * terms.x2 * p - terms.g_c * terms.x2 - state.beta[:, 1] + alpha_dot - terms.n_a * z2
-            - (gains.k3 + h3**2 / (4 * gains.eps3)) * z3
+            - (gains.k3 + robust_gain(h3, gains.eps3)) * z3
         ) / terms.g_a
         u = saturate(u, self.smooth)
         diag = {"d_hat_x": state.beta[:, 0], "d_hat_p": state.beta[:, 1], "z2": z2, "z3": z3}

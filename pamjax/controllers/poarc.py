@@ -119,10 +119,34 @@ class POARCState:
     beta3: jax.Array
 
 
-def _omega(terms, k):
+def observer_omega(terms, k):
     """ω(x1, x2), Eq. (21), and ∂ω/∂x2."""
     omega = (terms.g_b * terms.x2**2 / 2 + k * terms.x2) / terms.n_a
     return omega, (terms.g_b * terms.x2 + k) / terms.n_a
+
+
+def observer_inputs(terms, k, domega_dx1_x2):
+    """Filter inputs (ζη02, ζη1) of Eq. (14) with A_ζ = −k; ``domega_dx1_x2`` = (∂ω/∂x1) x2."""
+    omega, domega_dx2 = observer_omega(terms, k)
+    eta02 = -k * omega + terms.g_c * terms.x2 - domega_dx1_x2 - domega_dx2 * terms.f_b
+    return eta02, -domega_dx2
+
+
+def propagate_filters(zetas, etas, k, dt):
+    """Exact ZOH step of the linear filters ζ̇ = −k ζ + η, Eq. (18), for matching tuples."""
+    a = jnp.exp(-k * dt)
+    b = (1.0 - a) / k
+    return tuple(a * z + b * e for z, e in zip(zetas, etas))
+
+
+def pressure_estimate(zeta01, zeta02, zeta1, zeta2, beta2, omega):
+    """x̂3 = ζθ01 + ζθ02 + ζθ1 d̂x0 + ζθ2 d̂p0 + ω, Eqs. (19)–(20)."""
+    return zeta01 + zeta02 + zeta1 * beta2[..., 0] + zeta2 * beta2[..., 1] + omega
+
+
+def robust_gain(h, eps):
+    """Gain of Yao's robust term −h² z/(4ε): it satisfies z(−h²z/(4ε) + δ) ≤ ε for all |δ| ≤ h."""
+    return h**2 / (4.0 * eps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,21 +163,18 @@ class POARC:
     def _observer_inputs(self, gains, model, chi, theta, theta_dot):
         """(ζη02, ζη1) at the current state; ∂ω/∂x1·x2 by jvp of ω in θ with x2 held."""
         terms = siso_terms(model, theta, theta_dot, chi)
-        omega, domega_dx2 = _omega(terms, gains.k)
 
         def omega_at(th):
-            t2 = siso_terms(model, th, theta_dot, chi)
-            t2 = dataclasses.replace(t2, x2=terms.x2)
-            return _omega(t2, gains.k)[0]
+            held = dataclasses.replace(siso_terms(model, th, theta_dot, chi), x2=terms.x2)
+            return observer_omega(held, gains.k)[0]
 
         _, domega_dx1_x2 = jax.jvp(omega_at, (theta,), (theta_dot,))
-        eta02 = -gains.k * omega + terms.g_c * terms.x2 - domega_dx1_x2 - domega_dx2 * terms.f_b
-        return eta02, -domega_dx2
+        return observer_inputs(terms, gains.k, domega_dx1_x2)
 
     def _virtual(self, gains, model, chi, reference, theta, theta_dot, zeta02, zeta1, zeta2, beta2, t, p_mean):
         """v_d of Eq. (24) for the three units, with (z2, φ2, ω, terms) as aux."""
         terms = siso_terms(model, theta, theta_dot, chi)
-        omega, _ = _omega(terms, gains.k)
+        omega, _ = observer_omega(terms, gains.k)
         l_d, l_d_dot, l_d_ddot = muscle_reference(reference, t, model)
         z1 = terms.x1 - l_d
         e_dot = terms.x2 - l_d_dot
@@ -161,11 +182,19 @@ class POARC:
         phi2 = jnp.stack([terms.n_a * zeta1 + 1.0, terms.n_a * zeta2], axis=-1)
         v_da = -zeta02 - omega + (-terms.f_b + l_d_ddot - gains.kc * e_dot - jnp.sum(phi2 * beta2, -1)) / terms.n_a
         h2 = jnp.sum(jnp.abs(phi2) * (gains.beta2_max - gains.beta2_min), -1) + terms.n_a * gains.zeta_err_max
-        v_ds = -(gains.k2 + h2**2 / (4.0 * gains.eps2)) * z2 / terms.n_a
+        v_ds = -(gains.k2 + robust_gain(h2, gains.eps2)) * z2 / terms.n_a
         v_d = v_da + v_ds
         if self.cocontraction:
             v_d = v_d - gains.k_cm * (p_mean - gains.p_ref)
         return v_d, (z2, phi2, omega, terms)
+
+    def virtual_and_rate(self, gains, model, chi, reference, primals, tangents, p_mean):
+        """(v_d, v̇_dc, aux): v̇_dc is the jvp of v_d along the calculable directions, Eq. (28).
+
+        primals = (θ, θ̇, ζθ02, ζθ1, ζθ2, β̂2, t); tangents = (θ̂̇, θ̂̈, ζ̇θ02, ζ̇θ1, ζ̇θ2, β̂̇2, 1).
+        """
+        vd = lambda *args: self._virtual(gains, model, chi, reference, *args, p_mean)
+        return jax.jvp(vd, tuple(primals), tuple(tangents), has_aux=True)
 
     # -- interface ---------------------------------------------------------------------------
 
@@ -174,7 +203,7 @@ class POARC:
         theta = measurement.theta
         chi = flow_gain(model, gains.p_ref)
         terms = siso_terms(model, theta, jnp.zeros_like(theta), chi)
-        omega, domega_dx2 = _omega(terms, gains.k)
+        omega, domega_dx2 = observer_omega(terms, gains.k)
         p_ref = jnp.full(3, gains.p_ref)
         beta2 = jnp.stack([coupling_prior(terms, p_ref), jnp.zeros(3)], axis=-1)
         beta2 = jnp.clip(beta2, gains.beta2_min, gains.beta2_max)
@@ -192,12 +221,10 @@ class POARC:
         theta = measurement.theta
 
         # observer filters, Eq. (18), over the period that just ended
-        a = jnp.exp(-gains.k * dt)
-        b = (1.0 - a) / gains.k
-        zeta01 = a * state.zeta01 + b * state.eta01
-        zeta02 = a * state.zeta02 + b * state.eta02
-        zeta1 = a * state.zeta1 + b * state.eta1
-        zeta2 = a * state.zeta2 + b
+        zeta01, zeta02, zeta1, zeta2 = propagate_filters(
+            (state.zeta01, state.zeta02, state.zeta1, state.zeta2),
+            (state.eta01, state.eta02, state.eta1, jnp.ones(3)), gains.k, dt,
+        )
         eta02, eta1 = self._observer_inputs(gains, model, chi, theta, theta_dot)
         dzeta02 = -gains.k * zeta02 + eta02
         dzeta1 = -gains.k * zeta1 + eta1
@@ -205,26 +232,23 @@ class POARC:
 
         # x̂3 at this sample, Eq. (20); its mean is what the co-contraction variant regulates,
         # held constant in the jvp below (it is a closure constant, not a primal).
-        omega_now, _ = _omega(siso_terms(model, theta, theta_dot, chi), gains.k)
-        p_hat = zeta01 + zeta02 + zeta1 * state.beta2[:, 0] + zeta2 * state.beta2[:, 1] + omega_now
+        omega, _ = observer_omega(siso_terms(model, theta, theta_dot, chi), gains.k)
+        p_hat = pressure_estimate(zeta01, zeta02, zeta1, zeta2, state.beta2, omega)
         p_mean = jnp.mean(p_hat)
 
         t = measurement.t
-        vd = lambda th, thd, z02, z1_, z2_, b2, tt: self._virtual(
-            gains, model, chi, reference, th, thd, z02, z1_, z2_, b2, tt, p_mean
-        )
+        primals = (theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
         # parameter adaptation: σ2 = φ2 z2 (needs z2 and φ2 first), projected Euler step
-        _, (z2, phi2, _, terms) = vd(theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
+        _, (z2, phi2, _, terms) = self._virtual(gains, model, chi, reference, *primals, p_mean)
         beta2 = project(state.beta2, gains.gamma2 * phi2 * z2[:, None], gains.beta2_min, gains.beta2_max, dt, self.smooth)
         dbeta2 = (beta2 - state.beta2) / dt
-        primals = (theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
         tangents = (theta_dot, theta_ddot, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
-        v_d, vdot_dc, _ = jax.jvp(vd, primals, tangents, has_aux=True)
+        v_d, vdot_dc, _ = self.virtual_and_rate(gains, model, chi, reference, primals, tangents, p_mean)
 
         z3 = zeta01 - v_d
         h3 = (gains.beta3_max - gains.beta3_min) + gains.dv_max
         u_da = (gains.k * zeta01 + vdot_dc - terms.n_a * z2 + state.beta3) / terms.g_a
-        u_ds = -(gains.k3 + h3**2 / (4.0 * gains.eps3)) * z3 / terms.g_a
+        u_ds = -(gains.k3 + robust_gain(h3, gains.eps3)) * z3 / terms.g_a
         u = saturate(u_da + u_ds, self.smooth)
         beta3 = project(state.beta3, -gains.gamma3 * z3, gains.beta3_min, gains.beta3_max, dt, self.smooth)
 
