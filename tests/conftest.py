@@ -1,0 +1,24 @@
+"""Shared fixtures: float64 everywhere (gradient checks need it) and explicit PRNG keys."""
+
+import jax
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+import pamjax as pj  # noqa: E402
+
+
+@pytest.fixture
+def key():
+    return jax.random.PRNGKey(1234)
+
+
+@pytest.fixture(scope="session")
+def rig():
+    return pj.nominal_rig()
+
+
+@pytest.fixture(scope="session")
+def quiet_rig():
+    """The nominal rig without sensor noise or quantization (for finite-difference checks)."""
+    return pj.with_overrides(pj.nominal_rig(), {"sensors.angle_noise": 0.0, "sensors.angle_quantum": 0.0})
