@@ -20,5 +20,8 @@ def rig():
 
 @pytest.fixture(scope="session")
 def quiet_rig():
-    """The nominal rig without sensor noise or quantization (for finite-difference checks)."""
-    return pj.with_overrides(pj.nominal_rig(), {"sensors.angle_noise": 0.0, "sensors.angle_quantum": 0.0})
+    """The nominal rig without angle noise or any quantization: finite differences of a staircase
+    disagree with the straight-through gradient by design (see pamjax.sensors)."""
+    return pj.with_overrides(
+        pj.nominal_rig(), {"sensors.angle_noise": 0.0, "sensors.angle_quantum": 0.0, "sensors.pressure_quantum": 0.0}
+    )

@@ -1,0 +1,144 @@
+"""JAX hygiene of the rollout engine: jit, vmap, grad, caching, determinism, divergence flags."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pamjax as pj
+from pamjax import plant, pneumatics
+from pamjax.simulate import _rollout
+
+FD_RTOL = 1e-5
+STEP = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.3)
+SMOOTH = pj.SimConfig(valve_mode="average", smooth=True)
+
+
+def _pid(**kw):
+    return dataclasses.replace(pj.default_pid_gains(), **{k: jnp.asarray(v, float) for k, v in kw.items()})
+
+
+def test_step_period_jit_equals_eager(rig):
+    x = plant.PlantState(jnp.array([0.01, -0.02]), jnp.array([0.1, 0.2]), jnp.array([3e5, 2.5e5, 3.5e5]))
+    u = jnp.array([0.7, -0.4, 0.1])
+    for cfg in (pj.SimConfig(), pj.SimConfig(valve_mode="average")):
+        jitted = jax.jit(plant.step_period, static_argnums=3)(rig, x, u, cfg)
+        with jax.disable_jit():
+            eager = plant.step_period(rig, x, u, cfg)
+        for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+
+
+def test_vmap_over_rigs_equals_loop(rig, key):
+    masses = jnp.linspace(6.0, 10.0, 8)
+    rigs = jax.vmap(lambda m: dataclasses.replace(rig, body=dataclasses.replace(rig.body, mass=m)))(masses)
+    run = lambda r: pj.simulate(pj.PID(), _pid(), r, STEP, duration=0.2, key=key, model=rig)
+    batched = jax.vmap(run)(rigs)
+    for i in range(8):
+        single = run(jax.tree.map(lambda x: x[i], rigs))
+        np.testing.assert_allclose(batched.theta[i], single.theta, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(batched.p[i], single.p, rtol=1e-12)
+    assert float(jnp.std(batched.theta[:, -1, 1])) > 0  # the masses really changed the runs
+
+
+def _cost(c1, kp, rig):
+    r = dataclasses.replace(rig, muscle=dataclasses.replace(rig.muscle, c1=c1))
+    tr = pj.simulate(pj.PID(), _pid(kp=kp), r, STEP, duration=0.5, config=SMOOTH, model=rig)
+    return jnp.mean((tr.theta - tr.theta_ref) ** 2) * 1e6
+
+
+def _central(f, x, rel=1e-5):
+    h = rel * abs(x)
+    return (f(x + h) - f(x - h)) / (2 * h)
+
+
+def test_grad_of_rollout_equals_central_differences(quiet_rig):
+    rig = quiet_rig
+    c1, kp = jnp.asarray(rig.muscle.c1), jnp.asarray(400.0)
+    g_c1, g_kp = jax.grad(_cost, argnums=(0, 1))(c1, kp, rig)
+    fd_c1 = _central(lambda v: _cost(v, kp, rig), float(c1))
+    fd_kp = _central(lambda v: _cost(c1, v, rig), float(kp))
+    assert abs(float(g_c1) - fd_c1) <= FD_RTOL * abs(fd_c1)
+    assert abs(float(g_kp) - fd_kp) <= FD_RTOL * abs(fd_kp)
+    assert abs(fd_c1) > 0 and abs(fd_kp) > 0
+
+
+def test_vmap_grad_and_grad_vmap_agree_with_single(quiet_rig):
+    rig = quiet_rig
+    c1 = jnp.asarray(rig.muscle.c1)
+    kps = jnp.array([300.0, 400.0, 500.0])
+    grad_kp = jax.grad(_cost, argnums=1)
+    vg = jax.jit(jax.vmap(grad_kp, in_axes=(None, 0, None)))(c1, kps, rig)
+    gv = jax.jit(jax.grad(lambda k: jnp.sum(jax.vmap(_cost, in_axes=(None, 0, None))(c1, k, rig))))(kps)
+    np.testing.assert_allclose(gv, vg, rtol=1e-10)
+    for k, g in zip(kps, vg):
+        fd = _central(lambda v: _cost(c1, v, rig), float(k))
+        assert abs(float(g) - fd) <= FD_RTOL * abs(fd)
+
+
+def test_second_call_does_not_retrace(rig, key):
+    run = lambda g, r: pj.simulate(pj.PID(), g, r, STEP, duration=0.1, key=key)
+    run(_pid(), rig)
+    size = _rollout._cache_size()
+    run(_pid(kp=123.0), pj.with_overrides(rig, {"body.mass": 9.0}))
+    run(_pid(kd=3.0), rig)
+    assert _rollout._cache_size() == size
+
+
+def test_same_seed_same_trace_other_seed_other_noise(rig):
+    run = lambda seed: pj.simulate(pj.PID(), _pid(), rig, STEP, duration=0.2, key=jax.random.PRNGKey(seed))
+    a, b, c = run(5), run(5), run(6)
+    np.testing.assert_array_equal(a.theta_meas, b.theta_meas)
+    np.testing.assert_array_equal(a.p, b.p)
+    assert float(jnp.max(jnp.abs(a.theta_meas - c.theta_meas))) > 0
+
+
+def test_divergent_member_is_flagged_and_others_untouched(rig, key):
+    kps = jnp.array([400.0, 300.0, -1e5, 500.0, 350.0, 450.0, 420.0, 380.0])  # one absurd (positive feedback)
+    run = lambda kp: pj.simulate(pj.PID(), _pid(kp=kp, ki=0.0), rig, STEP, duration=1.5, key=key)
+    batch = jax.vmap(run)(kps)
+    flags = np.asarray(batch.diverged)
+    assert flags.tolist() == [False, False, True, False, False, False, False, False]
+    t_div = float(batch.diverged_time[2])
+    assert 0 < t_div < 1.5 and int(batch.diverged_cause[2]) in (1, 2, 3)
+    assert np.all(np.isinf(np.asarray(batch.diverged_time)[flags == False]))  # noqa: E712
+    # after the flag, the diverged member is frozen and commands are zero
+    k = int(round(t_div / 5e-3))
+    assert float(jnp.max(jnp.abs(batch.u[2, k + 1 :]))) == 0.0
+    assert bool(jnp.all(jnp.isfinite(batch.theta)))
+    for i in (0, 5):
+        single = run(kps[i])
+        np.testing.assert_allclose(batch.theta[i], single.theta, rtol=1e-12, atol=1e-15)
+
+
+def test_pwm_minimum_pulse_and_full_command(rig):
+    """A pulse shorter than t_on never opens the valve; u = 1 opens it from t_on to the period end."""
+    x = plant.PlantState(jnp.zeros(2), jnp.zeros(2), jnp.full(3, 3e5))
+    cfg = pj.SimConfig()
+    short = plant.step_period(rig, x, jnp.array([0.15, -0.15, 0.0]), cfg)  # 0.75 ms < t_on = 1 ms
+    none = plant.step_period(rig, x, jnp.zeros(3), cfg)
+    np.testing.assert_allclose(short.p, none.p, rtol=1e-13)
+    close, inlet = pneumatics.valve_timing(jnp.array([1.0, -1.0, 0.5]), 5e-3, rig.valve)
+    np.testing.assert_allclose(close, [5e-3, 5e-3, 2.5e-3 + 1.5e-3])
+    np.testing.assert_array_equal(inlet, [1.0, 0.0, 1.0])
+    # average and pwm modes agree closely on the pressure change of one period
+    u = jnp.array([0.8, -0.6, 0.4])
+    dp_pwm = plant.step_period(rig, x, u, cfg).p - x.p
+    dp_avg = plant.step_period(rig, x, u, pj.SimConfig(valve_mode="average")).p - x.p
+    np.testing.assert_allclose(dp_pwm, dp_avg, rtol=0.02)
+
+
+def test_pwm_is_differentiable_in_u(rig):
+    """Segment lengths depend on u: d p/d u by autodiff equals a central difference away from the jump."""
+    x = plant.PlantState(jnp.zeros(2), jnp.zeros(2), jnp.full(3, 3e5))
+    cfg = pj.SimConfig()
+    f = lambda u: plant.step_period(rig, x, u, cfg).p
+    u = jnp.array([0.6, -0.5, 0.35])
+    jac = jax.jacfwd(f)(u)
+    h = 1e-6
+    fd = jnp.stack([(f(u + h * e) - f(u - h * e)) / (2 * h) for e in jnp.eye(3)], axis=1)
+    np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-3)
+    # more u always means more air: inlet opens longer, or exhaust shorter
+    assert float(jac[0, 0]) > 0 and float(jac[1, 1]) > 0
