@@ -90,4 +90,7 @@ def project(beta, rate, beta_min, beta_max, dt, smooth: bool, width_frac: float 
         return jnp.clip(new, beta_min, beta_max)
     w = width_frac * (beta_max - beta_min)
     sp = lambda x: w * jax.nn.softplus(x / w)
+    # far outside the box the rounded clip is flat; clipping first keeps huge steps from
+    # cancelling catastrophically in the difference of the two softplus terms
+    new = jnp.clip(new, beta_min - 50 * w, beta_max + 50 * w)
     return beta_min + sp(new - beta_min) - sp(new - beta_max)

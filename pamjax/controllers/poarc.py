@@ -144,6 +144,16 @@ def pressure_estimate(zeta01, zeta02, zeta1, zeta2, beta2, omega):
     return zeta01 + zeta02 + zeta1 * beta2[..., 0] + zeta2 * beta2[..., 1] + omega
 
 
+def h2_bound(phi2, n_a, gains):
+    """h2 ≥ |φ2ᵀ β̃2| + n_a |ζ̃| for every β̂2, β2 in the box and |ζ̃| ≤ ζ̃_max, (3,)."""
+    return jnp.sum(jnp.abs(phi2) * (gains.beta2_max - gains.beta2_min), -1) + n_a * gains.zeta_err_max
+
+
+def h3_bound(gains):
+    """h3 ≥ |β̃3| + |d̃v| for β̂3, β3 in the box and |d̃v| ≤ dv_max."""
+    return (gains.beta3_max - gains.beta3_min) + gains.dv_max
+
+
 def robust_gain(h, eps):
     """Gain of Yao's robust term −h² z/(4ε): it satisfies z(−h²z/(4ε) + δ) ≤ ε for all |δ| ≤ h."""
     return h**2 / (4.0 * eps)
@@ -181,7 +191,7 @@ class POARC:
         z2 = e_dot + gains.kc * z1
         phi2 = jnp.stack([terms.n_a * zeta1 + 1.0, terms.n_a * zeta2], axis=-1)
         v_da = -zeta02 - omega + (-terms.f_b + l_d_ddot - gains.kc * e_dot - jnp.sum(phi2 * beta2, -1)) / terms.n_a
-        h2 = jnp.sum(jnp.abs(phi2) * (gains.beta2_max - gains.beta2_min), -1) + terms.n_a * gains.zeta_err_max
+        h2 = h2_bound(phi2, terms.n_a, gains)
         v_ds = -(gains.k2 + robust_gain(h2, gains.eps2)) * z2 / terms.n_a
         v_d = v_da + v_ds
         if self.cocontraction:
@@ -246,7 +256,7 @@ class POARC:
         v_d, vdot_dc, _ = self.virtual_and_rate(gains, model, chi, reference, primals, tangents, p_mean)
 
         z3 = zeta01 - v_d
-        h3 = (gains.beta3_max - gains.beta3_min) + gains.dv_max
+        h3 = h3_bound(gains)
         u_da = (gains.k * zeta01 + vdot_dc - terms.n_a * z2 + state.beta3) / terms.g_a
         u_ds = -(gains.k3 + robust_gain(h3, gains.eps3)) * z3 / terms.g_a
         u = saturate(u_da + u_ds, self.smooth)

@@ -1,0 +1,223 @@
+"""The paper's controllers: observer, projection, robust terms, v̇_dc, and closed-loop claims."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pamjax as pj
+from pamjax import controllers as c
+from pamjax.controllers import poarc as P
+from pamjax.controllers.common import Measurement, project
+
+# ---- observer --------------------------------------------------------------------------------
+
+
+def test_observer_error_decays_at_rate_k(rig):
+    """Driven by the SISO model Eq. (8) itself (constant terms, d_x0 and d_p0 given), x̂3 − x3 ∝ e^{−kt}."""
+    k, dt, steps = 80.0, 1e-4, 600
+    terms0 = c.siso_terms(rig, jnp.zeros(2), jnp.zeros(2), c.flow_gain(rig, 3e5))
+    i = 0
+    n_a, f_b, g_a, g_b, g_c = (float(getattr(terms0, n)[i]) for n in ("n_a", "f_b", "g_a", "g_b", "g_c"))
+    p_eq, dp0 = 3e5, 2e3
+    dx0 = -n_a * p_eq - f_b
+    u = lambda t: 0.3 * np.sin(2 * np.pi * 7 * t)
+
+    def truth_rhs(t, s):
+        x2, x3 = s
+        return np.array([n_a * x3 + f_b + dx0, g_a * u(t) + g_b * x2 * x3 + g_c * x2 + dp0])
+
+    def terms_at(x2):
+        return dataclasses.replace(terms0, x2=jnp.asarray(x2), n_a=jnp.asarray(n_a), f_b=jnp.asarray(f_b),
+                                   g_a=jnp.asarray(g_a), g_b=jnp.asarray(g_b), g_c=jnp.asarray(g_c))
+
+    beta = jnp.array([dx0, dp0])
+    s = np.array([0.0, p_eq])
+    omega0, _ = P.observer_omega(terms_at(0.0), k)
+    zetas = (jnp.asarray(0.0), p_eq + 5e4 - omega0, jnp.asarray(0.0), jnp.asarray(0.0))  # 50 kPa initial error
+    errs = []
+    for n in range(steps):
+        t = n * dt
+        tm = terms_at(s[0])
+        omega, _ = P.observer_omega(tm, k)
+        errs.append(float(P.pressure_estimate(*zetas, beta, omega)) - s[1])
+        eta02, eta1 = P.observer_inputs(tm, k, 0.0)  # ∂ω/∂x1 = 0: the terms are constant
+        zetas = P.propagate_filters(zetas, (g_a * u(t), eta02, eta1, 1.0), k, dt)
+        # truth by RK4 over the same step
+        k1 = truth_rhs(t, s); k2 = truth_rhs(t + dt / 2, s + dt / 2 * k1)
+        k3 = truth_rhs(t + dt / 2, s + dt / 2 * k2); k4 = truth_rhs(t + dt, s + dt * k3)
+        s = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    errs = np.abs(np.array(errs))
+    t = np.arange(steps) * dt
+    slope = np.polyfit(t, np.log(errs), 1)[0]
+    assert abs(slope + k) < 0.1 * k, slope
+    assert errs[-1] < 0.01 * errs[0]
+
+
+# ---- projection and robust terms ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+def test_projection_keeps_estimates_in_bounds_and_p2_holds(smooth):
+    rng = np.random.default_rng(0)
+    lo, hi = np.array([-3000.0, -2e6]), np.array([3000.0, 2e6])
+    for _ in range(2000):
+        beta_hat = rng.uniform(lo, hi)
+        beta_true = rng.uniform(lo, hi)
+        sigma = rng.normal(size=2) * 10 ** rng.uniform(-3, 12, size=2)
+        gamma = 10 ** rng.uniform(-2, 8, size=2)
+        dt = 5e-3
+        new = np.asarray(project(jnp.asarray(beta_hat), jnp.asarray(gamma * sigma), lo, hi, dt, smooth))
+        assert np.all(new >= lo) and np.all(new <= hi)
+        if not smooth:
+            # discrete form of P2, Eq. (11): (β̂⁺ − β)ᵀ[Γ⁻¹ (β̂⁺ − β̂)/dt − σ] ≤ 0 for every σ,
+            # up to the rounding of (β̂⁺ − β̂)/(dt Γ) when nothing was clipped
+            rate = (new - beta_hat) / dt
+            terms = (new - beta_true) * (rate / gamma - sigma)
+            rounding = np.abs(new - beta_true) * 1e-13 * (np.abs(beta_hat) + np.abs(new)) / (dt * gamma)
+            assert np.all(terms <= rounding), (terms, rounding)
+            assert np.sum(terms) <= np.sum(rounding)
+
+
+def test_robust_terms_satisfy_conditions_26_and_31():
+    rng = np.random.default_rng(1)
+    g = c.default_poarc_gains()
+    width2 = np.asarray(g.beta2_max - g.beta2_min)
+    for _ in range(5000):
+        n_a, g_a = 10 ** rng.uniform(-4, -2), 10 ** rng.uniform(4, 6)
+        phi2 = rng.normal(size=2) * 10 ** rng.uniform(-6, 0, size=2)
+        z2, z3 = rng.normal() * 10 ** rng.uniform(-6, 0), rng.normal() * 10 ** rng.uniform(0, 5)
+        beta_err2 = rng.uniform(-1, 1, 2) * width2
+        zeta_err = rng.uniform(-1, 1) * float(g.zeta_err_max)
+        h2 = float(P.h2_bound(jnp.asarray(phi2), n_a, g))
+        v_ds2 = -float(P.robust_gain(h2, g.eps2)) * z2 / n_a
+        assert z2 * (n_a * v_ds2 - phi2 @ beta_err2 - n_a * zeta_err) <= float(g.eps2) * (1 + 1e-12)
+        assert z2 * v_ds2 <= 0
+        beta_err3 = rng.uniform(-1, 1) * float(g.beta3_max - g.beta3_min)
+        dv_err = rng.uniform(-1, 1) * float(g.dv_max)
+        u_ds2 = -float(P.robust_gain(P.h3_bound(g), g.eps3)) * z3 / g_a
+        assert z3 * (g_a * u_ds2 + beta_err3 - dv_err) <= float(g.eps3) * (1 + 1e-12)
+        assert z3 * u_ds2 <= 0
+
+
+# ---- v̇_dc ----------------------------------------------------------------------------------
+
+
+def test_vdot_dc_equals_finite_difference_of_vd_along_a_trajectory(rig):
+    """Every argument of v_d follows a known smooth path; jvp tangent = d/dt of v_d by central FD."""
+    g = c.default_poarc_gains()
+    ctrl = c.POARC()
+    chi = c.flow_gain(rig, g.p_ref)
+    ref = pj.paper_sine()
+
+    def path(t):
+        theta = jnp.array([0.02 * jnp.sin(3 * t), 0.03 * jnp.cos(2 * t)])
+        zeta02 = 3e5 + 1e4 * jnp.sin(5 * t + jnp.arange(3))
+        zeta1 = -700.0 + 50 * jnp.cos(4 * t + jnp.arange(3))
+        zeta2 = 0.0125 + 1e-3 * jnp.sin(t + jnp.arange(3))
+        beta2 = jnp.stack([-400 + 10 * t + jnp.arange(3.0), 1e3 * jnp.sin(2 * t) + jnp.arange(3.0)], -1)
+        return theta, zeta02, zeta1, zeta2, beta2
+
+    def primals_and_tangents(t):
+        (theta, z02, z1, z2, b2), (dtheta, dz02, dz1, dz2, db2) = jax.jvp(path, (t,), (1.0,))
+        ddtheta = jax.jvp(lambda s: jax.jvp(path, (s,), (1.0,))[1][0], (t,), (1.0,))[1]
+        return (theta, dtheta, z02, z1, z2, b2, t), (dtheta, ddtheta, dz02, dz1, dz2, db2, jnp.ones_like(t))
+
+    def vd_at(t):
+        prim, _ = primals_and_tangents(t)
+        return ctrl._virtual(g, rig, chi, ref, *prim, 3e5)[0]
+
+    for t in (0.7, 2.3, 5.1):
+        prim, tang = primals_and_tangents(jnp.asarray(t))
+        _, vdot, _ = ctrl.virtual_and_rate(g, rig, chi, ref, prim, tang, 3e5)
+        h = 1e-5
+        fd = (vd_at(jnp.asarray(t + h)) - vd_at(jnp.asarray(t - h))) / (2 * h)
+        np.testing.assert_allclose(vdot, fd, rtol=1e-6)
+
+
+def test_poarc_step_jit_equals_eager(rig):
+    g = c.default_poarc_gains()
+    ctrl = c.POARC()
+    meas = Measurement(jnp.asarray(0.0), jnp.array([0.001, -0.002]), jnp.full(3, 3e5))
+    state = ctrl.init(g, rig, meas)
+    meas2 = Measurement(jnp.asarray(0.005), jnp.array([0.0012, -0.0021]), jnp.full(3, 3e5))
+    u_jit, s_jit, _ = jax.jit(ctrl.step)(g, rig, state, meas2, pj.paper_sine())
+    with jax.disable_jit():
+        u_eager, s_eager, _ = ctrl.step(g, rig, state, meas2, pj.paper_sine())
+    np.testing.assert_allclose(u_jit, u_eager, rtol=1e-10)
+    np.testing.assert_allclose(s_jit.zeta02, s_eager.zeta02, rtol=1e-12)
+
+
+def test_init_matches_prior_and_equal_pressures_estimate(rig):
+    g = c.default_poarc_gains()
+    state = c.POARC().init(g, rig, Measurement(jnp.asarray(0.0), jnp.zeros(2), jnp.zeros(3)))
+    terms = c.siso_terms(rig, jnp.zeros(2), jnp.zeros(2), c.flow_gain(rig, g.p_ref))
+    omega, _ = P.observer_omega(terms, g.k)
+    p_hat = P.pressure_estimate(state.zeta01, state.zeta02, state.zeta1, state.zeta2, state.beta2, omega)
+    np.testing.assert_allclose(p_hat, 3e5, rtol=1e-12)
+    # the prior is the MIMO coupling: Σ_{j≠i}(H_a)_ij A_j p_ref; at home H_a's off-diagonals are J_i·J_j/I
+    jac = np.asarray(pj.kinematics.jacobian(jnp.zeros(2), rig.geometry, rig.muscle))
+    h_a = jac @ np.diag([1 / 0.08, 1 / 0.08]) @ jac.T
+    area = float(terms.area[0])
+    expected = (h_a.sum(1) - np.diag(h_a)) * area * 3e5
+    np.testing.assert_allclose(state.beta2[:, 0], expected, rtol=1e-9)
+
+
+# ---- closed loop -----------------------------------------------------------------------------
+
+
+def test_matched_model_poarc_tracks_sinusoid_below_0_05_deg(quiet_rig):
+    """Controller model = plant, no noise, average valves (the MIMO coupling remains)."""
+    rig = pj.with_overrides(quiet_rig, {"sensors.pressure_noise": 0.0})
+    tr = pj.simulate(c.POARC(), c.default_poarc_gains(), rig, pj.paper_sine(), duration=15.0,
+                     config=pj.SimConfig(valve_mode="average"), model=rig)
+    m = pj.compute_metrics(tr, rig, 5e-3)
+    assert not bool(m["diverged"])
+    assert np.all(np.asarray(m["L2_deg"]) < 0.05), m["L2_deg"]
+
+
+@pytest.mark.slow
+def test_full_plant_30s_poarc_arc_smc(rig, key):
+    """Nominal plant (delays, friction, quantization, PWM, noise): the paper's three claims."""
+    nominal = pj.nominal_rig()
+    runs = {}
+    for name, ctrl, gains in (("poarc", c.POARC(), c.default_poarc_gains()), ("arc", c.ARC(), c.default_arc_gains()),
+                              ("smc", c.SMC(), c.default_smc_gains())):
+        tr = pj.simulate(ctrl, gains, rig, pj.paper_sine(), duration=30.0, model=nominal, key=key)
+        runs[name] = pj.compute_metrics(tr, rig, 5e-3)
+        assert not bool(runs[name]["diverged"]), name
+    assert np.all(np.asarray(runs["poarc"]["L2_deg"]) < 0.3)
+    assert np.all(np.asarray(runs["arc"]["L2_deg"]) <= np.asarray(runs["poarc"]["L2_deg"]))
+    assert float(runs["smc"]["u_tv_per_s"]) >= 3 * float(runs["poarc"]["u_tv_per_s"])
+    assert np.isfinite(float(runs["poarc"]["pressure_rmse_kpa"]))
+
+
+POARC_TUNED = ("k", "kc", "k2", "k3", "gamma2", "gamma3", "eps2", "eps3", "bandwidth")
+
+
+@pytest.mark.slow
+def test_poarc_gradients_match_finite_differences(quiet_rig):
+    """10 s sinusoid, smooth path, float64: d cost / d gain for every tuned POARC gain."""
+    rig = quiet_rig
+    cfg = pj.SimConfig(valve_mode="average", smooth=True)
+    base = c.default_poarc_gains()
+
+    def cost(gains):
+        tr = pj.simulate(c.POARC(), gains, rig, pj.paper_sine(), duration=10.0, config=cfg, model=pj.nominal_rig())
+        return jnp.mean(jnp.sum(jnp.rad2deg(tr.theta - tr.theta_ref) ** 2, -1))
+
+    grads = jax.grad(cost)(base)
+    for name in POARC_TUNED:
+        value = np.asarray(getattr(base, name), float)
+        grad = np.asarray(getattr(grads, name)).reshape(-1)
+        for j in range(value.size):
+            def at(x):
+                v = value.copy().reshape(-1)
+                v[j] = x
+                return float(cost(dataclasses.replace(base, **{name: jnp.asarray(v.reshape(value.shape))})))
+            x0 = value.reshape(-1)[j]
+            h = 1e-4 * abs(x0)
+            fd = (at(x0 + h) - at(x0 - h)) / (2 * h)
+            assert abs(grad[j] - fd) <= 1e-4 * abs(fd) + 1e-12 * abs(cost(base)) / abs(x0), (name, j, grad[j], fd)
