@@ -194,6 +194,12 @@ def _replace_path(obj: Any, parts: list[str], value: Any) -> Any:
     return dataclasses.replace(obj, **{parts[0]: _replace_path(child, parts[1:], value)})
 
 
+def set_path(obj: Any, path: str, value: Any) -> Any:
+    """``obj`` with the leaf at dotted ``path`` replaced, unvalidated: works on traced values
+    (inside ``jit``/``vmap``); use :func:`with_overrides` for user input."""
+    return _replace_path(obj, path.split("."), value)
+
+
 def check_path(path: str, specs: Mapping[str, dataclasses.Field], what: str = "parameter") -> None:
     if path not in specs:
         close = difflib.get_close_matches(path, list(specs), n=3, cutoff=0.5)

@@ -218,6 +218,10 @@ def test_poarc_gradients_match_finite_differences(quiet_rig):
                 v[j] = x
                 return float(cost(dataclasses.replace(base, **{name: jnp.asarray(v.reshape(value.shape))})))
             x0 = value.reshape(-1)[j]
-            h = 1e-4 * abs(x0)
-            fd = (at(x0 + h) - at(x0 - h)) / (2 * h)
-            assert abs(grad[j] - fd) <= 1e-4 * abs(fd) + 1e-12 * abs(cost(base)) / abs(x0), (name, j, grad[j], fd)
+            # Richardson-extrapolated central differences: some gains (the adaptation rates)
+            # move the cost by ~1e-9 relative, so the step must be large enough to beat
+            # rounding and the extrapolation removes the O(h²) truncation that comes with it
+            h = 1e-2 * abs(x0)
+            d = lambda s: (at(x0 + s) - at(x0 - s)) / (2 * s)
+            fd = (4 * d(h / 2) - d(h)) / 3
+            assert abs(grad[j] - fd) <= 1e-4 * abs(fd), (name, j, grad[j], fd)

@@ -1,0 +1,110 @@
+"""The `pamjax` command: bad input is one clear line and exit code 2; good input writes its files."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pamjax.cli import main
+from pamjax.logs import TRACE_COLUMNS, read_csv_columns
+
+
+def _fails(capsys, argv, pattern):
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith("pamjax: error:"), err
+    assert pattern in err[0], err[0]
+
+
+@pytest.mark.parametrize(
+    "extra, pattern",
+    [
+        (["--set", "muscle.alpa0=0.4"], "did you mean muscle.alpha0"),
+        (["--set", "muscle.alpha0=abc"], "muscle.alpha0: value 'abc' is not a number"),
+        (["--set", "muscle.alpha0=7"], "outside the allowed range"),
+        (["--set", "gains.kk=1"], "unknown gain 'gains.kk'"),
+        (["--set", "sim.substeps=0"], "substeps"),
+        (["--duration", "-1"], "--duration -1.0: must be a positive"),
+        (["--reference", "no/such/file.csv"], "file not found: no/such/file.csv"),
+        (["--config", "no/such.toml"], "file not found: no/such.toml"),
+        (["--controller", "lqr"], "invalid choice"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, extra, pattern):
+    out = tmp_path / "out"
+    _fails(capsys, ["simulate", "--out", str(out), "--duration", "0.1", *extra], pattern)
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # no partial folder either
+
+
+def test_non_empty_out_needs_force(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("x")
+    _fails(capsys, ["simulate", "--out", str(tmp_path), "--duration", "0.1"], "not empty (use --force")
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+
+
+def test_bad_toml_key_and_syntax(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[muscle]\nalpha_zero = 0.4\n")
+    _fails(capsys, ["simulate", "--out", str(tmp_path / "o"), "--config", str(cfg)], "unknown parameter 'muscle.alpha_zero'")
+    cfg.write_text("[muscle\n")
+    _fails(capsys, ["simulate", "--out", str(tmp_path / "o"), "--config", str(cfg)], "invalid TOML")
+
+
+def test_simulate_writes_trace_metrics_and_plot(tmp_path, capsys):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text("[body]\nmass = 9.0\n[gains]\nkp = 350.0\n")
+    out = tmp_path / "run"
+    code = main(["simulate", "--out", str(out), "--controller", "pid", "--duration", "0.5", "--reference", "step",
+                 "--config", str(cfg), "--set", "gains.kd=7", "--seed", "3"])
+    assert code == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trace.csv", "trace.png"]
+    cols = read_csv_columns(out / "trace.csv", TRACE_COLUMNS)
+    assert cols["t_s"].size == 100 and np.all(np.diff(cols["t_s"]) > 0)
+    assert np.all((cols["p1_kpa"] > 0) & (cols["p1_kpa"] < 700))
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("L2_deg", "eM_deg", "eF_deg"):
+        assert len(m[key]) == 2 and all(math.isfinite(v) for v in m[key])
+    assert m["pressure_rmse_kpa"] is None and m["diverged"] is False
+    assert m["eM_deg"][0] >= m["L2_deg"][0]
+
+
+def test_reference_file_is_read(tmp_path, capsys):
+    ref = tmp_path / "ref.csv"
+    ref.write_text("# my trajectory\nt_s,theta_x_deg,theta_y_deg\n0,0,0\n0.2,0.5,-0.5\n0.4,1,0\n")
+    code = main(["simulate", "--out", str(tmp_path / "o"), "--controller", "pid", "--duration", "0.4", "--reference", str(ref)])
+    assert code == 0, capsys.readouterr().err
+    cols = read_csv_columns(tmp_path / "o" / "trace.csv", TRACE_COLUMNS)
+    np.testing.assert_allclose(cols["theta_ref_x_deg"][40], 0.5, atol=1e-9)  # the knot at t = 0.2 s
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t_s,theta_x_deg,theta_y_deg\n0,0,0\n0.2,x,1\n")
+    _fails(capsys, ["simulate", "--out", str(tmp_path / "o2"), "--reference", str(bad)], "line 3: non-numeric")
+
+
+def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):
+    from experiments import reproduce
+
+    out = tmp_path / "r"
+    assert main(["reproduce", "--quick", "--out", str(out), "--seed", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "| sine L2[e] x |" in printed
+    names = {p.name for p in out.iterdir()}
+    assert {"metrics.json", "report.md", "fig2_step.png", "fig3_step_estimates.png", "fig4_sine.png",
+            "fig5_sine_pressures.png", "fig6_sine_inputs.png", "fig7_smc.png", "fig8_dither.png"} <= names
+    m = json.loads((out / "metrics.json").read_text())
+    exp = m["experiments"]
+    assert set(exp) == {"step", "sine", "dither"} and set(exp["sine"]) == {"poarc", "arc", "smc"}
+    for group in exp.values():
+        for metrics in group.values():
+            assert all(math.isfinite(v) for v in metrics["L2_deg"] + metrics["eM_deg"] + metrics["eF_deg"])
+            assert math.isfinite(metrics["u_tv_per_s"]) and metrics["diverged"] is False
+    assert math.isfinite(exp["sine"]["poarc"]["pressure_rmse_kpa"])
+    assert "recovery_s" in exp["dither"]["poarc"] and "paper" in m
+    # same seed, same numbers (second run in-process, compiled functions reused)
+    again = tmp_path / "r2"
+    reproduce.run(again.mkdir() or again, quick=True, seed=1, log=lambda *a, **k: None)
+    m2 = json.loads((again / "metrics.json").read_text())
+    assert m2["experiments"] == m["experiments"]
