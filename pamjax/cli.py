@@ -301,6 +301,111 @@ def cmd_reproduce(args):
     print(f"wrote {out}/ (metrics.json, report.md, fig2..fig8 PNGs)")
 
 
+def cmd_sweep(args):
+    out = check_out(args.out, args.force) if args.out else None
+    if out is None:
+        raise UsageError("--out DIR is required")
+    jax = _setup_jax()
+    import csv
+
+    import numpy as np
+
+    from . import uncertainty as unc
+    from .params import ParameterError
+    from .plant import SimConfig
+    from .plotting import plot_sweep
+
+    if args.n < 1:
+        raise UsageError(f"--n {args.n}: must be at least 1")
+    if args.chunk < 1:
+        raise UsageError(f"--chunk {args.chunk}: must be at least 1")
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise UsageError(f"--duration {args.duration}: must be a positive number of seconds")
+    try:
+        uset = unc.load_set(args.uncertainty)
+        specs = [unc.parse_spec(s) for s in (args.spec or [])]
+    except ParameterError as e:
+        raise UsageError(str(e)) from None
+    rig_over, gain_over, sim_over = split_overrides(collect_overrides(args))
+    base = build_rig(rig_over)
+    config = build_sim_config(SimConfig(valve_mode=args.valve_mode), sim_over)
+    reference = make_reference(args.reference)
+    from .simulate import n_periods
+
+    ctrl, gains = controller_and_gains(args.controller, n_periods(args.duration, config), config.control_period, None)
+    gains = apply_gain_overrides(gains, gain_over)
+    key = jax.random.PRNGKey(args.seed)
+    print(f"sweep: {args.n} rigs × {args.duration:g} s, {args.controller}, {config.valve_mode} valves, "
+          f"{len(uset.params)} uncertain parameters, {len(jax.devices())} device(s)", file=sys.stderr)
+    res = unc.sweep(ctrl, gains, uset, reference, n=args.n, key=key, duration=args.duration, config=config,
+                    chunk=args.chunk, base=base)
+    cols = unc.metric_columns(res["metrics"])
+    diverged = np.asarray(res["metrics"]["diverged"], bool)
+    ok = ~diverged
+    rank = {p: unc.rank_correlation(res["values"][ok, j], cols["cost_deg2"][ok]) for j, p in enumerate(uset.paths)}
+    summary = {
+        "n": args.n,
+        "n_diverged": int(diverged.sum()),
+        "seconds": res["seconds"],
+        "rollouts_per_s": res["rollouts_per_s"],
+        "control_steps_per_s": res["rollouts_per_s"] * res["steps"],
+        "devices": [str(d) for d in jax.devices()],
+        "metrics": unc.statistics(cols, ok),
+        "yield": float(unc.meets(res["metrics"], specs).mean()) if specs else None,
+        "spec": args.spec or [],
+        "rank_correlation_with_cost": {k: (v if math.isfinite(v) else None) for k, v in rank.items()},
+        "mismatch": uset.mismatch,
+    }
+    with staged_output(out) as tmp:
+        if args.worst_case or args.sensitivity:
+            cfg_g = dataclasses.replace(config, valve_mode="average", smooth=True)
+            sens = unc.sensitivity(ctrl, gains, uset, reference, args.duration, cfg_g, base)
+            summary["sensitivity"] = {
+                "cost_nominal_deg2": sens["cost"], "path": "average valves, smooth",
+                "grad": dict(zip(uset.paths, map(float, sens["grad"]))),
+                "grad_times_half_width": dict(zip(uset.paths, map(float, sens["scaled"]))),
+            }
+        if args.worst_case:
+            wc = unc.worst_case(ctrl, gains, uset, reference, args.duration, config, key=jax.random.fold_in(key, 7),
+                                starts=args.worst_starts, steps=args.worst_steps, base=base)
+            worst_rig = base
+            from .params import set_path
+
+            for j, p in enumerate(uset.paths):
+                worst_rig = set_path(worst_rig, p, float(wc["values"][j]))
+            from . import metrics as metrics_mod
+            from .simulate import simulate
+
+            tr = simulate(ctrl, gains, worst_rig, reference, duration=args.duration,
+                          model=base if uset.mismatch else worst_rig, config=config, key=key)
+            summary["worst_case"] = {
+                "cost_deg2": wc["cost"], "values": dict(zip(uset.paths, map(float, wc["values"]))),
+                "metrics": metrics_mod.to_json(metrics_mod.metrics(tr, worst_rig, config.control_period)),
+                "sweep_max_cost_deg2": float(np.nanmax(cols["cost_deg2"][ok])) if ok.any() else None,
+            }
+        with open(tmp / "samples.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["sample", *uset.paths, *cols, "diverged", "diverged_time_s"])
+            for i in range(args.n):
+                w.writerow([i, *map(repr, map(float, res["values"][i])), *(repr(float(cols[c][i])) for c in cols),
+                            int(diverged[i]), repr(float(res["metrics"]["diverged_time_s"][i]))])
+        write_json(tmp / "summary.json", _json_clean(summary))
+        plot_sweep(cols, res["values"], uset.paths, diverged, tmp, rank)
+    print(f"{args.n} rollouts in {res['seconds']:.1f} s ({res['rollouts_per_s']:.1f}/s), {int(diverged.sum())} diverged"
+          + (f", yield {summary['yield']:.3f}" if specs else ""))
+    print(f"wrote {out}/samples.csv, summary.json, histograms.png, metric_vs_params.png, sensitivity_ranking.png")
+
+
+def _json_clean(obj):
+    if isinstance(obj, dict):
+        return {k: _json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 # ---- parser ----------------------------------------------------------------------------------
 
 
@@ -332,6 +437,21 @@ def build_parser() -> argparse.ArgumentParser:
     _common(r)
     r.add_argument("--quick", action="store_true", help="short runs, same files (under a minute)")
     r.set_defaults(func=cmd_reproduce)
+    w = sub.add_parser("sweep", help="Monte Carlo over an uncertainty set: samples.csv, summary.json, plots")
+    _common(w)
+    w.add_argument("--n", type=int, default=256, help="number of sampled rigs (default 256)")
+    w.add_argument("--uncertainty", default="default", help="uncertainty TOML file, or 'default'")
+    w.add_argument("--controller", choices=["poarc", "poarc-cc", "arc", "smc", "pid"], default="poarc")
+    w.add_argument("--reference", default="sine", help="step | sine | FILE.csv")
+    w.add_argument("--duration", type=float, default=30.0)
+    w.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm")
+    w.add_argument("--chunk", type=int, default=64, help="rollouts per batch (memory bound)")
+    w.add_argument("--spec", action="append", help="a requirement for the yield, e.g. L2_deg<=0.3 (repeatable)")
+    w.add_argument("--sensitivity", action="store_true", help="gradient of the cost at the nominal point")
+    w.add_argument("--worst-case", action="store_true", help="projected gradient ascent inside the box")
+    w.add_argument("--worst-starts", type=int, default=4)
+    w.add_argument("--worst-steps", type=int, default=15)
+    w.set_defaults(func=cmd_sweep)
     return parser
 
 

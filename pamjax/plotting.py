@@ -41,3 +41,55 @@ def plot_trace(trace, path, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None:
+    """Histograms of the metrics, metric vs each parameter, and the sensitivity ranking."""
+    from pathlib import Path
+
+    out_dir = Path(out_dir)
+    ok = ~np.asarray(diverged, bool)
+    names = [n for n in cols if np.any(np.isfinite(cols[n][ok]))]
+    ncol = 3
+    nrow = int(np.ceil(len(names) / ncol))
+    fig, ax = plt.subplots(nrow, ncol, figsize=(11, 2.6 * nrow), squeeze=False)
+    for a, n in zip(ax.flat, names):
+        x = cols[n][ok]
+        a.hist(x[np.isfinite(x)], bins=40, color="tab:blue", alpha=0.8)
+        a.set_title(n, fontsize=9)
+        a.grid(alpha=0.3)
+    for a in list(ax.flat)[len(names):]:
+        a.axis("off")
+    fig.suptitle(f"metric histograms ({ok.sum()} of {ok.size} samples; {ok.size - ok.sum()} diverged)")
+    fig.tight_layout()
+    fig.savefig(out_dir / "histograms.png", dpi=100)
+    plt.close(fig)
+
+    target = "cost_deg2"
+    ncol = 4
+    nrow = int(np.ceil(len(paths) / ncol))
+    fig, ax = plt.subplots(nrow, ncol, figsize=(12, 2.4 * nrow), squeeze=False)
+    for j, (a, p) in enumerate(zip(ax.flat, paths)):
+        a.scatter(values[ok, j], cols[target][ok], s=3, alpha=0.5)
+        if (~ok).any():
+            a.scatter(values[~ok, j], np.full((~ok).sum(), np.nanmax(cols[target][ok]) if ok.any() else 1.0), s=8, c="r", marker="x")
+        a.set_title(f"{p} (ρ={rank.get(p, float('nan')):+.2f})", fontsize=8)
+        a.tick_params(labelsize=7)
+    for a in list(ax.flat)[len(paths):]:
+        a.axis("off")
+    fig.suptitle(f"{target} vs each parameter (red x: diverged)")
+    fig.tight_layout()
+    fig.savefig(out_dir / "metric_vs_params.png", dpi=100)
+    plt.close(fig)
+
+    order = sorted(rank, key=lambda k: -abs(rank[k]) if np.isfinite(rank[k]) else 0)
+    fig, a = plt.subplots(figsize=(8, 0.3 * len(order) + 1.5))
+    vals = [rank[k] for k in order]
+    a.barh(range(len(order)), vals, color=["tab:red" if v > 0 else "tab:blue" for v in vals])
+    a.set_yticks(range(len(order)), order, fontsize=8)
+    a.invert_yaxis()
+    a.set_xlabel(f"Spearman rank correlation with {target}")
+    a.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    fig.savefig(out_dir / "sensitivity_ranking.png", dpi=100)
+    plt.close(fig)

@@ -1,0 +1,567 @@
+"""Uncertainty sets over rig parameters, samplers, and the batched, sharded Monte Carlo sweep.
+
+An uncertainty set is a TOML file of ``[[param]]`` entries, each naming a rig parameter path and a
+distribution (nominal = the value in the nominal rig)::
+
+    mismatch = true             # controller keeps the nominal model while the plant varies
+    [[param]]
+    path = "body.mass"
+    dist = "uniform_rel"        # uniform (lo, hi) | uniform_rel (rel) | normal (sigma [, mean])
+    rel = 0.25                  # | normal_rel (sigma_rel) | lognormal (sigma [, median]) | choice (values)
+    why = "payload varies by a quarter"
+
+Draws are deterministic: parameter j of sample i uses ``fold_in(fold_in(key, j), i)``, so the
+numbers do not depend on the chunk size, the number of devices, or on which other parameters
+are in the set. A draw outside a field's allowed range is clipped to it (e.g. a normal tail past
+a physical bound). Rollouts run in chunks of ``chunk`` samples (memory bound), each chunk's batch
+axis sharded over ``jax.devices()`` with a ``NamedSharding``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics as metrics_mod
+from .params import ParameterError, Rig, check_path, field_specs, get_path, nominal_rig, set_path
+from .plant import SimConfig
+from .simulate import n_periods, simulate
+
+DISTRIBUTIONS = {
+    "uniform": ("lo", "hi"),
+    "uniform_rel": ("rel",),
+    "normal": ("sigma",),
+    "normal_rel": ("sigma_rel",),
+    "lognormal": ("sigma",),
+    "choice": ("values",),
+}
+OPTIONAL = {"normal": ("mean",), "lognormal": ("median",)}
+
+DEFAULT_SET = """\
+# pamjax default uncertainty set: what we do not know about a rig like the nominal one.
+mismatch = true   # the controller keeps the nominal model; only the plant varies
+
+[[param]]
+path = "body.mass"
+dist = "uniform_rel"
+rel = 0.25
+why = "payload is the user's: ±25 % of 8 kg"
+
+[[param]]
+path = "body.inertia_xx"
+dist = "uniform_rel"
+rel = 0.25
+why = "inertia follows the payload"
+
+[[param]]
+path = "body.inertia_yy"
+dist = "uniform_rel"
+rel = 0.25
+why = "inertia follows the payload"
+
+[[param]]
+path = "body.com_z"
+dist = "uniform"
+lo = 0.0
+hi = 0.06
+why = "payload height moves the centre of mass 0–6 cm above the joint"
+
+[[param]]
+path = "muscle.alpha0"
+dist = "normal_rel"
+sigma_rel = 0.02
+why = "braid angle: the force fit's parameter, ±2 % covers its 45 N RMS residual"
+
+[[param]]
+path = "muscle.k"
+dist = "normal_rel"
+sigma_rel = 0.01
+why = "Tondu–Lopez correction factor, fitted"
+
+[[param]]
+path = "muscle.c1"
+dist = "normal_rel"
+sigma_rel = 0.1
+why = "rubber elastic force F_r: ±10 %, ageing and temperature"
+
+[[param]]
+path = "muscle.c2"
+dist = "normal_rel"
+sigma_rel = 0.1
+why = "rubber elastic force F_r: ±10 %"
+
+[[param]]
+path = "muscle.volume_scale"
+dist = "uniform"
+lo = 0.9
+hi = 1.1
+why = "Chou–Hannaford volume is an idealisation: ±10 %"
+
+[[param]]
+path = "muscle.dead_volume"
+dist = "uniform"
+lo = 2e-5
+hi = 1e-4
+why = "tubing length is the user's"
+
+[[param]]
+path = "muscle.friction_coulomb"
+dist = "lognormal"
+sigma = 0.5
+why = "friction is the least known force: a factor e^±0.5"
+
+[[param]]
+path = "muscle.friction_viscous"
+dist = "lognormal"
+sigma = 0.5
+why = "viscous friction, a factor e^±0.5"
+
+[[param]]
+path = "valve.conductance"
+dist = "uniform_rel"
+rel = 0.15
+why = "sonic conductance estimated from the 100 L/min rating"
+
+[[param]]
+path = "valve.critical_ratio"
+dist = "uniform"
+lo = 0.25
+hi = 0.45
+why = "critical ratio is not on the datasheet"
+
+[[param]]
+path = "valve.t_on"
+dist = "uniform"
+lo = 0.7e-3
+hi = 1.5e-3
+why = "switching delays vary between valves and with supply pressure"
+
+[[param]]
+path = "valve.t_off"
+dist = "uniform"
+lo = 1.0e-3
+hi = 2.0e-3
+why = "switching delays vary between valves"
+
+[[param]]
+path = "gas.supply"
+dist = "uniform"
+lo = 5.5e5
+hi = 6.5e5
+why = "shop air regulators hold ±0.5 bar"
+
+[[param]]
+path = "gas.lambda_a"
+dist = "uniform"
+lo = 1.0
+hi = 1.4
+why = "polytropic exponent between isothermal and adiabatic"
+
+[[param]]
+path = "gas.lambda_b_charge"
+dist = "uniform"
+lo = 1.2
+hi = 1.4
+why = "charging exponent"
+
+[[param]]
+path = "geometry.r_base"
+dist = "normal"
+sigma = 1e-3
+why = "machining and assembly: 1 mm"
+
+[[param]]
+path = "geometry.pole_height"
+dist = "normal"
+sigma = 2e-3
+why = "assembly of the central pole: 2 mm"
+
+[[param]]
+path = "sensors.angle_noise"
+dist = "uniform"
+lo = 0.0
+hi = 1.0e-4
+why = "sensor noise up to 0.006°, twice the nominal"
+"""
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """One uncertain parameter: ``path``, distribution ``dist`` and its arguments, and why."""
+
+    path: str
+    dist: str
+    args: tuple[tuple[str, Any], ...]
+    why: str = ""
+
+    def arg(self, name, default=None):
+        return dict(self.args).get(name, default)
+
+
+@dataclasses.dataclass(frozen=True)
+class UncertaintySet:
+    params: tuple[ParamSpec, ...]
+    mismatch: bool = True
+
+    @property
+    def paths(self) -> list[str]:
+        return [p.path for p in self.params]
+
+
+def _num(where, name, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ParameterError(f"{where}: {name} = {value!r} must be a finite number")
+    return float(value)
+
+
+def parse_set(table: Mapping[str, Any], source: str = "uncertainty set") -> UncertaintySet:
+    """Validate a parsed TOML table into an :class:`UncertaintySet` (clear errors)."""
+    specs = field_specs(nominal_rig())
+    unknown_top = set(table) - {"param", "mismatch"}
+    if unknown_top:
+        raise ParameterError(f"{source}: unknown key(s) {', '.join(sorted(unknown_top))}; allowed: mismatch, [[param]]")
+    entries = table.get("param", [])
+    if not isinstance(entries, list) or not entries:
+        raise ParameterError(f"{source}: needs at least one [[param]] entry")
+    out, seen = [], set()
+    for n, e in enumerate(entries, start=1):
+        where = f"{source}: param #{n}"
+        path = e.get("path")
+        if not isinstance(path, str):
+            raise ParameterError(f"{where}: missing 'path'")
+        where = f"{source}: {path}"
+        check_path(path, specs)
+        if path in seen:
+            raise ParameterError(f"{where}: listed twice")
+        seen.add(path)
+        dist = e.get("dist")
+        if dist not in DISTRIBUTIONS:
+            raise ParameterError(f"{where}: dist = {dist!r}; allowed: {', '.join(DISTRIBUTIONS)}")
+        allowed = set(DISTRIBUTIONS[dist]) | set(OPTIONAL.get(dist, ())) | {"path", "dist", "why"}
+        extra = set(e) - allowed
+        if extra:
+            raise ParameterError(f"{where}: unknown key(s) {', '.join(sorted(extra))} for dist {dist!r}")
+        missing = [k for k in DISTRIBUTIONS[dist] if k not in e]
+        if missing:
+            raise ParameterError(f"{where}: dist {dist!r} needs {', '.join(missing)}")
+        args = {}
+        if dist == "choice":
+            values = e["values"]
+            if not isinstance(values, list) or not values:
+                raise ParameterError(f"{where}: values must be a non-empty list")
+            args["values"] = tuple(_num(where, "values[]", v) for v in values)
+        else:
+            for k in DISTRIBUTIONS[dist] + OPTIONAL.get(dist, ()):
+                if k in e:
+                    args[k] = _num(where, k, e[k])
+        if dist == "uniform" and not args["lo"] < args["hi"]:
+            raise ParameterError(f"{where}: inverted bounds lo = {args['lo']} ≥ hi = {args['hi']}")
+        if dist == "uniform_rel" and not 0 < args["rel"] < 1:
+            raise ParameterError(f"{where}: rel = {args['rel']} must lie in (0, 1)")
+        for k in ("sigma", "sigma_rel"):
+            if k in args and not args[k] > 0:
+                raise ParameterError(f"{where}: {k} = {args[k]} must be positive")
+        if dist == "lognormal" and args.get("median", 1.0) <= 0:
+            raise ParameterError(f"{where}: median must be positive")
+        out.append(ParamSpec(path, dist, tuple(sorted(args.items())), str(e.get("why", ""))))
+    mismatch = table.get("mismatch", True)
+    if not isinstance(mismatch, bool):
+        raise ParameterError(f"{source}: mismatch must be true or false")
+    return UncertaintySet(tuple(out), mismatch)
+
+
+def load_set(path: str | None) -> UncertaintySet:
+    """Read an uncertainty TOML file; ``None`` or ``"default"`` gives :data:`DEFAULT_SET`."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    if path in (None, "default"):
+        return parse_set(tomllib.loads(DEFAULT_SET), "default uncertainty set")
+    try:
+        with open(path, "rb") as fh:
+            table = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ParameterError(f"--uncertainty: file not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ParameterError(f"--uncertainty {path}: invalid TOML: {e}") from None
+    return parse_set(table, path)
+
+
+def _draw(spec: ParamSpec, nominal: float, key, n: int, dtype) -> jax.Array:
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    z = lambda fn: jax.vmap(fn)(keys)
+    d = spec.dist
+    if d == "uniform":
+        lo, hi = spec.arg("lo"), spec.arg("hi")
+        return lo + (hi - lo) * z(lambda k: jax.random.uniform(k, (), dtype))
+    if d == "uniform_rel":
+        r = spec.arg("rel")
+        return nominal * (1 + r * (2 * z(lambda k: jax.random.uniform(k, (), dtype)) - 1))
+    if d == "normal":
+        return spec.arg("mean", nominal) + spec.arg("sigma") * z(lambda k: jax.random.normal(k, (), dtype))
+    if d == "normal_rel":
+        return nominal * (1 + spec.arg("sigma_rel") * z(lambda k: jax.random.normal(k, (), dtype)))
+    if d == "lognormal":
+        return spec.arg("median", nominal) * jnp.exp(spec.arg("sigma") * z(lambda k: jax.random.normal(k, (), dtype)))
+    values = jnp.asarray(spec.arg("values"), dtype)
+    return values[z(lambda k: jax.random.randint(k, (), 0, values.shape[0]))]
+
+
+def sample(uset: UncertaintySet, key, n: int, base: Rig | None = None) -> tuple[Rig, np.ndarray]:
+    """``n`` rigs (a batched pytree, leading axis n) and the drawn values (n, P) in set order."""
+    base = nominal_rig() if base is None else base
+    specs = field_specs(base)
+    dtype = jnp.result_type(float)
+    cols = []
+    for j, spec in enumerate(uset.params):
+        meta = specs[spec.path].metadata
+        x = _draw(spec, float(get_path(base, spec.path)), jax.random.fold_in(key, j), n, dtype)
+        cols.append(jnp.clip(x, meta["lo"], meta["hi"]))
+    rigs = jax.tree.map(lambda leaf: jnp.broadcast_to(jnp.asarray(leaf, dtype), (n,)), base)
+    for spec, col in zip(uset.params, cols):
+        rigs = set_path(rigs, spec.path, col)
+    return rigs, np.column_stack([np.asarray(c) for c in cols])
+
+
+def box(uset: UncertaintySet, base: Rig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds (lo, hi), (P,) each, of the set's support (±3σ for the unbounded ones)."""
+    base = nominal_rig() if base is None else base
+    specs = field_specs(base)
+    lo, hi = [], []
+    for s in uset.params:
+        nom = float(get_path(base, s.path))
+        if s.dist == "uniform":
+            a, b = s.arg("lo"), s.arg("hi")
+        elif s.dist == "uniform_rel":
+            a, b = nom * (1 - s.arg("rel")), nom * (1 + s.arg("rel"))
+        elif s.dist == "normal":
+            m = s.arg("mean", nom)
+            a, b = m - 3 * s.arg("sigma"), m + 3 * s.arg("sigma")
+        elif s.dist == "normal_rel":
+            a, b = nom * (1 - 3 * s.arg("sigma_rel")), nom * (1 + 3 * s.arg("sigma_rel"))
+        elif s.dist == "lognormal":
+            m = s.arg("median", nom)
+            a, b = m * math.exp(-3 * s.arg("sigma")), m * math.exp(3 * s.arg("sigma"))
+        else:
+            a, b = min(s.arg("values")), max(s.arg("values"))
+        a, b = sorted((a, b))
+        meta = specs[s.path].metadata
+        lo.append(max(a, meta["lo"]))
+        hi.append(min(b, meta["hi"]))
+    return np.array(lo), np.array(hi)
+
+
+# ---- the batched sweep ------------------------------------------------------------------------
+
+
+def _progress(done, total, t0, stream=sys.stderr):
+    rate = done / max(time.perf_counter() - t0, 1e-9)
+    width = 30
+    fill = int(width * done / total)
+    stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{total} samples, {rate:.1f} samples/s")
+    stream.flush()
+    if done == total:
+        stream.write("\n")
+
+
+def sweep(
+    controller,
+    gains,
+    uset: UncertaintySet,
+    reference,
+    *,
+    n: int,
+    key,
+    duration: float,
+    config: SimConfig = SimConfig(),
+    chunk: int = 64,
+    devices: Sequence | None = None,
+    base: Rig | None = None,
+    progress: bool = True,
+) -> dict:
+    """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample.
+
+    Returns ``{"values": (n, P) drawn parameters, "metrics": {name: (n, ...)}, "seconds",
+    "rollouts_per_s"}``. Divergent samples are flagged in ``metrics["diverged"]``, never fatal.
+    """
+    if n < 1:
+        raise ValueError(f"n = {n} must be at least 1")
+    base = nominal_rig() if base is None else base
+    key_draw, key_noise = jax.random.split(key)
+    rigs, values = sample(uset, key_draw, n, base)
+    devices = list(jax.devices() if devices is None else devices)
+    nd = len(devices)
+    chunk = max(nd, int(math.ceil(min(chunk, n) / nd)) * nd)  # a multiple of the device count
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    period = config.control_period
+
+    def one(rig, idx):
+        model = base if uset.mismatch else rig
+        tr = simulate(controller, gains, rig, reference, duration=duration, model=model, config=config,
+                      key=jax.random.fold_in(key_noise, idx))
+        return {**metrics_mod.metrics(tr, rig, period), "cost_deg2": tracking_cost(tr)}
+
+    run = jax.jit(jax.vmap(one))
+    out: list[dict] = []
+    t0 = time.perf_counter()
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
+        idx = np.arange(start, start + chunk)
+        take = np.minimum(idx, n - 1)  # pad the last chunk with copies; their results are dropped
+        batch = jax.tree.map(lambda x: jax.device_put(x[take], sharding), rigs)
+        res = run(batch, jax.device_put(jnp.asarray(idx), sharding))
+        res = jax.tree.map(lambda x: np.asarray(x)[: stop - start], res)
+        out.append(res)
+        if progress:
+            _progress(stop, n, t0)
+    seconds = time.perf_counter() - t0
+    merged = {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}
+    return {"values": values, "metrics": merged, "seconds": seconds, "rollouts_per_s": n / seconds,
+            "steps": n_periods(duration, config)}
+
+
+# ---- summaries ---------------------------------------------------------------------------------
+
+SCALAR_METRICS = ("cost_deg2", "L2_deg", "eM_deg", "eF_deg", "u_tv_per_s", "u_reversals_per_s", "valve_switches_per_s", "pressure_rmse_kpa")
+
+
+def metric_columns(metrics: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Flatten per-axis metrics into named columns (``L2_deg_x``, ``L2_deg_y``, ...)."""
+    cols = {}
+    for name in SCALAR_METRICS:
+        v = np.asarray(metrics[name], float)
+        if v.ndim == 2:
+            cols[f"{name}_x"], cols[f"{name}_y"] = v[:, 0], v[:, 1]
+        else:
+            cols[name] = v
+    return cols
+
+
+def statistics(cols: Mapping[str, np.ndarray], ok: np.ndarray) -> dict:
+    """mean, p50, p95, p99, max of each column over the non-diverged samples (None if none)."""
+    out = {}
+    for name, v in cols.items():
+        x = v[ok & np.isfinite(v)]
+        if x.size == 0:
+            out[name] = {k: None for k in ("mean", "p50", "p95", "p99", "max")}
+        else:
+            out[name] = {"mean": float(x.mean()), "p50": float(np.percentile(x, 50)), "p95": float(np.percentile(x, 95)),
+                         "p99": float(np.percentile(x, 99)), "max": float(x.max())}
+    return out
+
+
+def parse_spec(text: str) -> tuple[str, str, float]:
+    """``"L2_deg<=0.3"`` → (metric, op, bound); ops ``<=``, ``<``, ``>=``, ``>``."""
+    for op in ("<=", ">=", "<", ">"):
+        if op in text:
+            name, bound = text.split(op, 1)
+            name = name.strip()
+            if name not in SCALAR_METRICS and not any(name == f"{m}_{a}" for m in SCALAR_METRICS for a in "xy"):
+                raise ParameterError(f"--spec {text!r}: unknown metric {name!r}; known: {', '.join(SCALAR_METRICS)}")
+            try:
+                return name, op, float(bound)
+            except ValueError:
+                raise ParameterError(f"--spec {text!r}: bound {bound.strip()!r} is not a number") from None
+    raise ParameterError(f"--spec {text!r}: expected METRIC<=VALUE (or <, >=, >)")
+
+
+def meets(metrics: Mapping[str, np.ndarray], specs: Sequence[tuple[str, str, float]]) -> np.ndarray:
+    """Boolean (n,): not diverged and every spec holds (on every axis for per-axis metrics)."""
+    ops = {"<=": np.less_equal, "<": np.less, ">=": np.greater_equal, ">": np.greater}
+    ok = ~np.asarray(metrics["diverged"], bool)
+    cols = metric_columns(metrics)
+    for name, op, bound in specs:
+        if name in cols:
+            ok &= ops[op](np.nan_to_num(cols[name], nan=np.inf if op[0] == "<" else -np.inf), bound)
+        else:
+            for a in "xy":
+                ok &= ops[op](np.nan_to_num(cols[f"{name}_{a}"], nan=np.inf if op[0] == "<" else -np.inf), bound)
+    return ok
+
+
+def rank_correlation(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's ρ (average ranks for ties); NaN if either side is constant."""
+    def ranks(a):
+        order = np.argsort(a, kind="mergesort")
+        r = np.empty(a.size)
+        r[order] = np.arange(a.size)
+        _, inv, counts = np.unique(a, return_inverse=True, return_counts=True)
+        sums = np.bincount(inv, weights=r)
+        return (sums / counts)[inv]
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    return float(np.corrcoef(ranks(x), ranks(y))[0, 1])
+
+
+def tracking_cost(trace) -> jax.Array:
+    """∫‖e_θ‖² dt / T in deg² (the mean squared posture error)."""
+    return jnp.mean(jnp.sum(jnp.rad2deg(trace.theta - trace.theta_ref) ** 2, axis=-1))
+
+
+def cost_of_values(controller, gains, uset: UncertaintySet, reference, duration, config, base: Rig | None = None, key=None) -> Callable:
+    """values (P,) → tracking cost of the rig with those parameter values (differentiable)."""
+    base = nominal_rig() if base is None else base
+    key = jax.random.PRNGKey(0) if key is None else key
+
+    def f(values):
+        rig = base
+        for j, s in enumerate(uset.params):
+            rig = set_path(rig, s.path, values[j])
+        tr = simulate(controller, gains, rig, reference, duration=duration, model=base if uset.mismatch else rig,
+                      config=config, key=key)
+        return tracking_cost(tr)
+
+    return f
+
+
+def sensitivity(controller, gains, uset, reference, duration, config, base=None) -> dict:
+    """∂cost/∂p_j at the nominal point, and the same scaled by each parameter's box half-width."""
+    base = nominal_rig() if base is None else base
+    nominal = jnp.asarray([float(get_path(base, p)) for p in uset.paths])
+    f = cost_of_values(controller, gains, uset, reference, duration, config, base)
+    cost, grad = jax.value_and_grad(f)(nominal)
+    lo, hi = box(uset, base)
+    return {"cost": float(cost), "grad": np.asarray(grad), "scaled": np.asarray(grad) * (hi - lo) / 2}
+
+
+def worst_case(controller, gains, uset, reference, duration, config, *, key, starts: int = 4, steps: int = 20,
+               lr: float = 0.1, base=None, progress: bool = True) -> dict:
+    """Projected gradient ascent of the tracking cost inside the uncertainty box, from several starts.
+
+    Coordinates are normalised to the box (u ∈ [0, 1]^P); each step moves by ``lr`` along the
+    sign-normalised gradient (robust to its scale), then projects back into the box. The best point
+    visited over all starts is returned.
+    """
+    base = nominal_rig() if base is None else base
+    lo, hi = box(uset, base)
+    f = cost_of_values(controller, gains, uset, reference, duration, config, base)
+    g = jax.jit(jax.value_and_grad(lambda u: f(jnp.asarray(lo) + u * jnp.asarray(hi - lo))))
+    u0 = np.array(jax.random.uniform(key, (starts, lo.size)))
+    u0[0] = np.clip((np.array([float(get_path(base, p)) for p in uset.paths]) - lo) / (hi - lo), 0, 1)
+    best_cost, best_u, history = -np.inf, None, []
+    for s in range(starts):
+        u = u0[s]
+        for it in range(steps):
+            cost, grad = g(jnp.asarray(u))
+            cost, grad = float(cost), np.asarray(grad)
+            history.append((s, it, cost))
+            if np.isfinite(cost) and cost > best_cost:
+                best_cost, best_u = cost, u.copy()
+            if not np.all(np.isfinite(grad)):
+                break
+            u = np.clip(u + lr * np.sign(grad), 0.0, 1.0)
+            if progress:
+                sys.stderr.write(f"\rworst-case search: start {s + 1}/{starts}, step {it + 1}/{steps}, best cost {best_cost:.4g} deg²")
+                sys.stderr.flush()
+    if progress:
+        sys.stderr.write("\n")
+    return {"cost": best_cost, "values": lo + best_u * (hi - lo), "history": history}

@@ -1,0 +1,166 @@
+"""Uncertainty sets, samplers and the batched, sharded sweep."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pamjax as pj
+from pamjax import uncertainty as unc
+from pamjax.params import ParameterError
+
+PID = pj.PID()
+STEP = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.3)
+
+
+def _set(*params, mismatch=True):
+    return unc.parse_set({"mismatch": mismatch, "param": list(params)})
+
+
+@pytest.mark.parametrize(
+    "entry, pattern",
+    [
+        ({"path": "body.mas", "dist": "uniform", "lo": 1, "hi": 2}, "did you mean body.mass"),
+        ({"path": "body.mass", "dist": "uniform", "lo": 9, "hi": 7}, "inverted bounds"),
+        ({"path": "body.mass", "dist": "normal", "sigma": -1.0}, "sigma = -1.0 must be positive"),
+        ({"path": "body.mass", "dist": "gamma", "k": 1}, "allowed: uniform"),
+        ({"path": "body.mass", "dist": "uniform", "lo": 1}, "needs hi"),
+        ({"path": "body.mass", "dist": "uniform_rel", "rel": 1.5}, "must lie in (0, 1)"),
+        ({"path": "body.mass", "dist": "choice", "values": []}, "non-empty list"),
+        ({"path": "body.mass", "dist": "normal", "sigma": 1.0, "lo": 3}, "unknown key(s) lo"),
+        ({"path": "body.mass", "dist": "uniform", "lo": "a", "hi": 2}, "lo = 'a' must be a finite number"),
+    ],
+)
+def test_bad_sets_are_clear_errors(entry, pattern):
+    with pytest.raises(ParameterError) as e:
+        _set(entry)
+    assert pattern in str(e.value), str(e.value)
+
+
+def test_default_set_is_valid_and_explained():
+    uset = unc.load_set("default")
+    assert len(uset.params) >= 20 and uset.mismatch
+    assert all(p.why for p in uset.params)
+    covered = {p.path.split(".")[0] for p in uset.params}
+    assert {"body", "muscle", "valve", "gas", "geometry", "sensors"} <= covered
+
+
+def test_samples_follow_their_distributions(key):
+    uset = _set(
+        {"path": "body.mass", "dist": "uniform", "lo": 6.0, "hi": 10.0},
+        {"path": "body.com_z", "dist": "uniform_rel", "rel": 0.5},
+        {"path": "muscle.c1", "dist": "normal", "sigma": 300.0},
+        {"path": "muscle.friction_viscous", "dist": "lognormal", "sigma": 0.4},
+        {"path": "valve.t_on", "dist": "choice", "values": [0.5e-3, 1e-3, 2e-3]},
+        {"path": "muscle.k", "dist": "normal_rel", "sigma_rel": 0.01},
+    )
+    n = 10_000
+    rigs, values = unc.sample(uset, key, n)
+    m, cz, c1, fv, ton, k = values.T
+    se = lambda sd: 4 * sd / np.sqrt(n)  # 4 standard errors
+    assert m.min() >= 6.0 and m.max() <= 10.0 and abs(m.mean() - 8.0) < se(4 / np.sqrt(12))
+    assert cz.min() >= 0.015 and cz.max() <= 0.045 and abs(cz.mean() - 0.03) < se(0.03 / np.sqrt(12))
+    assert abs(c1.mean() + 5729.0) < se(300.0) and abs(c1.std() - 300.0) < 0.03 * 300
+    assert abs(np.median(np.log(fv)) - np.log(300.0)) < 0.02 and abs(np.log(fv).std() - 0.4) < 0.02
+    assert set(np.unique(ton)) == {0.5e-3, 1e-3, 2e-3} and all(abs((ton == v).mean() - 1 / 3) < 0.02 for v in (0.5e-3, 1e-3, 2e-3))
+    assert abs(k.mean() - 1.035) < se(0.01035)
+    np.testing.assert_array_equal(np.asarray(rigs.body.mass), m)  # the rigs carry the draws
+    assert np.asarray(rigs.gas.supply).shape == (n,)
+    # adding a parameter does not change the draws of the others
+    _, v2 = unc.sample(_set(*[{"path": p.path, "dist": p.dist, **dict(p.args)} for p in uset.params[:2]]), key, n)
+    np.testing.assert_array_equal(v2, values[:, :2])
+
+
+def _small_sweep(key, n=6, chunk=4, uset=None, base=None, duration=0.3):
+    uset = uset or _set({"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
+                        {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2})
+    return unc.sweep(PID, pj.default_pid_gains(), uset, STEP, n=n, key=key, duration=duration,
+                     chunk=chunk, base=base, progress=False)
+
+
+def test_sweep_deterministic_and_independent_of_chunk_size(key):
+    a = _small_sweep(key, chunk=4)
+    b = _small_sweep(key, chunk=4)
+    c = _small_sweep(key, chunk=6)
+    for name in ("L2_deg", "eM_deg", "u_tv_per_s", "cost_deg2"):
+        np.testing.assert_array_equal(a["metrics"][name], b["metrics"][name])
+        np.testing.assert_allclose(a["metrics"][name], c["metrics"][name], rtol=1e-12)
+    np.testing.assert_array_equal(a["values"], c["values"])
+    assert np.ptp(a["metrics"]["cost_deg2"]) > 0
+
+
+def test_unstable_rigs_are_counted_and_the_rest_unchanged(key):
+    base = pj.with_overrides(pj.nominal_rig(), {"body.com_z": 0.3})
+    stable = _set({"path": "body.mass", "dist": "choice", "values": [7.0, 9.0]},
+                  {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2})
+    mixed = _set({"path": "body.mass", "dist": "choice", "values": [7.0, 600.0]},  # 600 kg at 0.3 m topples
+                 {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2})
+    n = 8
+    res = _small_sweep(key, n=n, chunk=4, uset=mixed, base=base, duration=1.0)
+    heavy = res["values"][:, 0] == 600.0
+    assert 0 < heavy.sum() < n
+    np.testing.assert_array_equal(np.asarray(res["metrics"]["diverged"], bool), heavy)
+    ok = ~heavy
+    cols = unc.metric_columns(res["metrics"])
+    stats = unc.statistics(cols, ok)
+    assert all(np.isfinite(stats[c]["max"]) for c in ("L2_deg_x", "cost_deg2", "u_tv_per_s"))
+    ref = _small_sweep(key, n=n, chunk=4, uset=stable, base=base, duration=1.0)  # same draws, 9 kg for 600 kg
+    np.testing.assert_allclose(res["metrics"]["cost_deg2"][ok], ref["metrics"]["cost_deg2"][ok], rtol=1e-12)
+
+
+def test_four_host_devices_give_the_same_numbers(key, tmp_path):
+    script = textwrap.dedent(
+        """
+        import json, sys
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        sys.path.insert(0, "tests")
+        import test_uncertainty as t
+        assert len(jax.devices()) == 4, jax.devices()
+        r = t._small_sweep(jax.random.PRNGKey(1234), n=6, chunk=4)
+        print(json.dumps({k: r["metrics"][k].tolist() for k in ("cost_deg2", "L2_deg")}))
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    root = os.path.dirname(os.path.dirname(__file__))
+    out = subprocess.run([sys.executable, "-c", script], env=env, cwd=root, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    four = json.loads(out.stdout.strip().splitlines()[-1])
+    one = _small_sweep(key, n=6, chunk=4)
+    np.testing.assert_allclose(four["cost_deg2"], one["metrics"]["cost_deg2"], rtol=1e-12)
+    np.testing.assert_allclose(four["L2_deg"], one["metrics"]["L2_deg"], rtol=1e-12)
+
+
+def test_specs_and_rank_correlation():
+    assert unc.parse_spec("L2_deg<=0.3") == ("L2_deg", "<=", 0.3)
+    with pytest.raises(ParameterError, match="unknown metric"):
+        unc.parse_spec("L3_deg<=1")
+    m = {"diverged": np.array([False, False, True]), "L2_deg": np.array([[0.1, 0.2], [0.1, 0.4], [0.0, 0.0]]),
+         **{k: np.zeros(3) for k in ("cost_deg2", "u_tv_per_s", "u_reversals_per_s", "valve_switches_per_s", "pressure_rmse_kpa")},
+         "eM_deg": np.zeros((3, 2)), "eF_deg": np.zeros((3, 2))}
+    np.testing.assert_array_equal(unc.meets(m, [unc.parse_spec("L2_deg<=0.3")]), [True, False, False])
+    x = np.arange(10.0)
+    assert unc.rank_correlation(x, x**3) == pytest.approx(1.0)
+    assert unc.rank_correlation(x, -np.exp(x)) == pytest.approx(-1.0)
+
+
+@pytest.mark.slow
+def test_worst_case_is_at_least_as_bad_as_a_random_sweep(key):
+    uset = _set({"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
+                {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.3},
+                {"path": "valve.t_on", "dist": "uniform", "lo": 0.5e-3, "hi": 2e-3})
+    cfg = pj.SimConfig(valve_mode="average")
+    ref = pj.paper_step()
+    res = unc.sweep(PID, pj.default_pid_gains(), uset, ref, n=256, key=key, duration=1.0, config=cfg, chunk=128,
+                    progress=False)
+    wc = unc.worst_case(PID, pj.default_pid_gains(), uset, ref, 1.0, cfg, key=key, starts=3, steps=10, progress=False)
+    # the sweep's noise differs per sample, the search uses one key: compare on the noise-free cost scale
+    assert wc["cost"] >= 0.98 * np.max(res["metrics"]["cost_deg2"]), (wc["cost"], np.max(res["metrics"]["cost_deg2"]))
+    lo, hi = unc.box(uset)
+    assert np.all(wc["values"] >= lo) and np.all(wc["values"] <= hi)
