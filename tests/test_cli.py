@@ -108,3 +108,40 @@ def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):
     reproduce.run(again.mkdir() or again, quick=True, seed=1, log=lambda *a, **k: None)
     m2 = json.loads((again / "metrics.json").read_text())
     assert m2["experiments"] == m["experiments"]
+
+
+def test_sweep_command_writes_samples_summary_and_plots(tmp_path, capsys):
+    uset = tmp_path / "u.toml"
+    uset.write_text('[[param]]\npath = "body.mass"\ndist = "uniform_rel"\nrel = 0.2\nwhy = "payload"\n'
+                    '[[param]]\npath = "valve.t_on"\ndist = "uniform"\nlo = 0.8e-3\nhi = 1.2e-3\n')
+    out = tmp_path / "s"
+    argv = ["sweep", "--n", "6", "--chunk", "3", "--duration", "0.4", "--controller", "pid", "--reference", "step",
+            "--uncertainty", str(uset), "--spec", "L2_deg<=0.3", "--out", str(out)]
+    assert main(argv) == 0, capsys.readouterr().err
+    names = {p.name for p in out.iterdir()}
+    assert {"samples.csv", "summary.json", "histograms.png", "metric_vs_params.png", "sensitivity_ranking.png"} <= names
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n"] == 6 and s["n_diverged"] == 0 and s["rollouts_per_s"] > 0 and s["yield"] == 1.0
+    assert set(s["metrics"]["L2_deg_x"]) == {"mean", "p50", "p95", "p99", "max"}
+    import csv
+
+    with open(out / "samples.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 6 and {"sample", "body.mass", "valve.t_on", "L2_deg_x", "diverged"} <= set(rows[0])
+    mass = np.array([float(r["body.mass"]) for r in rows])
+    assert np.all(np.abs(mass / 8.0 - 1) <= 0.2) and np.ptp(mass) > 0
+    assert all(r["pressure_rmse_kpa"] == "nan" for r in rows)  # the PID has no pressure estimate
+    # same seed, same samples.csv
+    again = tmp_path / "s2"
+    assert main([*argv[:-1], str(again)]) == 0
+    assert (out / "samples.csv").read_text() == (again / "samples.csv").read_text()
+
+
+@pytest.mark.parametrize(
+    "extra, pattern",
+    [(["--n", "0"], "--n 0: must be at least 1"), (["--uncertainty", "nope.toml"], "file not found: nope.toml"),
+     (["--spec", "L2<=1"], "unknown metric 'L2'")],
+)
+def test_sweep_bad_input(tmp_path, capsys, extra, pattern):
+    _fails(capsys, ["sweep", "--out", str(tmp_path / "o"), *extra], pattern)
+    assert not (tmp_path / "o").exists()
