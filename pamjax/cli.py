@@ -396,6 +396,63 @@ def cmd_sweep(args):
     print(f"wrote {out}/samples.csv, summary.json, histograms.png, metric_vs_params.png, sensitivity_ranking.png")
 
 
+def cmd_fit(args):
+    if not args.out:
+        raise UsageError("--out DIR is required")
+    out = check_out(args.out, args.force)
+    _setup_jax()
+    from tuning import fit as fitting
+
+    from .logs import LogError, read_force_log
+
+    if args.kind == "volume":
+        return _fit_volume(args, out)
+    if args.nominal_diameter is not None and not 1e-3 <= args.nominal_diameter <= 0.5:
+        raise UsageError(f"--nominal-diameter {args.nominal_diameter}: outside the allowed range [0.001, 0.5] m")
+    if args.nominal_length is not None and not 0.01 <= args.nominal_length <= 10:
+        raise UsageError(f"--nominal-length {args.nominal_length}: outside the allowed range [0.01, 10] m")
+    if args.huber is not None and not args.huber > 0:
+        raise UsageError(f"--huber {args.huber}: must be a positive force in N")
+    if args.folds < 2:
+        raise UsageError(f"--folds {args.folds}: must be at least 2")
+    try:
+        eps, p, force = read_force_log(args.log, args.nominal_length, args.columns)
+        if args.contraction_range:
+            lo, hi = _range(args.contraction_range, "--contraction-range")
+            keep = (eps >= lo) & (eps <= hi)
+            eps, p, force = eps[keep], p[keep], force[keep]
+        result = fitting.fit_force(eps, p, force, model=args.model, diameter=args.nominal_diameter or 0.04,
+                                   huber=args.huber, folds=args.folds, seed=args.seed)
+    except (LogError, fitting.FitError) as e:
+        raise UsageError(str(e)) from None
+    with staged_output(out) as tmp:
+        fitting.plot_force_fit(tmp / "fit.png", eps, p, force, result)
+        overrides = fitting.rig_overrides(result)
+        if overrides:
+            fitting.write_rig_toml(tmp / "rig.toml", overrides, f"muscle force fit ({result['model']}) of {args.log}\n"
+                                   f"RMS {result['rms_n']:.1f} N, held-out RMS {result['heldout_rms_n']:.1f} N, n = {result['n']}")
+        write_json(tmp / "fit.json", _json_clean({k: v for k, v in result.items() if not k.startswith("_")}))
+    prm = ", ".join(f"{k} = {v:.6g} ± {result['stderr'][k]:.2g}" for k, v in result["params"].items())
+    print(f"{result['model']}: {prm}")
+    print(f"RMS {result['rms_n']:.1f} N, R² {result['r2']:.4f}, held-out RMS {result['heldout_rms_n']:.1f} N "
+          f"({result['folds']}-fold), n = {result['n']}")
+    print(f"wrote {out}/fit.json, fit.png" + (", rig.toml" if fitting.rig_overrides(result) else ""))
+
+
+def _range(text, flag):
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"{flag} {text!r}: expected LO,HI") from None
+    if not lo < hi:
+        raise UsageError(f"{flag} {text!r}: LO must be below HI")
+    return lo, hi
+
+
+def _fit_volume(args, out):
+    raise UsageError("pamjax fit volume is not implemented yet (see the open issue); pamjax fit force is")
+
+
 def _json_clean(obj):
     if isinstance(obj, dict):
         return {k: _json_clean(v) for k, v in obj.items()}
@@ -452,6 +509,18 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--worst-starts", type=int, default=4)
     w.add_argument("--worst-steps", type=int, default=15)
     w.set_defaults(func=cmd_sweep)
+    f = sub.add_parser("fit", help="fit the muscle force curve (or volume curve) to a rig log")
+    f.add_argument("kind", choices=["force", "volume"])
+    f.add_argument("log", help="rig log: CSV (units in column names, # comments) or NPZ")
+    _common(f)
+    f.add_argument("--model", choices=["tondu", "poly"], default="tondu", help="force model (default: the paper's Eq. (2))")
+    f.add_argument("--nominal-diameter", type=float, help="muscle inner diameter D0 in m (default 0.04)")
+    f.add_argument("--nominal-length", type=float, help="rest length L0 in m, for logs with length_m")
+    f.add_argument("--columns", help="column names of a headerless CSV, comma-separated, e.g. contraction,pressure_kpa,force_n")
+    f.add_argument("--huber", type=float, help="Huber loss threshold in N (robust fit)")
+    f.add_argument("--contraction-range", help="LO,HI: fit only points with LO ≤ ε ≤ HI (e.g. 0,0.25, the model's range)")
+    f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
+    f.set_defaults(func=cmd_fit)
     return parser
 
 

@@ -79,3 +79,135 @@ def read_csv_columns(path, required) -> dict[str, np.ndarray]:
                 raise LogError(f"{path}: line {lineno}: column {c}: NaN or infinite value")
             data[c].append(x)
     return {c: np.asarray(v) for c, v in data.items()}
+
+
+# ---- static force tests ------------------------------------------------------------------------
+
+PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "bar": 1e5, "mpa": 1e6}
+CONTRACTION_RANGE = (-0.2, 0.45)  # stretched up to 20 %, contracted up to 45 %: beyond is not a muscle
+PRESSURE_RANGE = (-101325.0, 2e6)  # gauge Pa: no vacuum below absolute zero, no shop air above 20 bar
+
+
+def parse_columns(spec: str) -> list[str]:
+    """``--columns "contraction,pressure_kpa,force_n"``: names of a headerless file's columns, in order."""
+    names = [c.strip() for c in spec.split(",")]
+    if not names or any(not c for c in names) or len(set(names)) != len(names):
+        raise LogError(f"--columns {spec!r}: expected distinct comma-separated column names")
+    return names
+
+
+def _read_table(path, columns: list[str] | None) -> tuple[dict[str, np.ndarray], dict[str, list[int]]]:
+    """Columns of a CSV (header row, or ``columns`` for a headerless file) or an NPZ, with line numbers."""
+    path = str(path)
+    if path.endswith(".npz"):
+        try:
+            with np.load(path) as z:
+                data = {k: np.asarray(z[k], float).reshape(-1) for k in z.files}
+        except (OSError, ValueError) as e:
+            raise LogError(f"{path}: cannot read NPZ ({e})") from None
+        sizes = {v.size for v in data.values()}
+        if len(sizes) > 1:
+            raise LogError(f"{path}: arrays have different lengths {sorted(sizes)}")
+        for k, v in data.items():
+            bad = np.nonzero(~np.isfinite(v))[0]
+            if bad.size:
+                raise LogError(f"{path}: array {k}: NaN or infinite value at index {bad[0]}")
+        n = next(iter(sizes)) if sizes else 0
+        return data, {k: list(range(n)) for k in data}
+    try:
+        with open(path, newline="") as fh:
+            lines = fh.read().splitlines()
+    except OSError as e:
+        raise LogError(f"{path}: cannot read ({e.strerror})") from None
+    numbered = [(n, s) for n, s in enumerate(lines, start=1) if s.strip() and not s.lstrip().startswith("#")]
+    rows = list(csv.reader(io.StringIO("\n".join(s for _, s in numbered))))
+    if columns is None:
+        if not rows:
+            raise LogError(f"{path}: no header row")
+        header, body, body_lines = [h.strip() for h in rows[0]], rows[1:], [n for n, _ in numbered[1:]]
+    else:
+        header, body, body_lines = columns, rows, [n for n, _ in numbered]
+    data = {c: [] for c in header}
+    for lineno, row in zip(body_lines, body):
+        if len(row) != len(header):
+            raise LogError(f"{path}: line {lineno}: {len(row)} cells, expected {len(header)}")
+        for c, cell in zip(header, row):
+            try:
+                x = float(cell)
+            except ValueError:
+                raise LogError(f"{path}: line {lineno}: column {c}: non-numeric value {cell.strip()!r}") from None
+            if not math.isfinite(x):
+                raise LogError(f"{path}: line {lineno}: column {c}: NaN or infinite value")
+            data[c].append(x)
+    return {c: np.asarray(v) for c, v in data.items()}, {c: body_lines for c in header}
+
+
+def _pressure_column(path, data, prefix="pressure"):
+    found = [c for c in data if c.startswith(prefix + "_")]
+    if not found:
+        raise LogError(f"{path}: missing column {prefix}_kpa (or {prefix}_pa, _bar, _mpa)")
+    col = found[0]
+    unit = col[len(prefix) + 1 :].lower()
+    if unit not in PRESSURE_UNITS:
+        raise LogError(f"{path}: column {col}: unknown unit {unit!r}; known: {', '.join(PRESSURE_UNITS)}")
+    return col, data[col] * PRESSURE_UNITS[unit]
+
+
+def _check_range(path, name, values, lines, lo, hi, unit=""):
+    bad = np.nonzero((values < lo) | (values > hi))[0]
+    if bad.size:
+        i = bad[0]
+        raise LogError(f"{path}: line {lines[i]}: {name} = {values[i]:g}{unit} is outside the physical range [{lo:g}, {hi:g}]{unit}")
+
+
+def read_force_log(path, nominal_length: float | None = None, columns: str | None = None):
+    """A static force test: returns (contraction (N,), gauge pressure (N,) Pa, force (N,) N).
+
+    Columns: ``contraction`` (or ``length_m`` with ``nominal_length``), ``pressure_kpa`` (or
+    ``_pa``, ``_bar``, ``_mpa``), ``force_n``. ``columns`` names the columns of a headerless file.
+    """
+    data, lines = _read_table(path, parse_columns(columns) if columns else None)
+    if "contraction" in data:
+        eps = data["contraction"]
+        eps_lines = lines["contraction"]
+    elif "length_m" in data:
+        if nominal_length is None:
+            raise LogError(f"{path}: column length_m needs --nominal-length (the muscle's rest length L0 in m)")
+        eps = (nominal_length - data["length_m"]) / nominal_length
+        eps_lines = lines["length_m"]
+    else:
+        raise LogError(f"{path}: missing column contraction (or length_m with --nominal-length)")
+    if "force_n" not in data:
+        raise LogError(f"{path}: missing column force_n")
+    pcol, p = _pressure_column(path, data)
+    _check_range(path, "contraction", eps, eps_lines, *CONTRACTION_RANGE)
+    _check_range(path, pcol, p, lines[pcol], *PRESSURE_RANGE, unit=" Pa")
+    return eps, p, data["force_n"]
+
+
+def read_timeseries_log(path, columns: str | None = None):
+    """A time-series rig log: dict with t (T,), l (T, 3) m, p (T, 3) Pa, u (T, 3)."""
+    data, lines = _read_table(path, parse_columns(columns) if columns else None)
+    need = ["t_s"] + [f"l{i}_m" for i in (1, 2, 3)] + [f"u{i}" for i in (1, 2, 3)]
+    missing = [c for c in need if c not in data]
+    if missing:
+        raise LogError(f"{path}: missing column(s) {', '.join(missing)}")
+    t = data["t_s"]
+    if t.size < 2:
+        raise LogError(f"{path}: needs at least two samples")
+    dt = np.diff(t)
+    bad = np.nonzero(dt <= 0)[0]
+    if bad.size:
+        i = bad[0] + 1
+        what = "duplicated" if dt[bad[0]] == 0 else "non-increasing"
+        raise LogError(f"{path}: line {lines['t_s'][i]}: {what} time t_s = {t[i]:g} after {t[i - 1]:g}")
+    p = []
+    for i in (1, 2, 3):
+        col, pi = _pressure_column(path, data, prefix=f"p{i}")
+        _check_range(path, col, pi, lines[col], *PRESSURE_RANGE, unit=" Pa")
+        p.append(pi)
+    for i in (1, 2, 3):
+        _check_range(path, f"u{i}", data[f"u{i}"], lines[f"u{i}"], -1.0, 1.0)
+        _check_range(path, f"l{i}_m", data[f"l{i}_m"], lines[f"l{i}_m"], -1.0, 1.0, unit=" m")
+    return {"t": t, "l": np.column_stack([data[f"l{i}_m"] for i in (1, 2, 3)]), "p": np.column_stack(p),
+            "u": np.column_stack([data[f"u{i}"] for i in (1, 2, 3)])}
