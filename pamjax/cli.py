@@ -450,7 +450,35 @@ def _range(text, flag):
 
 
 def _fit_volume(args, out):
-    raise UsageError("pamjax fit volume is not implemented yet (see the open issue); pamjax fit force is")
+    from tuning import fit as fitting
+
+    from .logs import LogError, read_timeseries_log
+
+    free = tuple(f.strip() for f in args.free.split(",")) if args.free else fitting.VOLUME_DEFAULT
+    if args.segment < 2:
+        raise UsageError(f"--segment {args.segment}: must be at least 2 control periods")
+    rig_over, _, _ = split_overrides(collect_overrides(args))
+    base = build_rig(rig_over)
+    try:
+        log = read_timeseries_log(args.log, args.columns)
+        result = fitting.fit_volume(log, base, free=free, segment=args.segment, valve_mode=args.valve_mode)
+    except (LogError, fitting.FitError) as e:
+        raise UsageError(str(e)) from None
+    with staged_output(out) as tmp:
+        fitting.plot_volume_fit(tmp / "fit.png", result)
+        fitting.write_rig_toml(tmp / "rig.toml", {**rig_over_floats(rig_over), **result["params"]},
+                               f"volume fit of {args.log}\nRMS {result['rms_kpa']:.3f} kPa, held-out RMS "
+                               f"{result['heldout_rms_kpa']:.3f} kPa, n = {result['n']}")
+        write_json(tmp / "fit.json", _json_clean({k: v for k, v in result.items() if not k.startswith("_")}))
+    prm = ", ".join(f"{k} = {v:.6g} ± {result['stderr'][k]:.2g}" for k, v in result["params"].items())
+    print(prm)
+    print(f"RMS {result['rms_kpa']:.3g} kPa, held-out RMS {result['heldout_rms_kpa']:.3g} kPa, n = {result['n']}")
+    print(f"wrote {out}/fit.json, fit.png, rig.toml")
+
+
+def rig_over_floats(overrides: dict) -> dict:
+    """The rig overrides the fit started from, kept in rig.toml so it describes the whole rig."""
+    return {k: float(v) for k, v in overrides.items()}
 
 
 def _json_clean(obj):
@@ -519,6 +547,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--columns", help="column names of a headerless CSV, comma-separated, e.g. contraction,pressure_kpa,force_n")
     f.add_argument("--huber", type=float, help="Huber loss threshold in N (robust fit)")
     f.add_argument("--contraction-range", help="LO,HI: fit only points with LO ≤ ε ≤ HI (e.g. 0,0.25, the model's range)")
+    f.add_argument("--free", help="volume: parameters to fit, comma-separated (default "
+                   "muscle.volume_scale,muscle.volume_curvature,muscle.dead_volume; also valve.conductance, gas.lambda_a)")
+    f.add_argument("--segment", type=int, default=20, help="volume: control periods per shooting window (default 20)")
+    f.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm", help="volume: valve model of the fit")
     f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
     f.set_defaults(func=cmd_fit)
     return parser

@@ -148,3 +148,60 @@ def test_timeseries_reads_what_simulate_writes(tmp_path, capsys):
     log = read_timeseries_log(str(out / "trace.csv"))
     assert log["p"].shape == (40, 3) and np.all(np.diff(log["t"]) > 0)
     np.testing.assert_allclose(log["p"][0], 3e5)
+
+
+# ---- volume ------------------------------------------------------------------------------------
+
+VOL_TRUE = {"muscle.volume_scale": 1.15, "muscle.volume_curvature": 2.0, "muscle.dead_volume": 8e-5}
+
+
+@pytest.mark.parametrize("moving", [True, False])
+def test_noise_free_volume_recovered_to_one_percent(moving):
+    true = pj.with_overrides(pj.nominal_rig(), VOL_TRUE)
+    log = F.synthetic_volume_log(true, duration=4.0, moving=moving)
+    assert not log["diverged"]
+    r = F.fit_volume(log, pj.nominal_rig())
+    for k, v in VOL_TRUE.items():
+        assert abs(r["params"][k] / v - 1) < 0.01, (k, r["params"][k])
+
+
+def test_noisy_volume_truth_within_three_standard_errors():
+    true = pj.with_overrides(pj.nominal_rig(), VOL_TRUE)
+    log = F.synthetic_volume_log(true, duration=4.0, pressure_noise=500.0, key=jax.random.PRNGKey(5))
+    r = F.fit_volume(log, pj.nominal_rig())
+    for k, v in VOL_TRUE.items():
+        assert abs(r["params"][k] - v) < 3 * r["stderr"][k], (k, r["params"][k], r["stderr"][k])
+    assert r["converged"]
+    # three correlated volume parameters from a 4 s log are loosely determined; with the curvature
+    # known, the scale is pinned down and still honest
+    known = pj.with_overrides(pj.nominal_rig(), {"muscle.volume_curvature": 2.0})
+    r2 = F.fit_volume(log, known, free=("muscle.volume_scale", "muscle.dead_volume"))
+    for k in r2["params"]:
+        assert abs(r2["params"][k] - VOL_TRUE[k]) < 3 * r2["stderr"][k], (k, r2["params"][k], r2["stderr"][k])
+    assert r2["stderr"]["muscle.volume_scale"] < 0.05 < r["stderr"]["muscle.volume_scale"]
+    assert 0.3 < r["rms_kpa"] < 1.0  # about the noise level
+
+
+def test_volume_round_trip_through_simulate_and_the_log(tmp_path, capsys):
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--controller", "open-loop", "--duration", "3", "--set", "muscle.volume_scale=1.15", "--out", str(sim)]) == 0
+    out = tmp_path / "fit"
+    assert main(["fit", "volume", str(sim / "trace.csv"), "--out", str(out)]) == 0
+    import json
+
+    r = json.loads((out / "fit.json").read_text())
+    assert abs(r["params"]["muscle.volume_scale"] / 1.15 - 1) < 0.03
+    assert {"rms_kpa", "heldout_rms_kpa", "n", "stderr"} <= set(r)
+    assert "volume_scale = 1.15" in (out / "rig.toml").read_text()[:400] or "volume_scale = 1.1" in (out / "rig.toml").read_text()
+
+
+def test_volume_fit_errors(tmp_path, capsys):
+    log = _write(tmp_path, TS_HEADER + "".join(f"{t},0.05,0.05,0.05,300,300,300,0,0,0\n" for t in (0, 0.005, 0.012, 0.02)))
+    code = main(["fit", "volume", log, "--out", str(tmp_path / "o"), "--segment", "2"])
+    assert code == 2 and "not uniform" in capsys.readouterr().err
+    log = _write(tmp_path, TS_HEADER + "".join(f"{k * 0.005},0.05,0.05,0.05,300,300,300,0,0,0\n" for k in range(30)), "b.csv")
+    code = main(["fit", "volume", log, "--out", str(tmp_path / "o"), "--free", "muscle.alpha0"])
+    assert code == 2 and "cannot fit 'muscle.alpha0'" in capsys.readouterr().err
+    code = main(["fit", "volume", log, "--out", str(tmp_path / "o"), "--segment", "40"])
+    assert code == 2 and "one segment needs 41" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -61,12 +61,15 @@ class FitError(ValueError):
     """The data cannot support the requested fit (too few points, singular problem)."""
 
 
-def levenberg_marquardt(residual, x0, lower, upper, *, weights=None, iterations=200, tol=1e-12):
-    """Minimise Σ w r(x)² with LM; returns (x, J at x, converged flag)."""
+def levenberg_marquardt(residual, x0, lower, upper, *, weights=None, iterations=200, tol=1e-12, jacobian=None):
+    """Minimise Σ w r(x)² with LM; returns (x, J at x, converged flag).
+
+    ``jacobian`` overrides ``jax.jacfwd(residual)`` (e.g. to exploit a known sparsity).
+    """
     x = jnp.asarray(x0, float)
     lower, upper = jnp.asarray(lower, float), jnp.asarray(upper, float)
     w = None if weights is None else jnp.asarray(weights)
-    jac = jax.jit(jax.jacfwd(residual))
+    jac = jax.jit(jax.jacfwd(residual) if jacobian is None else jacobian)
     res = jax.jit(residual)
     lam = 1e-3
     r = res(x)
@@ -239,3 +242,235 @@ def synthetic_force_log(rig, eps, pressures, *, noise_n: float = 0.0, key=None):
         key = jax.random.PRNGKey(0) if key is None else key
         f = f + noise_n * np.asarray(jax.random.normal(key, f.shape))
     return eg, pg, f
+
+
+# ---- volume curve from pressure transients ------------------------------------------------------
+
+VOLUME_FREE = {
+    "muscle.volume_scale": (0.2, 5.0),
+    "muscle.volume_curvature": (-50.0, 50.0),
+    "muscle.dead_volume": (0.0, 1e-3),
+    "valve.conductance": (1e-10, 1e-6),
+    "gas.lambda_a": (1.0, 1.67),
+}
+VOLUME_DEFAULT = ("muscle.volume_scale", "muscle.volume_curvature", "muscle.dead_volume")
+
+
+def _pressure_period(rig, p, l0, l1, u, config):
+    """One control period of Eq. (5) for one muscle along the logged length (linear in the period)."""
+    from pamjax import muscle, plant, pneumatics
+
+    period = config.control_period
+    seg_len, open_in, open_out = plant.segments(jnp.full(3, u), rig, config)
+    l_dot = (l1 - l0) / period
+
+    def rhs(t, q, oi, oo):
+        v, dv = muscle.volume_and_slope(l0 + l_dot * t, rig.muscle)
+        return pneumatics.pressure_rate(q, v, dv * l_dot, oi, oo, rig.valve, rig.gas)
+
+    def seg(carry, inp):
+        q, t = carry
+        dt, oi, oo = inp
+        h = dt / config.substeps
+
+        def rk4(_, c):
+            q, t = c
+            k1 = rhs(t, q, oi, oo)
+            k2 = rhs(t + h / 2, q + h / 2 * k1, oi, oo)
+            k3 = rhs(t + h / 2, q + h / 2 * k2, oi, oo)
+            k4 = rhs(t + h, q + h * k3, oi, oo)
+            return q + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), t + h
+
+        return jax.lax.fori_loop(0, config.substeps, rk4, (q, t)), None
+
+    (p, _), _ = jax.lax.scan(seg, (p, jnp.zeros_like(p)), (seg_len, open_in[:, 0], open_out[:, 0]))
+    return p
+
+
+def _shoot(rig, windows, config):
+    """Predicted pressures (W, S) of each window, each started from its measured first pressure."""
+    l, p, u = windows  # (W, S+1), (W, S+1), (W, S)
+
+    def one(lw, pw, uw):
+        def body(q, k):
+            q = _pressure_period(rig, q, lw[k], lw[k + 1], uw[k], config)
+            return q, q
+        _, pred = jax.lax.scan(body, pw[0], jnp.arange(uw.shape[0]))
+        return pred
+
+    return jax.vmap(one)(l, p, u)
+
+
+def _windows(log, segment: int):
+    """Cut (T, 3) series into windows of ``segment`` periods per muscle: (W, S+1) arrays."""
+    t, l, p, u = log["t"], log["l"], log["p"], log["u"]
+    n = (t.size - 1) // segment
+    if n < 1:
+        raise FitError(f"the log has {t.size} samples; one segment needs {segment + 1}")
+    ls, ps, us = [], [], []
+    for i in range(3):
+        for w in range(n):
+            a = w * segment
+            ls.append(l[a : a + segment + 1, i])
+            ps.append(p[a : a + segment + 1, i])
+            us.append(u[a : a + segment, i])
+    return np.array(ls), np.array(ps), np.array(us)
+
+
+def fit_volume(log: dict, base, *, free=VOLUME_DEFAULT, segment: int = 20, valve_mode: str = "pwm",
+               holdout_every: int = 5) -> dict:
+    """Fit the volume curve (and optionally conductance, λa) by multiple shooting of Eq. (5).
+
+    The log's lengths and commands drive each muscle's pressure ODE over windows of ``segment``
+    control periods. Each window's initial pressure is a nuisance parameter fitted with the rest
+    (starting it at the *measured* pressure would put the sensor noise into the initial state and
+    bias the fit: errors in variables). LM fits ``free`` and the initial pressures to all measured
+    pressures of the training windows; every ``holdout_every``-th window is held out and predicted
+    from its measured first pressure for ``heldout_rms_kpa``.
+    """
+    from pamjax.params import get_path, set_path
+    from pamjax.plant import SimConfig
+
+    for name in free:
+        if name not in VOLUME_FREE:
+            raise FitError(f"cannot fit {name!r}; choose from {', '.join(VOLUME_FREE)}")
+    dt = np.diff(log["t"])
+    period = float(np.median(dt))
+    if np.max(np.abs(dt - period)) > 1e-6 * period + 1e-9:
+        raise FitError("the log's sampling is not uniform; volume fitting needs one sample per control period")
+    config = SimConfig(control_period=period, valve_mode=valve_mode)
+    l, p, u = _windows(log, segment)
+    idx = np.arange(l.shape[0])
+    held = idx % holdout_every == holdout_every - 1
+    train = ~held
+    k = len(free)
+    if train.sum() * segment <= k:
+        raise FitError(f"{train.sum() * segment} pressure samples cannot determine {k} parameters")
+    scale = np.array([abs(float(get_path(base, f))) or 1.0 for f in free])  # fit in units of the nominal value
+
+    def rig_of(x):
+        r = base
+        for j, name in enumerate(free):
+            r = set_path(r, name, x[j] * scale[j])
+        return r
+
+    lt, pt, ut = (jnp.asarray(a[train]) for a in (l, p, u))
+    n_win = int(train.sum())
+
+    def residual(z):  # z = [params / scale (k), initial pressures in kPa (W)]
+        p_start = z[k:] * 1e3
+        pred = _shoot(rig_of(z[:k]), (lt, pt.at[:, 0].set(p_start), ut), config)
+        return jnp.concatenate([((pred - pt[:, 1:]) / 1e3).reshape(-1), (p_start - pt[:, 0]) / 1e3])
+
+    def jacobian(z):
+        # columns of the k parameters by forward mode; the initial pressures each touch only their
+        # own window, so one jvp with an all-ones tangent gives every window's column at once
+        jp = jax.jacfwd(lambda q: residual(jnp.concatenate([q, z[k:]])))(z[:k])
+        _, jd = jax.jvp(lambda q: residual(jnp.concatenate([z[:k], q])), (z[k:],), (jnp.ones(n_win),))
+        rows_pred = jd[: n_win * segment].reshape(n_win, segment)
+        block = jnp.zeros((n_win, segment, n_win)).at[jnp.arange(n_win), :, jnp.arange(n_win)].set(rows_pred)
+        return jnp.concatenate([jp, jnp.concatenate([block.reshape(n_win * segment, n_win), jnp.eye(n_win) * jd[n_win * segment:]], 0)], 1)
+
+    lo = np.concatenate([np.array([VOLUME_FREE[f][0] for f in free]) / scale, np.full(n_win, -101.325)])
+    hi = np.concatenate([np.array([VOLUME_FREE[f][1] for f in free]) / scale, np.full(n_win, 2e3)])
+    z0 = np.concatenate([np.array([float(get_path(base, f)) for f in free]) / scale, np.asarray(pt[:, 0]) / 1e3])
+    z, jm, ok = levenberg_marquardt(residual, z0, lo, hi, iterations=50, jacobian=jacobian)
+    r = np.asarray(residual(z))
+    n = r.size
+    sigma2 = float(np.sum(r**2) / (n - k - n_win))
+    jm = np.asarray(jm)
+    info = jm.T @ jm
+    if np.linalg.cond(info) > 1e14:
+        raise FitError("the log does not determine the chosen volume parameters (singular information matrix); "
+                       "fix some with --free or log larger pressure transients")
+    cov = (sigma2 * np.linalg.inv(info))[:k, :k]
+    sd = np.sqrt(np.diag(cov))
+    corr = cov / np.outer(sd, sd)
+    x = np.asarray(z[:k])
+    if held.any():
+        win = tuple(jnp.asarray(a[held]) for a in (l, p, u))
+        rh = np.asarray((_shoot(rig_of(jnp.asarray(x)), win, config) - win[1][:, 1:]) / 1e3).reshape(-1)
+    else:
+        rh = np.array([np.nan])
+    r_pred = r[: n_win * segment]
+    meas = np.asarray(pt[:, 1:]).reshape(-1) / 1e3
+    return {
+        "model": "chou-hannaford × scale (1 + curvature ε²) + dead volume",
+        "params": {f: float(x[j] * scale[j]) for j, f in enumerate(free)},
+        "stderr": {f: float(sd[j] * scale[j]) for j, f in enumerate(free)},
+        "correlation": [[float(v) for v in row] for row in corr],
+        "rms_kpa": float(np.sqrt(np.mean(r_pred**2))),
+        "r2": float(1 - np.sum(r_pred**2) / np.sum((meas - meas.mean()) ** 2)),
+        "heldout_rms_kpa": float(np.sqrt(np.mean(rh**2))),
+        "n": int(r_pred.size),
+        "windows": int(l.shape[0]),
+        "segment_periods": segment,
+        "valve_mode": valve_mode,
+        "converged": bool(ok),
+        "_residuals": r_pred,
+    }
+
+
+def identification_commands(steps: int, period: float, key) -> np.ndarray:
+    """Open-loop valve pattern for identification: random holds of inlet, exhaust and closed."""
+    levels = np.array([-0.8, -0.4, 0.0, 0.4, 0.8])
+    hold = max(1, int(round(0.1 / period)))
+    k = np.asarray(jax.random.randint(key, ((steps + hold - 1) // hold, 3), 0, levels.size))
+    return np.repeat(levels[k], hold, axis=0)[:steps]
+
+
+def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key=None, pressure_noise: float = 0.0):
+    """A time-series log with known ground truth ``rig``: open-loop identification commands.
+
+    ``moving=False`` holds the posture still by blocking it (a stiff disturbance-free platform is
+    not possible with open-loop valves, so the fixed-posture case uses a 50× heavier inertia,
+    which keeps the platform nearly still over the log).
+    """
+    import dataclasses as dc
+
+    from pamjax import OpenLoop, OpenLoopGains, simulate
+    from pamjax.params import set_path
+    from pamjax.plant import SimConfig
+
+    key = jax.random.PRNGKey(0) if key is None else key
+    config = SimConfig()
+    steps = int(round(duration / config.control_period))
+    cmds = identification_commands(steps, config.control_period, key)
+    plant = rig if moving else set_path(set_path(rig, "body.inertia_xx", 50 * rig.body.inertia_xx), "body.inertia_yy", 50 * rig.body.inertia_yy)
+    tr = simulate(OpenLoop(), OpenLoopGains(jnp.asarray(cmds)), plant, _Hold(), duration=duration, config=config,
+                  key=jax.random.fold_in(key, 1))
+    p = np.asarray(tr.p)
+    if pressure_noise:
+        p = p + pressure_noise * np.asarray(jax.random.normal(jax.random.fold_in(key, 2), p.shape))
+    del dc
+    return {"t": np.asarray(tr.t), "l": np.asarray(tr.l), "p": p, "u": np.asarray(tr.u), "diverged": bool(tr.diverged)}
+
+
+class _Hold:
+    """A constant zero posture reference (open-loop runs ignore it)."""
+
+    def posture(self, t):
+        return jnp.zeros(2) * t
+
+
+jax.tree_util.register_pytree_node(_Hold, lambda h: ((), None), lambda aux, ch: _Hold())
+
+
+def plot_volume_fit(path, fit: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = fit["_residuals"]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    ax[0].plot(r, lw=0.5)
+    ax[0].set_xlabel("sample (training windows, in order)"), ax[0].set_ylabel("pressure residual (kPa)")
+    ax[0].set_title(f"volume fit: RMS {fit['rms_kpa']:.3g} kPa, held-out {fit['heldout_rms_kpa']:.3g} kPa")
+    ax[1].hist(r, bins=60)
+    ax[1].set_xlabel("residual (kPa)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
