@@ -35,10 +35,22 @@ SIM_FIELDS = {"control_period": float, "substeps": int, "measurement_delay": int
 
 
 def _load_toml(path: str) -> dict:
+    """A --config file: TOML, or the JSON that ``pamjax tune`` writes (``gains.json``)."""
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
+    if path.endswith(".json"):
+        try:
+            with open(path) as fh:
+                table = json.load(fh)
+        except FileNotFoundError:
+            raise UsageError(f"--config: file not found: {path}") from None
+        except json.JSONDecodeError as e:
+            raise UsageError(f"--config {path}: invalid JSON: {e}") from None
+        if not isinstance(table, dict):
+            raise UsageError(f"--config {path}: expected an object of tables")
+        return table
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
@@ -481,6 +493,109 @@ def rig_over_floats(overrides: dict) -> dict:
     return {k: float(v) for k, v in overrides.items()}
 
 
+def cmd_tune(args):
+    if not args.out:
+        raise UsageError("--out DIR is required")
+    out = Path(args.out)
+    ckpt = out / "checkpoint.npz"
+    if args.resume:
+        if not ckpt.exists():
+            raise UsageError(f"--resume: no checkpoint at {ckpt}")
+    else:
+        check_out(args.out, args.force)
+        if out.exists() and args.force:
+            shutil.rmtree(out)
+    jax = _setup_jax()
+    import csv
+
+    import numpy as np
+
+    from tuning import tune as T
+
+    from . import uncertainty as unc
+    from .params import ParameterError
+    from .plant import SimConfig
+    from .plotting import plot_tuning
+
+    for name, v, lo in (("--steps", args.steps, 1), ("--batch", args.batch, 1), ("--validate", args.validate, 1)):
+        if v < lo:
+            raise UsageError(f"{name} {v}: must be at least {lo}")
+    if not (args.lr > 0 and math.isfinite(args.lr)):
+        raise UsageError(f"--lr {args.lr}: must be a positive number")
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise UsageError(f"--duration {args.duration}: must be a positive number of seconds")
+    try:
+        uset = unc.load_set(args.uncertainty)
+        objective = T.Objective(aggregate=args.aggregate, alpha=args.alpha, w_tv=args.w_tv)
+    except (ParameterError, ValueError) as e:
+        raise UsageError(str(e)) from None
+    rig_over, gain_over, sim_over = split_overrides(collect_overrides(args))
+    base = build_rig(rig_over)
+    from .simulate import n_periods
+
+    exact = build_sim_config(SimConfig(valve_mode="pwm"), sim_over)
+    ctrl, gains = controller_and_gains(args.controller, n_periods(args.duration, exact), exact.control_period, None)
+    gains = apply_gain_overrides(gains, gain_over)
+    names = tuple(n.strip() for n in args.tune.split(","))
+    try:
+        T.check_tunable(gains, names)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    setup = T.TuneSetup(ctrl, gains, names, uset, make_reference(args.reference), args.duration, batch=args.batch,
+                        objective=objective, mode=args.mode, base_rig=base,
+                        grad_config=dataclasses.replace(exact, valve_mode="average", smooth=True))
+    key = jax.random.PRNGKey(args.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.check_grad:
+        rows = T.check_gradient(setup, np.log(T.flat_gains(gains, names)), key)
+        for r in rows:
+            print(f"coordinate {r['index']}: autodiff {r['autodiff']:+.6e}  finite difference {r['finite_difference']:+.6e}"
+                  f"  rel. error {r['rel_error']:.2e}")
+        write_json(out / "grad_check.json", _json_clean(rows))
+    print(f"tuning {', '.join(names)} of {args.controller}: {args.steps} steps × {args.batch} rigs × {args.duration:g} s "
+          f"({args.mode} mode)", file=sys.stderr)
+    res = T.tune(setup, steps=args.steps, key=key, lr=args.lr, schedule=args.schedule, box=args.box,
+                 checkpoint=ckpt, checkpoint_every=args.checkpoint_every, resume=args.resume)
+    val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
+    before = T.validate(setup, gains, key=val_key, n=args.validate, config=exact)
+    after = T.validate(setup, res["gains"], key=val_key, n=args.validate, config=exact)
+    from .reference import paper_sine, paper_step
+
+    paper = {}
+    for rname, ref in (() if args.no_paper_check else (("step", paper_step()), ("sine", paper_sine()))):
+        s2 = dataclasses.replace(setup, reference=ref, duration=30.0)
+        paper[rname] = {"before": _strip(T.validate(s2, gains, key=val_key, n=1, config=exact, nominal=True)),
+                        "after": _strip(T.validate(s2, res["gains"], key=val_key, n=1, config=exact, nominal=True))}
+    report = {
+        "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
+        "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
+        "improvement": 1 - after["cost_mean"] / before["cost_mean"] if before["cost_mean"] > 0 else None,
+        "n_rollouts": args.steps * args.batch,
+        "validation": {"n": args.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
+        "paper_trajectories": paper,
+        "tuned": list(names), "mode": args.mode, "aggregate": args.aggregate, "box_factor": args.box,
+    }
+    tmp = out / ".gains.json.tmp"
+    write_json(tmp, T.gains_to_json(res["gains"]))
+    os.replace(tmp, out / "gains.json")
+    write_json(out / "report.json", _json_clean(report))
+    with open(out / "history.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        flat_names = [f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n for n in names
+                      for i in range(np.asarray(getattr(gains, n)).size)]
+        w.writerow(["step", "cost", "grad_norm", *flat_names])
+        for h in res["history"]:
+            w.writerow([int(h[0]), repr(h[1]), repr(h[2]), *(repr(float(np.exp(v))) for v in h[3:])])
+    plot_tuning(out, res["history"], before["costs"], after["costs"])
+    print(f"held-out exact-path mean cost {before['cost_mean']:.5g} → {after['cost_mean']:.5g} "
+          f"({100 * (report['improvement'] or 0):+.1f} % lower)" )
+    print(f"wrote {out}/gains.json, history.csv, report.json, tuning.png")
+
+
+def _strip(v: dict) -> dict:
+    return {k: val for k, val in v.items() if k != "costs"}
+
+
 def _json_clean(obj):
     if isinstance(obj, dict):
         return {k: _json_clean(v) for k, v in obj.items()}
@@ -537,6 +652,28 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--worst-starts", type=int, default=4)
     w.add_argument("--worst-steps", type=int, default=15)
     w.set_defaults(func=cmd_sweep)
+    t = sub.add_parser("tune", help="gradient tuning of controller gains over an uncertainty set")
+    _common(t)
+    t.add_argument("--tune", default="k,kc,k2,k3,gamma2,gamma3", help="gains to tune, comma-separated")
+    t.add_argument("--controller", choices=["poarc", "poarc-cc", "arc", "smc", "pid"], default="poarc")
+    t.add_argument("--steps", type=int, default=50)
+    t.add_argument("--batch", type=int, default=8, help="rigs per step (fresh minibatch each step)")
+    t.add_argument("--uncertainty", default="default")
+    t.add_argument("--reference", default="sine")
+    t.add_argument("--duration", type=float, default=10.0, help="rollout length in s (default 10)")
+    t.add_argument("--lr", type=float, default=0.05, help="Adam step in log-gain units")
+    t.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
+    t.add_argument("--box", type=float, default=10.0, help="gains stay within [g0/box, g0·box]")
+    t.add_argument("--mode", choices=["reverse", "forward"], default="reverse", help="reverse (checkpointed) or forward (jacfwd)")
+    t.add_argument("--aggregate", choices=["mean", "cvar", "softmax"], default="mean")
+    t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")
+    t.add_argument("--w-tv", type=float, default=1e-4, help="weight of the command total variation (chattering)")
+    t.add_argument("--validate", type=int, default=16, help="held-out rigs for before/after (exact path)")
+    t.add_argument("--checkpoint-every", type=int, default=5)
+    t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+    t.add_argument("--check-grad", action="store_true", help="compare the gradient with finite differences first")
+    t.add_argument("--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories")
+    t.set_defaults(func=cmd_tune)
     f = sub.add_parser("fit", help="fit the muscle force curve (or volume curve) to a rig log")
     f.add_argument("kind", choices=["force", "volume"])
     f.add_argument("log", help="rig log: CSV (units in column names, # comments) or NPZ")

@@ -93,3 +93,25 @@ def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None
     fig.tight_layout()
     fig.savefig(out_dir / "sensitivity_ranking.png", dpi=100)
     plt.close(fig)
+
+
+def plot_tuning(out_dir, history, before_costs, after_costs) -> None:
+    """Cost and gradient norm vs step; held-out cost distribution before and after."""
+    from pathlib import Path
+
+    h = np.asarray(history, float)
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    if h.size:
+        ax[0].plot(h[:, 0] + 1, h[:, 1])
+        ax[1].semilogy(h[:, 0] + 1, np.maximum(h[:, 2], 1e-300))
+    ax[0].set_xlabel("step"), ax[0].set_ylabel("minibatch objective")
+    ax[1].set_xlabel("step"), ax[1].set_ylabel("|gradient|")
+    bins = np.linspace(0, max(np.nanmax(before_costs), np.nanmax(after_costs)), 30)
+    ax[2].hist(before_costs, bins=bins, alpha=0.6, label="before")
+    ax[2].hist(after_costs, bins=bins, alpha=0.6, label="after")
+    ax[2].set_xlabel("held-out objective (exact path)"), ax[2].legend()
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(Path(out_dir) / "tuning.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,96 @@
+"""The gradient tuner: gradients, aggregation, bounds, checkpoints and resume, the command."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pamjax as pj
+from pamjax import uncertainty as unc
+from pamjax.cli import main
+from tuning import tune as T
+
+STEP = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.2)
+USET = unc.parse_set({"param": [{"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
+                                {"path": "valve.t_on", "dist": "uniform", "lo": 0.8e-3, "hi": 1.2e-3}]})
+
+
+def _setup(mode="reverse", rig=None, duration=0.3):
+    return T.TuneSetup(pj.PID(), pj.default_pid_gains(), ("kp", "kd"), USET, STEP, duration, batch=2, mode=mode, base_rig=rig)
+
+
+def test_aggregations_match_their_definitions():
+    costs = jnp.array([1.0, 5.0, 2.0, 8.0, 3.0])
+    assert float(T.aggregate(costs, T.Objective())) == pytest.approx(3.8)
+    assert float(T.aggregate(costs, T.Objective(aggregate="cvar", alpha=0.4))) == pytest.approx(6.5)  # worst two
+    sm = float(T.aggregate(costs, T.Objective(aggregate="softmax", temperature=0.5)))
+    assert sm == pytest.approx(0.5 * np.log(np.mean(np.exp(np.asarray(costs) / 0.5))))
+    assert 3.8 < sm < 8.0
+    with pytest.raises(ValueError, match="aggregate"):
+        T.Objective(aggregate="median")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["reverse", "forward"])
+def test_objective_gradient_matches_finite_differences(quiet_rig, mode):
+    setup = _setup(mode, quiet_rig)
+    rows = T.check_gradient(setup, jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names))), jax.random.PRNGKey(3))
+    for r in rows:
+        assert r["rel_error"] < 1e-4, r
+        assert abs(r["finite_difference"]) > 0
+
+
+def test_kill_and_resume_gives_the_same_gains(tmp_path):
+    setup = _setup(duration=0.2)
+    key = jax.random.PRNGKey(7)
+    full = T.tune(setup, steps=20, key=key, lr=0.2, progress=False)
+    ckpt = tmp_path / "checkpoint.npz"
+    T.tune(setup, steps=10, key=key, lr=0.2, checkpoint=ckpt, checkpoint_every=5, progress=False)
+    resumed = T.tune(setup, steps=20, key=key, lr=0.2, checkpoint=ckpt, resume=True, progress=False)
+    np.testing.assert_allclose(resumed["log_gains"], full["log_gains"], rtol=0, atol=1e-12)
+    assert len(resumed["history"]) == 20
+    assert np.ptp(np.asarray(full["history"])[:, 3]) > 0  # it really moved
+    with pytest.raises(ValueError, match="another --seed"):
+        T.tune(setup, steps=20, key=jax.random.PRNGKey(8), checkpoint=ckpt, resume=True, progress=False)
+
+
+def test_gains_never_leave_their_box_even_with_a_huge_learning_rate():
+    setup = _setup(duration=0.2)
+    res = T.tune(setup, steps=6, key=jax.random.PRNGKey(1), lr=1e3, clip=1e6, box=3.0, progress=False)
+    h = np.asarray(res["history"])[:, 3:]
+    assert np.all(h >= res["lo"] - 1e-12) and np.all(h <= res["hi"] + 1e-12)
+    assert np.any(np.isclose(h, res["lo"]) | np.isclose(h, res["hi"]))  # it did hit the box
+
+
+def test_unknown_or_non_positive_gain_is_refused():
+    with pytest.raises(ValueError, match="did you mean kp"):
+        T.check_tunable(pj.default_pid_gains(), ("kpp",))
+
+
+def test_user_objective_plugs_in(tmp_path):
+    # a user's own objective on the Trace: only the x axis, squared, in deg²
+    user = lambda tr: jnp.mean(jnp.rad2deg(tr.theta[:, 0] - tr.theta_ref[:, 0]) ** 2)
+    setup = T.TuneSetup(pj.PID(), pj.default_pid_gains(), ("kp",), USET, STEP, 0.2, batch=2, user_objective=user)
+    res = T.tune(setup, steps=2, key=jax.random.PRNGKey(0), progress=False)
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
+    direct = float(jnp.mean(jax.vmap(lambda r, k: user(pj.simulate(pj.PID(), pj.default_pid_gains(), r, STEP, duration=0.2,
+                   model=pj.nominal_rig(), config=setup.grad_config, key=k)))(rigs, keys)))
+    assert res["history"][0][1] == pytest.approx(direct, rel=1e-12)
+
+
+def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys):
+    out = tmp_path / "t"
+    argv = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "2", "--batch", "2", "--duration", "0.3",
+            "--reference", "step", "--validate", "2", "--no-paper-check", "--out", str(out)]
+    assert main(argv) == 0, capsys.readouterr().err
+    assert {"gains.json", "history.csv", "report.json", "tuning.png", "checkpoint.npz"} <= {p.name for p in out.iterdir()}
+    rep = json.loads((out / "report.json").read_text())
+    assert {"before", "after", "n_rollouts", "validation"} <= set(rep) and rep["n_rollouts"] == 4
+    assert rep["validation"]["n"] == 2 and "exact" in rep["validation"]["mode"]
+    assert np.isfinite(rep["before"]["cost"]) and np.isfinite(rep["after"]["cost"])
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)]) == 0
+    assert main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err

@@ -1,0 +1,289 @@
+"""Gradient tuning of controller gains through batched rollouts.
+
+The tuned gains θ are optimised in log space (every tuned gain is positive) inside a box
+[lo, hi] (default: a factor 10 around the starting value), with ``optax.chain(clip_by_global_norm,
+adam)`` and a projection back into the box after every step. Each step draws a fresh minibatch of
+rigs from the uncertainty set with ``fold_in(key, step)`` — common random numbers within the step
+(the same rigs and sensor noise for every gain direction), fresh ones across steps. Gradients run on
+the smooth path (``average`` valves, smooth saturations and projections); validation always runs on
+the exact path (``pwm`` valves, exact forms) on held-out rigs drawn with another key.
+
+Objective per rollout (deg², s):  J = cost_tracking + w_tv · TV(u)/T + w_p · pressure penalty
++ w_obs · max(0, RMS(p̂ − p) − limit)²/kPa², with cost_tracking = (1/T)∫‖e_θ‖² dt. A user objective
+``f(trace) -> scalar`` replaces it. Aggregation over the batch: mean, CVaR_α (mean of the worst
+α-fraction) or soft-max (temperature τ: τ log mean exp(J/τ)).
+
+Checkpoints (``checkpoint.npz``, written atomically every ``checkpoint_every`` steps) hold the gains,
+the optimiser state, the step and the history; resuming continues the same deterministic sequence.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from pamjax import uncertainty as unc
+from pamjax.metrics import metrics as rollout_metrics
+from pamjax.params import nominal_rig
+from pamjax.plant import SimConfig
+from pamjax.simulate import simulate
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Weights of the default objective (see module docstring)."""
+
+    w_tv: float = 1e-4
+    w_pressure: float = 1.0
+    w_observer: float = 0.0
+    observer_limit_kpa: float = 50.0
+    aggregate: str = "mean"  # mean | cvar | softmax
+    alpha: float = 0.2
+    temperature: float = 0.01
+
+    def __post_init__(self):
+        if self.aggregate not in ("mean", "cvar", "softmax"):
+            raise ValueError(f"aggregate = {self.aggregate!r}; allowed: mean, cvar, softmax")
+        if not 0 < self.alpha <= 1:
+            raise ValueError(f"alpha = {self.alpha} must lie in (0, 1]")
+        if not self.temperature > 0:
+            raise ValueError(f"temperature = {self.temperature} must be positive")
+
+
+def rollout_cost(trace, rig, obj: Objective) -> jax.Array:
+    """Default per-rollout objective J (see module docstring)."""
+    track = unc.tracking_cost(trace)
+    steps = trace.u.shape[0]
+    duration = steps * (trace.t[1] - trace.t[0])
+    tv = jnp.sum(jnp.abs(jnp.diff(trace.u, axis=0))) / duration
+    over = jnp.maximum(trace.p - rig.gas.supply, 0.0) + jnp.maximum(-trace.p, 0.0)
+    pressure = jnp.mean((over / 1e5) ** 2)
+    cost = track + obj.w_tv * tv + obj.w_pressure * pressure
+    if obj.w_observer and isinstance(trace.diagnostics, dict) and "p_hat" in trace.diagnostics:
+        rmse = jnp.sqrt(jnp.mean((trace.diagnostics["p_hat"] - trace.p) ** 2)) / 1e3
+        cost = cost + obj.w_observer * jnp.maximum(rmse - obj.observer_limit_kpa, 0.0) ** 2
+    return cost
+
+
+def aggregate(costs: jax.Array, obj: Objective) -> jax.Array:
+    if obj.aggregate == "mean":
+        return jnp.mean(costs)
+    if obj.aggregate == "cvar":
+        k = max(1, int(math.ceil(obj.alpha * costs.shape[0])))
+        return jnp.mean(jax.lax.top_k(costs, k)[0])
+    return obj.temperature * (jax.nn.logsumexp(costs / obj.temperature) - jnp.log(costs.shape[0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSetup:
+    """What is tuned and against what (static, hashable where it matters)."""
+
+    controller: object
+    base_gains: object
+    names: tuple[str, ...]
+    uset: unc.UncertaintySet
+    reference: object
+    duration: float
+    batch: int = 8
+    objective: Objective = Objective()
+    user_objective: Callable | None = None
+    grad_config: SimConfig = SimConfig(valve_mode="average", smooth=True)
+    mode: str = "reverse"  # reverse | forward
+    base_rig: object = None
+
+
+def flat_gains(gains, names) -> np.ndarray:
+    return np.concatenate([np.asarray(getattr(gains, n), float).reshape(-1) for n in names])
+
+
+def unflatten(base, names, flat):
+    out, i = base, 0
+    for n in names:
+        cur = jnp.asarray(getattr(base, n))
+        size = max(1, cur.size)
+        out = dataclasses.replace(out, **{n: flat[i : i + size].reshape(cur.shape)})
+        i += size
+    return out
+
+
+def check_tunable(gains, names):
+    fields = {f.name for f in dataclasses.fields(gains)}
+    for n in names:
+        if n not in fields:
+            import difflib
+
+            close = difflib.get_close_matches(n, sorted(fields), n=3)
+            raise ValueError(f"--tune: unknown gain {n!r}" + (f"; did you mean {', '.join(close)}?" if close else
+                                                              f"; known: {', '.join(sorted(fields))}"))
+        if np.any(np.asarray(getattr(gains, n)) <= 0):
+            raise ValueError(f"--tune: gain {n!r} must be positive to be tuned in log space")
+
+
+def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None) -> Callable:
+    """(log-gains (P,), rigs batch, keys (B,)) → aggregated objective."""
+    config = setup.grad_config if config is None else config
+    base = nominal_rig() if setup.base_rig is None else setup.base_rig
+
+    def one(gains, rig, key):
+        model = base if setup.uset.mismatch else rig
+        tr = simulate(setup.controller, gains, rig, setup.reference, duration=setup.duration, model=model,
+                      config=config, key=key)
+        return setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
+
+    def f(log_gains, rigs, keys):
+        gains = unflatten(setup.base_gains, setup.names, jnp.exp(log_gains))
+        costs = jax.vmap(one, in_axes=(None, 0, 0))(gains, rigs, keys)
+        return aggregate(costs, setup.objective)
+
+    return f
+
+
+def minibatch(setup: TuneSetup, key, step: int, n: int | None = None):
+    k = jax.random.fold_in(key, step)
+    k_rig, k_noise = jax.random.split(k)
+    n = setup.batch if n is None else n
+    base = nominal_rig() if setup.base_rig is None else setup.base_rig
+    rigs, _ = unc.sample(setup.uset, k_rig, n, base)
+    keys = jax.vmap(lambda i: jax.random.fold_in(k_noise, i))(jnp.arange(n))
+    return rigs, keys
+
+
+_VG_CACHE: dict[int, tuple] = {}
+
+
+def value_and_grad_fn(setup: TuneSetup):
+    """Jitted (cost, gradient) of the batch objective; cached per setup so resuming reuses it."""
+    hit = _VG_CACHE.get(id(setup))
+    if hit is not None and hit[0] is setup:
+        return hit[1]
+    vg = _make_value_and_grad(setup)
+    _VG_CACHE[id(setup)] = (setup, vg)
+    return vg
+
+
+def _make_value_and_grad(setup: TuneSetup):
+    f = batch_cost_fn(setup)
+    if setup.mode == "reverse":
+        return jax.jit(jax.value_and_grad(f))
+    if setup.mode == "forward":
+        def vg(x, rigs, keys):
+            return f(x, rigs, keys), jax.jacfwd(f)(x, rigs, keys)
+        return jax.jit(vg)
+    raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
+
+
+def _save_checkpoint(path: Path, step, x, opt_state, history, key):
+    leaves = jax.tree_util.tree_leaves(opt_state)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, step=step, x=np.asarray(x), key=np.asarray(key), history=np.asarray(history, float).reshape(-1, 3 + len(x)),
+             **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+    os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
+
+
+def _load_checkpoint(path: Path, opt_state_template):
+    with np.load(path) as z:
+        leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(len(jax.tree_util.tree_leaves(opt_state_template)))]
+        opt_state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(opt_state_template), leaves)
+        return int(z["step"]), jnp.asarray(z["x"]), opt_state, [list(r) for r in z["history"]], jnp.asarray(z["key"])
+
+
+def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1.0, schedule: str = "constant",
+         box: float = 10.0, checkpoint: Path | None = None, checkpoint_every: int = 5, resume: bool = False,
+         progress: bool = True) -> dict:
+    """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box."""
+    check_tunable(setup.base_gains, setup.names)
+    x0 = jnp.log(jnp.asarray(flat_gains(setup.base_gains, setup.names)))
+    lo, hi = x0 - math.log(box), x0 + math.log(box)
+    sched = optax.cosine_decay_schedule(lr, max(steps, 1)) if schedule == "cosine" else optax.constant_schedule(lr)
+    opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(sched))
+    x, opt_state, history, start = x0, opt.init(x0), [], 0
+    if resume:
+        if checkpoint is None or not checkpoint.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
+        start, x, opt_state, history, saved_key = _load_checkpoint(checkpoint, opt_state)
+        if not np.array_equal(np.asarray(saved_key), np.asarray(key)):
+            raise ValueError("--resume: the checkpoint was made with another --seed")
+    vg = value_and_grad_fn(setup)
+    t0 = time.perf_counter()
+    for step in range(start, steps):
+        rigs, keys = minibatch(setup, key, step)
+        cost, grad = vg(x, rigs, keys)
+        gnorm = float(jnp.linalg.norm(grad))
+        if not (np.isfinite(float(cost)) and np.isfinite(gnorm)):
+            grad = jnp.zeros_like(grad)  # a divergent minibatch: skip the update, keep going
+        updates, opt_state = opt.update(grad, opt_state, x)
+        x = jnp.clip(optax.apply_updates(x, updates), lo, hi)
+        history.append([step, float(cost), gnorm, *map(float, x)])
+        if progress:
+            rate = (step + 1 - start) / (time.perf_counter() - t0)
+            sys.stderr.write(f"\rstep {step + 1}/{steps}  cost {float(cost):.5g}  |grad| {gnorm:.3g}  ({rate:.2f} steps/s)")
+            sys.stderr.flush()
+        if checkpoint is not None and ((step + 1) % checkpoint_every == 0 or step + 1 == steps):
+            _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key)
+    if progress and steps > start:
+        sys.stderr.write("\n")
+    gains = unflatten(setup.base_gains, setup.names, jnp.exp(x))
+    return {"gains": gains, "log_gains": np.asarray(x), "history": history, "lo": np.asarray(lo), "hi": np.asarray(hi)}
+
+
+def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimConfig(valve_mode="pwm"),
+             nominal: bool = False) -> dict:
+    """Metrics and objective of ``gains`` on ``n`` held-out rigs (or the nominal rig) on the exact path."""
+    base = nominal_rig() if setup.base_rig is None else setup.base_rig
+    if nominal:
+        n = 1
+        rigs = jax.tree.map(lambda x: jnp.asarray(x)[None], base)
+    else:
+        rigs, _ = unc.sample(setup.uset, key, n, base)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
+
+    def one(rig, k):
+        model = base if setup.uset.mismatch else rig
+        tr = simulate(setup.controller, gains, rig, setup.reference, duration=setup.duration, model=model, config=config, key=k)
+        cost = setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
+        return cost, rollout_metrics(tr, rig, config.control_period)
+
+    costs, m = jax.jit(jax.vmap(one))(rigs, keys)
+    costs = np.asarray(costs)
+    l2 = np.asarray(m["L2_deg"])
+    return {"cost_mean": float(np.nanmean(costs)), "cost_p95": float(np.nanpercentile(costs, 95)),
+            "L2_deg_mean": np.nanmean(l2, axis=0).tolist(), "L2_deg_p95": np.nanpercentile(l2, 95, axis=0).tolist(),
+            "u_tv_per_s_mean": float(np.nanmean(np.asarray(m["u_tv_per_s"]))),
+            "n_diverged": int(np.asarray(m["diverged"]).sum()), "costs": costs}
+
+
+def check_gradient(setup: TuneSetup, gains_flat_log, key, rel: float = 1e-3) -> list[dict]:
+    """Autodiff gradient vs Richardson central differences, per tuned coordinate, on one minibatch."""
+    rigs, keys = minibatch(setup, key, 0)
+    f = jax.jit(batch_cost_fn(setup))
+    _, g = value_and_grad_fn(setup)(gains_flat_log, rigs, keys)
+    rows = []
+    for j in range(gains_flat_log.size):
+        e = jnp.zeros_like(gains_flat_log).at[j].set(1.0)
+        d = lambda h: (float(f(gains_flat_log + h * e, rigs, keys)) - float(f(gains_flat_log - h * e, rigs, keys))) / (2 * h)
+        fd = (4 * d(rel / 2) - d(rel)) / 3
+        rows.append({"index": j, "autodiff": float(g[j]), "finite_difference": fd,
+                     "rel_error": abs(float(g[j]) - fd) / max(abs(fd), 1e-300)})
+    return rows
+
+
+def gains_to_json(gains, names=None) -> dict:
+    """``{"gains": {name: value or list}}`` — the form ``--config`` reads."""
+    out = {}
+    for f in dataclasses.fields(gains):
+        if names is not None and f.name not in names:
+            continue
+        v = np.asarray(getattr(gains, f.name))
+        out[f.name] = float(v) if v.ndim == 0 else v.tolist()
+    return {"gains": out}
