@@ -203,7 +203,7 @@ def make_reference(spec: str):
         raise UsageError(f"--reference: file not found: {spec} (or use 'step' / 'sine')")
     try:
         return reference.load_samples(spec)
-    except ValueError as e:
+    except ValueError as e:  # LogError is a ValueError too
         raise UsageError(f"--reference {e}") from None
 
 

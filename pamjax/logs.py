@@ -52,33 +52,11 @@ def write_trace_csv(path, trace, comment: str = "") -> None:
 
 def read_csv_columns(path, required) -> dict[str, np.ndarray]:
     """Read a headed CSV with ``#`` comments; check required columns, numbers, finiteness."""
-    try:
-        with open(path, newline="") as fh:
-            lines = fh.read().splitlines()
-    except OSError as e:
-        raise LogError(f"{path}: cannot read ({e.strerror})") from None
-    numbered = [(n, s) for n, s in enumerate(lines, start=1) if s.strip() and not s.lstrip().startswith("#")]
-    if not numbered:
-        raise LogError(f"{path}: no header row")
-    reader = csv.reader(io.StringIO("\n".join(s for _, s in numbered)))
-    rows = list(reader)
-    header = [h.strip() for h in rows[0]]
-    missing = [c for c in required if c not in header]
+    data, _ = _read_table(path, None)
+    missing = [c for c in required if c not in data]
     if missing:
-        raise LogError(f"{path}: line {numbered[0][0]}: missing column(s) {', '.join(missing)}")
-    data = {c: [] for c in header}
-    for (lineno, _), row in zip(numbered[1:], rows[1:]):
-        if len(row) != len(header):
-            raise LogError(f"{path}: line {lineno}: {len(row)} cells, header has {len(header)}")
-        for c, cell in zip(header, row):
-            try:
-                x = float(cell)
-            except ValueError:
-                raise LogError(f"{path}: line {lineno}: column {c}: non-numeric value {cell!r}") from None
-            if not math.isfinite(x):
-                raise LogError(f"{path}: line {lineno}: column {c}: NaN or infinite value")
-            data[c].append(x)
-    return {c: np.asarray(v) for c, v in data.items()}
+        raise LogError(f"{path}: missing column(s) {', '.join(missing)}")
+    return data
 
 
 # ---- static force tests ------------------------------------------------------------------------

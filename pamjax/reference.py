@@ -12,8 +12,6 @@ differenced: :func:`posture_derivatives` and :func:`muscle_reference` use nested
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -119,26 +117,11 @@ def muscle_reference(ref, t, rig: Rig):
 
 def load_samples(path: str) -> Samples:
     """Read a reference file: CSV with columns t_s, theta_x_deg, theta_y_deg (``#`` comments)."""
-    import csv
+    from .logs import read_csv_columns
 
-    with open(path, newline="") as fh:
-        rows = [r for r in fh if r.strip() and not r.lstrip().startswith("#")]
-    reader = csv.DictReader(rows)
-    need = ("t_s", "theta_x_deg", "theta_y_deg")
-    missing = [c for c in need if c not in (reader.fieldnames or [])]
-    if missing:
-        raise ValueError(f"{path}: missing column(s) {', '.join(missing)}; need {', '.join(need)}")
-    t, th = [], []
-    for line, row in enumerate(reader, start=2):
-        try:
-            vals = [float(row[c]) for c in need]
-        except (TypeError, ValueError):
-            raise ValueError(f"{path}: line {line}: non-numeric value") from None
-        if not all(math.isfinite(v) for v in vals):
-            raise ValueError(f"{path}: line {line}: NaN or infinite value")
-        t.append(vals[0])
-        th.append(vals[1:])
+    cols = read_csv_columns(path, ("t_s", "theta_x_deg", "theta_y_deg"))
+    theta = np.deg2rad(np.column_stack([cols["theta_x_deg"], cols["theta_y_deg"]]))
     try:
-        return Samples.from_arrays(np.array(t), np.deg2rad(np.array(th)))
+        return Samples.from_arrays(cols["t_s"], theta)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None

@@ -81,7 +81,7 @@ def test_reference_file_is_read(tmp_path, capsys):
     np.testing.assert_allclose(cols["theta_ref_x_deg"][40], 0.5, atol=1e-9)  # the knot at t = 0.2 s
     bad = tmp_path / "bad.csv"
     bad.write_text("t_s,theta_x_deg,theta_y_deg\n0,0,0\n0.2,x,1\n")
-    _fails(capsys, ["simulate", "--out", str(tmp_path / "o2"), "--reference", str(bad)], "line 3: non-numeric")
+    _fails(capsys, ["simulate", "--out", str(tmp_path / "o2"), "--reference", str(bad)], "line 3: column theta_x_deg: non-numeric")
 
 
 def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):

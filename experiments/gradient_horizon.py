@@ -1,0 +1,65 @@
+"""When are gradients trustworthy? Gradient norm of the tuning objective vs rollout horizon.
+
+For a chaotic or marginally stable loop the gradient of a long-horizon cost explodes with the
+horizon while the cost stays bounded; for the POARC on the nominal rig it should stay bounded.
+This prints and plots |∂J/∂log θ| for horizons of 1–20 s (smooth path, 4 rigs of the default
+set), and checks the 2 s gradient against finite differences.
+
+    python -m experiments.gradient_horizon --out results/gradient_horizon
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import pamjax as pj  # noqa: E402
+from pamjax import controllers as c  # noqa: E402
+from pamjax import uncertainty as unc  # noqa: E402
+from tuning import tune as T  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results/gradient_horizon")
+    ap.add_argument("--horizons", default="1,2,5,10,20")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
+    rows = []
+    for h in (float(v) for v in a.horizons.split(",")):
+        setup = T.TuneSetup(c.POARC(), c.default_poarc_gains(), names, unc.load_set("default"), pj.paper_sine(), h, batch=4)
+        x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, names)))
+        rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
+        cost, grad = T.value_and_grad_fn(setup)(x, rigs, keys)
+        rows.append({"horizon_s": h, "cost": float(cost), "grad_norm": float(jnp.linalg.norm(grad)),
+                     "grad_norm_over_cost": float(jnp.linalg.norm(grad) / cost)})
+        print(rows[-1])
+    check = T.check_gradient(T.TuneSetup(c.POARC(), c.default_poarc_gains(), names, unc.load_set("default"),
+                                         pj.paper_sine(), 2.0, batch=4), x, jax.random.PRNGKey(0))
+    (out / "gradient_horizon.json").write_text(json.dumps({"horizons": rows, "fd_check_2s": check}, indent=2))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.loglog([r["horizon_s"] for r in rows], [r["grad_norm_over_cost"] for r in rows], "o-")
+    ax.set_xlabel("horizon (s)"), ax.set_ylabel("|∇J| / J (per log-gain)")
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(out / "gradient_horizon.png", dpi=110)
+    print("max FD relative error at 2 s:", max(r["rel_error"] for r in check))
+
+
+if __name__ == "__main__":
+    main()
