@@ -314,9 +314,15 @@ def cmd_reproduce(args):
 
 
 def cmd_sweep(args):
-    out = check_out(args.out, args.force) if args.out else None
-    if out is None:
+    if not args.out:
         raise UsageError("--out DIR is required")
+    out = Path(args.out)
+    partial = out / ".partial"
+    if args.resume:
+        if not (partial / "signature.json").exists():
+            raise UsageError(f"--resume: no interrupted sweep in {out} ({partial}/signature.json missing)")
+    else:
+        check_out(args.out, args.force)
     jax = _setup_jax()
     import csv
 
@@ -347,10 +353,22 @@ def cmd_sweep(args):
     ctrl, gains = controller_and_gains(args.controller, n_periods(args.duration, config), config.control_period, None)
     gains = apply_gain_overrides(gains, gain_over)
     key = jax.random.PRNGKey(args.seed)
+    signature = unc.checkpoint_signature(
+        n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, controller=args.controller,
+        reference=args.reference, valve_mode=config.valve_mode, uncertainty=repr(uset), overrides=repr(sorted(collect_overrides(args).items())),
+        devices=len(jax.devices()))
+    if args.resume:
+        if (partial / "signature.json").read_text() != signature:
+            raise UsageError(f"--resume: {out} holds a different sweep (other --n, --chunk, --seed, set or settings)")
+    else:
+        if out.exists():
+            shutil.rmtree(out)
+        partial.mkdir(parents=True)
+        (partial / "signature.json").write_text(signature)
     print(f"sweep: {args.n} rigs × {args.duration:g} s, {args.controller}, {config.valve_mode} valves, "
           f"{len(uset.params)} uncertain parameters, {len(jax.devices())} device(s)", file=sys.stderr)
     res = unc.sweep(ctrl, gains, uset, reference, n=args.n, key=key, duration=args.duration, config=config,
-                    chunk=args.chunk, base=base)
+                    chunk=args.chunk, base=base, checkpoint_dir=partial)
     cols = unc.metric_columns(res["metrics"])
     diverged = np.asarray(res["metrics"]["diverged"], bool)
     ok = ~diverged
@@ -361,6 +379,7 @@ def cmd_sweep(args):
         "seconds": res["seconds"],
         "rollouts_per_s": res["rollouts_per_s"],
         "control_steps_per_s": res["rollouts_per_s"] * res["steps"],
+        "computed_this_run": res["computed"],
         "devices": [str(d) for d in jax.devices()],
         "metrics": unc.statistics(cols, ok),
         "yield": float(unc.meets(res["metrics"], specs).mean()) if specs else None,
@@ -368,7 +387,7 @@ def cmd_sweep(args):
         "rank_correlation_with_cost": {k: (v if math.isfinite(v) else None) for k, v in rank.items()},
         "mismatch": uset.mismatch,
     }
-    with staged_output(out) as tmp:
+    with staged_output(out / ".final") as tmp:
         if args.worst_case or args.sensitivity:
             cfg_g = dataclasses.replace(config, valve_mode="average", smooth=True)
             sens = unc.sensitivity(ctrl, gains, uset, reference, args.duration, cfg_g, base)
@@ -403,6 +422,10 @@ def cmd_sweep(args):
                             int(diverged[i]), repr(float(res["metrics"]["diverged_time_s"][i]))])
         write_json(tmp / "summary.json", _json_clean(summary))
         plot_sweep(cols, res["values"], uset.paths, diverged, tmp, rank)
+    for f in (out / ".final").iterdir():  # all files complete: move them into place, drop the checkpoint
+        os.replace(f, out / f.name)
+    (out / ".final").rmdir()
+    shutil.rmtree(partial)
     print(f"{args.n} rollouts in {res['seconds']:.1f} s ({res['rollouts_per_s']:.1f}/s), {int(diverged.sum())} diverged"
           + (f", yield {summary['yield']:.3f}" if specs else ""))
     print(f"wrote {out}/samples.csv, summary.json, histograms.png, metric_vs_params.png, sensitivity_ranking.png")
@@ -555,7 +578,8 @@ def cmd_tune(args):
     print(f"tuning {', '.join(names)} of {args.controller}: {args.steps} steps × {args.batch} rigs × {args.duration:g} s "
           f"({args.mode} mode)", file=sys.stderr)
     res = T.tune(setup, steps=args.steps, key=key, lr=args.lr, schedule=args.schedule, box=args.box,
-                 checkpoint=ckpt, checkpoint_every=args.checkpoint_every, resume=args.resume)
+                 checkpoint=ckpt, checkpoint_every=args.checkpoint_every, resume=args.resume,
+                 select_every=args.select_every, select_batch=args.batch)
     val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
     before = T.validate(setup, gains, key=val_key, n=args.validate, config=exact)
     after = T.validate(setup, res["gains"], key=val_key, n=args.validate, config=exact)
@@ -570,9 +594,10 @@ def cmd_tune(args):
         "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
         "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
         "improvement": 1 - after["cost_mean"] / before["cost_mean"] if before["cost_mean"] > 0 else None,
-        "n_rollouts": args.steps * args.batch,
+        "n_rollouts": args.steps * args.batch + (len([h for h in res["history"] if math.isfinite(h[-1])]) + 1) * args.batch * bool(args.select_every),
         "validation": {"n": args.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
         "paper_trajectories": paper,
+        "selected_step": res["selected_step"],
         "tuned": list(names), "mode": args.mode, "aggregate": args.aggregate, "box_factor": args.box,
     }
     tmp = out / ".gains.json.tmp"
@@ -583,9 +608,9 @@ def cmd_tune(args):
         w = csv.writer(fh)
         flat_names = [f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n for n in names
                       for i in range(np.asarray(getattr(gains, n)).size)]
-        w.writerow(["step", "cost", "grad_norm", *flat_names])
+        w.writerow(["step", "cost", "grad_norm", *flat_names, "selection_cost"])
         for h in res["history"]:
-            w.writerow([int(h[0]), repr(h[1]), repr(h[2]), *(repr(float(np.exp(v))) for v in h[3:])])
+            w.writerow([int(h[0]), repr(h[1]), repr(h[2]), *(repr(float(np.exp(v))) for v in h[3:-1]), repr(h[-1])])
     plot_tuning(out, res["history"], before["costs"], after["costs"])
     print(f"held-out exact-path mean cost {before['cost_mean']:.5g} → {after['cost_mean']:.5g} "
           f"({100 * (report['improvement'] or 0):+.1f} % lower)" )
@@ -651,6 +676,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--worst-case", action="store_true", help="projected gradient ascent inside the box")
     w.add_argument("--worst-starts", type=int, default=4)
     w.add_argument("--worst-steps", type=int, default=15)
+    w.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out (same settings)")
     w.set_defaults(func=cmd_sweep)
     t = sub.add_parser("tune", help="gradient tuning of controller gains over an uncertainty set")
     _common(t)
@@ -670,6 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--w-tv", type=float, default=1e-4, help="weight of the command total variation (chattering)")
     t.add_argument("--validate", type=int, default=16, help="held-out rigs for before/after (exact path)")
     t.add_argument("--checkpoint-every", type=int, default=5)
+    t.add_argument("--select-every", type=int, default=5, help="score on a fixed selection batch every N steps and "
+                   "keep the best iterate (0: keep the last)")
     t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     t.add_argument("--check-grad", action="store_true", help="compare the gradient with finite differences first")
     t.add_argument("--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories")

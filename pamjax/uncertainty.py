@@ -20,9 +20,12 @@ axis sharded over ``jax.devices()`` with a ``NamedSharding``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 import sys
 import time
+from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import jax
@@ -386,11 +389,16 @@ def sweep(
     devices: Sequence | None = None,
     base: Rig | None = None,
     progress: bool = True,
+    checkpoint_dir=None,
 ) -> dict:
     """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample.
 
     Returns ``{"values": (n, P) drawn parameters, "metrics": {name: (n, ...)}, "seconds",
     "rollouts_per_s"}``. Divergent samples are flagged in ``metrics["diverged"]``, never fatal.
+    With ``checkpoint_dir``, each finished chunk is saved there atomically and chunks already
+    there are loaded instead of recomputed, so an interrupted sweep resumes to the same numbers
+    (every sample's draws and noise depend only on the key and its index). The caller makes sure
+    the folder belongs to the same sweep (:func:`checkpoint_signature`).
     """
     if n < 1:
         raise ValueError(f"n = {n} must be at least 1")
@@ -413,20 +421,40 @@ def sweep(
     run = jax.jit(jax.vmap(one))
     out: list[dict] = []
     t0 = time.perf_counter()
+    computed = 0
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
+        saved = None if checkpoint_dir is None else Path(checkpoint_dir) / f"chunk-{start:08d}.npz"
+        if saved is not None and saved.exists():
+            with np.load(saved) as z:
+                out.append({k: z[k] for k in z.files})
+            if progress:
+                _progress(stop, n, t0)
+            continue
         idx = np.arange(start, start + chunk)
         take = np.minimum(idx, n - 1)  # pad the last chunk with copies; their results are dropped
         batch = jax.tree.map(lambda x: jax.device_put(x[take], sharding), rigs)
         res = run(batch, jax.device_put(jnp.asarray(idx), sharding))
         res = jax.tree.map(lambda x: np.asarray(x)[: stop - start], res)
         out.append(res)
+        computed += stop - start
+        if saved is not None:
+            tmp = saved.with_name(saved.stem + ".tmp.npz")
+            np.savez(tmp, **res)
+            os.replace(tmp, saved)
         if progress:
             _progress(stop, n, t0)
     seconds = time.perf_counter() - t0
     merged = {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}
-    return {"values": values, "metrics": merged, "seconds": seconds, "rollouts_per_s": n / seconds,
-            "steps": n_periods(duration, config)}
+    return {"values": values, "metrics": merged, "seconds": seconds,
+            "rollouts_per_s": computed / seconds if computed else float("nan"),
+            "steps": n_periods(duration, config), "computed": computed}
+
+
+def checkpoint_signature(**settings) -> str:
+    """A stable text naming the sweep (settings that change its numbers), stored beside its chunks."""
+    return json.dumps({k: (v if isinstance(v, (int, float, str, bool, type(None), list)) else repr(v))
+                       for k, v in sorted(settings.items())}, sort_keys=True)
 
 
 # ---- summaries ---------------------------------------------------------------------------------

@@ -135,6 +135,10 @@ def test_sweep_command_writes_samples_summary_and_plots(tmp_path, capsys):
     again = tmp_path / "s2"
     assert main([*argv[:-1], str(again)]) == 0
     assert (out / "samples.csv").read_text() == (again / "samples.csv").read_text()
+    assert not (out / ".partial").exists()  # the checkpoint is gone once the sweep is complete
+    # --resume needs an interrupted sweep of the same settings
+    assert main([*argv[:-1], str(out), "--resume"]) == 2
+    assert "no interrupted sweep" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

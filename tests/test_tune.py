@@ -52,6 +52,12 @@ def test_kill_and_resume_gives_the_same_gains(tmp_path):
     np.testing.assert_allclose(resumed["log_gains"], full["log_gains"], rtol=0, atol=1e-12)
     assert len(resumed["history"]) == 20
     assert np.ptp(np.asarray(full["history"])[:, 3]) > 0  # it really moved
+    # with selection on, resuming also reproduces the selected iterate
+    full_s = T.tune(setup, steps=12, key=key, lr=0.2, select_every=4, progress=False)
+    T.tune(setup, steps=6, key=key, lr=0.2, checkpoint=ckpt.with_name("s.npz"), checkpoint_every=3, select_every=4, progress=False)
+    res_s = T.tune(setup, steps=12, key=key, lr=0.2, checkpoint=ckpt.with_name("s.npz"), resume=True, select_every=4, progress=False)
+    np.testing.assert_allclose(res_s["log_gains"], full_s["log_gains"], rtol=0, atol=1e-12)
+    assert res_s["selected_step"] == full_s["selected_step"]
     with pytest.raises(ValueError, match="another --seed"):
         T.tune(setup, steps=20, key=jax.random.PRNGKey(8), checkpoint=ckpt, resume=True, progress=False)
 
@@ -59,7 +65,7 @@ def test_kill_and_resume_gives_the_same_gains(tmp_path):
 def test_gains_never_leave_their_box_even_with_a_huge_learning_rate():
     setup = _setup(duration=0.2)
     res = T.tune(setup, steps=6, key=jax.random.PRNGKey(1), lr=1e3, clip=1e6, box=3.0, progress=False)
-    h = np.asarray(res["history"])[:, 3:]
+    h = np.asarray(res["history"])[:, 3:-1]
     assert np.all(h >= res["lo"] - 1e-12) and np.all(h <= res["hi"] + 1e-12)
     assert np.any(np.isclose(h, res["lo"]) | np.isclose(h, res["hi"]))  # it did hit the box
 

@@ -77,11 +77,11 @@ def test_samples_follow_their_distributions(key):
     np.testing.assert_array_equal(v2, values[:, :2])
 
 
-def _small_sweep(key, n=6, chunk=4, uset=None, base=None, duration=0.3):
+def _small_sweep(key, n=6, chunk=4, uset=None, base=None, duration=0.3, checkpoint_dir=None):
     uset = uset or _set({"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
                         {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2})
     return unc.sweep(PID, pj.default_pid_gains(), uset, STEP, n=n, key=key, duration=duration,
-                     chunk=chunk, base=base, progress=False)
+                     chunk=chunk, base=base, progress=False, checkpoint_dir=checkpoint_dir)
 
 
 def test_sweep_deterministic_and_independent_of_chunk_size(key):
@@ -164,3 +164,16 @@ def test_worst_case_is_at_least_as_bad_as_a_random_sweep(key):
     assert wc["cost"] >= 0.98 * np.max(res["metrics"]["cost_deg2"]), (wc["cost"], np.max(res["metrics"]["cost_deg2"]))
     lo, hi = unc.box(uset)
     assert np.all(wc["values"] >= lo) and np.all(wc["values"] <= hi)
+
+
+def test_interrupted_sweep_resumes_to_the_same_numbers(key, tmp_path):
+    full = _small_sweep(key, n=6, chunk=3)
+    ckpt = tmp_path / "partial"
+    ckpt.mkdir()
+    first = _small_sweep(key, n=6, chunk=3, checkpoint_dir=ckpt)
+    assert first["computed"] == 6 and len(list(ckpt.glob("chunk-*.npz"))) == 2
+    (ckpt / "chunk-00000003.npz").unlink()  # as if killed during the second chunk
+    resumed = _small_sweep(key, n=6, chunk=3, checkpoint_dir=ckpt)
+    assert resumed["computed"] == 3
+    for name in ("cost_deg2", "L2_deg", "diverged"):
+        np.testing.assert_array_equal(resumed["metrics"][name], full["metrics"][name])

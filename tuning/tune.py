@@ -186,7 +186,7 @@ def _make_value_and_grad(setup: TuneSetup):
 def _save_checkpoint(path: Path, step, x, opt_state, history, key):
     leaves = jax.tree_util.tree_leaves(opt_state)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, step=step, x=np.asarray(x), key=np.asarray(key), history=np.asarray(history, float).reshape(-1, 3 + len(x)),
+    np.savez(tmp, step=step, x=np.asarray(x), key=np.asarray(key), history=np.asarray(history, float).reshape(-1, 4 + len(x)),
              **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
     os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
 
@@ -200,8 +200,16 @@ def _load_checkpoint(path: Path, opt_state_template):
 
 def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1.0, schedule: str = "constant",
          box: float = 10.0, checkpoint: Path | None = None, checkpoint_every: int = 5, resume: bool = False,
-         progress: bool = True) -> dict:
-    """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box."""
+         progress: bool = True, outlier_factor: float = 100.0, select_every: int = 0, select_batch: int = 8) -> dict:
+    """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box.
+
+    Closed loops with saturations can have exploding sensitivities on some rigs (see
+    ``experiments/gradient_horizon.py``): a minibatch gradient whose norm exceeds ``outlier_factor``
+    times the median of the previous norms is treated like a divergent minibatch and skipped.
+    With ``select_every > 0`` the iterate is scored every that many steps on a fixed *selection*
+    batch (its own key, smooth path; not the held-out validation set) and the best one is returned
+    (early stopping); the selection rollouts are counted in ``n_rollouts``.
+    """
     check_tunable(setup.base_gains, setup.names)
     x0 = jnp.log(jnp.asarray(flat_gains(setup.base_gains, setup.names)))
     lo, hi = x0 - math.log(box), x0 + math.log(box)
@@ -215,16 +223,30 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
         if not np.array_equal(np.asarray(saved_key), np.asarray(key)):
             raise ValueError("--resume: the checkpoint was made with another --seed")
     vg = value_and_grad_fn(setup)
+    sel = None
+    if select_every:
+        sel_rigs, sel_keys = minibatch(setup, jax.random.fold_in(key, 424_242), 0, select_batch)
+        sel_cost = jax.jit(batch_cost_fn(setup))
+        sel = lambda z: float(sel_cost(z, sel_rigs, sel_keys))
+    # history rows: step, cost, grad norm, log-gains..., selection score (NaN when not scored)
+    best = min(((r[-1], i) for i, r in enumerate(history) if np.isfinite(r[-1])), default=(np.inf, None))
     t0 = time.perf_counter()
     for step in range(start, steps):
         rigs, keys = minibatch(setup, key, step)
         cost, grad = vg(x, rigs, keys)
         gnorm = float(jnp.linalg.norm(grad))
-        if not (np.isfinite(float(cost)) and np.isfinite(gnorm)):
-            grad = jnp.zeros_like(grad)  # a divergent minibatch: skip the update, keep going
+        past = [h[2] for h in history if np.isfinite(h[2])]
+        outlier = bool(past) and gnorm > outlier_factor * float(np.median(past))
+        if not (np.isfinite(float(cost)) and np.isfinite(gnorm)) or outlier:
+            grad = jnp.zeros_like(grad)  # a divergent or exploding minibatch: skip the update, keep going
         updates, opt_state = opt.update(grad, opt_state, x)
         x = jnp.clip(optax.apply_updates(x, updates), lo, hi)
-        history.append([step, float(cost), gnorm, *map(float, x)])
+        score = float("nan")
+        if sel is not None and ((step + 1) % select_every == 0 or step + 1 == steps):
+            score = sel(x)
+            if np.isfinite(score) and score < best[0]:
+                best = (score, len(history))
+        history.append([step, float(cost), gnorm, *map(float, x), score])
         if progress:
             rate = (step + 1 - start) / (time.perf_counter() - t0)
             sys.stderr.write(f"\rstep {step + 1}/{steps}  cost {float(cost):.5g}  |grad| {gnorm:.3g}  ({rate:.2f} steps/s)")
@@ -233,8 +255,15 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
             _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key)
     if progress and steps > start:
         sys.stderr.write("\n")
+    if sel is not None:
+        start_score = sel(x0)
+        if best[1] is not None and best[0] < start_score:
+            x = jnp.asarray(history[best[1]][3 : 3 + x0.size])
+        else:
+            x = x0  # nothing beat the starting gains on the selection batch
     gains = unflatten(setup.base_gains, setup.names, jnp.exp(x))
-    return {"gains": gains, "log_gains": np.asarray(x), "history": history, "lo": np.asarray(lo), "hi": np.asarray(hi)}
+    return {"gains": gains, "log_gains": np.asarray(x), "history": history, "lo": np.asarray(lo), "hi": np.asarray(hi),
+            "selected_step": None if sel is None or best[1] is None else int(history[best[1]][0])}
 
 
 def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimConfig(valve_mode="pwm"),
