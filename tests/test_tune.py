@@ -45,19 +45,15 @@ def test_objective_gradient_matches_finite_differences(quiet_rig, mode):
 def test_kill_and_resume_gives_the_same_gains(tmp_path):
     setup = _setup(duration=0.2)
     key = jax.random.PRNGKey(7)
-    full = T.tune(setup, steps=20, key=key, lr=0.2, progress=False)
+    # with selection on, so resuming must also reproduce the selected iterate
+    full = T.tune(setup, steps=20, key=key, lr=0.2, select_every=4, progress=False)
     ckpt = tmp_path / "checkpoint.npz"
-    T.tune(setup, steps=10, key=key, lr=0.2, checkpoint=ckpt, checkpoint_every=5, progress=False)
-    resumed = T.tune(setup, steps=20, key=key, lr=0.2, checkpoint=ckpt, resume=True, progress=False)
+    T.tune(setup, steps=10, key=key, lr=0.2, checkpoint=ckpt, checkpoint_every=5, select_every=4, progress=False)
+    resumed = T.tune(setup, steps=20, key=key, lr=0.2, checkpoint=ckpt, resume=True, select_every=4, progress=False)
     np.testing.assert_allclose(resumed["log_gains"], full["log_gains"], rtol=0, atol=1e-12)
-    assert len(resumed["history"]) == 20
+    np.testing.assert_allclose(np.asarray(resumed["history"]), np.asarray(full["history"]), rtol=0, atol=1e-12)
+    assert len(resumed["history"]) == 20 and resumed["selected_step"] == full["selected_step"]
     assert np.ptp(np.asarray(full["history"])[:, 3]) > 0  # it really moved
-    # with selection on, resuming also reproduces the selected iterate
-    full_s = T.tune(setup, steps=12, key=key, lr=0.2, select_every=4, progress=False)
-    T.tune(setup, steps=6, key=key, lr=0.2, checkpoint=ckpt.with_name("s.npz"), checkpoint_every=3, select_every=4, progress=False)
-    res_s = T.tune(setup, steps=12, key=key, lr=0.2, checkpoint=ckpt.with_name("s.npz"), resume=True, select_every=4, progress=False)
-    np.testing.assert_allclose(res_s["log_gains"], full_s["log_gains"], rtol=0, atol=1e-12)
-    assert res_s["selected_step"] == full_s["selected_step"]
     with pytest.raises(ValueError, match="another --seed"):
         T.tune(setup, steps=20, key=jax.random.PRNGKey(8), checkpoint=ckpt, resume=True, progress=False)
 
@@ -89,7 +85,7 @@ def test_user_objective_plugs_in(tmp_path):
 def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys):
     out = tmp_path / "t"
     argv = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "2", "--batch", "2", "--duration", "0.3",
-            "--reference", "step", "--validate", "2", "--no-paper-check", "--out", str(out)]
+            "--reference", "step", "--validate", "2", "--no-paper-check", "--select-every", "0", "--out", str(out)]
     assert main(argv) == 0, capsys.readouterr().err
     assert {"gains.json", "history.csv", "report.json", "tuning.png", "checkpoint.npz"} <= {p.name for p in out.iterdir()}
     rep = json.loads((out / "report.json").read_text())
