@@ -594,10 +594,12 @@ def cmd_tune(args):
         "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
         "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
         "improvement": 1 - after["cost_mean"] / before["cost_mean"] if before["cost_mean"] > 0 else None,
-        "n_rollouts": args.steps * args.batch + (len([h for h in res["history"] if math.isfinite(h[-1])]) + 1) * args.batch * bool(args.select_every),
+        # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
+        "n_rollouts": args.steps * args.batch + (len([h for h in res["history"] if math.isfinite(h[-1])]) + 2) * args.batch * bool(args.select_every),
         "validation": {"n": args.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
         "paper_trajectories": paper,
         "selected_step": res["selected_step"],
+        "selected": res["selected"],
         "tuned": list(names), "mode": args.mode, "aggregate": args.aggregate, "box_factor": args.box,
     }
     tmp = out / ".gains.json.tmp"

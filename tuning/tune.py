@@ -242,7 +242,9 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
         updates, opt_state = opt.update(grad, opt_state, x)
         x = jnp.clip(optax.apply_updates(x, updates), lo, hi)
         score = float("nan")
-        if sel is not None and ((step + 1) % select_every == 0 or step + 1 == steps):
+        # scored on a fixed schedule (not "and the last step"), so a run cut short and resumed
+        # records exactly the same candidates as one that ran through
+        if sel is not None and (step + 1) % select_every == 0:
             score = sel(x)
             if np.isfinite(score) and score < best[0]:
                 best = (score, len(history))
@@ -255,15 +257,20 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
             _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key)
     if progress and steps > start:
         sys.stderr.write("\n")
+    choice, selected_step = "last", None
     if sel is not None:
-        start_score = sel(x0)
-        if best[1] is not None and best[0] < start_score:
+        # candidates: the scored iterates, the final one and the starting gains
+        final_score, start_score = sel(x), sel(x0)
+        if best[1] is not None and best[0] < min(final_score, start_score):
+            choice, selected_step = "scored", int(history[best[1]][0])
             x = jnp.asarray(history[best[1]][3 : 3 + x0.size])
+        elif start_score < final_score:
+            choice, x = "start", x0  # nothing beat the starting gains on the selection batch
         else:
-            x = x0  # nothing beat the starting gains on the selection batch
+            choice = "final"
     gains = unflatten(setup.base_gains, setup.names, jnp.exp(x))
     return {"gains": gains, "log_gains": np.asarray(x), "history": history, "lo": np.asarray(lo), "hi": np.asarray(hi),
-            "selected_step": None if sel is None or best[1] is None else int(history[best[1]][0])}
+            "selected_step": selected_step, "selected": choice}
 
 
 def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimConfig(valve_mode="pwm"),
