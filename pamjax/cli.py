@@ -238,7 +238,6 @@ def controller_and_gains(name: str, steps: int, period: float, commands_file: st
         return c.OpenLoop(), c.OpenLoopGains(jnp.asarray(cmds, float))
     table = {
         "poarc": (c.POARC(), c.default_poarc_gains),
-        "poarc-cc": (c.POARC(cocontraction=True), c.default_cocontraction_gains),
         "arc": (c.ARC(), c.default_arc_gains),
         "smc": (c.SMC(), c.default_smc_gains),
         "pid": (c.PID(), c.default_pid_gains),
@@ -654,7 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     s = sub.add_parser("simulate", help="one closed-loop run: trace.csv, metrics.json, trace.png")
     _common(s)
-    s.add_argument("--controller", choices=["poarc", "poarc-cc", "arc", "smc", "pid", "open-loop"], default="poarc")
+    s.add_argument("--controller", choices=["poarc", "arc", "smc", "pid", "open-loop"], default="poarc")
     s.add_argument("--reference", default="sine", help="step | sine | FILE.csv (t_s, theta_x_deg, theta_y_deg)")
     s.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
     s.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm")
@@ -668,7 +667,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(w)
     w.add_argument("--n", type=int, default=256, help="number of sampled rigs (default 256)")
     w.add_argument("--uncertainty", default="default", help="uncertainty TOML file, or 'default'")
-    w.add_argument("--controller", choices=["poarc", "poarc-cc", "arc", "smc", "pid"], default="poarc")
+    w.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     w.add_argument("--reference", default="sine", help="step | sine | FILE.csv")
     w.add_argument("--duration", type=float, default=30.0)
     w.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm")
@@ -683,7 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="gradient tuning of controller gains over an uncertainty set")
     _common(t)
     t.add_argument("--tune", default="k,kc,k2,k3,gamma2,gamma3", help="gains to tune, comma-separated")
-    t.add_argument("--controller", choices=["poarc", "poarc-cc", "arc", "smc", "pid"], default="poarc")
+    t.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     t.add_argument("--steps", type=int, default=50)
     t.add_argument("--batch", type=int, default=8, help="rigs per step (fresh minibatch each step)")
     t.add_argument("--uncertainty", default="default")

@@ -127,11 +127,11 @@ def test_vdot_dc_equals_finite_difference_of_vd_along_a_trajectory(rig):
 
     def vd_at(t):
         prim, _ = primals_and_tangents(t)
-        return ctrl._virtual(g, rig, chi, ref, *prim, 3e5)[0]
+        return ctrl._virtual(g, rig, chi, ref, *prim)[0]
 
     for t in (0.7, 2.3, 5.1):
         prim, tang = primals_and_tangents(jnp.asarray(t))
-        _, vdot, _ = ctrl.virtual_and_rate(g, rig, chi, ref, prim, tang, 3e5)
+        _, vdot, _ = ctrl.virtual_and_rate(g, rig, chi, ref, prim, tang)
         h = 1e-5
         fd = (vd_at(jnp.asarray(t + h)) - vd_at(jnp.asarray(t - h))) / (2 * h)
         np.testing.assert_allclose(vdot, fd, rtol=1e-6)

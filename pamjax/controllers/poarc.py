@@ -30,10 +30,13 @@ Adaptation (Eq. (10)): β̂2 = [d̂x0, d̂p0] with σ2 = φ2 z2, β̂3 = d̂v0 w
 discrete projection of :func:`.common.project`. d̂x0 starts at the nominal MIMO coupling
 Σ_{j≠i}(H_a)_ij A_j p_ref (a legitimate prior, PHYSICS.md §6).
 
-Variant ``cocontraction=True`` (off in the paper-faithful default): the three lengths have only
-two degrees of freedom, so the common mode of the pressures is not set by tracking and drifts.
-The variant adds −k_cm (mean x̂3 − p_ref) to the pressure target v_d of every unit, a
-co-contraction regulation that acts only on the mean pressure the kinematics cannot see.
+Redundancy: the three lengths have only two degrees of freedom, so the common mode of the
+pressures is set by no tracking error and can drift. Measured on the nominal rig: 300 → 337 kPa
+(max 357 kPa) over 60 s of the paper's sinusoid — not toward saturation, so no co-contraction
+regulation is part of this controller. One was tried and removed: regulating the mean of x̂3
+cannot work without pressure sensors, because that common mode is unobservable from the posture
+(the estimate's common mode is open-loop model integration); it drove the true mean pressure to
+6 kPa. ``experiments/common_mode_drift.py`` measures the drift.
 """
 
 from __future__ import annotations
@@ -59,8 +62,7 @@ class POARCGains:
     bounds ε2, ε3. bandwidth: differential filter ω_f (rad/s). beta2_min, beta2_max (2,):
     bounds of [d_x0 (m/s²), d_p0 (Pa/s)]. beta3_min, beta3_max: bounds of d_v0 (Pa/s).
     zeta_err_max: bound of the pressure-estimate error |ζ̃| (Pa) in h2. dv_max: bound of d̃v (Pa/s)
-    in h3. p_ref: reference pressure (Pa) for χ and the priors. k_cm: co-contraction gain (1), used
-    only by the ``cocontraction`` variant.
+    in h3. p_ref: reference pressure (Pa) for χ and the priors.
     """
 
     k: jax.Array
@@ -79,7 +81,6 @@ class POARCGains:
     zeta_err_max: jax.Array
     dv_max: jax.Array
     p_ref: jax.Array
-    k_cm: jax.Array
 
 
 def default_poarc_gains() -> POARCGains:
@@ -93,13 +94,8 @@ def default_poarc_gains() -> POARCGains:
         beta2_min=f([-3000.0, -2e6]), beta2_max=f([3000.0, 2e6]),
         beta3_min=f(-5e6), beta3_max=f(5e6),
         zeta_err_max=f(5e4), dv_max=f(1e6),
-        p_ref=f(3e5), k_cm=f(0.0),
+        p_ref=f(3e5),
     )
-
-
-def default_cocontraction_gains() -> POARCGains:
-    """Defaults of the ``cocontraction`` variant: the paper's gains plus k_cm = 0.5."""
-    return dataclasses.replace(default_poarc_gains(), k_cm=jnp.asarray(0.5, dtype=jnp.result_type(float)))
 
 
 @pytree_dataclass
@@ -161,11 +157,10 @@ def robust_gain(h, eps):
 
 @dataclasses.dataclass(frozen=True)
 class POARC:
-    """The paper's controller. ``cocontraction`` selects the named variant (module docstring)."""
+    """The paper's controller, Eqs. (12)–(31) with the Eq. (29) erratum."""
 
     period: float = 5e-3
     smooth: bool = False
-    cocontraction: bool = False
     name: str = "poarc"
 
     # -- pieces ------------------------------------------------------------------------------
@@ -181,7 +176,7 @@ class POARC:
         _, domega_dx1_x2 = jax.jvp(omega_at, (theta,), (theta_dot,))
         return observer_inputs(terms, gains.k, domega_dx1_x2)
 
-    def _virtual(self, gains, model, chi, reference, theta, theta_dot, zeta02, zeta1, zeta2, beta2, t, p_mean):
+    def _virtual(self, gains, model, chi, reference, theta, theta_dot, zeta02, zeta1, zeta2, beta2, t):
         """v_d of Eq. (24) for the three units, with (z2, φ2, ω, terms) as aux."""
         terms = siso_terms(model, theta, theta_dot, chi)
         omega, _ = observer_omega(terms, gains.k)
@@ -193,17 +188,14 @@ class POARC:
         v_da = -zeta02 - omega + (-terms.f_b + l_d_ddot - gains.kc * e_dot - jnp.sum(phi2 * beta2, -1)) / terms.n_a
         h2 = h2_bound(phi2, terms.n_a, gains)
         v_ds = -(gains.k2 + robust_gain(h2, gains.eps2)) * z2 / terms.n_a
-        v_d = v_da + v_ds
-        if self.cocontraction:
-            v_d = v_d - gains.k_cm * (p_mean - gains.p_ref)
-        return v_d, (z2, phi2, omega, terms)
+        return v_da + v_ds, (z2, phi2, omega, terms)
 
-    def virtual_and_rate(self, gains, model, chi, reference, primals, tangents, p_mean):
+    def virtual_and_rate(self, gains, model, chi, reference, primals, tangents):
         """(v_d, v̇_dc, aux): v̇_dc is the jvp of v_d along the calculable directions, Eq. (28).
 
         primals = (θ, θ̇, ζθ02, ζθ1, ζθ2, β̂2, t); tangents = (θ̂̇, θ̂̈, ζ̇θ02, ζ̇θ1, ζ̇θ2, β̂̇2, 1).
         """
-        vd = lambda *args: self._virtual(gains, model, chi, reference, *args, p_mean)
+        vd = lambda *args: self._virtual(gains, model, chi, reference, *args)
         return jax.jvp(vd, tuple(primals), tuple(tangents), has_aux=True)
 
     # -- interface ---------------------------------------------------------------------------
@@ -240,20 +232,18 @@ class POARC:
         dzeta1 = -gains.k * zeta1 + eta1
         dzeta2 = -gains.k * zeta2 + 1.0
 
-        # x̂3 at this sample, Eq. (20); its mean is what the co-contraction variant regulates,
-        # held constant in the jvp below (it is a closure constant, not a primal).
+        # x̂3 at this sample, Eq. (20)
         omega, _ = observer_omega(siso_terms(model, theta, theta_dot, chi), gains.k)
         p_hat = pressure_estimate(zeta01, zeta02, zeta1, zeta2, state.beta2, omega)
-        p_mean = jnp.mean(p_hat)
 
         t = measurement.t
         primals = (theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
         # parameter adaptation: σ2 = φ2 z2 (needs z2 and φ2 first), projected Euler step
-        _, (z2, phi2, _, terms) = self._virtual(gains, model, chi, reference, *primals, p_mean)
+        _, (z2, phi2, _, terms) = self._virtual(gains, model, chi, reference, *primals)
         beta2 = project(state.beta2, gains.gamma2 * phi2 * z2[:, None], gains.beta2_min, gains.beta2_max, dt, self.smooth)
         dbeta2 = (beta2 - state.beta2) / dt
         tangents = (theta_dot, theta_ddot, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
-        v_d, vdot_dc, _ = self.virtual_and_rate(gains, model, chi, reference, primals, tangents, p_mean)
+        v_d, vdot_dc, _ = self.virtual_and_rate(gains, model, chi, reference, primals, tangents)
 
         z3 = zeta01 - v_d
         h3 = h3_bound(gains)

@@ -1,11 +1,11 @@
-"""Common-mode pressure drift of the POARC over 60 s, paper-faithful vs the co-contraction variant.
+"""Common-mode pressure drift of the POARC over 60 s of the paper's sinusoid.
 
 Three lengths, two angles: the mean muscle pressure is invisible to tracking, so a model offset in
 the common mode shows up as pressure drift (PHYSICS.md §6). This study runs the paper's sinusoid
-for 60 s on the nominal plant with ``POARC()`` and ``POARC(cocontraction=True)`` and reports the
-mean-pressure drift and the tracking of each.
+for 60 s on the nominal plant and reports the mean-pressure drift, the largest pressure and the
+tracking.
 
-    python -m experiments.cocontraction --out results/cocontraction
+    python -m experiments.common_mode_drift --out results/common_mode_drift
 """
 
 from __future__ import annotations
@@ -32,8 +32,7 @@ def run(out: Path, duration: float = 60.0) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     rig = pj.nominal_rig()
     result, traces = {}, {}
-    for name, ctrl, gains in (("paper", c.POARC(), c.default_poarc_gains()),
-                              ("cocontraction", c.POARC(cocontraction=True), c.default_cocontraction_gains())):
+    for name, ctrl, gains in (("paper", c.POARC(), c.default_poarc_gains()),):
         tr = pj.simulate(ctrl, gains, rig, pj.paper_sine(), duration=duration, model=rig)
         m = pj.metrics.to_json(pj.compute_metrics(tr, rig, 5e-3))
         p_mean = np.asarray(tr.p).mean(axis=1) / 1e3
@@ -43,7 +42,8 @@ def run(out: Path, duration: float = 60.0) -> dict:
         m["max_pressure_kpa"] = float(np.asarray(tr.p).max() / 1e3)
         result[name] = m
         traces[name] = (np.asarray(tr.t), np.asarray(tr.p) / 1e3)
-    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, ax = plt.subplots(1, 1, figsize=(9, 3.5), squeeze=False)
+    ax = ax[:, 0]
     for a, (name, (t, p)) in zip(ax, traces.items()):
         for i in range(3):
             a.plot(t, p[:, i], lw=0.8, label=f"p{i + 1}")
@@ -52,17 +52,17 @@ def run(out: Path, duration: float = 60.0) -> dict:
         a.set_ylabel("kPa")
         a.grid(alpha=0.3)
         a.legend(fontsize=7, ncol=4)
-    ax[1].set_xlabel("t (s)")
+    ax[-1].set_xlabel("t (s)")
     fig.tight_layout()
-    fig.savefig(out / "cocontraction.png", dpi=110)
+    fig.savefig(out / "common_mode_drift.png", dpi=110)
     plt.close(fig)
-    (out / "cocontraction.json").write_text(json.dumps(result, indent=2))
+    (out / "common_mode_drift.json").write_text(json.dumps(result, indent=2))
     return result
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results/cocontraction")
+    ap.add_argument("--out", default="results/common_mode_drift")
     ap.add_argument("--duration", type=float, default=60.0)
     a = ap.parse_args()
     r = run(Path(a.out), a.duration)
