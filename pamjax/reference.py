@@ -87,9 +87,8 @@ class Samples:
 Reference = SmoothStep | Sinusoid | Samples
 
 
-def paper_step(duration: float = 10.0) -> SmoothStep:
+def paper_step() -> SmoothStep:
     """Smooth step of the kind of Fig. 2: from 0 to (3°, −3°), rising over 2 s from t = 1 s."""
-    del duration
     return SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([3.0, -3.0])), 1.0, 2.0)
 
 

@@ -422,13 +422,10 @@ def identification_commands(steps: int, period: float, key) -> np.ndarray:
 def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key=None, pressure_noise: float = 0.0):
     """A time-series log with known ground truth ``rig``: open-loop identification commands.
 
-    ``moving=False`` holds the posture still by blocking it (a stiff disturbance-free platform is
-    not possible with open-loop valves, so the fixed-posture case uses a 50× heavier inertia,
-    which keeps the platform nearly still over the log).
+    ``moving=False`` approximates a fixed posture: open-loop valves cannot hold the platform still,
+    so that case uses a 50× larger inertia, which keeps it nearly still over the log.
     """
-    import dataclasses as dc
-
-    from pamjax import OpenLoop, OpenLoopGains, simulate
+    from pamjax import OpenLoop, OpenLoopGains, Sinusoid, simulate
     from pamjax.params import set_path
     from pamjax.plant import SimConfig
 
@@ -437,23 +434,15 @@ def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key
     steps = int(round(duration / config.control_period))
     cmds = identification_commands(steps, config.control_period, key)
     plant = rig if moving else set_path(set_path(rig, "body.inertia_xx", 50 * rig.body.inertia_xx), "body.inertia_yy", 50 * rig.body.inertia_yy)
-    tr = simulate(OpenLoop(), OpenLoopGains(jnp.asarray(cmds)), plant, _Hold(), duration=duration, config=config,
+    hold = Sinusoid(jnp.zeros(2), 1.0, jnp.zeros(2))  # open loop ignores the reference; θ_d ≡ 0
+    tr = simulate(OpenLoop(), OpenLoopGains(jnp.asarray(cmds)), plant, hold, duration=duration, config=config,
                   key=jax.random.fold_in(key, 1))
     p = np.asarray(tr.p)
     if pressure_noise:
         p = p + pressure_noise * np.asarray(jax.random.normal(jax.random.fold_in(key, 2), p.shape))
-    del dc
     return {"t": np.asarray(tr.t), "l": np.asarray(tr.l), "p": p, "u": np.asarray(tr.u), "diverged": bool(tr.diverged)}
 
 
-class _Hold:
-    """A constant zero posture reference (open-loop runs ignore it)."""
-
-    def posture(self, t):
-        return jnp.zeros(2) * t
-
-
-jax.tree_util.register_pytree_node(_Hold, lambda h: ((), None), lambda aux, ch: _Hold())
 
 
 def plot_volume_fit(path, fit: dict) -> None:
