@@ -593,6 +593,12 @@ def cmd_tune(args):
         "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
         "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
         "improvement": 1 - after["cost_mean"] / before["cost_mean"] if before["cost_mean"] > 0 else None,
+        # why the objective moved: its tracking part and its chattering part (default objective)
+        "breakdown": {
+            when: {"tracking_and_pressure": v["cost_mean"] - objective.w_tv * v["u_tv_per_s_mean"],
+                   "chattering_penalty": objective.w_tv * v["u_tv_per_s_mean"]}
+            for when, v in (("before", before), ("after", after))
+        },
         # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
         "n_rollouts": args.steps * args.batch + (len([h for h in res["history"] if math.isfinite(h[-1])]) + 2) * args.batch * bool(args.select_every),
         "validation": {"n": args.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
