@@ -96,3 +96,20 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     assert main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)]) == 0
     assert main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_poarc_tuning_gradient_forward_mode_matches_finite_differences(quiet_rig):
+    """The tuner's forward mode on the POARC gains (reverse mode on every gain is checked in
+    test_controllers.test_poarc_gradients_match_finite_differences). Γ2 is left out: over 1 s it
+    moves the cost by ~1e-13 relative per percent, below what finite differences can resolve."""
+    from pamjax import controllers as c
+
+    names = ("k", "kc", "k2", "k3", "gamma3")
+    setup = T.TuneSetup(c.POARC(), c.default_poarc_gains(), names, USET, pj.paper_sine(), 1.0, batch=2,
+                        mode="forward", base_rig=quiet_rig)
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, names)))
+    # feedback gains: small steps (truncation); adaptation rates: large steps (rounding)
+    rel = [3e-4] * 4 + [1e-2]
+    for r in T.check_gradient(setup, x, jax.random.PRNGKey(4), rel=rel):
+        assert r["rel_error"] < 1e-4, r

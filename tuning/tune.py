@@ -299,8 +299,14 @@ def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimCon
             "n_diverged": int(np.asarray(m["diverged"]).sum()), "costs": costs}
 
 
-def check_gradient(setup: TuneSetup, gains_flat_log, key, rel: float = 1e-3) -> list[dict]:
-    """Autodiff gradient vs Richardson central differences, per tuned coordinate, on one minibatch."""
+def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict]:
+    """Autodiff gradient vs Richardson central differences, per tuned coordinate, on one minibatch.
+
+    ``rel`` is the step in log-gain units, one value or one per coordinate: weakly sensitive gains
+    (the adaptation rates move the cost by ~1e-12 relative per 1e-3 step) need a larger step to
+    rise above rounding, strongly sensitive ones a smaller one to keep the truncation error down.
+    """
+    rel = np.broadcast_to(np.asarray(rel, float), np.shape(gains_flat_log))
     rigs, keys = minibatch(setup, key, 0)
     f = jax.jit(batch_cost_fn(setup))
     _, g = value_and_grad_fn(setup)(gains_flat_log, rigs, keys)
@@ -308,7 +314,7 @@ def check_gradient(setup: TuneSetup, gains_flat_log, key, rel: float = 1e-3) -> 
     for j in range(gains_flat_log.size):
         e = jnp.zeros_like(gains_flat_log).at[j].set(1.0)
         d = lambda h: (float(f(gains_flat_log + h * e, rigs, keys)) - float(f(gains_flat_log - h * e, rigs, keys))) / (2 * h)
-        fd = (4 * d(rel / 2) - d(rel)) / 3
+        fd = (4 * d(rel[j] / 2) - d(rel[j])) / 3
         rows.append({"index": j, "autodiff": float(g[j]), "finite_difference": fd,
                      "rel_error": abs(float(g[j]) - fd) / max(abs(fd), 1e-300)})
     return rows
