@@ -3,7 +3,7 @@
 For a chaotic or marginally stable loop the gradient of a long-horizon cost explodes with the
 horizon while the cost stays bounded; for the POARC on the nominal rig it should stay bounded.
 This prints and plots |∂J/∂log θ| for horizons of 1–20 s (smooth path, 4 rigs of the default
-set), and checks the 2 s gradient against finite differences.
+set). To check a gradient against finite differences use ``pamjax tune --check-grad``.
 
     python -m experiments.gradient_horizon --out results/gradient_horizon
 """
@@ -44,9 +44,7 @@ def main(argv=None):
         rows.append({"horizon_s": h, "cost": float(cost), "grad_norm": float(jnp.linalg.norm(grad)),
                      "grad_norm_over_cost": float(jnp.linalg.norm(grad) / cost)})
         print(rows[-1])
-    check = T.check_gradient(T.TuneSetup(c.POARC(), c.default_poarc_gains(), names, unc.load_set("default"),
-                                         pj.paper_sine(), 2.0, batch=4), x, jax.random.PRNGKey(0))
-    (out / "gradient_horizon.json").write_text(json.dumps({"horizons": rows, "fd_check_2s": check}, indent=2))
+    (out / "gradient_horizon.json").write_text(json.dumps({"horizons": rows}, indent=2))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -58,7 +56,6 @@ def main(argv=None):
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
     fig.savefig(out / "gradient_horizon.png", dpi=110)
-    print("max FD relative error at 2 s:", max(r["rel_error"] for r in check))
 
 
 if __name__ == "__main__":
