@@ -569,7 +569,9 @@ def cmd_tune(args):
     key = jax.random.PRNGKey(args.seed)
     out.mkdir(parents=True, exist_ok=True)
     if args.check_grad:
-        rows = T.check_gradient(setup, np.log(T.flat_gains(gains, names)), key)
+        # adaptation rates barely move the cost: a larger step lifts their difference above rounding
+        steps = [1e-2 if n.startswith("gamma") else 3e-4 for n in names for _ in range(np.asarray(getattr(gains, n)).size)]
+        rows = T.check_gradient(setup, np.log(T.flat_gains(gains, names)), key, rel=steps)
         for r in rows:
             print(f"coordinate {r['index']}: autodiff {r['autodiff']:+.6e}  finite difference {r['finite_difference']:+.6e}"
                   f"  rel. error {r['rel_error']:.2e}")
