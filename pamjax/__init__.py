@@ -2,7 +2,7 @@
 
 The public surface is re-exported here; implementation lives in modules named after the paper's
 concepts (kinematics, dynamics, muscle, pneumatics, plant, sensors, controllers, reference,
-simulate, metrics).
+simulate, metrics, uncertainty, logs). Tuning and fitting live in the ``tuning`` package.
 """
 
 from . import controllers, dynamics, kinematics, metrics, muscle, params, plant, pneumatics, reference, sensors
@@ -12,11 +12,12 @@ from .params import ParameterError, Rig, nominal_rig, with_overrides
 from .plant import PlantState, SimConfig
 from .reference import Samples, Sinusoid, SmoothStep, paper_sine, paper_step
 from .simulate import Trace, simulate
+from . import logs, uncertainty  # noqa: E402  (they build on the names above)
 
 __all__ = [
     "PID", "Measurement", "OpenLoop", "OpenLoopGains", "PIDGains", "ParameterError", "PlantState", "Rig",
     "Samples", "SimConfig", "Sinusoid", "SmoothStep", "Trace", "compute_metrics", "default_pid_gains",
     "nominal_rig", "paper_sine", "paper_step", "simulate", "with_overrides",
     "controllers", "dynamics", "kinematics", "metrics", "muscle", "params", "plant", "pneumatics",
-    "reference", "sensors",
+    "reference", "sensors", "logs", "uncertainty",
 ]
