@@ -52,6 +52,7 @@ def test_bad_toml_key_and_syntax(tmp_path, capsys):
     _fails(capsys, ["simulate", "--out", str(tmp_path / "o"), "--config", str(cfg)], "unknown parameter 'muscle.alpha_zero'")
     cfg.write_text("[muscle\n")
     _fails(capsys, ["simulate", "--out", str(tmp_path / "o"), "--config", str(cfg)], "invalid TOML")
+    assert not (tmp_path / "o").exists()
 
 
 def test_simulate_writes_trace_metrics_and_plot(tmp_path, capsys):
