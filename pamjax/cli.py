@@ -101,19 +101,14 @@ def apply_gain_overrides(gains, overrides: dict):
         except ValueError as e:
             raise UsageError(str(e)) from None
         current = np.asarray(getattr(gains, name))
-        text = value if isinstance(value, str) else None
+        items = value.split(",") if isinstance(value, str) else value if isinstance(value, (list, tuple)) else [value]
         try:
-            if isinstance(value, (list, tuple)):
-                arr = np.asarray([float(v) for v in value])
-            elif text is not None:
-                arr = np.asarray([float(v) for v in text.split(",")])
-            else:
-                arr = np.asarray(float(value))
+            arr = np.asarray([float(v) for v in items])
         except (TypeError, ValueError):
             raise UsageError(f"gains.{name}: value {value!r} is not a number (or comma-separated numbers)") from None
-        arr = arr.reshape(current.shape) if arr.size == current.size else None
-        if arr is None:
+        if arr.size != current.size:
             raise UsageError(f"gains.{name}: expected {current.size} value(s), shape {current.shape}")
+        arr = arr.reshape(current.shape)
         if not np.all(np.isfinite(arr)):
             raise UsageError(f"gains.{name}: value {value!r} is not finite")
         gains = dataclasses.replace(gains, **{name: jnp.asarray(arr, dtype=current.dtype)})
@@ -137,6 +132,11 @@ def build_sim_config(base, overrides: dict):
         return dataclasses.replace(base, **kwargs)
     except ValueError as e:
         raise UsageError(f"sim.{e}") from None
+
+
+def check_duration(duration: float) -> None:
+    if not (duration > 0 and math.isfinite(duration)):
+        raise UsageError(f"--duration {duration}: must be a positive number of seconds")
 
 
 def build_rig(overrides: dict):
@@ -260,8 +260,7 @@ def run_simulation(args, out_tmp: Path, log=print):
     rig_over, gain_over, sim_over = split_overrides(collect_overrides(args))
     rig = build_rig(rig_over)
     config = build_sim_config(SimConfig(valve_mode=args.valve_mode), sim_over)
-    if not (args.duration > 0 and math.isfinite(args.duration)):
-        raise UsageError(f"--duration {args.duration}: must be a positive number of seconds")
+    check_duration(args.duration)
     if args.duration > 3600:
         raise UsageError(f"--duration {args.duration}: must be at most 3600 s")
     reference = make_reference(args.reference)
@@ -336,8 +335,7 @@ def cmd_sweep(args):
         raise UsageError(f"--n {args.n}: must be at least 1")
     if args.chunk < 1:
         raise UsageError(f"--chunk {args.chunk}: must be at least 1")
-    if not (args.duration > 0 and math.isfinite(args.duration)):
-        raise UsageError(f"--duration {args.duration}: must be a positive number of seconds")
+    check_duration(args.duration)
     try:
         uset = unc.load_set(args.uncertainty)
         specs = [unc.parse_spec(s) for s in (args.spec or [])]
@@ -470,7 +468,7 @@ def cmd_fit(args):
     print(f"{result['model']}: {prm}")
     print(f"RMS {result['rms_n']:.1f} N, R² {result['r2']:.4f}, held-out RMS {result['heldout_rms_n']:.1f} N "
           f"({result['folds']}-fold), n = {result['n']}")
-    print(f"wrote {out}/fit.json, fit.png" + (", rig.toml" if fitting.rig_overrides(result) else ""))
+    print(f"wrote {out}/fit.json, fit.png" + (", rig.toml" if overrides else ""))
 
 
 def _range(text, flag):
@@ -544,8 +542,7 @@ def cmd_tune(args):
             raise UsageError(f"{name} {v}: must be at least {lo}")
     if not (args.lr > 0 and math.isfinite(args.lr)):
         raise UsageError(f"--lr {args.lr}: must be a positive number")
-    if not (args.duration > 0 and math.isfinite(args.duration)):
-        raise UsageError(f"--duration {args.duration}: must be a positive number of seconds")
+    check_duration(args.duration)
     try:
         uset = unc.load_set(args.uncertainty)
         objective = T.Objective(aggregate=args.aggregate, alpha=args.alpha, w_tv=args.w_tv)

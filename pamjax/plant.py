@@ -80,8 +80,9 @@ def muscle_forces(rig: Rig, l, l_dot, p, friction_on: bool = True):
 def derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool = True) -> PlantState:
     """ẋ of the full MIMO plant for valve openings ``open_in``, ``open_out`` ∈ [0, 1], (3,) each."""
     g, m = rig.geometry, rig.muscle
-    l, l_dot = jax.jvp(lambda th: kinematics.lengths(th, g, m), (x.theta,), (x.theta_dot,))
+    l = kinematics.lengths(x.theta, g, m)
     jac = kinematics.jacobian(x.theta, g, m)
+    l_dot = jac @ x.theta_dot
     force = muscle_forces(rig, l, l_dot, x.p, friction_on)
     torque = jac.T @ force - jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])
     theta_ddot = dynamics.forward_dynamics(x.theta, x.theta_dot, torque, rig.body)
@@ -94,7 +95,7 @@ def _axpy(a, x: PlantState, y: PlantState) -> PlantState:
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4_step(f, x: PlantState, h) -> PlantState:
+def rk4_step(f, x, h):
     """One classical RK4 step of ẋ = f(x) with step h."""
     k1 = f(x)
     k2 = f(_axpy(h / 2, k1, x))
@@ -103,8 +104,8 @@ def rk4_step(f, x: PlantState, h) -> PlantState:
     return jax.tree.map(lambda x0, a, b, c, d: x0 + h / 6 * (a + 2 * b + 2 * c + d), x, k1, k2, k3, k4)
 
 
-def integrate(f, x: PlantState, duration, substeps: int) -> PlantState:
-    """Integrate ẋ = f(x) over ``duration`` with ``substeps`` equal RK4 steps."""
+def integrate(f, x, duration, substeps: int):
+    """Integrate ẋ = f(x) over ``duration`` with ``substeps`` equal RK4 steps (x: any pytree)."""
     h = duration / substeps
     return jax.lax.fori_loop(0, substeps, lambda _, y: rk4_step(f, y, h), x)
 

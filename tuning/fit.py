@@ -264,24 +264,15 @@ def _pressure_period(rig, p, l0, l1, u, config):
     seg_len, open_in, open_out = plant.segments(jnp.full(3, u), rig, config)
     l_dot = (l1 - l0) / period
 
-    def rhs(t, q, oi, oo):
-        v, dv = muscle.volume_and_slope(l0 + l_dot * t, rig.muscle)
-        return pneumatics.pressure_rate(q, v, dv * l_dot, oi, oo, rig.valve, rig.gas)
-
     def seg(carry, inp):
-        q, t = carry
         dt, oi, oo = inp
-        h = dt / config.substeps
 
-        def rk4(_, c):
-            q, t = c
-            k1 = rhs(t, q, oi, oo)
-            k2 = rhs(t + h / 2, q + h / 2 * k1, oi, oo)
-            k3 = rhs(t + h / 2, q + h / 2 * k2, oi, oo)
-            k4 = rhs(t + h, q + h * k3, oi, oo)
-            return q + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), t + h
+        def rhs(state):  # time rides along as a state with ṫ = 1 (the length is linear in t)
+            q, t = state
+            v, dv = muscle.volume_and_slope(l0 + l_dot * t, rig.muscle)
+            return pneumatics.pressure_rate(q, v, dv * l_dot, oi, oo, rig.valve, rig.gas), jnp.ones_like(t)
 
-        return jax.lax.fori_loop(0, config.substeps, rk4, (q, t)), None
+        return plant.integrate(rhs, carry, dt, config.substeps), None
 
     (p, _), _ = jax.lax.scan(seg, (p, jnp.zeros_like(p)), (seg_len, open_in[:, 0], open_out[:, 0]))
     return p

@@ -273,6 +273,27 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
             "selected_step": selected_step, "selected": choice}
 
 
+_VALIDATOR_CACHE: dict[tuple, tuple] = {}
+
+
+def _validator(setup: TuneSetup, config: SimConfig):
+    """Jitted (gains, rigs, keys) → (costs, metrics); cached so before/after share one compile."""
+    hit = _VALIDATOR_CACHE.get((id(setup), config))
+    if hit is not None and hit[0] is setup:
+        return hit[1]
+    base = nominal_rig() if setup.base_rig is None else setup.base_rig
+
+    def one(gains, rig, k):
+        model = base if setup.uset.mismatch else rig
+        tr = simulate(setup.controller, gains, rig, setup.reference, duration=setup.duration, model=model, config=config, key=k)
+        cost = setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
+        return cost, rollout_metrics(tr, rig, config.control_period)
+
+    run = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    _VALIDATOR_CACHE[(id(setup), config)] = (setup, run)
+    return run
+
+
 def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimConfig(valve_mode="pwm"),
              nominal: bool = False) -> dict:
     """Metrics and objective of ``gains`` on ``n`` held-out rigs (or the nominal rig) on the exact path."""
@@ -283,14 +304,7 @@ def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimCon
     else:
         rigs, _ = unc.sample(setup.uset, key, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
-
-    def one(rig, k):
-        model = base if setup.uset.mismatch else rig
-        tr = simulate(setup.controller, gains, rig, setup.reference, duration=setup.duration, model=model, config=config, key=k)
-        cost = setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
-        return cost, rollout_metrics(tr, rig, config.control_period)
-
-    costs, m = jax.jit(jax.vmap(one))(rigs, keys)
+    costs, m = _validator(setup, config)(gains, rigs, keys)
     costs = np.asarray(costs)
     l2 = np.asarray(m["L2_deg"])
     return {"cost_mean": float(np.nanmean(costs)), "cost_p95": float(np.nanpercentile(costs, 95)),

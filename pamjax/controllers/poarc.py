@@ -165,9 +165,9 @@ class POARC:
 
     # -- pieces ------------------------------------------------------------------------------
 
-    def _observer_inputs(self, gains, model, chi, theta, theta_dot):
-        """(ζη02, ζη1) at the current state; ∂ω/∂x1·x2 by jvp of ω in θ with x2 held."""
-        terms = siso_terms(model, theta, theta_dot, chi)
+    def _observer_inputs(self, gains, model, chi, theta, theta_dot, terms):
+        """(ζη02, ζη1) at the current state (``terms`` = its SISO terms); ∂ω/∂x1·x2 by jvp of ω
+        in θ with x2 held."""
 
         def omega_at(th):
             held = dataclasses.replace(siso_terms(model, th, theta_dot, chi), x2=terms.x2)
@@ -212,7 +212,7 @@ class POARC:
         zeta1 = -domega_dx2 / gains.k
         zeta2 = jnp.ones(3) / gains.k
         zeta02 = p_ref - omega - zeta1 * beta2[:, 0] - zeta2 * beta2[:, 1]
-        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, jnp.zeros_like(theta))
+        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, jnp.zeros_like(theta), terms)
         zero = jnp.zeros(3)
         return POARCState(filter_init(theta), zero, zeta02, zeta1, zeta2, zero, eta02, eta1, beta2, zero)
 
@@ -227,13 +227,14 @@ class POARC:
             (state.zeta01, state.zeta02, state.zeta1, state.zeta2),
             (state.eta01, state.eta02, state.eta1, jnp.ones(3)), gains.k, dt,
         )
-        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, theta_dot)
+        terms_now = siso_terms(model, theta, theta_dot, chi)
+        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, theta_dot, terms_now)
         dzeta02 = -gains.k * zeta02 + eta02
         dzeta1 = -gains.k * zeta1 + eta1
         dzeta2 = -gains.k * zeta2 + 1.0
 
         # x̂3 at this sample, Eq. (20)
-        omega, _ = observer_omega(siso_terms(model, theta, theta_dot, chi), gains.k)
+        omega, _ = observer_omega(terms_now, gains.k)
         p_hat = pressure_estimate(zeta01, zeta02, zeta1, zeta2, state.beta2, omega)
 
         t = measurement.t
