@@ -1,8 +1,9 @@
 """Rigid-body dynamics of the platform about the spherical joint, Eq. (1) of the paper.
 
-M(θ), C(θ, θ̇)θ̇ and G(θ) are not written by hand: they follow from the kinetic energy
-T = ½ ω_bᵀ I ω_b with ω_b = Ry(θy)ᵀ[θ̇x, 0, 0]ᵀ + [0, θ̇y, 0]ᵀ and the potential
-U = m g (R(θ) c_m)_z through Lagrange's equations, differentiated by JAX:
+M(θ), C(θ, θ̇)θ̇ and G(θ) follow from the kinetic energy T = ½ ω_bᵀ I ω_b with
+ω_b = Ry(θy)ᵀ[θ̇x, 0, 0]ᵀ + [0, θ̇y, 0]ᵀ and the potential U = m g (R(θ) c_m)_z through
+Lagrange's equations (:func:`lagrangian_terms` differentiates them with JAX; the plant uses the
+closed forms below, which the tests check against that derivation):
 
     M = ∂²T/∂θ̇²,   C θ̇ = (∂²T/∂θ̇∂θ) θ̇ − ∂T/∂θ,   G = ∂U/∂θ.
 
@@ -33,27 +34,58 @@ def kinetic_energy(theta: jax.Array, theta_dot: jax.Array, body: Body) -> jax.Ar
 
 def potential_energy(theta: jax.Array, body: Body) -> jax.Array:
     com = jnp.array([body.com_x, body.com_y, body.com_z])
-    return body.mass * body.gravity * (rotation(theta) @ com)[2]
+    return body.mass * body.gravity * jnp.sum(rotation(theta)[2] * com)
+
+
+def lagrangian_terms(theta: jax.Array, theta_dot: jax.Array, body: Body):
+    """(M, C θ̇, G) by automatic differentiation of T and U through Lagrange's equations.
+
+    The derivation the closed forms below must agree with (tests/test_physics.py checks them
+    against it and against finite differences); too slow to run in the plant, see below.
+    """
+    grad_qdot = lambda q, qd: jax.grad(kinetic_energy, argnums=1)(q, qd, body)
+    mass = jax.jacfwd(grad_qdot, argnums=1)(theta, jnp.zeros_like(theta))
+    _, mdot_qdot = jax.jvp(lambda q: grad_qdot(q, theta_dot), (theta,), (theta_dot,))
+    coriolis_ = mdot_qdot - jax.grad(kinetic_energy, argnums=0)(theta, theta_dot, body)
+    return mass, coriolis_, jax.grad(potential_energy)(theta, body)
+
+
+# The closed forms that the plant and the controllers use. Autodiff of T and U produces the same
+# numbers, but as small stacked/padded vectors that XLA does not fuse under a batch vmap (it was
+# the largest cost of the plant derivative, BENCHMARKS.md); written out per component every
+# quantity is an elementwise array over the batch. With ω_b = [cy θ̇x, θ̇y, sy θ̇x]:
+#   T = ½ (Ixx cy² + Izz sy²) θ̇x² + ½ Iyy θ̇y²,  m' = ∂M11/∂θy = 2 sy cy (Izz − Ixx)
+#   M = diag(Ixx cy² + Izz sy², Iyy),  C θ̇ = [m' θ̇x θ̇y, −½ m' θ̇x²]
+#   U = m g (−cx sy c_x + sx c_y + cx cy c_z)
 
 
 def mass_matrix(theta: jax.Array, body: Body) -> jax.Array:
     """M(θ) = ∂²T/∂θ̇², shape (2, 2), kg·m²."""
-    return jax.hessian(kinetic_energy, argnums=1)(theta, jnp.zeros(2, theta.dtype), body)
+    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
+    m11 = body.inertia_xx * cy**2 + body.inertia_zz * sy**2
+    zero = jnp.zeros_like(m11)
+    return jnp.stack([jnp.stack([m11, zero]), jnp.stack([zero, body.inertia_yy + zero])])
 
 
 def coriolis(theta: jax.Array, theta_dot: jax.Array, body: Body) -> jax.Array:
     """C(θ, θ̇)θ̇ = (d/dt ∂T/∂θ̇ at θ̈ = 0) − ∂T/∂θ, shape (2,), N·m."""
-    dT_dqdot = lambda q: jax.grad(kinetic_energy, argnums=1)(q, theta_dot, body)
-    _, mdot_qdot = jax.jvp(dT_dqdot, (theta,), (theta_dot,))
-    return mdot_qdot - jax.grad(kinetic_energy, argnums=0)(theta, theta_dot, body)
+    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
+    dm = 2.0 * sy * cy * (body.inertia_zz - body.inertia_xx)
+    return jnp.stack([dm * theta_dot[0] * theta_dot[1], -0.5 * dm * theta_dot[0] ** 2])
 
 
 def gravity(theta: jax.Array, body: Body) -> jax.Array:
     """G(θ) = ∂U/∂θ, shape (2,), N·m."""
-    return jax.grad(potential_energy)(theta, body)
+    cx, sx = jnp.cos(theta[0]), jnp.sin(theta[0])
+    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
+    mg = body.mass * body.gravity
+    kx, ky, kz = body.com_x, body.com_y, body.com_z
+    return mg * jnp.stack([sx * sy * kx + cx * ky - sx * cy * kz, -cx * cy * kx - cx * sy * kz])
 
 
 def forward_dynamics(theta: jax.Array, theta_dot: jax.Array, torque: jax.Array, body: Body) -> jax.Array:
-    """θ̈ = M⁻¹ (Q − C θ̇ − G) for the generalised force Q (N·m), shape (2,)."""
+    """θ̈ = M⁻¹ (Q − C θ̇ − G) for the generalised force Q (N·m), shape (2,); M is diagonal."""
+    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
+    m11 = body.inertia_xx * cy**2 + body.inertia_zz * sy**2
     rhs = torque - coriolis(theta, theta_dot, body) - gravity(theta, body)
-    return jnp.linalg.solve(mass_matrix(theta, body), rhs)
+    return jnp.stack([rhs[0] / m11, rhs[1] / body.inertia_yy])

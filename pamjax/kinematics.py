@@ -22,10 +22,13 @@ def rotation(theta: jax.Array) -> jax.Array:
     """R(θ) = Rx(θx) Ry(θy), shape (3, 3)."""
     cx, sx = jnp.cos(theta[0]), jnp.sin(theta[0])
     cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
-    one, zero = jnp.ones_like(cx), jnp.zeros_like(cx)
-    rx = jnp.array([[one, zero, zero], [zero, cx, -sx], [zero, sx, cx]])
-    ry = jnp.array([[cy, zero, sy], [zero, one, zero], [-sy, zero, cy]])
-    return rx @ ry
+    zero = jnp.zeros_like(cx)
+    # Rx(θx) Ry(θy) multiplied out (see pamjax.small for why not ``@``)
+    return jnp.stack([
+        jnp.stack([cy, zero, sy]),
+        jnp.stack([sx * sy, cx, -sx * cy]),
+        jnp.stack([-cx * sy, sx, cx * cy]),
+    ])
 
 
 def attachment_points(geometry: Geometry) -> tuple[jax.Array, jax.Array]:
@@ -38,11 +41,20 @@ def attachment_points(geometry: Geometry) -> tuple[jax.Array, jax.Array]:
 
 
 def line_lengths(theta: jax.Array, geometry: Geometry) -> jax.Array:
-    """Muscle line lengths L_i(θ), shape (3,), m."""
+    """Muscle line lengths L_i(θ), shape (3,), m.
+
+    Written per component (R a_i expanded, no matrix products): under ``vmap`` every quantity is
+    then a plain elementwise array over the batch, which XLA fuses into one vectorised loop
+    (see :mod:`pamjax.small`). ``rotation`` is the same R, kept for readers and tests.
+    """
     base, plat = attachment_points(geometry)
-    centre = jnp.array([0.0, 0.0, 1.0]) * geometry.pole_height
-    ends = centre + plat @ rotation(theta).T
-    return jnp.linalg.norm(ends - base, axis=1)
+    ax, ay, az = plat[:, 0], plat[:, 1], plat[:, 2]
+    cx, sx = jnp.cos(theta[0]), jnp.sin(theta[0])
+    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
+    vx = cy * ax + sy * az - base[:, 0]
+    vy = sx * sy * ax + cx * ay - sx * cy * az - base[:, 1]
+    vz = -cx * sy * ax + sx * ay + cx * cy * az + geometry.pole_height
+    return jnp.sqrt(vx * vx + vy * vy + vz * vz)
 
 
 def lengths(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Array:
@@ -56,5 +68,11 @@ def contraction(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Arr
 
 
 def jacobian(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Array:
-    """J(θ) = ∂l/∂θ, shape (3, 2), m/rad (forward-mode autodiff of :func:`lengths`)."""
-    return jax.jacfwd(lengths)(theta, geometry, muscle)
+    """J(θ) = ∂l/∂θ, shape (3, 2), m/rad (forward-mode autodiff of :func:`lengths`, one jvp per axis)."""
+    # two explicit jvps rather than jacfwd: jacfwd vmaps over the basis, which adds an axis that
+    # defeats the elementwise fusion of line_lengths (measured 20x slower under a batch vmap)
+    f = lambda th: lengths(th, geometry, muscle)
+    one, zero = jnp.ones_like(theta[0]), jnp.zeros_like(theta[0])
+    dx = jax.jvp(f, (theta,), (jnp.stack([one, zero]),))[1]
+    dy = jax.jvp(f, (theta,), (jnp.stack([zero, one]),))[1]
+    return jnp.stack([dx, dy], axis=-1)

@@ -4,11 +4,11 @@ State x = (θ (2,) rad, θ̇ (2,) rad/s, p (3,) Pa gauge). The derivative is ass
 stages, as MJX does: kinematics (l, J, l̇ = Jθ̇) → muscle forces (Eq. (2) + end stops − friction)
 → rigid body (Eq. (1): M θ̈ + C θ̇ + G + d_t = Jᵀ F) → chamber volumes and pressures (Eq. (5)).
 
-One control period is a zero-order hold of the command u. In ``pwm`` mode the period is cut at
-the valve switching instants (t_on, and each muscle's closing time, sorted), and each segment is
-integrated with a fixed number of RK4 substeps of its own length; the segment lengths depend on
-u, so the result is still differentiable in u. In ``average`` mode one segment spans the period
-and every valve is open by its effective duty (the paper's "average flow rate" simplification).
+One control period is a zero-order hold of the command u. In ``pwm`` mode it is integrated by RK4
+on a uniform grid merged with the valve switching instants (t_on, and each muscle's closing time),
+so each step lies in one valve state; the step lengths depend on u, so the result is still
+differentiable in u (:func:`segments`). In ``average`` mode the uniform grid alone is used and
+every valve is open by its effective duty (the paper's "average flow rate" simplification).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from . import dynamics, kinematics, muscle as muscle_model, pneumatics
 from .params import Rig, pytree_dataclass
+from .small import matvec, solve2, vecmat
 
 
 @pytree_dataclass
@@ -37,8 +38,9 @@ class SimConfig:
     """Static structure of a simulation (hashable; changing it recompiles).
 
     control_period: s, 1–10 ms; the PWM period equals it.
-    substeps: RK4 substeps per integration segment (pwm: 5 segments per period; average: 1).
-      The friction's tanh slope makes explicit RK4 unstable above ≈ 1.3 ms steps (PHYSICS.md §3).
+    substeps: RK4 steps of the uniform grid per period; ``pwm`` adds the 4 switching instants,
+      so a period takes substeps + 4 steps, none longer than control_period / substeps. The
+      friction's tanh slope makes explicit RK4 unstable above ≈ 1.3 ms steps (PHYSICS.md §3).
     valve_mode: ``"pwm"`` (exact switching) or ``"average"`` (duty-scaled flow).
     smooth: use the smooth forms of the non-smooth parts (valve minimum pulse, saturations).
     measurement_delay: control periods between sampling θ and the controller seeing it.
@@ -82,9 +84,9 @@ def derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool = T
     g, m = rig.geometry, rig.muscle
     l = kinematics.lengths(x.theta, g, m)
     jac = kinematics.jacobian(x.theta, g, m)
-    l_dot = jac @ x.theta_dot
+    l_dot = matvec(jac, x.theta_dot)
     force = muscle_forces(rig, l, l_dot, x.p, friction_on)
-    torque = jac.T @ force - jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])
+    torque = vecmat(force, jac) - jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])
     theta_ddot = dynamics.forward_dynamics(x.theta, x.theta_dot, torque, rig.body)
     vol, dvol = muscle_model.volume_and_slope(l, m)
     p_dot = pneumatics.pressure_rate(x.p, vol, dvol * l_dot, open_in, open_out, rig.valve, rig.gas)
@@ -111,17 +113,30 @@ def integrate(f, x, duration, substeps: int):
 
 
 def segments(u, rig: Rig, config: SimConfig):
-    """Integration segments of one period: (lengths (S,), open_in (S, 3), open_out (S, 3))."""
+    """The RK4 steps of one period: (lengths (K,) s, open_in (K, 3), open_out (K, 3)).
+
+    ``pwm``: the uniform grid of ``substeps`` steps merged with the four switching instants
+    (t_on and the three closing times), so K = substeps + 4, no step is longer than
+    T/substeps, and every step lies in one valve state — the switching is integrated exactly,
+    and the lengths are continuous (piecewise linear) in u, so the period stays differentiable.
+    This costs K steps where cutting the period at the switches and subdividing each of the five
+    pieces into ``substeps`` steps costs 5·substeps for the same longest step (BENCHMARKS.md).
+    ``average``: ``substeps`` equal steps with every valve open by its duty.
+    """
     period = config.control_period
+    n = config.substeps
     close, inlet = pneumatics.valve_timing(u, period, rig.valve, config.smooth)
     if config.valve_mode == "average":
         duty = (close - rig.valve.t_on) / period
-        return jnp.full((1,), period), (duty * inlet)[None], (duty * (1.0 - inlet))[None]
-    t_on = jnp.asarray(rig.valve.t_on, close.dtype)
-    bounds = jnp.concatenate([jnp.zeros(1, close.dtype), t_on[None], jnp.sort(close), jnp.full((1,), period, close.dtype)])
+        ones = jnp.ones((n, 1), close.dtype)
+        return jnp.full((n,), period / n, close.dtype), ones * (duty * inlet), ones * (duty * (1.0 - inlet))
+    t_on = jnp.clip(jnp.asarray(rig.valve.t_on, close.dtype), 0.0, period)
+    close = jnp.clip(close, t_on, period)
+    grid = jnp.arange(n + 1, dtype=close.dtype) * (period / n)
+    bounds = jnp.sort(jnp.concatenate([grid, t_on[None], close]))
     lengths_ = bounds[1:] - bounds[:-1]
     mid = jax.lax.stop_gradient(0.5 * (bounds[1:] + bounds[:-1]))
-    # a valve is open in a segment iff the segment lies in [t_on, close_i]
+    # a valve is open in a step iff the step lies in [t_on, close_i]
     open_ = ((mid[:, None] > t_on) & (mid[:, None] < jax.lax.stop_gradient(close)[None, :])).astype(close.dtype)
     return lengths_, open_ * inlet, open_ * (1.0 - inlet)
 
@@ -132,7 +147,7 @@ def step_period(rig: Rig, x: PlantState, u, config: SimConfig, friction_on: bool
 
     def seg(y, inputs):
         dt, oi, oo = inputs
-        return integrate(lambda s: derivative(rig, s, oi, oo, friction_on), y, dt, config.substeps), None
+        return rk4_step(lambda s: derivative(rig, s, oi, oo, friction_on), y, dt), None
 
     x, _ = jax.lax.scan(seg, x, (seg_len, open_in, open_out))
     return x
@@ -148,7 +163,7 @@ def static_residual(theta, rig: Rig, p):
     force = muscle_forces(rig, l, jnp.zeros_like(l), p, friction_on=False)
     jac = kinematics.jacobian(theta, g, m)
     d_t = jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])
-    return jac.T @ force - dynamics.gravity(theta, rig.body) - d_t
+    return vecmat(force, jac) - dynamics.gravity(theta, rig.body) - d_t
 
 
 def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30):
@@ -159,7 +174,7 @@ def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30):
     def newton(_, th):
         r = static_residual(th, rig, p)
         jac = jax.jacfwd(static_residual)(th, rig, p)
-        return th - jnp.linalg.solve(jac, r)
+        return th - solve2(jac, r)
 
     return jax.lax.fori_loop(0, iterations, newton, theta)
 

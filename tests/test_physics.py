@@ -68,6 +68,11 @@ def test_rigid_body_terms_equal_closed_form(rig):
         h = 1e-6
         g_fd = [(dynamics.potential_energy(jnp.asarray(th) + h * e, body) - dynamics.potential_energy(jnp.asarray(th) - h * e, body)) / (2 * h) for e in np.eye(2)]
         np.testing.assert_allclose(dynamics.gravity(jnp.asarray(th), body), g_fd, rtol=1e-7)
+        # and the closed forms against Lagrange's equations differentiated by JAX
+        m_l, c_l, g_l = dynamics.lagrangian_terms(jnp.asarray(th), jnp.asarray(thd), body)
+        np.testing.assert_allclose(m_l, m_expected, rtol=TOL, atol=1e-14)
+        np.testing.assert_allclose(c_l, c_expected, rtol=TOL, atol=1e-14)
+        np.testing.assert_allclose(g_l, dynamics.gravity(jnp.asarray(th), body), rtol=TOL, atol=1e-14)
 
 
 def test_iso6358_flow_continuous_at_critical_ratio_and_zero_at_one(rig):

@@ -272,7 +272,7 @@ def _pressure_period(rig, p, l0, l1, u, config):
             v, dv = muscle.volume_and_slope(l0 + l_dot * t, rig.muscle)
             return pneumatics.pressure_rate(q, v, dv * l_dot, oi, oo, rig.valve, rig.gas), jnp.ones_like(t)
 
-        return plant.integrate(rhs, carry, dt, config.substeps), None
+        return plant.rk4_step(rhs, carry, dt), None
 
     (p, _), _ = jax.lax.scan(seg, (p, jnp.zeros_like(p)), (seg_len, open_in[:, 0], open_out[:, 0]))
     return p

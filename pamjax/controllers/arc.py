@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from .. import kinematics
 from ..params import Rig, pytree_dataclass
+from ..small import matvec
 from ..reference import muscle_reference
 from .common import FilterState, Measurement, filter_init, filter_update, project, saturate
 from .poarc import robust_gain
@@ -143,7 +144,7 @@ class SMC:
         filt, _, theta_dot, _ = filter_update(state.filt, measurement.theta, gains.bandwidth, self.period)
         g, m = model.geometry, model.muscle
         l = kinematics.lengths(measurement.theta, g, m)
-        l_dot = kinematics.jacobian(measurement.theta, g, m) @ theta_dot
+        l_dot = matvec(kinematics.jacobian(measurement.theta, g, m), theta_dot)
         l_d, l_d_dot, _ = muscle_reference(reference, measurement.t, model)
         s = (l_dot - l_d_dot) + gains.lam * (l - l_d)
         u = -gains.K * saturate(s / gains.phi, self.smooth)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from ..params import pytree_dataclass
+from ..small import matmul
 
 
 @pytree_dataclass
@@ -64,7 +65,7 @@ def filter_update(state: FilterState, theta, bandwidth, period):
     ad, bd = _filter_matrices(bandwidth, period)
     zeta = 1.0 / jnp.sqrt(2.0)
     stacked = jnp.stack([state.y, state.y_dot])  # (2, 2): rows y, y_dot; columns axes
-    new = ad @ stacked + bd[:, None] * theta[None, :]
+    new = matmul(ad, stacked) + bd[:, None] * theta[None, :]
     y, y_dot = new[0], new[1]
     y_ddot = bandwidth**2 * (theta - y) - 2.0 * zeta * bandwidth * y_dot
     return FilterState(y, y_dot), y, y_dot, y_ddot

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 from .. import kinematics
 from ..params import pytree_dataclass
+from ..small import matvec
 from ..reference import muscle_reference
 from .common import FilterState, Measurement, filter_init, filter_update, saturate
 
@@ -86,7 +87,7 @@ class PID:
         filt, _, theta_dot, _ = filter_update(state.filt, measurement.theta, gains.bandwidth, self.period)
         g, m = model.geometry, model.muscle
         l = kinematics.lengths(measurement.theta, g, m)
-        l_dot = kinematics.jacobian(measurement.theta, g, m) @ theta_dot
+        l_dot = matvec(kinematics.jacobian(measurement.theta, g, m), theta_dot)
         l_d, l_d_dot, _ = muscle_reference(reference, measurement.t, model)
         e, e_dot = l - l_d, l_dot - l_d_dot
         e_dm = e - jnp.mean(e)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from .. import dynamics, kinematics, muscle as muscle_model, pneumatics
 from ..params import Rig, pytree_dataclass
+from ..small import inverse2, matmul, matvec, vecmat
 
 
 @pytree_dataclass
@@ -49,16 +50,16 @@ def siso_terms(model: Rig, theta, theta_dot, chi) -> SisoTerms:
     lengths = lambda th: kinematics.lengths(th, g, m)
     l = lengths(theta)
     jac = kinematics.jacobian(theta, g, m)
-    x2 = jac @ theta_dot
+    x2 = matvec(jac, theta_dot)
     # J̇θ̇ = d/dt (J θ̇) at θ̈ = 0: the second directional derivative of l(θ) along θ̇
     _, jdot_qdot = jax.jvp(lambda th: jax.jvp(lengths, (th,), (theta_dot,))[1], (theta,), (theta_dot,))
-    m_inv = jnp.linalg.inv(dynamics.mass_matrix(theta, body))
-    h_a = jac @ m_inv @ jac.T
+    m_inv = inverse2(dynamics.mass_matrix(theta, body))
+    h_a = matmul(matmul(jac, m_inv), jac.T)
     area = muscle_model.area(l, m)
     f_r = muscle_model.elastic_force(l, m)
     friction = m.friction_viscous * x2
-    bias = dynamics.coriolis(theta, theta_dot, body) + dynamics.gravity(theta, body) + jac.T @ friction
-    f_b = h_a @ f_r + jdot_qdot - jac @ (m_inv @ bias)
+    bias = dynamics.coriolis(theta, theta_dot, body) + dynamics.gravity(theta, body) + vecmat(friction, jac)
+    f_b = matvec(h_a, f_r) + jdot_qdot - matvec(jac, matvec(m_inv, bias))
     vol, dvol = muscle_model.volume_and_slope(l, m)
     lam_b = 0.5 * (gas.lambda_b_charge + gas.lambda_b_exhaust)
     g_a = lam_b * gas.gas_constant * gas.temperature * chi / vol
@@ -69,4 +70,4 @@ def siso_terms(model: Rig, theta, theta_dot, chi) -> SisoTerms:
 def coupling_prior(terms: SisoTerms, p) -> jax.Array:
     """Σ_{j≠i} (H_a)_ij A_j p_j (m/s²): the MIMO coupling the SISO model lumps into d_x (PHYSICS.md §6)."""
     off = terms.h_a - jnp.diag(jnp.diag(terms.h_a))
-    return off @ (terms.area * p)
+    return matvec(off, terms.area * p)

@@ -1,0 +1,385 @@
+"""``pamjax bench``: the closed loop against its NumPy and SciPy peers, compile time, gradient cost, roofline.
+
+Every number comes from this run on this machine (nothing is carried over from BENCHMARKS.md):
+
+1. closed-loop throughput: POARC + full plant, ``pwm`` valves, 5 ms period, rigs drawn from the
+   default uncertainty set, batch sharded over ``jax.devices()``; control steps per second for
+   each batch size and dtype, against the batched NumPy float64 closed loop
+   (:mod:`pamjax.numpy_closed_loop`) at the same batch, and one rollout with SciPy's ``solve_ivp``;
+2. compile time of the batched rollout at two horizons (a scan: it must not grow);
+3. gradient cost: ``value_and_grad`` of a mean tracking cost over a batch of rollouts w.r.t. the
+   tuned POARC gains, reverse mode (checkpointed chunks) and forward mode (``jacfwd``), each over
+   the time of the objective alone, with XLA's buffer-assignment peak as memory;
+4. roofline: FLOPs per control step from XLA's cost analysis, and the fraction of this CPU's
+   float64 FMA peak the batched rollout reaches.
+
+Timing protocol: compile first (timed separately), then the best of ``repeats`` runs, each
+ended by ``block_until_ready``. Horizons are shorter than 30 s where only a rate is wanted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from pamjax import controllers, numpy_closed_loop, uncertainty
+from pamjax.params import nominal_rig
+from pamjax.plant import SimConfig
+from pamjax.reference import paper_sine
+from pamjax.simulate import _configure, _rollout, initial_state
+
+TUNED = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What a bench run measures; ``quick`` is a smoke-sized version of the same protocol."""
+
+    batches: tuple = (1, 64, 1024, 4096)
+    dtypes: tuple = ("float64", "float32")
+    rate_seconds: float = 1.0  # horizon of the throughput runs (a rate, not a 30 s result)
+    numpy_steps: int = 20  # control periods of the NumPy peer per batch size
+    scipy_steps: int = 20
+    compile_horizons: tuple = (1.0, 30.0)
+    compile_batch: int = 64
+    single_seconds: float = 30.0  # the "one 30 s rollout" figure
+    grad_batch: int = 64
+    grad_seconds: float = 30.0
+    repeats: int = 3
+
+
+QUICK = Plan(batches=(1, 64), rate_seconds=0.5, numpy_steps=5, scipy_steps=3, compile_horizons=(0.5, 2.0),
+             compile_batch=8, single_seconds=2.0, grad_batch=4, grad_seconds=0.5, repeats=1)
+
+
+# ---- machine --------------------------------------------------------------------------------
+
+
+def _cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _cpu_flags() -> set:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _cpu_ghz() -> float | None:
+    try:
+        mhz = [float(line.split(":")[1]) for line in open("/proc/cpuinfo") if line.startswith("cpu MHz")]
+        return max(mhz) / 1e3 if mhz else None
+    except OSError:
+        return None
+
+
+def machine() -> dict:
+    """What ran the benchmark, and this CPU's float64 FMA peak (how it is estimated is recorded)."""
+    flags = _cpu_flags()
+    lanes = 8 if "avx512f" in flags else 4 if "avx2" in flags else 2
+    fma = 2 if "fma" in flags or "avx512f" in flags else 1
+    cores = os.cpu_count() or 1
+    ghz = _cpu_ghz()
+    # two FMA pipes per core is the common server-core count; a guess, stated as such
+    peak = cores * ghz * 1e9 * lanes * 2 * fma if ghz else None
+    return {
+        "cpu": _cpu_model(),
+        "cores": cores,
+        "ghz": ghz,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "date": time.strftime("%Y-%m-%d %H:%M %Z"),
+        "peak_flops_f64": peak,
+        "peak_model": f"cores × GHz × {lanes} float64 lanes × 2 flops/FMA × {fma} FMA pipes",
+    }
+
+
+# ---- the batched closed loop ----------------------------------------------------------------
+
+
+def _setup(batch: int, dtype, key=0):
+    """Rigs from the default uncertainty set (controller nominal), gains, keys, p_init, sharded."""
+    uset = uncertainty.load_set("default")
+    rigs, _ = uncertainty.sample(uset, jax.random.PRNGKey(key), batch)
+    cast = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, dtype), tree)
+    rigs, model = cast(rigs), cast(nominal_rig())
+    gains = cast(controllers.default_poarc_gains())
+    keys = jax.random.split(jax.random.PRNGKey(key + 1), batch)
+    p0 = jnp.full((batch, 3), 3e5, dtype)
+    ndev = len(jax.devices())
+    if batch % ndev == 0 and ndev > 1:
+        sharding = NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), PartitionSpec("batch"))
+        rigs, keys, p0 = jax.device_put((rigs, keys, p0), sharding)
+    return rigs, model, gains, keys, p0
+
+
+def _loop_fn(steps: int, config: SimConfig = SimConfig()):
+    """jit(vmap(rollout)) reduced to the tracking cost per rig, so no (B, T) trace is returned."""
+    ctrl = _configure(controllers.POARC(), config)
+    ref = paper_sine()
+
+    def one(rig, model, gains, key, p0):
+        tr = _rollout(ctrl, config, steps, gains, rig, model, ref, key, p0)
+        return uncertainty.tracking_cost(tr)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, None, 0, 0)))
+
+
+def _best_time(fn, args, repeats: int) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _compile(fn, args) -> tuple:
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def jax_throughput(batch: int, dtype: str, plan: Plan, log) -> float:
+    steps = int(round(plan.rate_seconds / 5e-3))
+    args = _setup(batch, jnp.dtype(dtype))
+    compiled, tc = _compile(_loop_fn(steps), args)
+    t = _best_time(compiled, args, plan.repeats)
+    log(f"  jax   batch {batch:5d} {dtype}: {batch * steps / t:12.0f} steps/s (compile {tc:.1f} s)")
+    return batch * steps / t
+
+
+def numpy_peer(batch: int, steps: int, seed: int = 0) -> float:
+    """Control steps per second of the batched NumPy float64 closed loop (one Python loop over time)."""
+    rig, ref, gains = nominal_rig(), paper_sine(), controllers.default_poarc_gains()
+    x0 = initial_state(rig, jnp.full(3, 3e5), ref.posture(0.0))
+    theta0 = np.tile(np.asarray(x0.theta), (batch, 1))
+    t0 = time.perf_counter()
+    numpy_closed_loop.rollout(gains, rig, rig, ref, theta0, np.full((batch, 3), 3e5), steps, seed=seed)
+    return batch * steps / (time.perf_counter() - t0)
+
+
+def scipy_peer(steps: int) -> float | None:
+    """Control steps per second of one rollout with solve_ivp between samples (None without SciPy)."""
+    try:
+        import scipy  # noqa: F401
+    except ImportError:
+        return None
+    rig, ref, gains = nominal_rig(), paper_sine(), controllers.default_poarc_gains()
+    x0 = initial_state(rig, jnp.full(3, 3e5), ref.posture(0.0))
+    t0 = time.perf_counter()
+    numpy_closed_loop.scipy_rollout(gains, rig, rig, ref, np.asarray(x0.theta), np.full(3, 3e5), steps)
+    return steps / (time.perf_counter() - t0)
+
+
+def compile_times(plan: Plan, log) -> list:
+    out = []
+    args = _setup(plan.compile_batch, jnp.float64)
+    for horizon in plan.compile_horizons:
+        steps = int(round(horizon / 5e-3))
+        jax.clear_caches()
+        _, tc = _compile(_loop_fn(steps), args)
+        log(f"  compile, horizon {horizon:5.1f} s, batch {plan.compile_batch}: {tc:.1f} s")
+        out.append({"horizon_s": horizon, "compile_s": tc})
+    return out
+
+
+def single_rollout_s(plan: Plan) -> float:
+    steps = int(round(plan.single_seconds / 5e-3))
+    args = _setup(1, jnp.float64)
+    compiled, _ = _compile(_loop_fn(steps), args)
+    return _best_time(compiled, args, plan.repeats)
+
+
+# ---- gradient cost --------------------------------------------------------------------------
+
+
+def _objective(batch: int, seconds: float):
+    """J(log-gains) = mean tracking cost of ``batch`` rigs on the smooth path; returns (J, x0, args)."""
+    config = SimConfig(smooth=True)
+    loop = _loop_fn(int(round(seconds / 5e-3)), config)
+    rigs, model, gains, keys, p0 = _setup(batch, jnp.float64)
+    sizes = [int(np.size(getattr(gains, n))) for n in TUNED]
+    x0 = jnp.concatenate([jnp.log(jnp.ravel(getattr(gains, n))) for n in TUNED])
+
+    def objective(x):
+        parts, i = {}, 0
+        for name, size in zip(TUNED, sizes):
+            value = jnp.exp(x[i:i + size])
+            parts[name] = value.reshape(np.shape(getattr(gains, name)))
+            i += size
+        return jnp.mean(loop(rigs, model, dataclasses.replace(gains, **parts), keys, p0))
+
+    return objective, x0
+
+
+def _peak_mb(compiled) -> float | None:
+    mem = compiled.memory_analysis()
+    if mem is None:
+        return None
+    total = mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
+    return total / 2**20
+
+
+def gradient_cost(plan: Plan, log) -> dict:
+    objective, x0 = _objective(plan.grad_batch, plan.grad_seconds)
+    forward_only = jax.jit(objective)
+    reverse = jax.jit(jax.value_and_grad(objective))
+    fwd_mode = jax.jit(jax.jacfwd(lambda x: (objective(x), objective(x)), has_aux=True))
+    result = {"batch": plan.grad_batch, "horizon_s": plan.grad_seconds, "n_params": int(x0.size)}
+    times = {}
+    for name, fn in (("objective", forward_only), ("reverse", reverse), ("forward", fwd_mode)):
+        compiled, tc = _compile(fn, (x0,))
+        times[name] = _best_time(compiled, (x0,), max(1, plan.repeats - 1))
+        result[f"{name}_s"] = times[name]
+        result[f"{name}_compile_s"] = tc
+        result[f"{name}_peak_mb"] = _peak_mb(compiled)
+        log(f"  {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s, XLA peak {result[f'{name}_peak_mb']:.0f} MB)")
+    result["reverse_over_forward"] = times["reverse"] / times["objective"]
+    result["forward_over_forward"] = times["forward"] / times["objective"]
+    result["reverse_peak_mb"] = result["reverse_peak_mb"]
+    result["forward_peak_mb"] = result["forward_peak_mb"]
+    return result
+
+
+# ---- roofline -------------------------------------------------------------------------------
+
+
+def flops_per_step(batch: int = 1024) -> dict:
+    """FLOPs of one closed-loop control step, from XLA's cost analysis of its loop-free parts.
+
+    XLA counts a while loop's body once, so the period is costed piecewise: the controller step,
+    the merged-grid segments, and one RK4 step times the number of steps in a period.
+    """
+    from pamjax import plant
+    from pamjax.controllers.common import Measurement
+
+    config = SimConfig()
+    rigs, model, gains, keys, p0 = _setup(batch, jnp.float64)
+    ctrl = _configure(controllers.POARC(), config)
+    ref = paper_sine()
+    x0 = jax.vmap(lambda r, p: initial_state(r, p, ref.posture(0.0)))(rigs, p0)
+    meas = jax.vmap(lambda x: Measurement(jnp.zeros(()), x.theta, x.p))(x0)
+    state = jax.vmap(lambda m: ctrl.init(gains, model, m))(meas)
+    u = jnp.full((batch, 3), 0.3)
+
+    def cost(fn, *args):
+        analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+        analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
+        return float(analysis.get("flops", 0.0)) / batch
+
+    c = cost(jax.vmap(lambda s, m: ctrl.step(gains, model, s, m, ref)[0]), state, meas)
+    seg = cost(jax.vmap(lambda r, uu: plant.segments(uu, r, config)), rigs, u)
+    lengths, oi, oo = jax.vmap(lambda r, uu: plant.segments(uu, r, config))(rigs, u)
+    rk4 = cost(jax.vmap(lambda r, x, h, a, b: plant.rk4_step(lambda s: plant.derivative(r, s, a, b), x, h)),
+               rigs, x0, lengths[:, 0], oi[:, 0], oo[:, 0])
+    k = lengths.shape[1]
+    return {"controller": c, "segments": seg, "rk4_step": rk4, "rk4_steps_per_period": k, "total": c + seg + k * rk4}
+
+
+# ---- the run --------------------------------------------------------------------------------
+
+
+def run(out: Path, quick: bool = False, log=print) -> dict:
+    plan = QUICK if quick else Plan()
+    info = machine()
+    log(f"machine: {info['cpu']}, {info['cores']} cores, devices {len(info['devices'])}, jax {info['jax']}")
+    rows = []
+    numpy_rate = {}
+    log("closed-loop throughput (POARC + plant, pwm, 5 ms):")
+    for batch in plan.batches:
+        numpy_rate[batch] = numpy_peer(batch, plan.numpy_steps)
+        log(f"  numpy batch {batch:5d} float64: {numpy_rate[batch]:12.0f} steps/s")
+    for dtype in plan.dtypes:
+        jax.config.update("jax_enable_x64", dtype == "float64")
+        for batch in plan.batches:
+            rate = jax_throughput(batch, dtype, plan, log)
+            rows.append({"batch": batch, "dtype": dtype, "jax_steps_per_s": rate,
+                         "numpy_steps_per_s": numpy_rate[batch], "speedup": rate / numpy_rate[batch]})
+    jax.config.update("jax_enable_x64", True)
+    scipy_rate = scipy_peer(plan.scipy_steps)
+    log(f"  scipy solve_ivp, one rollout: {scipy_rate:.1f} steps/s" if scipy_rate else "  scipy: not installed")
+    single = single_rollout_s(plan)
+    single_steps = int(round(plan.single_seconds / 5e-3))
+    log(f"  one {plan.single_seconds:g} s rollout after compile: {1e3 * single:.0f} ms")
+    log("compile time vs horizon:")
+    compiles = compile_times(plan, log)
+    log(f"gradient cost (batch {plan.grad_batch}, {plan.grad_seconds:g} s, smooth path):")
+    grad = gradient_cost(plan, log)
+    flops = flops_per_step()
+    ref_rate = next((r["jax_steps_per_s"] for r in rows if r["batch"] == 1024 and r["dtype"] == "float64"),
+                    max(r["jax_steps_per_s"] for r in rows if r["dtype"] == "float64"))
+    peak = info["peak_flops_f64"]
+    result = {
+        "machine": info,
+        "quick": quick,
+        "rollout": rows,
+        "scipy_steps_per_s": scipy_rate,
+        "single_rollout": {"horizon_s": plan.single_seconds, "seconds": single,
+                           "speedup_vs_scipy": (single_steps / single) / scipy_rate if scipy_rate else None},
+        "compile_s": compiles[-1]["compile_s"],
+        "compile_vs_horizon": compiles,
+        "grad": grad,
+        "flops_per_step": flops["total"],
+        "flops_breakdown": flops,
+        "peak_fraction": flops["total"] * ref_rate / peak if peak else None,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "bench.json", "w") as fh:
+        json.dump(result, fh, indent=2, allow_nan=False)
+        fh.write("\n")
+    table = format_table(result)
+    (out / "bench.md").write_text(table + "\n")
+    return result
+
+
+def format_table(r: dict) -> str:
+    m = r["machine"]
+    lines = [f"# pamjax bench — {m['date']}", "",
+             f"{m['cpu']}, {m['cores']} cores, {len(m['devices'])} XLA device(s), jax {m['jax']}, numpy {m['numpy']}"
+             + (" (quick)" if r["quick"] else ""), "",
+             "| batch | dtype | JAX steps/s | NumPy f64 steps/s | speed-up |", "|---:|---|---:|---:|---:|"]
+    for row in r["rollout"]:
+        lines.append(f"| {row['batch']} | {row['dtype']} | {row['jax_steps_per_s']:,.0f} | "
+                     f"{row['numpy_steps_per_s']:,.0f} | {row['speedup']:.1f}× |")
+    s = r["single_rollout"]
+    g = r["grad"]
+    lines += ["",
+              f"- SciPy solve_ivp peer (one rollout): {r['scipy_steps_per_s'] or float('nan'):,.1f} steps/s",
+              f"- one {s['horizon_s']:g} s rollout after compile: {1e3 * s['seconds']:.0f} ms"
+              + (f" ({s['speedup_vs_scipy']:,.0f}× SciPy)" if s["speedup_vs_scipy"] else ""),
+              "- compile: " + ", ".join(f"{c['compile_s']:.1f} s at {c['horizon_s']:g} s" for c in r["compile_vs_horizon"]),
+              f"- gradient, batch {g['batch']} × {g['horizon_s']:g} s, {g['n_params']} gains: objective {g['objective_s']:.2f} s, "
+              f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_forward']:.1f}×, {g['reverse_peak_mb']:.0f} MB), "
+              f"forward {g['forward_s']:.2f} s ({g['forward_over_forward']:.1f}×, {g['forward_peak_mb']:.0f} MB)",
+              f"- FLOPs per control step: {r['flops_per_step']:,.0f}; fraction of float64 peak at batch 1024: "
+              + (f"{100 * r['peak_fraction']:.2f} %" if r["peak_fraction"] is not None else "unknown")]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # python -m experiments.bench [--quick] OUT
+    args = [a for a in sys.argv[1:] if a != "--quick"]
+    run(Path(args[0] if args else "bench-out"), quick="--quick" in sys.argv)
