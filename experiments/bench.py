@@ -23,6 +23,7 @@ import dataclasses
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -172,6 +173,20 @@ def jax_throughput(batch: int, dtype: str, plan: Plan, log) -> float:
     return batch * steps / t
 
 
+def _float32_throughput(batch: int, quick: bool, log) -> float:
+    code = ("import jax, json, sys; jax.config.update('jax_enable_x64', False); "
+            "from experiments import bench; "
+            f"plan = bench.QUICK if {quick} else bench.Plan(); "
+            f"print(json.dumps(bench.jax_throughput({batch}, 'float32', plan, "
+            "lambda m: print(m, file=sys.stderr, flush=True))))")
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root)
+    if proc.returncode != 0:
+        raise RuntimeError(f"float32 benchmark failed:\n{proc.stderr[-2000:]}")
+    log(proc.stderr.strip().splitlines()[-1])
+    return float(proc.stdout.strip().splitlines()[-1])
+
+
 def numpy_peer(batch: int, steps: int, seed: int = 0) -> float:
     """Control steps per second of the batched NumPy float64 closed loop (one Python loop over time)."""
     rig, ref, gains = nominal_rig(), paper_sine(), controllers.default_poarc_gains()
@@ -257,7 +272,7 @@ def gradient_cost(plan: Plan, log) -> dict:
         result[f"{name}_s"] = times[name]
         result[f"{name}_compile_s"] = tc
         result[f"{name}_peak_mb"] = _peak_mb(compiled)
-        log(f"  {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s, XLA peak {result[f'{name}_peak_mb']:.0f} MB)")
+        log(f"  {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s, XLA peak {result[f'{name}_peak_mb']:.1f} MB)")
     result["reverse_over_forward"] = times["reverse"] / times["objective"]
     result["forward_over_forward"] = times["forward"] / times["objective"]
     result["reverse_peak_mb"] = result["reverse_peak_mb"]
@@ -314,12 +329,13 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
         numpy_rate[batch] = numpy_peer(batch, plan.numpy_steps)
         log(f"  numpy batch {batch:5d} float64: {numpy_rate[batch]:12.0f} steps/s")
     for dtype in plan.dtypes:
-        jax.config.update("jax_enable_x64", dtype == "float64")
         for batch in plan.batches:
-            rate = jax_throughput(batch, dtype, plan, log)
+            if dtype == "float64":
+                rate = jax_throughput(batch, dtype, plan, log)
+            else:  # x64 is process-wide: float32 runs in a child process with it off
+                rate = _float32_throughput(batch, quick, log)
             rows.append({"batch": batch, "dtype": dtype, "jax_steps_per_s": rate,
                          "numpy_steps_per_s": numpy_rate[batch], "speedup": rate / numpy_rate[batch]})
-    jax.config.update("jax_enable_x64", True)
     scipy_rate = scipy_peer(plan.scipy_steps)
     log(f"  scipy solve_ivp, one rollout: {scipy_rate:.1f} steps/s" if scipy_rate else "  scipy: not installed")
     single = single_rollout_s(plan)

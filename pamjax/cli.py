@@ -192,6 +192,31 @@ def _setup_jax():
     return jax
 
 
+def use_all_cores() -> None:
+    """One XLA host device per core, unless the user's XLA_FLAGS already choose.
+
+    XLA's CPU backend runs one computation on one device with intra-op threading, which on this
+    model's small fused loops was slower on two cores than on one (BENCHMARKS.md); batches
+    sharded over one device per core run 3× faster. Must run before JAX creates its backend.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+
+
+def cmd_bench(args):
+    if not args.out:
+        raise UsageError("--out DIR is required")
+    out = check_out(args.out, args.force)
+    _setup_jax()
+    from experiments import bench
+
+    with staged_output(out) as tmp:
+        result = bench.run(tmp, quick=args.quick, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    print(bench.format_table(result))
+    print(f"wrote {out}/bench.json, bench.md")
+
+
 def make_reference(spec: str):
     from . import reference
 
@@ -543,6 +568,8 @@ def cmd_tune(args):
     if not (args.lr > 0 and math.isfinite(args.lr)):
         raise UsageError(f"--lr {args.lr}: must be a positive number")
     check_duration(args.duration)
+    if args.window is not None and not (0 < args.window <= args.duration):
+        raise UsageError(f"--window {args.window}: must lie in (0, --duration = {args.duration:g}] s")
     try:
         uset = unc.load_set(args.uncertainty)
         objective = T.Objective(aggregate=args.aggregate, alpha=args.alpha, w_tv=args.w_tv)
@@ -562,7 +589,9 @@ def cmd_tune(args):
         raise UsageError(str(e)) from None
     setup = T.TuneSetup(ctrl, gains, names, uset, make_reference(args.reference), args.duration, batch=args.batch,
                         objective=objective, mode=args.mode, base_rig=base,
-                        grad_config=dataclasses.replace(exact, valve_mode="average", smooth=True))
+                        grad_config=dataclasses.replace(
+                            exact, valve_mode="average", smooth=True,
+                            gradient_window=0 if args.window is None else n_periods(args.window, exact)))
     key = jax.random.PRNGKey(args.seed)
     out.mkdir(parents=True, exist_ok=True)
     if args.check_grad:
@@ -604,7 +633,7 @@ def cmd_tune(args):
         "paper_trajectories": paper,
         "selected_step": res["selected_step"],
         "selected": res["selected"],
-        "tuned": list(names), "mode": args.mode, "aggregate": args.aggregate, "box_factor": args.box,
+        "tuned": list(names), "mode": args.mode, "gradient_window_s": args.window, "aggregate": args.aggregate, "box_factor": args.box,
     }
     tmp = out / ".gains.json.tmp"
     write_json(tmp, T.gains_to_json(res["gains"]))
@@ -697,6 +726,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
     t.add_argument("--box", type=float, default=10.0, help="gains stay within [g0/box, g0·box]")
     t.add_argument("--mode", choices=["reverse", "forward"], default="reverse", help="reverse (checkpointed) or forward (jacfwd)")
+    t.add_argument("--window", type=float, help="truncated gradient windows of this many seconds (default: the whole "
+                   "rollout): the cost is unchanged, derivatives are cut at each window start")
     t.add_argument("--aggregate", choices=["mean", "cvar", "softmax"], default="mean")
     t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")
     t.add_argument("--w-tv", type=float, default=1e-4, help="weight of the command total variation (chattering)")
@@ -724,6 +755,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm", help="volume: valve model of the fit")
     f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
     f.set_defaults(func=cmd_fit)
+    b = sub.add_parser("bench", help="throughput, compile time and gradient cost against NumPy and SciPy peers")
+    b.add_argument("--out", help="output directory (created; must be empty unless --force)")
+    b.add_argument("--force", action="store_true", help="replace the contents of a non-empty --out")
+    b.add_argument("--quick", action="store_true", help="small batches and horizons: the same protocol as a smoke test (about 4 min, mostly compilation)")
+    b.set_defaults(func=cmd_bench)
     return parser
 
 
@@ -731,6 +767,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        use_all_cores()
         if not getattr(args, "command", None):
             parser.print_help()
             return EXIT_USAGE

@@ -45,6 +45,10 @@ class SimConfig:
     smooth: use the smooth forms of the non-smooth parts (valve minimum pulse, saturations).
     measurement_delay: control periods between sampling θ and the controller seeing it.
     chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
+    gradient_window: control periods per truncated-gradient window (0: none). Values are
+      unchanged; derivatives (reverse and forward mode) are cut at every window start, so a
+      gradient sees only how a gain acts within a window, from the state the window starts in
+      (truncated backpropagation through time, for horizons whose full gradient explodes).
     """
 
     control_period: float = 5e-3
@@ -53,6 +57,7 @@ class SimConfig:
     smooth: bool = False
     measurement_delay: int = 1
     chunk: int = 100
+    gradient_window: int = 0
 
     def __post_init__(self):
         if not 1e-3 <= self.control_period <= 10e-3:
@@ -65,6 +70,8 @@ class SimConfig:
             raise ValueError(f"measurement_delay = {self.measurement_delay} is outside the allowed range [0, 100]")
         if not 1 <= self.chunk <= 100000:
             raise ValueError(f"chunk = {self.chunk} is outside the allowed range [1, 100000]")
+        if not 0 <= self.gradient_window <= 10**7:
+            raise ValueError(f"gradient_window = {self.gradient_window} is outside the allowed range [0, 10000000]")
 
 
 # ---- stages ---------------------------------------------------------------------------------

@@ -9,7 +9,8 @@ Divergence — a non-finite state, a pressure below vacuum or above 1.5 p_s, or 
 and the command is zero, so a batch member that diverges leaves the others untouched.
 
 For reverse-mode memory the scan runs over chunks of ``config.chunk`` periods, each wrapped in
-``jax.checkpoint``: the tape holds one state per chunk plus one chunk's intermediates.
+``jax.checkpoint``: the tape holds one state per chunk plus one chunk's intermediates. With
+``config.gradient_window`` the carry passes through ``stop_gradient`` at every window start.
 """
 
 from __future__ import annotations
@@ -112,6 +113,9 @@ def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: 
     )
 
     def one_period(c: _Carry, k):
+        if config.gradient_window:
+            cut = (k % config.gradient_window == 0) & (k > 0)
+            c = _where(cut, jax.lax.stop_gradient(c), c)
         t = k.astype(dtype) * period
         ka, kp = jax.random.split(jax.random.fold_in(key_run, k))
         sample = sensor_model.measure_angles(c.x.theta, t, ka, rig.sensors)

@@ -150,3 +150,8 @@ def test_sweep_command_writes_samples_summary_and_plots(tmp_path, capsys):
 def test_sweep_bad_input(tmp_path, capsys, extra, pattern):
     _fails(capsys, ["sweep", "--out", str(tmp_path / "o"), *extra], pattern)
     assert not (tmp_path / "o").exists()
+
+
+def test_tune_window_longer_than_the_rollout_is_refused(tmp_path, capsys):
+    _fails(capsys, ["tune", "--out", str(tmp_path / "t"), "--duration", "2", "--window", "5"], "--window 5.0: must lie in (0,")
+    assert not (tmp_path / "t").exists()

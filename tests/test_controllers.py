@@ -12,6 +12,20 @@ from pamjax import controllers as c
 from pamjax.controllers import poarc as P
 from pamjax.controllers.common import Measurement, project
 
+# ---- differential filter ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bandwidth,period", [(150.0, 5e-3), (40.0, 1e-3), (600.0, 1e-2)])
+def test_filter_closed_form_equals_matrix_exponential(bandwidth, period):
+    """The closed-form ZOH of the ζ = 1/√2 filter against expm of the augmented system [y, ẏ, θ]."""
+    w, zeta = bandwidth, 1.0 / np.sqrt(2.0)
+    a = jnp.array([[0.0, 1.0, 0.0], [-w * w, -2 * zeta * w, w * w], [0.0, 0.0, 0.0]])
+    phi = jax.scipy.linalg.expm(a * period)
+    ad, bd = c.common.filter_matrices(jnp.asarray(bandwidth), period)
+    np.testing.assert_allclose(ad, phi[:2, :2], rtol=1e-12, atol=1e-12 * w)
+    np.testing.assert_allclose(bd, phi[:2, 2], rtol=1e-12, atol=1e-12 * w)
+
+
 # ---- observer --------------------------------------------------------------------------------
 
 

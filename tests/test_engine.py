@@ -142,3 +142,24 @@ def test_pwm_is_differentiable_in_u(rig):
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-3)
     # more u always means more air: inlet opens longer, or exhaust shorter
     assert float(jac[0, 0]) > 0 and float(jac[1, 1]) > 0
+
+
+def test_gradient_window_cuts_derivatives_at_window_starts_only(quiet_rig):
+    """With 20-period windows: a sample inside the first window has the full gradient, a sample at
+    a window start has none, later samples see only their own window; values are unchanged."""
+    full, cut = SMOOTH, dataclasses.replace(SMOOTH, gradient_window=20)
+
+    def theta_at(kp, config, k):
+        tr = pj.simulate(pj.PID(), _pid(kp=kp), quiet_rig, STEP, duration=0.5, config=config, model=quiet_rig)
+        return jnp.sum(tr.theta[k]) * 1e3
+
+    kp = jnp.asarray(400.0)
+    grad = lambda config, k: float(jax.grad(theta_at)(kp, config, k))
+    assert float(theta_at(kp, cut, 55)) == float(theta_at(kp, full, 55))
+    np.testing.assert_allclose(grad(cut, 19), grad(full, 19), rtol=1e-12)
+    assert grad(full, 19) != 0.0
+    assert grad(cut, 40) == 0.0 and grad(full, 40) != 0.0
+    g_cut, g_full = grad(cut, 59), grad(full, 59)
+    assert g_cut != 0.0 and abs(g_cut - g_full) > 1e-3 * abs(g_full)
+    # forward mode truncates the same way
+    np.testing.assert_allclose(float(jax.jacfwd(theta_at)(kp, cut, 59)), g_cut, rtol=1e-10)

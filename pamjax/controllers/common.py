@@ -46,14 +46,24 @@ def filter_init(theta) -> FilterState:
     return FilterState(theta, jnp.zeros_like(theta))
 
 
-def _filter_matrices(bandwidth, period):
-    """Exact ZOH discretisation of ÿ = ω²(θ − y) − 2ζω ẏ (ζ = 1/√2), via a 3×3 matrix exponential."""
+def filter_matrices(bandwidth, period):
+    """Exact ZOH discretisation of ÿ = ω²(θ − y) − 2ζω ẏ with ζ = 1/√2: (A_d (2, 2), b_d (2,)).
+
+    In closed form rather than by ``expm`` (which lowers to a LAPACK solve that XLA cannot fuse,
+    once per control step): with e = y − θ held, ë + 2σ ė + ω² e = 0, σ = ω_d = ω/√2, so
+    e(T) = e^{−σT}[(c + σ s/ω_d) e0 + (s/ω_d) ė0] and ė(T) = e^{−σT}[−(ω² s/ω_d) e0 + (c − σ s/ω_d) ė0]
+    (c, s = cos, sin of ω_d T); then b_d = (1 − A_d[0, 0], −A_d[1, 0]). The tests check it
+    against ``jax.scipy.linalg.expm`` of the augmented 3×3 system.
+    """
     w = bandwidth
-    zeta = 1.0 / jnp.sqrt(2.0)
-    zero = jnp.zeros_like(w)
-    a = jnp.array([[zero, 1.0 + zero, zero], [-(w**2), -2.0 * zeta * w, w**2], [zero, zero, zero]])
-    phi = jax.scipy.linalg.expm(a * period)
-    return phi[:2, :2], phi[:2, 2]
+    sigma = w / jnp.sqrt(2.0)
+    decay = jnp.exp(-sigma * period)
+    c, s = jnp.cos(sigma * period), jnp.sin(sigma * period)
+    a00 = decay * (c + s)
+    a01 = decay * s / sigma
+    a10 = -decay * w**2 * s / sigma
+    a11 = decay * (c - s)
+    return jnp.stack([jnp.stack([a00, a01]), jnp.stack([a10, a11])]), jnp.stack([1.0 - a00, -a10])
 
 
 def filter_update(state: FilterState, theta, bandwidth, period):
@@ -62,7 +72,7 @@ def filter_update(state: FilterState, theta, bandwidth, period):
     The outputs belong to the *current* sample: the state is first corrected towards the new
     measurement, so the derivative estimate lags by the filter's group delay only.
     """
-    ad, bd = _filter_matrices(bandwidth, period)
+    ad, bd = filter_matrices(bandwidth, period)
     zeta = 1.0 / jnp.sqrt(2.0)
     stacked = jnp.stack([state.y, state.y_dot])  # (2, 2): rows y, y_dot; columns axes
     new = matmul(ad, stacked) + bd[:, None] * theta[None, :]

@@ -1,0 +1,89 @@
+"""The benchmark's peers are the same closed loop, and the merged integration grid is exact."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pamjax as pj
+from pamjax import numpy_closed_loop as ncl
+from pamjax import plant
+from pamjax.cli import main
+from pamjax.controllers import POARC, default_poarc_gains
+from pamjax.simulate import initial_state
+
+PEER_RTOL = 1e-8  # NumPy vs JAX closed loop: same arithmetic up to rounding, over 100 periods
+
+
+def _start(rig, ref):
+    x0 = initial_state(rig, jnp.full(3, 3e5), ref.posture(0.0))
+    return np.asarray(x0.theta)
+
+
+def test_numpy_closed_loop_equals_jax_rollout(rig):
+    """Sample by sample, with angle quantization on (noise off: the two draw different numbers)."""
+    rig = pj.with_overrides(rig, {"sensors.angle_noise": 0.0})
+    ref, gains = pj.paper_sine(), default_poarc_gains()
+    trace = pj.simulate(POARC(), gains, rig, ref, duration=0.5)
+    theta0 = np.tile(_start(rig, ref), (2, 1))
+    theta, p, u = ncl.rollout(gains, rig, rig, ref, theta0, np.full((2, 3), 3e5), 100)
+    for b in range(2):
+        np.testing.assert_allclose(u[:, b], trace.u, rtol=PEER_RTOL, atol=PEER_RTOL)
+        np.testing.assert_allclose(theta[:, b], trace.theta, rtol=PEER_RTOL, atol=1e-14)
+        np.testing.assert_allclose(p[:, b], trace.p, rtol=PEER_RTOL)
+    assert np.max(np.abs(trace.u)) > 0.05  # the loop is doing something
+
+
+def test_scipy_peer_agrees_with_rk4(quiet_rig):
+    """solve_ivp (RK45, rtol 1e-8) between samples equals a fine-step RK4 on the merged grid, and
+    the default 4 substeps stay within 1 % of the angle sensor's quantum of both."""
+    ref, gains = pj.paper_sine(), default_poarc_gains()
+    theta0 = _start(quiet_rig, ref)
+    run = lambda n: ncl.rollout(gains, quiet_rig, quiet_rig, ref, theta0[None], np.full((1, 3), 3e5), 8, substeps=n)[0][:, 0]
+    theta_ivp, nfev = ncl.scipy_rollout(gains, quiet_rig, quiet_rig, ref, theta0, np.full(3, 3e5), 8, rtol=1e-8)
+    assert np.max(np.abs(theta_ivp - theta0)) > 1e-4  # it moved
+    np.testing.assert_allclose(theta_ivp, run(64), rtol=0, atol=1e-9)
+    quantum = pj.nominal_rig().sensors.angle_quantum
+    np.testing.assert_allclose(theta_ivp, run(4), rtol=0, atol=0.01 * quantum)
+    assert nfev > 8
+
+
+def test_merged_grid_is_fourth_order_through_valve_switches(quiet_rig):
+    """Switching instants are grid points, so one PWM period converges at order 4 in the step.
+
+    (Cutting a fixed grid at the switches only by opening fractions would drop the order to 1.)
+    """
+    x = plant.PlantState(jnp.array([0.02, -0.01]), jnp.array([0.3, -0.2]), jnp.array([2.5e5, 3.5e5, 3e5]))
+    u = jnp.array([0.63, -0.41, 0.27])  # three different closing times inside the period
+    run = jax.jit(lambda n: plant.step_period(quiet_rig, x, u, pj.SimConfig(substeps=n)), static_argnums=0)
+    fine = run(512)
+    ns = np.array([8, 16, 32])  # 4 (1.25 ms) is pre-asymptotic: near the stability limit of the friction
+    errs = [float(jnp.max(jnp.abs(run(int(n)).p - fine.p) / jnp.abs(fine.p - x.p))) for n in ns]
+    lengths, _, _ = plant.segments(u, quiet_rig, pj.SimConfig())
+    assert lengths.shape == (8,) and float(lengths.max()) <= 5e-3 / 4 + 1e-15
+    np.testing.assert_allclose(float(lengths.sum()), 5e-3, rtol=1e-14)
+    slope = np.polyfit(np.log(1.0 / ns), np.log(errs), 1)[0]
+    assert 3.5 < slope < 4.5, (slope, errs)
+
+
+def test_bench_requires_out(capsys):
+    assert main(["bench"]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_quick_writes_the_report(tmp_path):
+    out = tmp_path / "bench"
+    assert main(["bench", "--quick", "--out", str(out)]) == 0
+    result = json.loads((out / "bench.json").read_text())
+    assert {"machine", "rollout", "scipy_steps_per_s", "compile_s", "grad", "flops_per_step", "peak_fraction"} <= set(result)
+    assert {(r["batch"], r["dtype"]) for r in result["rollout"]} == {(1, "float64"), (64, "float64"), (1, "float32"), (64, "float32")}
+    for row in result["rollout"]:
+        assert row["jax_steps_per_s"] > 0 and row["numpy_steps_per_s"] > 0
+        assert row["speedup"] == pytest.approx(row["jax_steps_per_s"] / row["numpy_steps_per_s"])
+    g = result["grad"]
+    assert g["reverse_over_forward"] == pytest.approx(g["reverse_s"] / g["objective_s"])
+    assert len(result["compile_vs_horizon"]) == 2
+    assert "| batch |" in (out / "bench.md").read_text()
