@@ -6,7 +6,10 @@ simulate, metrics, uncertainty, logs). Tuning and fitting live in the ``tuning``
 """
 
 from . import controllers, dynamics, kinematics, metrics, muscle, params, plant, pneumatics, reference, sensors
-from .controllers import PID, Measurement, OpenLoop, OpenLoopGains, PIDGains, default_pid_gains
+from .controllers import (
+    ARC, PID, POARC, SMC, Measurement, OpenLoop, OpenLoopGains, PIDGains, POARCGains, default_arc_gains,
+    default_pid_gains, default_poarc_gains, default_smc_gains,
+)
 from .metrics import metrics as compute_metrics
 from .params import ParameterError, Rig, nominal_rig, with_overrides
 from .plant import PlantState, SimConfig
@@ -15,6 +18,7 @@ from .simulate import Trace, simulate
 from . import logs, uncertainty  # noqa: E402  (they build on the names above)
 
 __all__ = [
+    "ARC", "POARC", "POARCGains", "SMC", "default_arc_gains", "default_poarc_gains", "default_smc_gains",
     "PID", "Measurement", "OpenLoop", "OpenLoopGains", "PIDGains", "ParameterError", "PlantState", "Rig",
     "Samples", "SimConfig", "Sinusoid", "SmoothStep", "Trace", "compute_metrics", "default_pid_gains",
     "nominal_rig", "paper_sine", "paper_step", "simulate", "with_overrides",
