@@ -635,6 +635,7 @@ def cmd_tune(args):
         "selected": res["selected"],
         "tuned": list(names), "mode": args.mode, "gradient_window_s": args.window, "aggregate": args.aggregate, "box_factor": args.box,
     }
+    report["goal"] = _goal_statement(report, before, after)
     tmp = out / ".gains.json.tmp"
     write_json(tmp, T.gains_to_json(res["gains"]))
     os.replace(tmp, out / "gains.json")
@@ -650,6 +651,21 @@ def cmd_tune(args):
     print(f"held-out exact-path mean cost {before['cost_mean']:.5g} → {after['cost_mean']:.5g} "
           f"({100 * (report['improvement'] or 0):+.1f} % lower)" )
     print(f"wrote {out}/gains.json, history.csv, report.json, tuning.png")
+
+
+def _goal_statement(report: dict, before: dict, after: dict) -> dict:
+    """The tuning issue's goal (≥ 30 % lower held-out cost, p95 L2[e] not raised) and, if missed, why."""
+    imp = report["improvement"]
+    p95_ok = all(a <= b for a, b in zip(after["L2_deg_p95"], before["L2_deg_p95"]))
+    out = {"cost_30_percent_lower": bool(imp is not None and imp >= 0.3), "p95_L2_not_raised": p95_ok}
+    if not out["cost_30_percent_lower"]:
+        bb, ba = report["breakdown"]["before"], report["breakdown"]["after"]
+        change = lambda k: f"{100 * (ba[k] / bb[k] - 1):+.0f} %" if bb[k] else "n/a"
+        out["why_not"] = (f"the objective fell by {100 * (imp or 0):.1f} %: its tracking-and-pressure part changed by "
+                          f"{change('tracking_and_pressure')} and its chattering penalty (w_tv · TV(u)/s) by "
+                          f"{change('chattering_penalty')}; the tuner trades one against the other, so the sum "
+                          "falls less than the tracking error does")
+    return out
 
 
 def _strip(v: dict) -> dict:

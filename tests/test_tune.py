@@ -85,13 +85,17 @@ def test_user_objective_plugs_in(tmp_path):
 def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys):
     out = tmp_path / "t"
     argv = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "2", "--batch", "2", "--duration", "0.3",
-            "--reference", "step", "--validate", "2", "--no-paper-check", "--select-every", "0", "--out", str(out)]
+            "--reference", "step", "--validate", "2", "--no-paper-check", "--select-every", "0", "--window", "0.1",
+            "--out", str(out)]
     assert main(argv) == 0, capsys.readouterr().err
     assert {"gains.json", "history.csv", "report.json", "tuning.png", "checkpoint.npz"} <= {p.name for p in out.iterdir()}
     rep = json.loads((out / "report.json").read_text())
     assert {"before", "after", "n_rollouts", "validation"} <= set(rep) and rep["n_rollouts"] == 4
     assert rep["validation"]["n"] == 2 and "exact" in rep["validation"]["mode"]
     assert np.isfinite(rep["before"]["cost"]) and np.isfinite(rep["after"]["cost"])
+    assert rep["gradient_window_s"] == 0.1
+    assert rep["goal"]["cost_30_percent_lower"] == (rep["improvement"] >= 0.3)
+    assert ("why_not" in rep["goal"]) != rep["goal"]["cost_30_percent_lower"]
     sim = tmp_path / "sim"
     assert main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)]) == 0
     assert main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
