@@ -4,8 +4,8 @@ Why not ``@``: XLA on CPU lowers every ``dot`` to a separate kernel (and ``linal
 to LAPACK custom calls), none of which fuse with the surrounding elementwise code. Under ``vmap``
 over thousands of rigs that turns the plant derivative into dozens of small kernels that each
 read and write the whole batch. Broadcast-multiply-and-sum is the same arithmetic but fuses into
-one loop over the batch; on the 2-core benchmark machine this made a closed-loop control step
-several times cheaper (BENCHMARKS.md).
+one loop over the batch; on the 2-core benchmark machine this and the closed-form solves cut
+the batched plant period from 52.6 to 36.3 µs per rig (BENCHMARKS.md, "What was fixed").
 """
 
 from __future__ import annotations

@@ -156,7 +156,9 @@ def test_worst_case_is_at_least_as_bad_as_a_random_sweep(key):
                 {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.3},
                 {"path": "valve.t_on", "dist": "uniform", "lo": 0.5e-3, "hi": 2e-3})
     cfg = pj.SimConfig(valve_mode="average")
-    ref = pj.paper_step()
+    # a step inside the 1 s horizon (the paper's step starts at 1 s: before it the PID holds the
+    # symmetric equilibrium exactly and every cost is rounding noise, ~1e-24 deg²)
+    ref = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.3)
     res = unc.sweep(PID, pj.default_pid_gains(), uset, ref, n=256, key=key, duration=1.0, config=cfg, chunk=128,
                     progress=False)
     wc = unc.worst_case(PID, pj.default_pid_gains(), uset, ref, 1.0, cfg, key=key, starts=3, steps=10, progress=False)
