@@ -9,7 +9,10 @@ Divergence — a non-finite state, a pressure below vacuum or above 1.5 p_s, or 
 and the command is zero, so a batch member that diverges leaves the others untouched.
 
 For reverse-mode memory the scan runs over chunks of ``config.chunk`` periods, each wrapped in
-``jax.checkpoint``: the tape holds one state per chunk plus one chunk's intermediates. With
+``jax.checkpoint``, and each period inside a chunk is checkpointed again: the tape holds one
+state per chunk, the backward pass of a chunk one state per period plus one period's
+intermediates (measured at batch 16 × 5 s: XLA peak 158 MB → 2 MB, and 18 % faster, since the
+residuals of a whole chunk no longer stream through memory; BENCHMARKS.md). With
 ``config.gradient_window`` the carry passes through ``stop_gradient`` at every window start.
 """
 
@@ -151,7 +154,7 @@ def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: 
 
     @jax.checkpoint
     def chunk(c, ks):
-        return jax.lax.scan(one_period, c, ks)
+        return jax.lax.scan(jax.checkpoint(one_period), c, ks)
 
     n_chunks, rest = divmod(steps, config.chunk)
     ks = jnp.arange(steps)
