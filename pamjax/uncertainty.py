@@ -451,6 +451,22 @@ def sweep(
             "steps": n_periods(duration, config), "computed": computed}
 
 
+def shard_batch(tree, devices: Sequence | None = None):
+    """Shard the leading (batch) axis of every leaf over ``devices`` (default all), when it divides.
+
+    A batch that does not divide evenly is returned as is (one device); callers that need every
+    device pad, as :func:`sweep` does.
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    leaves = jax.tree_util.tree_leaves(tree)
+    n = leaves[0].shape[0] if leaves and np.ndim(leaves[0]) else 0
+    if len(devices) < 2 or n == 0 or n % len(devices):
+        return tree
+    sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)),
+                                          jax.sharding.PartitionSpec("batch"))
+    return jax.device_put(tree, sharding)
+
+
 def checkpoint_signature(**settings) -> str:
     """A stable text naming the sweep (settings that change its numbers), stored beside its chunks."""
     return json.dumps({k: (v if isinstance(v, (int, float, str, bool, type(None), list)) else repr(v))

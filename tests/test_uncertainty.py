@@ -123,6 +123,9 @@ def test_four_host_devices_give_the_same_numbers(key, tmp_path):
         sys.path.insert(0, "tests")
         import test_uncertainty as t
         assert len(jax.devices()) == 4, jax.devices()
+        from pamjax import uncertainty as unc
+        assert len(unc.shard_batch(jax.numpy.arange(8.0)).sharding.device_set) == 4
+        assert len(unc.shard_batch(jax.numpy.arange(6.0)).sharding.device_set) == 1  # 6 does not divide by 4
         r = t._small_sweep(jax.random.PRNGKey(1234), n=6, chunk=4)
         print(json.dumps({k: r["metrics"][k].tolist() for k in ("cost_deg2", "L2_deg")}))
         """

@@ -156,7 +156,7 @@ def minibatch(setup: TuneSetup, key, step: int, n: int | None = None):
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     rigs, _ = unc.sample(setup.uset, k_rig, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(k_noise, i))(jnp.arange(n))
-    return rigs, keys
+    return unc.shard_batch((rigs, keys))  # over every XLA device (one per core from the CLI)
 
 
 _VG_CACHE: dict[int, tuple] = {}
@@ -304,6 +304,7 @@ def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimCon
     else:
         rigs, _ = unc.sample(setup.uset, key, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
+    rigs, keys = unc.shard_batch((rigs, keys))
     costs, m = _validator(setup, config)(gains, rigs, keys)
     costs = np.asarray(costs)
     l2 = np.asarray(m["L2_deg"])
