@@ -3,14 +3,16 @@
 For a chaotic or marginally stable loop the gradient of a long-horizon cost explodes with the
 horizon while the cost stays bounded; for the POARC on the nominal rig it should stay bounded.
 This prints and plots |∂J/∂log θ| for horizons of 1–20 s (smooth path, 4 rigs of the default
-set). To check a gradient against finite differences use ``pamjax tune --check-grad``.
+set), and the same with truncated gradient windows of ``--window`` seconds (``pamjax tune
+--window``). To check a gradient against finite differences use ``pamjax tune --check-grad``.
 
-    python -m experiments.gradient_horizon --out results/gradient_horizon
+    python -m experiments.gradient_horizon --out results/gradient_horizon [--window 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -31,6 +33,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results/gradient_horizon")
     ap.add_argument("--horizons", default="1,2,5,10,20")
+    ap.add_argument("--window", type=float, default=1.0, help="truncated-gradient window (s) for the second curve")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -41,8 +44,12 @@ def main(argv=None):
         x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, names)))
         rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
         cost, grad = T.value_and_grad_fn(setup)(x, rigs, keys)
+        windowed = dataclasses.replace(setup, grad_config=dataclasses.replace(
+            setup.grad_config, gradient_window=int(round(a.window / setup.grad_config.control_period))))
+        _, grad_w = T.value_and_grad_fn(windowed)(x, rigs, keys)
         rows.append({"horizon_s": h, "cost": float(cost), "grad_norm": float(jnp.linalg.norm(grad)),
-                     "grad_norm_over_cost": float(jnp.linalg.norm(grad) / cost)})
+                     "grad_norm_over_cost": float(jnp.linalg.norm(grad) / cost),
+                     "windowed_grad_norm_over_cost": float(jnp.linalg.norm(grad_w) / cost)})
         print(rows[-1])
     (out / "gradient_horizon.json").write_text(json.dumps({"horizons": rows}, indent=2))
     import matplotlib
@@ -51,7 +58,10 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.loglog([r["horizon_s"] for r in rows], [r["grad_norm_over_cost"] for r in rows], "o-")
+    hs = [r["horizon_s"] for r in rows]
+    ax.loglog(hs, [r["grad_norm_over_cost"] for r in rows], "o-", label="full gradient")
+    ax.loglog(hs, [r["windowed_grad_norm_over_cost"] for r in rows], "s--", label=f"windows of {a.window:g} s")
+    ax.legend()
     ax.set_xlabel("horizon (s)"), ax.set_ylabel("|∇J| / J (per log-gain)")
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()

@@ -661,10 +661,13 @@ def _goal_statement(report: dict, before: dict, after: dict) -> dict:
     if not out["cost_30_percent_lower"]:
         bb, ba = report["breakdown"]["before"], report["breakdown"]["after"]
         change = lambda k: f"{100 * (ba[k] / bb[k] - 1):+.0f} %" if bb[k] else "n/a"
-        out["why_not"] = (f"the objective fell by {100 * (imp or 0):.1f} %: its tracking-and-pressure part changed by "
-                          f"{change('tracking_and_pressure')} and its chattering penalty (w_tv · TV(u)/s) by "
-                          f"{change('chattering_penalty')}; the tuner trades one against the other, so the sum "
-                          "falls less than the tracking error does")
+        total = bb["tracking_and_pressure"] + bb["chattering_penalty"]
+        share = 100 * bb["tracking_and_pressure"] / total if total else float("nan")
+        out["why_not"] = (f"the objective fell by {100 * (imp or 0):.1f} %. It is the sum of a tracking-and-pressure "
+                          f"part ({share:.0f} % of it before tuning), which changed by "
+                          f"{change('tracking_and_pressure')}, and the chattering penalty w_tv · TV(u)/s "
+                          f"({100 - share:.0f} %), which changed by {change('chattering_penalty')}; a 30 % drop "
+                          "needs their share-weighted changes to reach −30 %")
     return out
 
 

@@ -156,7 +156,10 @@ def minibatch(setup: TuneSetup, key, step: int, n: int | None = None):
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     rigs, _ = unc.sample(setup.uset, k_rig, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(k_noise, i))(jnp.arange(n))
-    return unc.shard_batch((rigs, keys))  # over every XLA device (one per core from the CLI)
+    # not sharded: with the batch split over two XLA host devices the reverse pass got 2.2× slower
+    # (the gains' cotangent is reduced across devices inside the backward loop); validation,
+    # forward only, is sharded
+    return rigs, keys
 
 
 _VG_CACHE: dict[int, tuple] = {}
