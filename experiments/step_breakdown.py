@@ -8,12 +8,12 @@ only close to the full step (the full step also stores the trace and checks dive
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
+from pamjax.cli import use_all_cores
+
+use_all_cores()  # before JAX creates its backend, as the pamjax command does
 
 import jax  # noqa: E402
 

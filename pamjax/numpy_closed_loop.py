@@ -245,15 +245,19 @@ class NumpyPOARC:
 # ---- plant period and the loop --------------------------------------------------------------
 
 
+def valve_timing(u, period: float, valve):
+    """(t_on, closing times, inlet share) of one PWM period, as :func:`pamjax.pneumatics.valve_timing`."""
+    pulse = np.abs(u) * period
+    end = np.minimum(pulse + valve.t_off, period)
+    t_on = min(max(valve.t_on, 0.0), period)
+    close = np.clip(np.where(pulse > valve.t_on, np.maximum(end, valve.t_on), valve.t_on), t_on, period)
+    return t_on, close, (u > 0).astype(float)
+
+
 def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int):
     """One control period of the plant under held commands u (B, 3): RK4 on the merged grid."""
-    v = rig.valve
     b = u.shape[0]
-    pulse = np.abs(u) * period
-    end = np.minimum(pulse + v.t_off, period)
-    t_on = min(max(v.t_on, 0.0), period)
-    close = np.clip(np.where(pulse > v.t_on, np.maximum(end, v.t_on), v.t_on), t_on, period)
-    inlet = (u > 0).astype(float)
+    t_on, close, inlet = valve_timing(u, period, rig.valve)
     grid = np.broadcast_to(np.arange(substeps + 1) * (period / substeps), (b, substeps + 1))
     bounds = np.sort(np.concatenate([grid, np.full((b, 1), t_on), close], 1), 1)
     for j in range(bounds.shape[1] - 1):
@@ -330,13 +334,11 @@ def scipy_rollout(gains, rig, model, reference, theta0, p0, steps: int, *, perio
         u, state = ctrl.step(state, k * period, buffer[0])
         u = u[0]
         out.append(x[:2].copy())
-        pulse = np.abs(u) * period
-        close = np.where(pulse > v.t_on, np.maximum(np.minimum(pulse + v.t_off, period), v.t_on), v.t_on)
-        inlet = (u > 0).astype(float)
-        cuts = np.unique(np.clip(np.concatenate([[0.0, v.t_on], close, [period]]), 0.0, period))
+        t_on, close, inlet = valve_timing(u, period, v)
+        cuts = np.unique(np.concatenate([[0.0, t_on], close, [period]]))
         for a, b in zip(cuts[:-1], cuts[1:]):
             mid = 0.5 * (a + b)
-            open_ = ((mid > v.t_on) & (mid < close)).astype(float)[None]
+            open_ = ((mid > t_on) & (mid < close)).astype(float)[None]
 
             def rhs(_, y, oi=open_ * inlet, oo=open_ * (1 - inlet)):
                 th, thd, pp = npr.derivative(rig, y[None, :2], y[None, 2:4], y[None, 4:], oi, oo)
