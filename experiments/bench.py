@@ -233,7 +233,7 @@ def single_rollout_s(plan: Plan) -> float:
 
 
 def _objective(batch: int, seconds: float):
-    """J(log-gains) = mean tracking cost of ``batch`` rigs on the smooth path; returns (J, x0, args)."""
+    """J(log-gains) = mean tracking cost of ``batch`` rigs on the smooth path; returns (J, log-gains x0)."""
     config = SimConfig(smooth=True)
     loop = _loop_fn(int(round(seconds / 5e-3)), config)
     rigs, model, gains, keys, p0 = _setup(batch, jnp.float64)
@@ -275,8 +275,6 @@ def gradient_cost(plan: Plan, log) -> dict:
         log(f"  {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s, XLA peak {result[f'{name}_peak_mb']:.1f} MB)")
     result["reverse_over_forward"] = times["reverse"] / times["objective"]
     result["forward_over_forward"] = times["forward"] / times["objective"]
-    result["reverse_peak_mb"] = result["reverse_peak_mb"]
-    result["forward_peak_mb"] = result["forward_peak_mb"]
     return result
 
 

@@ -160,6 +160,23 @@ def check_out(out: str, force: bool) -> Path:
     return path
 
 
+def out_dir(args, resume_marker: str | None = None, missing=None) -> Path:
+    """The checked ``--out`` folder of a subcommand.
+
+    Without ``--resume`` it must be new or empty (or ``--force``); with it, ``resume_marker``
+    (a path inside the folder) must exist, else ``missing(out, marker)`` is the error message.
+    """
+    if not args.out:
+        raise UsageError("--out DIR is required")
+    out = Path(args.out)
+    if resume_marker is not None and args.resume:
+        marker = out / resume_marker
+        if not marker.exists():
+            raise UsageError(missing(out, marker))
+        return out
+    return check_out(args.out, args.force)
+
+
 @contextlib.contextmanager
 def staged_output(path: Path):
     """Yield a temporary folder; move it to ``path`` only if the block finishes."""
@@ -205,9 +222,7 @@ def use_all_cores() -> None:
 
 
 def cmd_bench(args):
-    if not args.out:
-        raise UsageError("--out DIR is required")
-    out = check_out(args.out, args.force)
+    out = out_dir(args)
     _setup_jax()
     from experiments import bench
 
@@ -308,7 +323,7 @@ def run_simulation(args, out_tmp: Path, log=print):
 
 
 def cmd_simulate(args):
-    out = check_out(args.out, args.force)
+    out = out_dir(args)
     with staged_output(out) as tmp:
         run_simulation(args, tmp)
     print(f"wrote {out}/trace.csv, metrics.json, trace.png")
@@ -337,15 +352,9 @@ def cmd_reproduce(args):
 
 
 def cmd_sweep(args):
-    if not args.out:
-        raise UsageError("--out DIR is required")
-    out = Path(args.out)
+    out = out_dir(args, ".partial/signature.json",
+                  lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)")
     partial = out / ".partial"
-    if args.resume:
-        if not (partial / "signature.json").exists():
-            raise UsageError(f"--resume: no interrupted sweep in {out} ({partial}/signature.json missing)")
-    else:
-        check_out(args.out, args.force)
     jax = _setup_jax()
     import csv
 
@@ -454,9 +463,7 @@ def cmd_sweep(args):
 
 
 def cmd_fit(args):
-    if not args.out:
-        raise UsageError("--out DIR is required")
-    out = check_out(args.out, args.force)
+    out = out_dir(args)
     _setup_jax()
     from tuning import fit as fitting
 
@@ -539,17 +546,10 @@ def rig_over_floats(overrides: dict) -> dict:
 
 
 def cmd_tune(args):
-    if not args.out:
-        raise UsageError("--out DIR is required")
-    out = Path(args.out)
+    out = out_dir(args, "checkpoint.npz", lambda _, marker: f"--resume: no checkpoint at {marker}")
     ckpt = out / "checkpoint.npz"
-    if args.resume:
-        if not ckpt.exists():
-            raise UsageError(f"--resume: no checkpoint at {ckpt}")
-    else:
-        check_out(args.out, args.force)
-        if out.exists() and args.force:
-            shutil.rmtree(out)
+    if not args.resume and out.exists() and args.force:
+        shutil.rmtree(out)
     jax = _setup_jax()
     import csv
 
@@ -790,8 +790,6 @@ def main(argv=None) -> int:
         if not getattr(args, "command", None):
             parser.print_help()
             return EXIT_USAGE
-        if args.command == "simulate" and not args.out:
-            raise UsageError("--out DIR is required")
         args.func(args)
     except UsageError as e:
         print(f"pamjax: error: {e}", file=sys.stderr)
