@@ -11,16 +11,16 @@ and moved into place only when complete.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import math
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from . import outdir
 
 EXIT_USAGE = 2
 
@@ -152,19 +152,18 @@ def build_rig(overrides: dict):
 
 
 def check_out(out: str, force: bool) -> Path:
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a directory")
-    if path.is_dir() and any(path.iterdir()) and not force:
-        raise UsageError(f"--out {out}: directory is not empty (use --force to replace its contents)")
-    return path
+    try:
+        return outdir.check_out(out, force)
+    except outdir.OutDirError as e:
+        raise UsageError(str(e)) from None
 
 
 def out_dir(args, resume_marker: str | None = None, missing=None) -> Path:
-    """The checked ``--out`` folder of a subcommand.
+    """The checked ``--out`` folder of a subcommand (:mod:`pamjax.outdir`); touches nothing.
 
-    Without ``--resume`` it must be new or empty (or ``--force``); with it, ``resume_marker``
-    (a path inside the folder) must exist, else ``missing(out, marker)`` is the error message.
+    Without ``--resume`` it must be new or empty (or ``--force`` over pamjax's own outputs);
+    with it, ``resume_marker`` (a path inside the folder) must exist, else
+    ``missing(out, marker)`` is the error message.
     """
     if not args.out:
         raise UsageError("--out DIR is required")
@@ -173,24 +172,11 @@ def out_dir(args, resume_marker: str | None = None, missing=None) -> Path:
         marker = out / resume_marker
         if not marker.exists():
             raise UsageError(missing(out, marker))
-        return out
+        return check_out(args.out, True)
     return check_out(args.out, args.force)
 
 
-@contextlib.contextmanager
-def staged_output(path: Path):
-    """Yield a temporary folder; move it to ``path`` only if the block finishes."""
-    parent = path.resolve().parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if path.exists():
-        shutil.rmtree(path)
-    os.replace(tmp, path)
+staged_output = outdir.staged_output
 
 
 def write_json(path: Path, obj) -> None:
@@ -391,10 +377,10 @@ def cmd_sweep(args):
     if args.resume:
         if (partial / "signature.json").read_text() != signature:
             raise UsageError(f"--resume: {out} holds a different sweep (other --n, --chunk, --seed, set or settings)")
-    else:
-        if out.exists():
-            shutil.rmtree(out)
-        partial.mkdir(parents=True)
+    else:  # a fresh sweep: drop the checkpoint of an earlier one (pamjax's own state), keep its outputs until ours are done
+        if partial.exists():
+            shutil.rmtree(partial)
+        outdir.make_dirs(partial)
         (partial / "signature.json").write_text(signature)
     print(f"sweep: {args.n} rigs × {args.duration:g} s, {args.controller}, {config.valve_mode} valves, "
           f"{len(uset.params)} uncertain parameters, {len(jax.devices())} device(s)", file=sys.stderr)
@@ -418,7 +404,7 @@ def cmd_sweep(args):
         "rank_correlation_with_cost": {k: (v if math.isfinite(v) else None) for k, v in rank.items()},
         "mismatch": uset.mismatch,
     }
-    with staged_output(out / ".final") as tmp:
+    with staged_output(out) as tmp:  # replaces the old outputs and drops the checkpoint
         if args.worst_case or args.sensitivity:
             cfg_g = dataclasses.replace(config, valve_mode="average", smooth=True)
             sens = unc.sensitivity(ctrl, gains, uset, reference, args.duration, cfg_g, base)
@@ -453,10 +439,6 @@ def cmd_sweep(args):
                             int(diverged[i]), repr(float(res["metrics"]["diverged_time_s"][i]))])
         write_json(tmp / "summary.json", _json_clean(summary))
         plot_sweep(cols, res["values"], uset.paths, diverged, tmp, rank)
-    for f in (out / ".final").iterdir():  # all files complete: move them into place, drop the checkpoint
-        os.replace(f, out / f.name)
-    (out / ".final").rmdir()
-    shutil.rmtree(partial)
     print(f"{args.n} rollouts in {res['seconds']:.1f} s ({res['rollouts_per_s']:.1f}/s), {int(diverged.sum())} diverged"
           + (f", yield {summary['yield']:.3f}" if specs else ""))
     print(f"wrote {out}/samples.csv, summary.json, histograms.png, metric_vs_params.png, sensitivity_ranking.png")
@@ -548,8 +530,6 @@ def rig_over_floats(overrides: dict) -> dict:
 def cmd_tune(args):
     out = out_dir(args, "checkpoint.npz", lambda _, marker: f"--resume: no checkpoint at {marker}")
     ckpt = out / "checkpoint.npz"
-    if not args.resume and out.exists() and args.force:
-        shutil.rmtree(out)
     jax = _setup_jax()
     import csv
 
@@ -593,7 +573,10 @@ def cmd_tune(args):
                             exact, valve_mode="average", smooth=True,
                             gradient_window=0 if args.window is None else n_periods(args.window, exact)))
     key = jax.random.PRNGKey(args.seed)
-    out.mkdir(parents=True, exist_ok=True)
+    if not args.resume and ckpt.exists():  # a fresh run: the old checkpoint (pamjax's own) would be resumed by nobody
+        ckpt.unlink()
+    outdir.make_dirs(out)
+    rows = None
     if args.check_grad:
         # adaptation rates barely move the cost: a larger step lifts their difference above rounding
         steps = [1e-2 if n.startswith("gamma") else 3e-4 for n in names for _ in range(np.asarray(getattr(gains, n)).size)]
@@ -601,7 +584,6 @@ def cmd_tune(args):
         for r in rows:
             print(f"coordinate {r['index']}: autodiff {r['autodiff']:+.6e}  finite difference {r['finite_difference']:+.6e}"
                   f"  rel. error {r['rel_error']:.2e}")
-        write_json(out / "grad_check.json", _json_clean(rows))
     print(f"tuning {', '.join(names)} of {args.controller}: {args.steps} steps × {args.batch} rigs × {args.duration:g} s "
           f"({args.mode} mode)", file=sys.stderr)
     res = T.tune(setup, steps=args.steps, key=key, lr=args.lr, schedule=args.schedule, box=args.box,
@@ -636,18 +618,20 @@ def cmd_tune(args):
         "tuned": list(names), "mode": args.mode, "gradient_window_s": args.window, "aggregate": args.aggregate, "box_factor": args.box,
     }
     report["goal"] = _goal_statement(report, before, after)
-    tmp = out / ".gains.json.tmp"
-    write_json(tmp, T.gains_to_json(res["gains"]))
-    os.replace(tmp, out / "gains.json")
-    write_json(out / "report.json", _json_clean(report))
-    with open(out / "history.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        flat_names = [f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n for n in names
-                      for i in range(np.asarray(getattr(gains, n)).size)]
-        w.writerow(["step", "cost", "grad_norm", *flat_names, "selection_cost"])
-        for h in res["history"]:
-            w.writerow([int(h[0]), repr(h[1]), repr(h[2]), *(repr(float(np.exp(v))) for v in h[3:-1]), repr(h[-1])])
-    plot_tuning(out, res["history"], before["costs"], after["costs"])
+    with staged_output(out, keep=("checkpoint.npz",)) as tmp:  # the checkpoint stays: --resume can extend the run
+        write_json(tmp / "gains.json", T.gains_to_json(res["gains"]))
+        write_json(tmp / "report.json", _json_clean(report))
+        if rows is not None:
+            write_json(tmp / "grad_check.json", _json_clean(rows))
+        with open(tmp / "history.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            flat_names = [f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n for n in names
+                          for i in range(np.asarray(getattr(gains, n)).size)]
+            w.writerow(["step", "cost", "grad_norm", *flat_names, "selection_cost"])
+            for h in res["history"]:
+                w.writerow([int(h[0]), repr(float(h[1])), repr(float(h[2])), *(repr(float(np.exp(v))) for v in h[3:-1]),
+                            repr(float(h[-1]))])
+        plot_tuning(tmp, res["history"], before["costs"], after["costs"])
     print(f"held-out exact-path mean cost {before['cost_mean']:.5g} → {after['cost_mean']:.5g} "
           f"({100 * (report['improvement'] or 0):+.1f} % lower)" )
     print(f"wrote {out}/gains.json, history.csv, report.json, tuning.png")

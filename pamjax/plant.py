@@ -58,8 +58,11 @@ class SimConfig:
     measurement_delay: int = 1
     chunk: int = 100
     gradient_window: int = 0
+    integrator: Literal["lawson", "rk4"] = "lawson"
 
     def __post_init__(self):
+        if self.integrator not in ("lawson", "rk4"):
+            raise ValueError(f"integrator = {self.integrator!r}; allowed: 'lawson', 'rk4'")
         if not 1e-3 <= self.control_period <= 10e-3:
             raise ValueError(f"control_period = {self.control_period} s is outside the allowed range [0.001, 0.01] s")
         if self.valve_mode not in ("pwm", "average"):
@@ -86,8 +89,7 @@ def muscle_forces(rig: Rig, l, l_dot, p, friction_on: bool = True):
     return force
 
 
-def derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool = True) -> PlantState:
-    """ẋ of the full MIMO plant for valve openings ``open_in``, ``open_out`` ∈ [0, 1], (3,) each."""
+def _derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool, with_damping: bool):
     g, m = rig.geometry, rig.muscle
     l = kinematics.lengths(x.theta, g, m)
     jac = kinematics.jacobian(x.theta, g, m)
@@ -97,7 +99,35 @@ def derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool = T
     theta_ddot = dynamics.forward_dynamics(x.theta, x.theta_dot, torque, rig.body)
     vol, dvol = muscle_model.volume_and_slope(l, m)
     p_dot = pneumatics.pressure_rate(x.p, vol, dvol * l_dot, open_in, open_out, rig.valve, rig.gas)
-    return PlantState(x.theta_dot, theta_ddot, p_dot)
+    dx = PlantState(x.theta_dot, theta_ddot, p_dot)
+    if not with_damping:
+        return dx
+    return dx, friction_damping(rig, x.theta, jac, l_dot, x.p) if friction_on else jnp.zeros((2, 2), x.p.dtype)
+
+
+def derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool = True) -> PlantState:
+    """ẋ of the full MIMO plant for valve openings ``open_in``, ``open_out`` ∈ [0, 1], (3,) each."""
+    return _derivative(rig, x, open_in, open_out, friction_on, False)
+
+
+def friction_damping(rig: Rig, theta, jac, l_dot, p):
+    """A = ∂θ̈/∂θ̇ of the muscle friction alone, (2, 2) s⁻¹: −M⁻¹ Jᵀ diag(∂F_f/∂l̇) J.
+
+    This is the plant's one stiff term (docs/model.md, "Integration"): in the stick regime
+    |l̇| < v_s the Coulomb tanh has slope (f_c0 + f_c1 p)/v_s, about 2000 N·s/m per muscle at
+    300 kPa, which gives the plant at rest an eigenvalue near −2240 s⁻¹ (−3430 s⁻¹ at 520 kPa).
+    The Coriolis term's θ̇-dependence and the θ- and p-dependence of the friction are slow and
+    left out: the integrator only needs the stiff direction, not the whole Jacobian.
+    """
+    m = rig.muscle
+    coulomb = m.friction_coulomb + m.friction_coulomb_per_pa * jnp.maximum(p, 0.0)
+    th = jnp.tanh(l_dot / m.friction_vs)
+    slope = coulomb / m.friction_vs * (1.0 - th * th) + m.friction_viscous  # ∂F_f/∂l̇, N·s/m, (3,)
+    damping = jnp.sum(slope[:, None, None] * jac[:, :, None] * jac[:, None, :], axis=0)  # Jᵀ diag J
+    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
+    m11 = rig.body.inertia_xx * cy**2 + rig.body.inertia_zz * sy**2
+    inv_mass = jnp.stack([1.0 / m11, 1.0 / (rig.body.inertia_yy + jnp.zeros_like(m11))])
+    return -damping * inv_mass[:, None]
 
 
 def _axpy(a, x: PlantState, y: PlantState) -> PlantState:
@@ -111,6 +141,91 @@ def rk4_step(f, x, h):
     k3 = f(_axpy(h / 2, k2, x))
     k4 = f(_axpy(h, k3, x))
     return jax.tree.map(lambda x0, a, b, c, d: x0 + h / 6 * (a + 2 * b + 2 * c + d), x, k1, k2, k3, k4)
+
+
+# RK4's stability interval on the negative real axis is |hλ| < 2.785; the integrating factor
+# takes over the part of the friction's stiffness that would push h|λ| above this margin.
+RK4_STIFFNESS_MARGIN = 2.5
+
+
+def _phi_cosh_sinhc(z):
+    """(cosh √z, sinh √z / √z) for z ≥ 0, with a series near 0 so that values and gradients stay finite."""
+    small = z < 1e-4
+    zs = jnp.where(small, 1.0, z)
+    q = jnp.sqrt(zs)
+    series_c = 1.0 + z / 2.0 + z * z / 24.0 + z**3 / 720.0
+    series_s = 1.0 + z / 6.0 + z * z / 120.0 + z**3 / 5040.0
+    return jnp.where(small, series_c, jnp.cosh(q)), jnp.where(small, series_s, jnp.sinh(q) / q)
+
+
+def expm2_real(m):
+    """exp(m) of a 2×2 matrix with real eigenvalues (here −M⁻¹D, D symmetric positive definite).
+
+    exp(m) = e^s [cosh(q) I + sinh(q)/q (m − s I)], s = tr(m)/2, q² = ((m00 − m11)/2)² + m01 m10
+    (Cayley–Hamilton); q² is written as a sum of non-negative terms, so it has no cancellation,
+    and the series branch keeps the gradient finite where the eigenvalues coincide (θ = 0 of
+    the symmetric rig). e^s cosh q and e^s sinh q never overflow here since s + q ≤ 0.
+    """
+    s = 0.5 * (m[0, 0] + m[1, 1])
+    z = (0.5 * (m[0, 0] - m[1, 1])) ** 2 + m[0, 1] * m[1, 0]
+    ch, shc = _phi_cosh_sinhc(jnp.maximum(z, 0.0))
+    e = jnp.exp(s)
+    eye = jnp.eye(2, dtype=m.dtype)
+    return e * (ch * eye + shc * (m - s * eye))
+
+
+def stiff_part(a_friction, h):
+    """The part of the friction's θ̇-Jacobian that RK4 cannot take at step h, (2, 2) s⁻¹.
+
+    With λ the largest |eigenvalue| of ``a_friction`` (smoothly over-estimated where the two
+    coincide), the fraction 1 − min(1, margin / (hλ)) of it: zero wherever RK4 is stable, so
+    the step is then exactly RK4; above the margin what is left for RK4 has h|λ| = margin.
+    """
+    tr = -(a_friction[0, 0] + a_friction[1, 1])
+    disc = (0.5 * (a_friction[0, 0] - a_friction[1, 1])) ** 2 + a_friction[0, 1] * a_friction[1, 0]
+    lam = 0.5 * tr + jnp.sqrt(disc + (1e-3 * tr) ** 2 + 1e-30)
+    frac = 1.0 - jnp.minimum(1.0, RK4_STIFFNESS_MARGIN / (h * lam + 1e-300))
+    return frac * a_friction
+
+
+def lawson_rk4_step(f_and_a, f, x: PlantState, h) -> PlantState:
+    """One integrating-factor RK4 (Lawson) step with the stiff friction taken out exactly.
+
+    Write ẋ = A x + N(x), where A acts on θ̇ only: A θ̇ is the part of the friction's velocity
+    Jacobian that explicit RK4 cannot take at step h (:func:`stiff_part`, frozen at the step's
+    start), and N = f − A x is the rest. With E = exp(hA/2) (2×2, closed form):
+
+        k1 = N(x),  k2 = N(E(x + h/2 k1)),  k3 = N(E x + h/2 k2),  k4 = N(E² x + h E k3)
+        x⁺ = E² x + h/6 (E² k1 + 2 E (k2 + k3) + k4)
+
+    Where A = 0 (the friction's stiffness within RK4's stability interval: low pressure, low
+    friction, short steps) this *is* classical RK4, fourth order, bit for bit in structure.
+    Above it the fast friction mode decays exactly through E, so the step stays stable at any
+    h, pressure or friction (docs/model.md, "Integration" has the measurements against RK4,
+    ROS2 and plain Lawson-RK4 that chose this scheme). Cost: RK4's four evaluations plus one
+    2×2 exponential and a few 2×2 products.
+    """
+    f1, a_fric = f_and_a(x)
+    a = stiff_part(a_fric, h)
+    e = expm2_real(0.5 * h * a)
+
+    def n(y, fy):  # N(y) = f(y) − A y
+        return PlantState(fy.theta, fy.theta_dot - matvec(a, y.theta_dot), fy.p)
+
+    def ev(y):  # E y
+        return PlantState(y.theta, matvec(e, y.theta_dot), y.p)
+
+    k1 = n(x, f1)
+    y2 = ev(_axpy(h / 2, k1, x))
+    k2 = n(y2, f(y2))
+    ex = ev(x)
+    y3 = _axpy(h / 2, k2, ex)
+    k3 = n(y3, f(y3))
+    e2x = ev(ex)
+    y4 = _axpy(h, ev(k3), e2x)
+    k4 = n(y4, f(y4))
+    inc = jax.tree.map(lambda a1, b, c, d: a1 + 2.0 * (b + c) + d, ev(ev(k1)), ev(k2), ev(k3), k4)
+    return _axpy(h / 6, inc, e2x)
 
 
 def integrate(f, x, duration, substeps: int):
@@ -154,7 +269,10 @@ def step_period(rig: Rig, x: PlantState, u, config: SimConfig, friction_on: bool
 
     def seg(y, inputs):
         dt, oi, oo = inputs
-        return rk4_step(lambda s: derivative(rig, s, oi, oo, friction_on), y, dt), None
+        f = lambda s: _derivative(rig, s, oi, oo, friction_on, False)
+        if config.integrator == "rk4":
+            return rk4_step(f, y, dt), None
+        return lawson_rk4_step(lambda s: _derivative(rig, s, oi, oo, friction_on, True), f, y, dt), None
 
     x, _ = jax.lax.scan(seg, x, (seg_len, open_in, open_out))
     return x

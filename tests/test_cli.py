@@ -62,7 +62,8 @@ def test_simulate_writes_trace_metrics_and_plot(tmp_path, capsys):
     code = main(["simulate", "--out", str(out), "--controller", "pid", "--duration", "0.5", "--reference", "step",
                  "--config", str(cfg), "--set", "gains.kd=7", "--seed", "3"])
     assert code == 0, capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trace.csv", "trace.png"]
+    assert sorted(p.name for p in out.iterdir()) == [".pamjax-outputs.json", "metrics.json", "trace.csv", "trace.png"]
+    assert json.loads((out / ".pamjax-outputs.json").read_text()) == ["metrics.json", "trace.csv", "trace.png"]
     cols = read_csv_columns(out / "trace.csv", TRACE_COLUMNS)
     assert cols["t_s"].size == 100 and np.all(np.diff(cols["t_s"]) > 0)
     assert np.all((cols["p1_kpa"] > 0) & (cols["p1_kpa"] < 700))

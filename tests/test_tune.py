@@ -1,5 +1,6 @@
 """The gradient tuner: gradients, aggregation, bounds, checkpoints and resume, the command."""
 
+import csv
 import json
 
 import jax
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 import pamjax as pj
+from pamjax import plotting
 from pamjax import uncertainty as unc
 from pamjax.cli import main
 from tuning import tune as T
@@ -82,7 +84,7 @@ def test_user_objective_plugs_in(tmp_path):
     assert res["history"][0][1] == pytest.approx(direct, rel=1e-12)
 
 
-def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys):
+def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys, monkeypatch):
     out = tmp_path / "t"
     argv = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "2", "--batch", "2", "--duration", "0.3",
             "--reference", "step", "--validate", "2", "--no-paper-check", "--select-every", "0", "--window", "0.1",
@@ -100,6 +102,23 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     assert main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)]) == 0
     assert main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+    # history.csv holds plain numbers, also after a resume restores rows from the checkpoint
+    with open(out / "history.csv") as fh:
+        rows = list(csv.reader(fh))[1:]
+    values = np.array([[float(v) for v in r] for r in rows])  # every cell parses as a number
+    assert values.shape[0] == 2 and np.all(np.isfinite(values[:, :-1]))  # selection_cost is nan without selection
+    # a crash while writing the outputs of a --force rerun leaves the previous outputs as they were
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+    def broken_plot(*a, **k):
+        raise RuntimeError("plotting failed")
+
+    monkeypatch.setattr(plotting, "plot_tuning", broken_plot)
+    with pytest.raises(RuntimeError, match="plotting failed"):
+        main([*argv, "--force", "--seed", "5"])
+    after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert set(after) == set(before) and all(after[n] == before[n] for n in before if n != "checkpoint.npz")
+    assert [p.name for p in tmp_path.iterdir() if ".partial" in p.name] == []
 
 
 @pytest.mark.slow

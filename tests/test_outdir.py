@@ -1,0 +1,101 @@
+"""``--out`` folders: ``--force`` never deletes what pamjax did not write; failures change nothing."""
+
+import json
+import os
+
+import pytest
+
+from pamjax import outdir
+from pamjax.cli import main
+
+
+def _snapshot(root):
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None) for p in sorted(root.rglob("*"))}
+
+
+def _staged(path, files):
+    with outdir.staged_output(path) as tmp:
+        for name, text in files.items():
+            (tmp / name).write_text(text)
+
+
+def test_force_replaces_only_pamjax_outputs(tmp_path):
+    out = tmp_path / "o"
+    _staged(out, {"a.csv": "1", "b.json": "2"})
+    assert json.loads((out / outdir.MANIFEST).read_text()) == ["a.csv", "b.json"]
+    outdir.check_out(str(out), force=True)  # all of it is pamjax's: allowed
+    _staged(out, {"a.csv": "3"})
+    assert sorted(p.name for p in out.iterdir()) == [outdir.MANIFEST, "a.csv"]  # b.json was pamjax's: replaced
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(outdir.OutDirError, match=r"--force refused, the folder holds files pamjax did not write \(notes.txt\)"):
+        outdir.check_out(str(out), force=True)
+    # even when asked to stage over it, a foreign file survives
+    _staged(out, {"c.csv": "4"})
+    assert (out / "notes.txt").read_text() == "mine" and not (out / "a.csv").exists()
+
+
+def test_a_failing_block_leaves_the_folder_as_it_was(tmp_path):
+    out = tmp_path / "o"
+    _staged(out, {"a.csv": "1"})
+    before = _snapshot(tmp_path)
+    with pytest.raises(RuntimeError):
+        with outdir.staged_output(out) as tmp:
+            (tmp / "a.csv").write_text("new")
+            raise RuntimeError("boom")
+    assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("where", ["cwd", "parent", "home"])
+def test_protected_folders_are_refused(tmp_path, monkeypatch, where):
+    work = tmp_path / "work" / "repo"
+    work.mkdir(parents=True)
+    (work / "precious.py").write_text("x")
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("HOME", str(tmp_path / "work"))
+    target = {"cwd": ".", "parent": "..", "home": str(tmp_path / "work")}[where]
+    with pytest.raises(outdir.OutDirError, match="refused"):
+        outdir.check_out(target, force=True)
+
+
+def test_simulate_force_in_the_working_directory_deletes_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "thesis.tex").write_text("years of work")
+    before = _snapshot(tmp_path)
+    assert main(["simulate", "--out", ".", "--force", "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "it is the working directory" in err[0]
+    assert _snapshot(tmp_path) == before
+
+
+def test_tune_force_with_bad_arguments_keeps_the_existing_folder(tmp_path, capsys):
+    out = tmp_path / "t"
+    _staged(out, {"gains.json": "{}"})
+    before = _snapshot(tmp_path)
+    assert main(["tune", "--force", "--steps", "0", "--out", str(out)]) == 2
+    assert "--steps 0" in capsys.readouterr().err
+    assert _snapshot(tmp_path) == before
+
+
+def test_out_below_a_file_is_refused_before_any_work(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert main(["simulate", "--out", str(tmp_path / "f" / "run"), "--duration", "0.1"]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_stale_staging_folders_of_a_dead_process_are_cleaned(tmp_path):
+    out = tmp_path / "o"
+    dead = tmp_path / f".o.partial-{2**22 + 12345}-abc"  # above the default pid_max: no such process
+    dead.mkdir()
+    mine_alive = tmp_path / f".o.partial-{os.getppid()}-xyz"  # a live process's: kept
+    mine_alive.mkdir()
+    _staged(out, {"a": "1"})
+    assert not dead.exists() and mine_alive.exists()
+
+
+def test_folders_honour_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        _staged(tmp_path / "o", {"a": "1"})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "o").stat().st_mode & 0o777 == 0o755
