@@ -5,7 +5,8 @@ Python loop over the control periods, every operation vectorised over the B rigs
 independent check of the JAX rollout (tests/test_bench.py compares the two sample by sample):
 
 * the plant is :func:`pamjax.numpy_reference.derivative` (hand-derived M, C, G, J), integrated
-  by the same RK4 on the same merged grid of uniform steps and valve switching instants;
+  by the same scheme (RK4 with the friction's excess stiffness as an integrating factor) on
+  the same merged grid of uniform steps and valve switching instants;
 * the POARC is re-derived here without autodiff: J̇θ̇ in closed form (second directional
   derivative of ‖c + R a_i − b_i‖), and the two directional derivatives the controller needs —
   (∂ω/∂x1)·x2 and v̇_dc of Eq. (28) — by the complex step, f'(x)·v = Im f(x + i h v) / h with
@@ -254,29 +255,83 @@ def valve_timing(u, period: float, valve):
     return t_on, close, (u > 0).astype(float)
 
 
-def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int):
-    """One control period of the plant under held commands u (B, 3): RK4 on the merged grid."""
+RK4_STIFFNESS_MARGIN = 2.5  # as pamjax.plant
+
+
+def _stiff_part(rig, theta, theta_dot, p, h):
+    m, bo = rig.muscle, rig.body
+    _, jac = npr.kinematics(theta, rig)
+    l_dot = np.einsum("bij,bj->bi", jac, theta_dot)
+    coulomb = npr._col(m.friction_coulomb) + npr._col(m.friction_coulomb_per_pa) * np.maximum(p, 0.0)
+    th = np.tanh(l_dot / npr._col(m.friction_vs))
+    slope = coulomb / npr._col(m.friction_vs) * (1 - th * th) + npr._col(m.friction_viscous)
+    damping = np.einsum("bi,bij,bik->bjk", slope, jac, jac)
+    cy, sy = np.cos(theta[:, 1]), np.sin(theta[:, 1])
+    ixx, iyy, izz = (npr._col(v)[:, 0] for v in (bo.inertia_xx, bo.inertia_yy, bo.inertia_zz))
+    inv_mass = np.stack([1 / (ixx * cy**2 + izz * sy**2), 1 / iyy + 0 * cy], -1)
+    a = -damping * inv_mass[:, :, None]
+    tr = -(a[:, 0, 0] + a[:, 1, 1])
+    disc = (0.5 * (a[:, 0, 0] - a[:, 1, 1])) ** 2 + a[:, 0, 1] * a[:, 1, 0]
+    lam = 0.5 * tr + np.sqrt(disc + (1e-3 * tr) ** 2 + 1e-30)
+    frac = 1 - np.minimum(1.0, RK4_STIFFNESS_MARGIN / (h[:, 0] * lam + 1e-300))
+    return frac[:, None, None] * a
+
+
+def _expm2(m):
+    """exp of a batch of 2×2 matrices with real eigenvalues (Cayley–Hamilton, as pamjax.plant.expm2_real)."""
+    s = 0.5 * (m[:, 0, 0] + m[:, 1, 1])
+    z = np.maximum((0.5 * (m[:, 0, 0] - m[:, 1, 1])) ** 2 + m[:, 0, 1] * m[:, 1, 0], 0.0)
+    small = z < 1e-4
+    q = np.sqrt(np.where(small, 1.0, z))
+    ch = np.where(small, 1 + z / 2 + z * z / 24 + z**3 / 720, np.cosh(q))
+    shc = np.where(small, 1 + z / 6 + z * z / 120 + z**3 / 5040, np.sinh(q) / q)
+    eye = np.eye(2)[None]
+    return np.exp(s)[:, None, None] * (ch[:, None, None] * eye + shc[:, None, None] * (m - s[:, None, None] * eye))
+
+
+def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int, integrator: str = "lawson"):
+    """One control period of the plant under held commands u (B, 3) on the merged grid.
+
+    ``integrator``: ``"lawson"`` (RK4 with the friction's excess stiffness as an integrating
+    factor, the default of :class:`pamjax.SimConfig`; :func:`pamjax.plant.lawson_rk4_step`) or
+    plain ``"rk4"``.
+    """
     b = u.shape[0]
     t_on, close, inlet = valve_timing(u, period, rig.valve)
     grid = np.broadcast_to(np.arange(substeps + 1) * (period / substeps), (b, substeps + 1))
     bounds = np.sort(np.concatenate([grid, np.full((b, 1), t_on), close], 1), 1)
+    mv = lambda a, v: np.einsum("bij,bj->bi", a, v)
     for j in range(bounds.shape[1] - 1):
         h = (bounds[:, j + 1] - bounds[:, j])[:, None]
         mid = 0.5 * (bounds[:, j + 1] + bounds[:, j])[:, None]
         open_ = ((mid > t_on) & (mid < close)).astype(float)
         oi, oo = open_ * inlet, open_ * (1 - inlet)
-        f = lambda th, thd, pp: npr.derivative(rig, th, thd, pp, oi, oo)
-        k1 = f(theta, theta_dot, p)
-        k2 = f(theta + h / 2 * k1[0], theta_dot + h / 2 * k1[1], p + h / 2 * k1[2])
-        k3 = f(theta + h / 2 * k2[0], theta_dot + h / 2 * k2[1], p + h / 2 * k2[2])
-        k4 = f(theta + h * k3[0], theta_dot + h * k3[1], p + h * k3[2])
-        theta, theta_dot, p = (x + h / 6 * (a + 2 * bq + 2 * c + d) for x, a, bq, c, d in
-                               zip((theta, theta_dot, p), k1, k2, k3, k4))
+        if integrator == "rk4":
+            a = np.zeros((b, 2, 2))
+        else:
+            a = _stiff_part(rig, theta, theta_dot, p, h)
+        e = _expm2(0.5 * h[:, :, None] * a)
+
+        def n(th, thd, pp):  # N = f − A x on the velocity block
+            d = npr.derivative(rig, th, thd, pp, oi, oo)
+            return d[0], d[1] - mv(a, thd), d[2]
+
+        ev = lambda v: (v[0], mv(e, v[1]), v[2])
+        axpy = lambda c, k, y: tuple(yi + c * ki for yi, ki in zip(y, k))
+        x = (theta, theta_dot, p)
+        k1 = n(*x)
+        k2 = n(*ev(axpy(h / 2, k1, x)))
+        ex = ev(x)
+        k3 = n(*axpy(h / 2, k2, ex))
+        e2x = ev(ex)
+        k4 = n(*axpy(h, ev(k3), e2x))
+        inc = tuple(a1 + 2 * (b1 + c1) + d1 for a1, b1, c1, d1 in zip(ev(ev(k1)), ev(k2), ev(k3), k4))
+        theta, theta_dot, p = axpy(h / 6, inc, e2x)
     return theta, theta_dot, p
 
 
-def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: float = 5e-3, substeps: int = 4,
-            delay: int = 1, seed: int = 0):
+def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: float = 5e-3, substeps: int = 5,
+            delay: int = 1, seed: int = 0, integrator: str = "lawson"):
     """Run B closed loops from rest at (θ0 (B, 2), p0 (B, 3)); returns θ (T, B, 2), p (T, B, 3), u (T, B, 3).
 
     ``rig`` is the plant (float leaves, shared by the batch); sample k is taken at t_k = k·T
@@ -305,7 +360,7 @@ def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: flo
         out_theta.append(theta)
         out_p.append(p)
         out_u.append(u)
-        theta, theta_dot, p = step_period(rig, theta, theta_dot, p, u, period, substeps)
+        theta, theta_dot, p = step_period(rig, theta, theta_dot, p, u, period, substeps, integrator)
     return np.stack(out_theta), np.stack(out_p), np.stack(out_u)
 
 

@@ -38,9 +38,13 @@ class SimConfig:
     """Static structure of a simulation (hashable; changing it recompiles).
 
     control_period: s, 1–10 ms; the PWM period equals it.
-    substeps: RK4 steps of the uniform grid per period; ``pwm`` adds the 4 switching instants,
-      so a period takes substeps + 4 steps, none longer than control_period / substeps. The
-      friction's tanh slope makes explicit RK4 unstable above ≈ 1.3 ms steps (PHYSICS.md §3).
+    substeps: steps of the uniform grid per period; ``pwm`` adds the 4 switching instants, so a
+      period takes substeps + 4 steps, none longer than control_period / substeps. The default
+      5 (1 ms) keeps the nominal rig in the range where the step is plain, fourth-order RK4;
+      stiffer rigs stay stable (``integrator``), see docs/model.md, "Integration".
+    integrator: ``"lawson"`` (default): RK4 with the friction's stiffness beyond RK4's stability
+      interval taken out as an exact integrating factor (:func:`lawson_rk4_step`), stable at
+      any step; ``"rk4"``: classical RK4, unstable once h|λ| > 2.79 (kept for comparison).
     valve_mode: ``"pwm"`` (exact switching) or ``"average"`` (duty-scaled flow).
     smooth: use the smooth forms of the non-smooth parts (valve minimum pulse, saturations).
     measurement_delay: control periods between sampling θ and the controller seeing it.
@@ -52,7 +56,7 @@ class SimConfig:
     """
 
     control_period: float = 5e-3
-    substeps: int = 4
+    substeps: int = 5
     valve_mode: Literal["pwm", "average"] = "pwm"
     smooth: bool = False
     measurement_delay: int = 1
@@ -148,30 +152,26 @@ def rk4_step(f, x, h):
 RK4_STIFFNESS_MARGIN = 2.5
 
 
-def _phi_cosh_sinhc(z):
-    """(cosh √z, sinh √z / √z) for z ≥ 0, with a series near 0 so that values and gradients stay finite."""
-    small = z < 1e-4
-    zs = jnp.where(small, 1.0, z)
-    q = jnp.sqrt(zs)
-    series_c = 1.0 + z / 2.0 + z * z / 24.0 + z**3 / 720.0
-    series_s = 1.0 + z / 6.0 + z * z / 120.0 + z**3 / 5040.0
-    return jnp.where(small, series_c, jnp.cosh(q)), jnp.where(small, series_s, jnp.sinh(q) / q)
-
-
 def expm2_real(m):
     """exp(m) of a 2×2 matrix with real eigenvalues (here −M⁻¹D, D symmetric positive definite).
 
     exp(m) = e^s [cosh(q) I + sinh(q)/q (m − s I)], s = tr(m)/2, q² = ((m00 − m11)/2)² + m01 m10
     (Cayley–Hamilton); q² is written as a sum of non-negative terms, so it has no cancellation,
     and the series branch keeps the gradient finite where the eigenvalues coincide (θ = 0 of
-    the symmetric rig). e^s cosh q and e^s sinh q never overflow here since s + q ≤ 0.
+    the symmetric rig).
     """
     s = 0.5 * (m[0, 0] + m[1, 1])
     z = (0.5 * (m[0, 0] - m[1, 1])) ** 2 + m[0, 1] * m[1, 0]
-    ch, shc = _phi_cosh_sinhc(jnp.maximum(z, 0.0))
-    e = jnp.exp(s)
+    z = jnp.maximum(z, 0.0)
+    small = z < 1e-4
+    q = jnp.sqrt(jnp.where(small, 1.0, z))
+    # e^s cosh q and e^s sinh(q)/q from e^(s±q): no overflow for the very stiff (s + q ≤ 0)
+    up, down = jnp.exp(s + q), jnp.exp(s - q)
+    es = jnp.exp(s)
+    ch = jnp.where(small, es * (1.0 + z / 2.0 + z * z / 24.0 + z**3 / 720.0), 0.5 * (up + down))
+    shc = jnp.where(small, es * (1.0 + z / 6.0 + z * z / 120.0 + z**3 / 5040.0), 0.5 * (up - down) / q)
     eye = jnp.eye(2, dtype=m.dtype)
-    return e * (ch * eye + shc * (m - s * eye))
+    return ch * eye + shc * (m - s * eye)
 
 
 def stiff_part(a_friction, h):
@@ -184,7 +184,10 @@ def stiff_part(a_friction, h):
     tr = -(a_friction[0, 0] + a_friction[1, 1])
     disc = (0.5 * (a_friction[0, 0] - a_friction[1, 1])) ** 2 + a_friction[0, 1] * a_friction[1, 0]
     lam = 0.5 * tr + jnp.sqrt(disc + (1e-3 * tr) ** 2 + 1e-30)
-    frac = 1.0 - jnp.minimum(1.0, RK4_STIFFNESS_MARGIN / (h * lam + 1e-300))
+    hl = h * lam
+    stiff = hl > RK4_STIFFNESS_MARGIN
+    # double where: zero-length steps (coinciding switching instants) must not put inf into the gradient
+    frac = jnp.where(stiff, 1.0 - RK4_STIFFNESS_MARGIN / jnp.where(stiff, hl, 1.0), 0.0)
     return frac * a_friction
 
 

@@ -38,7 +38,7 @@ def test_numpy_closed_loop_equals_jax_rollout(rig):
 
 def test_scipy_peer_agrees_with_rk4(quiet_rig):
     """solve_ivp (RK45, rtol 1e-8) between samples equals a fine-step RK4 on the merged grid, and
-    the default 4 substeps stay within 1 % of the angle sensor's quantum of both."""
+    the default substeps stay within 1 % of the angle sensor's quantum of both."""
     ref, gains = pj.paper_sine(), default_poarc_gains()
     theta0 = _start(quiet_rig, ref)
     run = lambda n: ncl.rollout(gains, quiet_rig, quiet_rig, ref, theta0[None], np.full((1, 3), 3e5), 8, substeps=n)[0][:, 0]
@@ -46,7 +46,7 @@ def test_scipy_peer_agrees_with_rk4(quiet_rig):
     assert np.max(np.abs(theta_ivp - theta0)) > 1e-4  # it moved
     np.testing.assert_allclose(theta_ivp, run(64), rtol=0, atol=1e-9)
     quantum = pj.nominal_rig().sensors.angle_quantum
-    np.testing.assert_allclose(theta_ivp, run(4), rtol=0, atol=0.01 * quantum)
+    np.testing.assert_allclose(theta_ivp, run(pj.SimConfig().substeps), rtol=0, atol=0.01 * quantum)
     assert nfev > 8
 
 
@@ -59,10 +59,11 @@ def test_merged_grid_is_fourth_order_through_valve_switches(quiet_rig):
     u = jnp.array([0.63, -0.41, 0.27])  # three different closing times inside the period
     run = jax.jit(lambda n: plant.step_period(quiet_rig, x, u, pj.SimConfig(substeps=n)), static_argnums=0)
     fine = run(512)
-    ns = np.array([8, 16, 32])  # 4 (1.25 ms) is pre-asymptotic: near the stability limit of the friction
+    ns = np.array([8, 16, 32])  # fine enough that the step is plain RK4 (no integrating factor)
     errs = [float(jnp.max(jnp.abs(run(int(n)).p - fine.p) / jnp.abs(fine.p - x.p))) for n in ns]
     lengths, _, _ = plant.segments(u, quiet_rig, pj.SimConfig())
-    assert lengths.shape == (8,) and float(lengths.max()) <= 5e-3 / 4 + 1e-15
+    n = pj.SimConfig().substeps
+    assert lengths.shape == (n + 4,) and float(lengths.max()) <= 5e-3 / n + 1e-15
     np.testing.assert_allclose(float(lengths.sum()), 5e-3, rtol=1e-14)
     slope = np.polyfit(np.log(1.0 / ns), np.log(errs), 1)[0]
     assert 3.5 < slope < 4.5, (slope, errs)
