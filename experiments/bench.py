@@ -285,7 +285,7 @@ def flops_per_step(batch: int = 1024) -> dict:
     """FLOPs of one closed-loop control step, from XLA's cost analysis of its loop-free parts.
 
     XLA counts a while loop's body once, so the period is costed piecewise: the controller step,
-    the merged-grid segments, and one RK4 step times the number of steps in a period.
+    the merged-grid segments, and one plant step (Lawson-RK4) times the number of steps in a period.
     """
     from pamjax import plant
     from pamjax.controllers.common import Measurement
@@ -307,10 +307,11 @@ def flops_per_step(batch: int = 1024) -> dict:
     c = cost(jax.vmap(lambda s, m: ctrl.step(gains, model, s, m, ref)[0]), state, meas)
     seg = cost(jax.vmap(lambda r, uu: plant.segments(uu, r, config)), rigs, u)
     lengths, oi, oo = jax.vmap(lambda r, uu: plant.segments(uu, r, config))(rigs, u)
-    rk4 = cost(jax.vmap(lambda r, x, h, a, b: plant.rk4_step(lambda s: plant.derivative(r, s, a, b), x, h)),
-               rigs, x0, lengths[:, 0], oi[:, 0], oo[:, 0])
+    step = cost(jax.vmap(lambda r, x, h, a, b: plant.lawson_rk4_step(
+        lambda s: plant._derivative(r, s, a, b, True, True), lambda s: plant.derivative(r, s, a, b), x, h)),
+        rigs, x0, lengths[:, 0], oi[:, 0], oo[:, 0])
     k = lengths.shape[1]
-    return {"controller": c, "segments": seg, "rk4_step": rk4, "rk4_steps_per_period": k, "total": c + seg + k * rk4}
+    return {"controller": c, "segments": seg, "plant_step": step, "plant_steps_per_period": k, "total": c + seg + k * step}
 
 
 # ---- the run --------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Common-mode pressure drift of the POARC over 60 s of the paper's sinusoid.
 
 Three lengths, two angles: the mean muscle pressure is invisible to tracking, so a model offset in
-the common mode shows up as pressure drift (PHYSICS.md §6). This study runs the paper's sinusoid
+the common mode shows up as pressure drift (docs/controllers.md). This study runs the paper's sinusoid
 for 60 s on the nominal plant and reports the mean-pressure drift, the largest pressure and the
 tracking.
 

@@ -218,6 +218,33 @@ def cmd_bench(args):
     print(f"wrote {out}/bench.json, bench.md")
 
 
+def cmd_params(args):
+    """Print every rig parameter (Markdown table or a TOML --config file), or the default uncertainty set."""
+    from .params import field_specs, parameter_markdown
+
+    if args.uncertainty:
+        from .uncertainty import DEFAULT_SET
+
+        print(DEFAULT_SET, end="")
+        return
+    rig_over, _, _ = split_overrides(collect_overrides(args))
+    rig = build_rig(rig_over)
+    if args.format == "md":
+        print(parameter_markdown(rig), end="")
+        return
+    from .params import get_path
+
+    groups: dict = {}
+    for path, spec in field_specs(rig).items():
+        group, name = path.split(".", 1)
+        groups.setdefault(group, []).append((name, float(get_path(rig, path)), spec.metadata))
+    for group, rows in groups.items():
+        print(f"[{group}]")
+        for name, value, md in rows:
+            print(f"{name} = {value!r}  # {md.get('unit', '')}, [{md.get('lo'):g}, {md.get('hi'):g}], {md.get('origin')}: {md.get('doc')}")
+        print()
+
+
 def make_reference(spec: str):
     from . import reference
 
@@ -758,6 +785,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm", help="volume: valve model of the fit")
     f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
     f.set_defaults(func=cmd_fit)
+    q = sub.add_parser("params", help="list every rig parameter: path, nominal value, unit, range, origin")
+    q.add_argument("--format", choices=["md", "toml"], default="md", help="md: a table; toml: a --config file to edit")
+    q.add_argument("--uncertainty", action="store_true", help="print the default uncertainty set (TOML) instead")
+    q.add_argument("--config", help="TOML file of overrides to apply before listing")
+    q.add_argument("--set", action="append", metavar="PATH=VALUE", help="override one parameter (repeatable)")
+    q.set_defaults(func=cmd_params)
     b = sub.add_parser("bench", help="throughput, compile time and gradient cost against NumPy and SciPy peers")
     b.add_argument("--out", help="output directory (created; must be empty unless --force)")
     b.add_argument("--force", action="store_true", help="replace the contents of a non-empty --out")

@@ -1,6 +1,6 @@
 """Kinematics of the 2-DOF platform: muscle contractive lengths l(θ) and the Jacobian J(θ).
 
-Notation (PHYSICS.md §1, paper Eq. (1)): θ = [θx, θy] (rad), R(θ) = Rx(θx)·Ry(θy); base points
+Notation (docs/model.md §1, paper Eq. (1)): θ = [θx, θy] (rad), R(θ) = Rx(θx)·Ry(θy); base points
 b_i and platform points a_i at angles φ_i = 90°, 210°, 330°; joint centre c = [0, 0, h].
 Muscle line length L_i = ‖c + R a_i − b_i‖, contractive length l_i = L0 − (L_i − L_fit) (m),
 contraction ε_i = l_i / L0, and J = ∂l/∂θ (3×2, m/rad) so that l̇ = J θ̇ (the paper's Eq. (3)).

@@ -1,4 +1,4 @@
-"""Rig logs: the time-series CSV of ARCHITECTURE.md (what ``pamjax simulate`` writes).
+"""Rig logs: the time-series CSV of docs/architecture.md (what ``pamjax simulate`` writes).
 
 Columns: ``t_s``; per muscle i = 1..3 ``l{i}_m``, ``p{i}_kpa``, ``u{i}``; ``theta_x_deg``,
 ``theta_y_deg`` and the reference ``theta_ref_x_deg``, ``theta_ref_y_deg``. ``#`` lines are comments.

@@ -1,4 +1,4 @@
-"""Metrics of a rollout, as in Yao's papers and PHYSICS.md §7 (degrees at this edge).
+"""Metrics of a rollout, as in Yao's papers and docs/model.md §7 (degrees at this edge).
 
 * ``L2_deg``  = √((1/T)∫₀ᵀ e² dt) per axis, e = θ − θ_d (true posture, not the measurement)
 * ``eM_deg``  = max |e| per axis;  ``eF_deg`` = max |e| over the last 2 s

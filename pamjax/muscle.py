@@ -1,6 +1,6 @@
 """The pneumatic muscle: static force Eq. (2), inner volume V(l) and friction F_f of Eq. (1).
 
-Notation (PHYSICS.md §3): contraction ε = l / L0, gauge pressure p (Pa), tensile force positive (N).
+Notation (docs/model.md §3): contraction ε = l / L0, gauge pressure p (Pa), tensile force positive (N).
 
 * Tondu–Lopez area  A(ε) = (π D0²/4) [a (1 − k ε)² − b],  a = 3/tan²α0,  b = 1/sin²α0  (m²)
 * elastic force     F_r(ε) = c1 ε + c2 ε²                                                (N)

@@ -1,6 +1,6 @@
 """An independent NumPy float64 reference of the plant derivative, vectorised over a batch.
 
-Written by hand from PHYSICS.md — closed-form M, C, G and J, no autodiff, no JAX — so that it can
+Written by hand from docs/model.md — closed-form M, C, G and J, no autodiff, no JAX — so that it can
 serve as a test oracle for :func:`pamjax.plant.derivative` and as the NumPy peer of the benchmarks.
 Parameters are read from a :class:`pamjax.Rig` whose leaves are floats or arrays of shape (B,);
 states are arrays with a leading batch axis: theta (B, 2), theta_dot (B, 2), p (B, 3).

@@ -3,10 +3,10 @@
 Every leaf is a float (or an array) and therefore traced, differentiable and vmappable; the
 structure of a simulation (valve mode, substeps, horizon) lives in :class:`pamjax.SimConfig`
 instead. Each field carries metadata: its SI unit, an allowed range used to validate overrides,
-and its origin in ``shared/design/PHYSICS.md``:
+and its origin (docs/model.md lists them all; ``pamjax params`` prints them):
 
 * ``datasheet`` — Festo MAS-40-N600 / MHE2 datasheets,
-* ``fit`` — least-squares fit to the manufacturer's 40 mm force curves (PHYSICS.md §3),
+* ``fit`` — least-squares fit to the manufacturer's 40 mm force curves (docs/model.md, "Muscle"),
 * ``est`` — an engineering estimate, kept a parameter on purpose.
 
 Pressures are *gauge* (relative to ``gas.p_atm``) unless a name says ``_abs``.
@@ -38,7 +38,7 @@ def pytree_dataclass(cls):
 
 @pytree_dataclass
 class Geometry:
-    """Attachment geometry (PHYSICS.md §1). R(θ) = Rx(θx)·Ry(θy), rotation about z constrained."""
+    """Attachment geometry (docs/model.md §1). R(θ) = Rx(θx)·Ry(θy), rotation about z constrained."""
 
     r_base: float = _f(0.12, "m", 1e-3, 2.0, "est", "radius of the base attachment circle")
     r_platform: float = _f(0.12, "m", 1e-3, 2.0, "est", "radius of the platform attachment circle")
@@ -50,7 +50,7 @@ class Geometry:
 
 @pytree_dataclass
 class Body:
-    """Moving platform with payload, about the spherical joint (PHYSICS.md §2)."""
+    """Moving platform with payload, about the spherical joint (docs/model.md §2)."""
 
     mass: float = _f(8.0, "kg", 1e-3, 1e3, "est", "platform + payload mass")
     com_x: float = _f(0.0, "m", -1.0, 1.0, "est", "centre of mass, platform frame x")
@@ -64,7 +64,7 @@ class Body:
 
 @pytree_dataclass
 class Muscle:
-    """Festo MAS-40-N600: Tondu–Lopez force, Chou–Hannaford volume, friction (PHYSICS.md §3)."""
+    """Festo MAS-40-N600: Tondu–Lopez force, Chou–Hannaford volume, friction (docs/model.md §3)."""
 
     diameter: float = _f(0.040, "m", 1e-3, 0.5, "datasheet", "D0: nominal inner diameter")
     rest_length: float = _f(0.600, "m", 0.01, 10.0, "datasheet", "L0: nominal (rest) length")
@@ -85,7 +85,7 @@ class Muscle:
 
 @pytree_dataclass
 class Valve:
-    """Festo MHE2-MS1H-3/2G-M7-K, 100 L/min, ISO 6358 (PHYSICS.md §4). One inlet + one exhaust per muscle."""
+    """Festo MHE2-MS1H-3/2G-M7-K, 100 L/min, ISO 6358 (docs/model.md §4). One inlet + one exhaust per muscle."""
 
     conductance: float = _f(0.38e-8, "m^3/(s Pa)", 1e-12, 1e-5, "est", "C: sonic conductance (from the 100 L/min rating)")
     critical_ratio: float = _f(0.35, "1", 0.01, 0.95, "est", "b: critical pressure ratio")
@@ -98,7 +98,7 @@ class Valve:
 
 @pytree_dataclass
 class Gas:
-    """Thermodynamics of the muscle chamber, Eq. (5) (PHYSICS.md §4)."""
+    """Thermodynamics of the muscle chamber, Eq. (5) (docs/model.md §4)."""
 
     supply: float = _f(0.6e6, "Pa (gauge)", 1e4, 2e6, "est", "p_s: supply pressure")
     p_atm: float = _f(101325.0, "Pa", 5e4, 2e5, "datasheet", "p0: atmospheric pressure")
@@ -111,7 +111,7 @@ class Gas:
 
 @pytree_dataclass
 class Sensors:
-    """Posture and pressure sensors and the measurement dither of Fig. 8 (PHYSICS.md §5)."""
+    """Posture and pressure sensors and the measurement dither of Fig. 8 (docs/model.md §5)."""
 
     angle_quantum: float = _f(math.radians(0.005), "rad", 0.0, 0.1, "est", "angle sensor quantization step")
     angle_noise: float = _f(math.radians(0.003), "rad", 0.0, 0.1, "est", "angle sensor white-noise σ")
@@ -144,7 +144,7 @@ class Rig:
 
 
 def nominal_rig() -> Rig:
-    """The nominal rig of PHYSICS.md, every value with its origin.
+    """The nominal rig of docs/model.md, every value with its origin.
 
     Geometry [est]: r_b = r_p = 0.12 m, d = 0, h = 0.70 m, L_fit = 0.148 m, so every muscle sits at
     ε = 8 % at θ = 0. Body [est]: 8 kg, centre of mass 0.03 m above the joint, I = diag(0.08, 0.08,
@@ -208,6 +208,8 @@ def check_path(path: str, specs: Mapping[str, dataclasses.Field], what: str = "p
 
 
 def check_value(path: str, value: Any, spec: dataclasses.Field) -> float:
+    if isinstance(value, (bool, np.bool_)):  # TOML `mass = true` would otherwise read as 1.0
+        raise ParameterError(f"{path}: value {value!r} is a boolean, not a number")
     try:
         x = float(value)
     except (TypeError, ValueError):
@@ -264,3 +266,23 @@ def flatten_table(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 def to_table(obj: Any) -> dict[str, float]:
     """Dotted path -> float for every leaf (for reports, TOML and CSV headers)."""
     return {path: float(np.asarray(get_path(obj, path))) for path in field_specs(obj)}
+
+
+def parameter_rows(obj: Any = None) -> list[dict]:
+    """One row per leaf: path, nominal value, unit, allowed range, origin, meaning."""
+    obj = Rig() if obj is None else obj
+    rows = []
+    for path, spec in field_specs(obj).items():
+        md = spec.metadata
+        rows.append(dict(path=path, value=float(np.asarray(get_path(obj, path))), unit=md.get("unit", ""),
+                         lo=md.get("lo", -math.inf), hi=md.get("hi", math.inf), origin=md.get("origin", ""),
+                         doc=md.get("doc", "")))
+    return rows
+
+
+def parameter_markdown(obj: Any = None) -> str:
+    """The parameter table as Markdown (docs/model.md embeds it; ``pamjax params`` prints it)."""
+    lines = ["| path | nominal | unit | allowed range | origin | meaning |", "|---|---|---|---|---|---|"]
+    for r in parameter_rows(obj):
+        lines.append(f"| `{r['path']}` | {r['value']:.6g} | {r['unit']} | [{r['lo']:g}, {r['hi']:g}] | {r['origin']} | {r['doc']} |")
+    return "\n".join(lines) + "\n"

@@ -1,6 +1,6 @@
 """Valves and chamber pressure: ISO 6358 flow, PWM valve timing, pressure dynamics Eq. (5).
 
-Notation (PHYSICS.md §4): absolute pressures carry ``_abs``; r = p_dn,abs / p_up,abs.
+Notation (docs/model.md §4): absolute pressures carry ``_abs``; r = p_dn,abs / p_up,abs.
 
 * ISO 6358 mass flow through an open valve (kg/s):
   q = C ρ0 p_up,abs √(T0/T_up) ψ(r),  ψ = 1 for r ≤ b,  ψ = √(1 − ((r − b)/(1 − b))²) for b < r < 1.

@@ -1,6 +1,6 @@
 """Fitting the force curve, and the rig-log readers' errors."""
 
-from pathlib import Path
+from importlib import resources
 
 import jax
 import numpy as np
@@ -11,7 +11,7 @@ from pamjax.cli import main
 from pamjax.logs import LogError, read_force_log, read_timeseries_log
 from tuning import fit as F
 
-SHARED = str(Path(__file__).resolve().parents[2] / "shared" / "data" / "festo-dmsp20-datasheet.csv")
+DATASHEET = str(resources.files("pamjax") / "data" / "festo-dmsp20-datasheet.csv")  # shipped with the package
 TRUE = {"alpha0": 0.4386, "k": 1.035, "c1": -5729.0, "c2": 16686.0}
 EPS, PRESS = np.linspace(0.0, 0.25, 11), np.linspace(0.0, 6e5, 7)
 
@@ -55,7 +55,7 @@ def test_huber_resists_outliers(rig):
 
 def test_real_datasheet_fits(tmp_path, capsys):
     out = tmp_path / "fit"
-    assert main(["fit", "force", SHARED, "--nominal-diameter", "0.02", "--out", str(out)]) == 0
+    assert main(["fit", "force", DATASHEET, "--nominal-diameter", "0.02", "--out", str(out)]) == 0
     import json
 
     r = json.loads((out / "fit.json").read_text())
@@ -64,7 +64,7 @@ def test_real_datasheet_fits(tmp_path, capsys):
     # restricted to the model's range 0 ≤ ε ≤ 0.25 the fit is far better: the stretched points
     # follow a steeper elastic force than c1 ε + c2 ε² can
     out2 = tmp_path / "fit2"
-    assert main(["fit", "force", SHARED, "--nominal-diameter", "0.02", "--contraction-range", "0,0.25", "--out", str(out2)]) == 0
+    assert main(["fit", "force", DATASHEET, "--nominal-diameter", "0.02", "--contraction-range", "0,0.25", "--out", str(out2)]) == 0
     r2 = json.loads((out2 / "fit.json").read_text())
     assert r2["n"] == 39 and r2["rms_n"] < 0.5 * r["rms_n"]
     # fit → simulate closes the loop: rig.toml is an override file the other commands accept

@@ -9,7 +9,7 @@ from pamjax.params import ParameterError, field_specs, flatten_table, parse_assi
 
 
 def test_nominal_values_match_physics_md(rig):
-    # a few numbers copied from PHYSICS.md, each checked against the tree
+    # a few numbers copied from docs/model.md, each checked against the tree
     assert rig.muscle.alpha0 == 0.4386 and rig.muscle.c1 == -5729.0 and rig.muscle.c2 == 16686.0
     assert rig.geometry.pole_height == 0.70 and rig.valve.conductance == 0.38e-8 and rig.gas.supply == 0.6e6
     # every field documents its unit and origin

@@ -19,7 +19,7 @@ h3 = (β3,max − β3,min) + d̃v,max. They are linear in z, hence smooth: no ch
 smooth path for gradients needs nothing extra.
 
 **Erratum, Eq. (29):** u_da contains −n_a z2 (not −n_a z3): only −n_a z2 cancels the cross term
-n_a z2 z3 of V̇2, Eq. (27), and yields Eq. (32) (PHYSICS.md §6).
+n_a z2 z3 of V̇2, Eq. (27), and yields Eq. (32) (docs/controllers.md).
 
 v̇_dc, the calculable part of v̇_d (Eq. (28)), is one ``jax.jvp`` of v_d along (θ̂̇, θ̂̈, ζ̇θ02,
 ζ̇θ1, ζ̇θ2, β̂̇2, ∂/∂t = 1): the filtered posture derivatives stand in for (x̂2, x̂̇2) through the
@@ -28,7 +28,7 @@ each x1, which keeps x̂2 = J θ̂̇ kinematically consistent across the three m
 
 Adaptation (Eq. (10)): β̂2 = [d̂x0, d̂p0] with σ2 = φ2 z2, β̂3 = d̂v0 with σ3 = −z3, through the
 discrete projection of :func:`.common.project`. d̂x0 starts at the nominal MIMO coupling
-Σ_{j≠i}(H_a)_ij A_j p_ref (a legitimate prior, PHYSICS.md §6).
+Σ_{j≠i}(H_a)_ij A_j p_ref (a legitimate prior, docs/controllers.md).
 
 Redundancy: the three lengths have only two degrees of freedom, so the common mode of the
 pressures is set by no tracking error and can drift. Measured on the nominal rig: 300 → 337 kPa

@@ -68,6 +68,6 @@ def siso_terms(model: Rig, theta, theta_dot, chi) -> SisoTerms:
 
 
 def coupling_prior(terms: SisoTerms, p) -> jax.Array:
-    """Σ_{j≠i} (H_a)_ij A_j p_j (m/s²): the MIMO coupling the SISO model lumps into d_x (PHYSICS.md §6)."""
+    """Σ_{j≠i} (H_a)_ij A_j p_j (m/s²): the MIMO coupling the SISO model lumps into d_x (docs/controllers.md)."""
     off = terms.h_a - jnp.diag(jnp.diag(terms.h_a))
     return matvec(off, terms.area * p)

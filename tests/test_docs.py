@@ -1,0 +1,35 @@
+"""The repository stands alone: the documents it refers to exist, and docs/model.md's parameter
+table is the one the code has."""
+
+import re
+import subprocess
+from pathlib import Path
+
+from pamjax.params import parameter_markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_model_doc_lists_every_parameter_as_the_code_has_it():
+    text = (ROOT / "docs" / "model.md").read_text(encoding="utf-8")
+    assert parameter_markdown() in text, "regenerate §9 of docs/model.md with `pamjax params`"
+
+
+def test_every_referenced_document_is_in_the_repository():
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    if not tracked:  # not a git checkout (an sdist): fall back to the files on disk
+        tracked = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*") if p.is_file()]
+    names = {Path(t).name for t in tracked}
+    missing = set()
+    for rel in tracked:
+        if not rel.endswith((".py", ".md", ".toml")):
+            continue
+        text = (ROOT / rel).read_text(encoding="utf-8", errors="replace")
+        if "../" "shared" in text:  # spelled in two parts so this file does not match itself
+            missing.add(f"{rel}: ../" "shared")
+        # documents: capitalised names (README.md) and anything under docs/; not generated
+        # outputs such as bench.md or report.md
+        for doc in re.findall(r"\b(docs/[\w-]+\.md|[A-Z][\w-]*\.md)\b", text):
+            if (doc.startswith("docs/") and doc not in tracked) or (not doc.startswith("docs/") and doc not in names):
+                missing.add(f"{rel}: {doc}")
+    assert not missing, sorted(missing)
