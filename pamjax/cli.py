@@ -31,7 +31,38 @@ class UsageError(Exception):
 
 # ---- configuration ---------------------------------------------------------------------------
 
-SIM_FIELDS = {"control_period": float, "substeps": int, "measurement_delay": int, "chunk": int}
+def _exact_int(value):
+    """An integer setting: 10 and 10.0 are fine; 10.7, true and "ten" are not."""
+    if isinstance(value, bool):
+        raise ValueError(value)
+    x = float(value)
+    if not x.is_integer():
+        raise ValueError(value)
+    return int(x)
+
+
+def _real(value):
+    if isinstance(value, bool):
+        raise ValueError(value)
+    return float(value)
+
+
+_exact_int.__name__ = "integer"
+_real.__name__ = "number"
+SIM_FIELDS = {"control_period": _real, "substeps": _exact_int, "measurement_delay": _exact_int, "chunk": _exact_int,
+              "integrator": str}
+MAX_SEED = 2**63 - 1
+
+
+def seed_arg(text: str) -> int:
+    """--seed: an integer in [0, 2^63 − 1] (what a JAX PRNG key holds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise UsageError(f"--seed {text!r}: must be an integer in [0, {MAX_SEED}]") from None
+    if not 0 <= value <= MAX_SEED:
+        raise UsageError(f"--seed {text}: outside the allowed range [0, {MAX_SEED}]")
+    return value
 
 
 def _load_toml(path: str) -> dict:
@@ -40,22 +71,27 @@ def _load_toml(path: str) -> dict:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
+    if os.path.isdir(path):
+        raise UsageError(f"--config {path}: is a directory, not a TOML or JSON file")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except FileNotFoundError:
+        raise UsageError(f"--config: file not found: {path}") from None
+    except UnicodeDecodeError as e:
+        raise UsageError(f"--config {path}: not a UTF-8 text file (byte {e.start}: {e.reason})") from None
+    except OSError as e:
+        raise UsageError(f"--config {path}: cannot read ({e.strerror})") from None
     if path.endswith(".json"):
         try:
-            with open(path) as fh:
-                table = json.load(fh)
-        except FileNotFoundError:
-            raise UsageError(f"--config: file not found: {path}") from None
+            table = json.loads(text)
         except json.JSONDecodeError as e:
             raise UsageError(f"--config {path}: invalid JSON: {e}") from None
         if not isinstance(table, dict):
             raise UsageError(f"--config {path}: expected an object of tables")
         return table
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise UsageError(f"--config: file not found: {path}") from None
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise UsageError(f"--config {path}: invalid TOML: {e}") from None
 
@@ -65,8 +101,8 @@ def collect_overrides(args) -> dict[str, str]:
     from .params import ParameterError, flatten_table, parse_assignment
 
     out: dict = {}
-    if getattr(args, "config", None):
-        out.update(flatten_table(_load_toml(args.config)))
+    for path in getattr(args, "config", None) or []:  # several --config files merge in order
+        out.update(flatten_table(_load_toml(path)))
     for item in getattr(args, "set", None) or []:
         try:
             path, value = parse_assignment(item)
@@ -103,7 +139,7 @@ def apply_gain_overrides(gains, overrides: dict):
         current = np.asarray(getattr(gains, name))
         items = value.split(",") if isinstance(value, str) else value if isinstance(value, (list, tuple)) else [value]
         try:
-            arr = np.asarray([float(v) for v in items])
+            arr = np.asarray([_real(v) for v in items])
         except (TypeError, ValueError):
             raise UsageError(f"gains.{name}: value {value!r} is not a number (or comma-separated numbers)") from None
         if arr.size != current.size:
@@ -111,7 +147,16 @@ def apply_gain_overrides(gains, overrides: dict):
         arr = arr.reshape(current.shape)
         if not np.all(np.isfinite(arr)):
             raise UsageError(f"gains.{name}: value {value!r} is not finite")
+        md = names[f"gains.{name}"].metadata
+        lo, hi = md.get("lo", -math.inf), md.get("hi", math.inf)
+        if np.any(arr < lo) or np.any(arr > hi):
+            raise UsageError(f"gains.{name} = {value!r} is outside the allowed range [{lo:g}, {hi:g}] {md.get('unit', '')}".rstrip())
         gains = dataclasses.replace(gains, **{name: jnp.asarray(arr, dtype=current.dtype)})
+    for f in dataclasses.fields(gains):  # paired bounds stay ordered
+        if f.name.endswith("_min") and hasattr(gains, f.name[:-4] + "_max"):
+            lo_v, hi_v = np.asarray(getattr(gains, f.name)), np.asarray(getattr(gains, f.name[:-4] + "_max"))
+            if np.any(lo_v >= hi_v):
+                raise UsageError(f"gains.{f.name} must lie below gains.{f.name[:-4]}_max")
     return gains
 
 
@@ -134,9 +179,29 @@ def build_sim_config(base, overrides: dict):
         raise UsageError(f"sim.{e}") from None
 
 
-def check_duration(duration: float) -> None:
+MAX_DURATION_S = 3600.0
+
+
+def check_duration(duration: float, flag: str = "--duration") -> None:
     if not (duration > 0 and math.isfinite(duration)):
-        raise UsageError(f"--duration {duration}: must be a positive number of seconds")
+        raise UsageError(f"{flag} {duration}: must be a positive number of seconds")
+    if duration > MAX_DURATION_S:
+        raise UsageError(f"{flag} {duration:g}: must be at most {MAX_DURATION_S:g} s")
+
+
+TRACE_BYTES_PER_STEP = 8 * 64  # a Trace row with the controller's diagnostics, float64, rounded up
+
+
+def check_memory(steps: int, rollouts_at_once: int) -> None:
+    """Refuse a run whose traces alone would not fit in half of this machine's memory."""
+    need = steps * rollouts_at_once * TRACE_BYTES_PER_STEP
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > total / 2:
+        raise UsageError(f"the traces would need {need / 2**30:.1f} GiB ({rollouts_at_once} rollout(s) × {steps} periods), "
+                         f"more than half of this machine's {total / 2**30:.0f} GiB; shorten --duration or lower --chunk")
 
 
 def build_rig(overrides: dict):
@@ -286,6 +351,9 @@ def controller_and_gains(name: str, steps: int, period: float, commands_file: st
             cmds = np.column_stack([cols["u1"], cols["u2"], cols["u3"]])
             if np.any(np.abs(cmds) > 1):
                 raise UsageError(f"{commands_file}: commands u1..u3 must lie in [-1, 1]")
+            if cmds.shape[0] < steps:
+                raise UsageError(f"--commands {commands_file}: {cmds.shape[0]} row(s), but the run has {steps} control "
+                                 f"periods (one row each; shorten --duration or add rows)")
         else:
             cmds = default_open_loop_commands(steps, period)
         return c.OpenLoop(), c.OpenLoopGains(jnp.asarray(cmds, float))
@@ -314,10 +382,12 @@ def run_simulation(args, out_tmp: Path, log=print):
     rig = build_rig(rig_over)
     config = build_sim_config(SimConfig(valve_mode=args.valve_mode), sim_over)
     check_duration(args.duration)
-    if args.duration > 3600:
-        raise UsageError(f"--duration {args.duration}: must be at most 3600 s")
+    if args.commands and args.controller != "open-loop":
+        raise UsageError(f"--commands {args.commands}: only the open-loop controller plays commands "
+                         f"(--controller {args.controller} computes its own)")
     reference = make_reference(args.reference)
     steps = n_periods(args.duration, config)
+    check_memory(steps, 1)
     ctrl, gains = controller_and_gains(args.controller, steps, config.control_period, args.commands)
     gains = apply_gain_overrides(gains, gain_over)
     key = jax.random.PRNGKey(args.seed)
@@ -382,6 +452,9 @@ def cmd_sweep(args):
         raise UsageError(f"--n {args.n}: must be at least 1")
     if args.chunk < 1:
         raise UsageError(f"--chunk {args.chunk}: must be at least 1")
+    for flag, v in (("--worst-starts", args.worst_starts), ("--worst-steps", args.worst_steps)):
+        if v < 1:
+            raise UsageError(f"{flag} {v}: must be at least 1")
     check_duration(args.duration)
     try:
         uset = unc.load_set(args.uncertainty)
@@ -396,13 +469,18 @@ def cmd_sweep(args):
 
     ctrl, gains = controller_and_gains(args.controller, n_periods(args.duration, config), config.control_period, None)
     gains = apply_gain_overrides(gains, gain_over)
+    check_memory(n_periods(args.duration, config), min(args.chunk, args.n))
     key = jax.random.PRNGKey(args.seed)
     signature = unc.checkpoint_signature(
         n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, controller=args.controller,
         reference=args.reference, valve_mode=config.valve_mode, uncertainty=repr(uset), overrides=repr(sorted(collect_overrides(args).items())),
         devices=len(jax.devices()))
     if args.resume:
-        if (partial / "signature.json").read_text() != signature:
+        try:
+            unc.check_chunks(partial)
+        except unc.CheckpointError as e:
+            raise UsageError(str(e)) from None
+        if (partial / "signature.json").read_text(errors="replace") != signature:
             raise UsageError(f"--resume: {out} holds a different sweep (other --n, --chunk, --seed, set or settings)")
     else:  # a fresh sweep: drop the checkpoint of an earlier one (pamjax's own state), keep its outputs until ours are done
         if partial.exists():
@@ -478,8 +556,14 @@ def cmd_fit(args):
 
     from .logs import LogError, read_force_log
 
+    rig_over, gain_over, sim_over = split_overrides(collect_overrides(args))
+    if gain_over or sim_over:
+        which = ", ".join(sorted([f"gains.{k}" for k in gain_over] + [f"sim.{k}" for k in sim_over]))
+        raise UsageError(f"fit {args.kind}: {which}: controller gains and simulation settings do not enter a fit "
+                         "(only rig parameters do)")
+    base = build_rig(rig_over)
     if args.kind == "volume":
-        return _fit_volume(args, out)
+        return _fit_volume(args, out, base, rig_over)
     if args.nominal_diameter is not None and not 1e-3 <= args.nominal_diameter <= 0.5:
         raise UsageError(f"--nominal-diameter {args.nominal_diameter}: outside the allowed range [0.001, 0.5] m")
     if args.nominal_length is not None and not 0.01 <= args.nominal_length <= 10:
@@ -489,12 +573,16 @@ def cmd_fit(args):
     if args.folds < 2:
         raise UsageError(f"--folds {args.folds}: must be at least 2")
     try:
-        eps, p, force = read_force_log(args.log, args.nominal_length, args.columns)
+        nominal_length = args.nominal_length
+        if nominal_length is None and "muscle.rest_length" in rig_over:
+            nominal_length = float(base.muscle.rest_length)
+        eps, p, force = read_force_log(args.log, nominal_length, args.columns)
         if args.contraction_range:
             lo, hi = _range(args.contraction_range, "--contraction-range")
             keep = (eps >= lo) & (eps <= hi)
             eps, p, force = eps[keep], p[keep], force[keep]
-        result = fitting.fit_force(eps, p, force, model=args.model, diameter=args.nominal_diameter or 0.04,
+        diameter = args.nominal_diameter if args.nominal_diameter is not None else float(base.muscle.diameter)
+        result = fitting.fit_force(eps, p, force, model=args.model, diameter=diameter,
                                    huber=args.huber, folds=args.folds, seed=args.seed)
     except (LogError, fitting.FitError) as e:
         raise UsageError(str(e)) from None
@@ -510,6 +598,7 @@ def cmd_fit(args):
     print(f"RMS {result['rms_n']:.1f} N, R² {result['r2']:.4f}, held-out RMS {result['heldout_rms_n']:.1f} N "
           f"({result['folds']}-fold), n = {result['n']}")
     print(f"wrote {out}/fit.json, fit.png" + (", rig.toml" if overrides else ""))
+    return fit_verdict(result, args.allow_unconverged)
 
 
 def _range(text, flag):
@@ -522,16 +611,41 @@ def _range(text, flag):
     return lo, hi
 
 
-def _fit_volume(args, out):
+def fit_verdict(result: dict, allow: bool) -> int:
+    """Exit code of a finished fit: 0, or 3 when it did not converge or a parameter sits on a bound
+    (said on stderr; ``fit.json`` has ``converged`` and ``at_bounds``), unless ``--allow-unconverged``."""
+    problems = []
+    if not result.get("converged", True):
+        problems.append("the solver did not converge")
+    if result.get("at_bounds"):
+        problems.append(f"{', '.join(result['at_bounds'])} ended on a bound of the allowed range (the box, not the data, "
+                        "set it)")
+    if not problems:
+        return 0
+    print(f"pamjax: warning: fit not trustworthy: {'; '.join(problems)}. Check the log's units and columns"
+          + ("" if allow else "; outputs written, exit code 3 (--allow-unconverged accepts them)"), file=sys.stderr)
+    return 0 if allow else 3
+
+
+def parse_free(text: str | None, default) -> tuple:
+    if text is None:
+        return tuple(default)
+    names = [f.strip() for f in text.split(",")]
+    if not text.strip() or any(not n for n in names):
+        raise UsageError(f"--free {text!r}: expected comma-separated parameter paths")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--free {text!r}: a parameter is listed twice")
+    return tuple(names)
+
+
+def _fit_volume(args, out, base, rig_over):
     from tuning import fit as fitting
 
     from .logs import LogError, read_timeseries_log
 
-    free = tuple(f.strip() for f in args.free.split(",")) if args.free else fitting.VOLUME_DEFAULT
+    free = parse_free(args.free, fitting.VOLUME_DEFAULT)
     if args.segment < 2:
         raise UsageError(f"--segment {args.segment}: must be at least 2 control periods")
-    rig_over, _, _ = split_overrides(collect_overrides(args))
-    base = build_rig(rig_over)
     try:
         log = read_timeseries_log(args.log, args.columns)
         result = fitting.fit_volume(log, base, free=free, segment=args.segment, valve_mode=args.valve_mode)
@@ -547,6 +661,7 @@ def _fit_volume(args, out):
     print(prm)
     print(f"RMS {result['rms_kpa']:.3g} kPa, held-out RMS {result['heldout_rms_kpa']:.3g} kPa, n = {result['n']}")
     print(f"wrote {out}/fit.json, fit.png, rig.toml")
+    return fit_verdict(result, args.allow_unconverged)
 
 
 def rig_over_floats(overrides: dict) -> dict:
@@ -574,6 +689,14 @@ def cmd_tune(args):
             raise UsageError(f"{name} {v}: must be at least {lo}")
     if not (args.lr > 0 and math.isfinite(args.lr)):
         raise UsageError(f"--lr {args.lr}: must be a positive number")
+    if args.checkpoint_every < 1:
+        raise UsageError(f"--checkpoint-every {args.checkpoint_every}: must be at least 1 step")
+    if args.select_every < 0:
+        raise UsageError(f"--select-every {args.select_every}: must be 0 (off) or a number of steps")
+    if not (args.box > 1 and math.isfinite(args.box)):
+        raise UsageError(f"--box {args.box}: must be a finite factor above 1 (gains stay within [g0/box, g0·box])")
+    if not (args.w_tv >= 0 and math.isfinite(args.w_tv)):
+        raise UsageError(f"--w-tv {args.w_tv}: a weight must be a finite number ≥ 0")
     check_duration(args.duration)
     if args.window is not None and not (0 < args.window <= args.duration):
         raise UsageError(f"--window {args.window}: must lie in (0, --duration = {args.duration:g}] s")
@@ -590,6 +713,10 @@ def cmd_tune(args):
     ctrl, gains = controller_and_gains(args.controller, n_periods(args.duration, exact), exact.control_period, None)
     gains = apply_gain_overrides(gains, gain_over)
     names = tuple(n.strip() for n in args.tune.split(","))
+    if not args.tune.strip() or any(not n for n in names):
+        raise UsageError(f"--tune {args.tune!r}: expected comma-separated gain names")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--tune {args.tune!r}: a gain is listed twice")
     try:
         T.check_tunable(gains, names)
     except ValueError as e:
@@ -600,7 +727,25 @@ def cmd_tune(args):
                             exact, valve_mode="average", smooth=True,
                             gradient_window=0 if args.window is None else n_periods(args.window, exact)))
     key = jax.random.PRNGKey(args.seed)
-    if not args.resume and ckpt.exists():  # a fresh run: the old checkpoint (pamjax's own) would be resumed by nobody
+    # every setting that changes the result; a resumed run must match them all (checked before compiling)
+    settings = {
+        "seed": args.seed, "controller": args.controller, "tune": list(names), "batch": args.batch,
+        "duration": args.duration, "lr": args.lr, "schedule": args.schedule, "box": args.box, "mode": args.mode,
+        "window": args.window, "aggregate": args.aggregate, "alpha": args.alpha, "w_tv": args.w_tv,
+        "select_every": args.select_every, "uncertainty": repr(uset), "reference": args.reference,
+        "overrides": repr(sorted(collect_overrides(args).items())),
+        **({"steps": args.steps} if args.schedule == "cosine" else {}),  # the cosine schedule depends on it
+    }
+    if args.resume:
+        try:
+            saved = T.checkpoint_settings(ckpt)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        differ = sorted(k for k in set(saved) | set(settings) if saved.get(k) != json.loads(json.dumps(settings.get(k))))
+        if differ:
+            shown = "; ".join(f"{k}: {saved.get(k)!r} there, {settings.get(k)!r} now" for k in differ[:2])
+            raise UsageError(f"--resume: {ckpt} was made with other settings ({', '.join(differ)}): {shown}")
+    elif ckpt.exists():  # a fresh run: the old checkpoint (pamjax's own) would be resumed by nobody
         ckpt.unlink()
     outdir.make_dirs(out)
     rows = None
@@ -615,7 +760,7 @@ def cmd_tune(args):
           f"({args.mode} mode)", file=sys.stderr)
     res = T.tune(setup, steps=args.steps, key=key, lr=args.lr, schedule=args.schedule, box=args.box,
                  checkpoint=ckpt, checkpoint_every=args.checkpoint_every, resume=args.resume,
-                 select_every=args.select_every, select_batch=args.batch)
+                 select_every=args.select_every, select_batch=args.batch, settings=settings)
     val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
     before = T.validate(setup, gains, key=val_key, n=args.validate, config=exact)
     after = T.validate(setup, res["gains"], key=val_key, n=args.validate, config=exact)
@@ -707,8 +852,9 @@ class _Parser(argparse.ArgumentParser):
 def _common(p):
     p.add_argument("--out", help="output directory (created; must be empty unless --force)")
     p.add_argument("--force", action="store_true", help="replace the contents of a non-empty --out")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
-    p.add_argument("--config", help="TOML file of overrides (rig paths, [gains], [sim])")
+    p.add_argument("--seed", type=seed_arg, default=0, help="seed of the sensor noise and samplers, 0 … 2^63−1 (default 0)")
+    p.add_argument("--config", action="append", help="TOML (or gains.json) file of overrides: rig paths, [gains], [sim]; "
+                   "repeatable, later files win")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override one parameter (repeatable)")
 
 
@@ -784,11 +930,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--segment", type=int, default=20, help="volume: control periods per shooting window (default 20)")
     f.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm", help="volume: valve model of the fit")
     f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
+    f.add_argument("--allow-unconverged", action="store_true", help="exit 0 even when the fit did not converge or a "
+                   "parameter ended on a bound (default: exit code 3, outputs still written)")
     f.set_defaults(func=cmd_fit)
     q = sub.add_parser("params", help="list every rig parameter: path, nominal value, unit, range, origin")
     q.add_argument("--format", choices=["md", "toml"], default="md", help="md: a table; toml: a --config file to edit")
     q.add_argument("--uncertainty", action="store_true", help="print the default uncertainty set (TOML) instead")
-    q.add_argument("--config", help="TOML file of overrides to apply before listing")
+    q.add_argument("--config", action="append", help="TOML file of overrides to apply before listing (repeatable)")
     q.add_argument("--set", action="append", metavar="PATH=VALUE", help="override one parameter (repeatable)")
     q.set_defaults(func=cmd_params)
     b = sub.add_parser("bench", help="throughput, compile time and gradient cost against NumPy and SciPy peers")
@@ -807,14 +955,14 @@ def main(argv=None) -> int:
         if not getattr(args, "command", None):
             parser.print_help()
             return EXIT_USAGE
-        args.func(args)
+        code = args.func(args) or 0
     except UsageError as e:
         print(f"pamjax: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("pamjax: interrupted; nothing was written", file=sys.stderr)
         return 130
-    return 0
+    return code
 
 
 if __name__ == "__main__":

@@ -77,12 +77,19 @@ def parse_columns(spec: str) -> list[str]:
 def _read_table(path, columns: list[str] | None) -> tuple[dict[str, np.ndarray], dict[str, list[int]]]:
     """Columns of a CSV (header row, or ``columns`` for a headerless file) or an NPZ, with line numbers."""
     path = str(path)
+    import os
+    import zipfile
+
+    if os.path.isdir(path):
+        raise LogError(f"{path}: is a directory, not a log file")
+    if not os.path.exists(path):
+        raise LogError(f"{path}: file not found")
     if path.endswith(".npz"):
         try:
-            with np.load(path) as z:
+            with np.load(path, allow_pickle=False) as z:
                 data = {k: np.asarray(z[k], float).reshape(-1) for k in z.files}
-        except (OSError, ValueError) as e:
-            raise LogError(f"{path}: cannot read NPZ ({e})") from None
+        except (OSError, ValueError, TypeError, EOFError, KeyError, zipfile.BadZipFile) as e:
+            raise LogError(f"{path}: cannot read NPZ ({type(e).__name__}: {e})") from None
         sizes = {v.size for v in data.values()}
         if len(sizes) > 1:
             raise LogError(f"{path}: arrays have different lengths {sorted(sizes)}")
@@ -93,8 +100,10 @@ def _read_table(path, columns: list[str] | None) -> tuple[dict[str, np.ndarray],
         n = next(iter(sizes)) if sizes else 0
         return data, {k: list(range(n)) for k in data}
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8") as fh:
             lines = fh.read().splitlines()
+    except UnicodeDecodeError as e:
+        raise LogError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason}); expected a CSV") from None
     except OSError as e:
         raise LogError(f"{path}: cannot read ({e.strerror})") from None
     numbered = [(n, s) for n, s in enumerate(lines, start=1) if s.strip() and not s.lstrip().startswith("#")]
@@ -105,6 +114,11 @@ def _read_table(path, columns: list[str] | None) -> tuple[dict[str, np.ndarray],
         header, body, body_lines = [h.strip() for h in rows[0]], rows[1:], [n for n, _ in numbered[1:]]
     else:
         header, body, body_lines = columns, rows, [n for n, _ in numbered]
+    dup = sorted({c for c in header if header.count(c) > 1})
+    if dup:
+        raise LogError(f"{path}: duplicated column(s) {', '.join(dup)} in the header")
+    if any(not c for c in header):
+        raise LogError(f"{path}: empty column name in the header")
     data = {c: [] for c in header}
     for lineno, row in zip(body_lines, body):
         if len(row) != len(header):

@@ -236,6 +236,8 @@ def parse_set(table: Mapping[str, Any], source: str = "uncertainty set") -> Unce
     out, seen = [], set()
     for n, e in enumerate(entries, start=1):
         where = f"{source}: param #{n}"
+        if not isinstance(e, Mapping):
+            raise ParameterError(f"{where}: expected a [[param]] table with path and dist, got {e!r}")
         path = e.get("path")
         if not isinstance(path, str):
             raise ParameterError(f"{where}: missing 'path'")
@@ -288,11 +290,17 @@ def load_set(path: str | None) -> UncertaintySet:
         import tomli as tomllib
     if path in (None, "default"):
         return parse_set(tomllib.loads(DEFAULT_SET), "default uncertainty set")
+    if os.path.isdir(path):
+        raise ParameterError(f"--uncertainty {path}: is a directory, not a TOML file")
     try:
-        with open(path, "rb") as fh:
-            table = tomllib.load(fh)
+        with open(path, encoding="utf-8") as fh:
+            table = tomllib.loads(fh.read())
     except FileNotFoundError:
         raise ParameterError(f"--uncertainty: file not found: {path}") from None
+    except UnicodeDecodeError as e:
+        raise ParameterError(f"--uncertainty {path}: not a UTF-8 text file (byte {e.start}: {e.reason})") from None
+    except OSError as e:
+        raise ParameterError(f"--uncertainty {path}: cannot read ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise ParameterError(f"--uncertainty {path}: invalid TOML: {e}") from None
     return parse_set(table, path)
@@ -467,6 +475,28 @@ def shard_batch(tree, devices: Sequence | None = None):
     return jax.device_put(tree, sharding)
 
 
+class CheckpointError(ValueError):
+    """A saved chunk or checkpoint cannot be read (corrupt, truncated, or another sweep's)."""
+
+
+def check_chunks(checkpoint_dir) -> int:
+    """Open every saved chunk of an interrupted sweep (before any compilation); returns how many."""
+    import zipfile
+
+    n = 0
+    for f in sorted(Path(checkpoint_dir).glob("chunk-*.npz")):
+        if f.name.endswith(".tmp.npz"):
+            continue
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                for k in z.files:
+                    z[k]
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+            raise CheckpointError(f"--resume: saved chunk {f} is unreadable ({type(e).__name__}); delete it to recompute it") from None
+        n += 1
+    return n
+
+
 def checkpoint_signature(**settings) -> str:
     """A stable text naming the sweep (settings that change its numbers), stored beside its chunks."""
     return json.dumps({k: (v if isinstance(v, (int, float, str, bool, type(None), list)) else repr(v))
@@ -512,9 +542,12 @@ def parse_spec(text: str) -> tuple[str, str, float]:
             if name not in SCALAR_METRICS and not any(name == f"{m}_{a}" for m in SCALAR_METRICS for a in "xy"):
                 raise ParameterError(f"--spec {text!r}: unknown metric {name!r}; known: {', '.join(SCALAR_METRICS)}")
             try:
-                return name, op, float(bound)
+                value = float(bound)
             except ValueError:
                 raise ParameterError(f"--spec {text!r}: bound {bound.strip()!r} is not a number") from None
+            if not math.isfinite(value):
+                raise ParameterError(f"--spec {text!r}: bound must be a finite number")
+            return name, op, value
     raise ParameterError(f"--spec {text!r}: expected METRIC<=VALUE (or <, >=, >)")
 
 

@@ -61,6 +61,15 @@ class FitError(ValueError):
     """The data cannot support the requested fit (too few points, singular problem)."""
 
 
+def at_bounds(names, x, lower, upper, rtol: float = 1e-6) -> list[str]:
+    """The parameters that ended on (within ``rtol`` of the box width of) a bound: the fit did not
+    determine them, the box did."""
+    x, lo, hi = (np.asarray(v, float) for v in (x, lower, upper))
+    width = np.where(np.isfinite(hi - lo), hi - lo, np.maximum(np.abs(x), 1.0))
+    hit = (np.abs(x - lo) <= rtol * width) | (np.abs(hi - x) <= rtol * width)
+    return [n for n, h in zip(names, hit) if h]
+
+
 def levenberg_marquardt(residual, x0, lower, upper, *, weights=None, iterations=200, tol=1e-12, jacobian=None):
     """Minimise Σ w r(x)² with LM; returns (x, J at x, converged flag).
 
@@ -172,6 +181,7 @@ def fit_force(eps, p, force, *, model: str = "tondu", diameter: float = 0.04, hu
         "diameter_m": float(diameter),
         "huber_delta_n": huber,
         "converged": bool(ok),
+        "at_bounds": at_bounds(m.names, x, m.lower, m.upper),
         "_residuals": r,
     }
 
@@ -398,6 +408,7 @@ def fit_volume(log: dict, base, *, free=VOLUME_DEFAULT, segment: int = 20, valve
         "segment_periods": segment,
         "valve_mode": valve_mode,
         "converged": bool(ok),
+        "at_bounds": at_bounds(list(free), np.asarray(z[:k]), lo[:k], hi[:k]),
         "_residuals": r_pred,
     }
 

@@ -59,6 +59,10 @@ class Objective:
             raise ValueError(f"alpha = {self.alpha} must lie in (0, 1]")
         if not self.temperature > 0:
             raise ValueError(f"temperature = {self.temperature} must be positive")
+        for name in ("w_tv", "w_pressure", "w_observer", "observer_limit_kpa"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} = {v}: a weight must be a finite number ≥ 0")
 
 
 def rollout_cost(trace, rig, obj: Objective) -> jax.Array:
@@ -186,12 +190,26 @@ def _make_value_and_grad(setup: TuneSetup):
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
 
-def _save_checkpoint(path: Path, step, x, opt_state, history, key):
+def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}"):
     leaves = jax.tree_util.tree_leaves(opt_state)
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, step=step, x=np.asarray(x), key=np.asarray(key), history=np.asarray(history, float).reshape(-1, 4 + len(x)),
-             **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+             settings=np.asarray(settings), **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
     os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
+
+
+def checkpoint_settings(path: Path) -> dict:
+    """The settings a checkpoint was made with (``settings=`` of :func:`tune`), read without
+    compiling anything; raises ValueError naming the file if it is corrupt or truncated."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            for k in ("step", "x", "key", "history"):
+                z[k]
+            return json.loads(str(z["settings"])) if "settings" in z.files else {}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        raise ValueError(f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume") from None
 
 
 def _load_checkpoint(path: Path, opt_state_template):
@@ -203,7 +221,8 @@ def _load_checkpoint(path: Path, opt_state_template):
 
 def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1.0, schedule: str = "constant",
          box: float = 10.0, checkpoint: Path | None = None, checkpoint_every: int = 5, resume: bool = False,
-         progress: bool = True, outlier_factor: float = 100.0, select_every: int = 0, select_batch: int = 8) -> dict:
+         progress: bool = True, outlier_factor: float = 100.0, select_every: int = 0, select_batch: int = 8,
+         settings: dict | None = None) -> dict:
     """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box.
 
     Closed loops with saturations can have exploding sensitivities on some rigs (see
@@ -257,7 +276,7 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
             sys.stderr.write(f"\rstep {step + 1}/{steps}  cost {float(cost):.5g}  |grad| {gnorm:.3g}  ({rate:.2f} steps/s)")
             sys.stderr.flush()
         if checkpoint is not None and ((step + 1) % checkpoint_every == 0 or step + 1 == steps):
-            _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key)
+            _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
     if progress and steps > start:
         sys.stderr.write("\n")
     choice, selected_step = "last", None

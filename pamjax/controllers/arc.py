@@ -22,7 +22,7 @@ from .. import kinematics
 from ..params import Rig, pytree_dataclass
 from ..small import matvec
 from ..reference import muscle_reference
-from .common import FilterState, Measurement, filter_init, filter_update, project, saturate
+from .common import FilterState, Measurement, filter_init, filter_update, gain, project, saturate
 from .poarc import robust_gain
 from .siso import coupling_prior, flow_gain, siso_terms
 
@@ -33,16 +33,16 @@ class ARCGains:
     bandwidth: differential filter (rad/s); beta_min, beta_max (2,): bounds of [d_x0 (m/s²),
     d_p0 (Pa/s)]; p_ref: reference pressure (Pa) for χ and the d̂x0 prior."""
 
-    kc: jax.Array
-    k2: jax.Array
-    k3: jax.Array
-    gamma: jax.Array
-    eps2: jax.Array
-    eps3: jax.Array
-    bandwidth: jax.Array
-    beta_min: jax.Array
-    beta_max: jax.Array
-    p_ref: jax.Array
+    kc: jax.Array = gain("1/s", 1e-3, 1e5, "z2 = ż1 + kc z1")
+    k2: jax.Array = gain("1/s", 0.0, 1e6, "feedback gain of z2")
+    k3: jax.Array = gain("1/s", 0.0, 1e6, "feedback gain of z3")
+    gamma: jax.Array = gain("-", 0.0, 1e12, "adaptation rates of [d̂x0, d̂p0] (2,)")
+    eps2: jax.Array = gain("-", 1e-12, 1e30, "robust-term bound ε2")
+    eps3: jax.Array = gain("-", 1e-12, 1e30, "robust-term bound ε3")
+    bandwidth: jax.Array = gain("rad/s", 1.0, 1e5, "differential filter ω_f")
+    beta_min: jax.Array = gain("m/s², Pa/s", -1e12, 1e12, "lower bounds of [d_x0, d_p0] (2,)")
+    beta_max: jax.Array = gain("m/s², Pa/s", -1e12, 1e12, "upper bounds of [d_x0, d_p0] (2,)")
+    p_ref: jax.Array = gain("Pa", 1e3, 2e6, "reference pressure for χ and the priors")
 
 
 def default_arc_gains() -> ARCGains:
@@ -114,10 +114,10 @@ class SMCGains:
     """lam: surface slope λ (1/s); K: switching gain (duty); phi: boundary layer Φ (m/s);
     bandwidth: differential filter (rad/s)."""
 
-    lam: jax.Array
-    K: jax.Array
-    phi: jax.Array
-    bandwidth: jax.Array
+    lam: jax.Array = gain("1/s", 1e-3, 1e5, "sliding surface s = ė + λ z1")
+    K: jax.Array = gain("duty", 0.0, 1.0, "switching gain: u = −K sat(s/Φ)")
+    phi: jax.Array = gain("m/s", 1e-9, 1.0, "boundary layer Φ")
+    bandwidth: jax.Array = gain("rad/s", 1.0, 1e5, "differential filter ω_f")
 
 
 def default_smc_gains() -> SMCGains:

@@ -49,7 +49,7 @@ import jax.numpy as jnp
 from .. import kinematics
 from ..params import Rig, pytree_dataclass
 from ..reference import muscle_reference
-from .common import FilterState, Measurement, filter_init, filter_update, project, saturate
+from .common import FilterState, Measurement, filter_init, filter_update, gain, project, saturate
 from .siso import coupling_prior, flow_gain, siso_terms
 
 
@@ -65,22 +65,22 @@ class POARCGains:
     in h3. p_ref: reference pressure (Pa) for χ and the priors.
     """
 
-    k: jax.Array
-    kc: jax.Array
-    k2: jax.Array
-    k3: jax.Array
-    gamma2: jax.Array
-    gamma3: jax.Array
-    eps2: jax.Array
-    eps3: jax.Array
-    bandwidth: jax.Array
-    beta2_min: jax.Array
-    beta2_max: jax.Array
-    beta3_min: jax.Array
-    beta3_max: jax.Array
-    zeta_err_max: jax.Array
-    dv_max: jax.Array
-    p_ref: jax.Array
+    k: jax.Array = gain("1/s", 1e-3, 1e5, "observer rate: A_ζ = −k")
+    kc: jax.Array = gain("1/s", 1e-3, 1e5, "z2 = ż1 + kc z1")
+    k2: jax.Array = gain("1/s", 0.0, 1e6, "feedback gain of z2")
+    k3: jax.Array = gain("1/s", 0.0, 1e6, "feedback gain of z3")
+    gamma2: jax.Array = gain("-", 0.0, 1e12, "adaptation rates of [d̂x0, d̂p0] (2,); Γ2[0] barely moves the cost (φ2[0] → 0)")
+    gamma3: jax.Array = gain("-", 0.0, 1e12, "adaptation rate of d̂v0")
+    eps2: jax.Array = gain("-", 1e-12, 1e30, "robust-term bound ε2 of Eq. (26)")
+    eps3: jax.Array = gain("-", 1e-12, 1e30, "robust-term bound ε3 of Eq. (31)")
+    bandwidth: jax.Array = gain("rad/s", 1.0, 1e5, "differential filter ω_f")
+    beta2_min: jax.Array = gain("m/s², Pa/s", -1e12, 1e12, "lower bounds of [d_x0, d_p0] (2,)")
+    beta2_max: jax.Array = gain("m/s², Pa/s", -1e12, 1e12, "upper bounds of [d_x0, d_p0] (2,)")
+    beta3_min: jax.Array = gain("Pa/s", -1e15, 1e15, "lower bound of d_v0")
+    beta3_max: jax.Array = gain("Pa/s", -1e15, 1e15, "upper bound of d_v0")
+    zeta_err_max: jax.Array = gain("Pa", 0.0, 1e9, "bound of the pressure-estimate error |ζ̃| in h2")
+    dv_max: jax.Array = gain("Pa/s", 0.0, 1e15, "bound of d̃v in h3")
+    p_ref: jax.Array = gain("Pa", 1e3, 2e6, "reference pressure for χ and the priors")
 
 
 def default_poarc_gains() -> POARCGains:

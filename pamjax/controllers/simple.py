@@ -20,7 +20,7 @@ from .. import kinematics
 from ..params import pytree_dataclass
 from ..small import matvec
 from ..reference import muscle_reference
-from .common import FilterState, Measurement, filter_init, filter_update, saturate
+from .common import FilterState, Measurement, filter_init, filter_update, gain, saturate
 
 
 @pytree_dataclass
@@ -54,12 +54,12 @@ class OpenLoop:
 class PIDGains:
     """kp (1/m), ki (1/(m s)), kd (s/m), k_cm (1), p_ref (Pa), bandwidth (rad/s) of the θ filter."""
 
-    kp: jax.Array
-    ki: jax.Array
-    kd: jax.Array
-    k_cm: jax.Array
-    p_ref: jax.Array
-    bandwidth: jax.Array
+    kp: jax.Array = gain("1/m", 0.0, 1e6, "proportional: duty per metre of differential length error")
+    ki: jax.Array = gain("1/(m s)", 0.0, 1e8, "integral, on the differential part only")
+    kd: jax.Array = gain("s/m", 0.0, 1e4, "derivative")
+    k_cm: jax.Array = gain("-", 0.0, 10.0, "common-mode pressure term k_cm (p_ref − mean p)/p_ref")
+    p_ref: jax.Array = gain("Pa", 1e3, 2e6, "reference mean pressure")
+    bandwidth: jax.Array = gain("rad/s", 1.0, 1e5, "differential filter ω_f")
 
 
 def default_pid_gains() -> PIDGains:

@@ -1,0 +1,195 @@
+"""Bad input, every subcommand: exit 2, one line naming the input, no traceback, nothing touched.
+
+Each case stands for a class of inputs (issue: "Nothing lost, nothing crashes"). All of them are
+refused before anything compiles, so the table stays fast.
+"""
+
+import numpy as np
+import pytest
+
+from pamjax.cli import main
+from pamjax.outdir import MANIFEST
+
+LATIN1 = "# Gerät\nt_s,u1,u2,u3\n0,0,0,0\n".encode("latin-1")
+
+
+def _make_inputs(root):
+    d = root / "in"
+    d.mkdir()
+    (d / "latin1.toml").write_bytes(b"[body]\nmass = 8.0 # \xe9\n")
+    (d / "latin1.csv").write_bytes(LATIN1)
+    (d / "adir").mkdir()
+    (d / "bad.toml").write_text("[muscle\n")
+    (d / "bool.toml").write_text("[body]\nmass = true\n")
+    (d / "frac.toml").write_text("[sim]\nsubsteps = 10.7\n")
+    (d / "wrongtype.toml").write_text("param = [1, 2]\n")
+    (d / "one_row.csv").write_text("u1,u2,u3\n0.5,0.5,0.5\n")
+    (d / "big_u.csv").write_text("u1,u2,u3\n" + "2,0,0\n" * 200)
+    (d / "dup.csv").write_text("contraction,pressure_kpa,force_n,force_n\n0.1,300,100,100\n")
+    (d / "noforce.csv").write_text("contraction,pressure_kpa\n0.1,300\n")
+    (d / "corrupt.npz").write_bytes(b"PK\x03\x04 this is not a zip archive")
+    (d / "file").write_text("x")
+    (d / "ts.csv").write_text("t_s,l1_m,l2_m,l3_m,p1_kpa,p2_kpa,p3_kpa,u1,u2,u3\n"
+                              + "".join(f"{i * 0.005},0.05,0.05,0.05,300,300,300,0,0,0\n" for i in range(50)))
+    # an existing pamjax output folder, and one holding a user's file
+    own = root / "own"
+    own.mkdir()
+    (own / "trace.csv").write_text("t_s\n")
+    (own / MANIFEST).write_text('["trace.csv"]\n')
+    foreign = root / "foreign"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("mine")
+    # interrupted runs with unreadable state
+    sw = root / "sweep_corrupt" / ".partial"
+    sw.mkdir(parents=True)
+    (sw / "signature.json").write_text("{}")
+    (sw / "chunk-00000000.npz").write_bytes(b"truncated")
+    tc = root / "tune_corrupt"
+    tc.mkdir()
+    (tc / "checkpoint.npz").write_bytes(b"PK\x03\x04 truncated")
+    ts = root / "tune_seed"
+    ts.mkdir()
+    np.savez(ts / "checkpoint.npz", step=2, x=np.zeros(6), key=np.zeros(2, np.uint32), history=np.zeros((2, 10)),
+             settings=np.asarray('{"seed": 99}'))
+    return d
+
+
+S, W, T, F = (["simulate", "--duration", "0.1"], ["sweep", "--n", "2", "--duration", "0.1"],
+              ["tune", "--steps", "1", "--duration", "0.1"], ["fit", "force"])
+
+# (id, argv with {in}/{root} placeholders, text the error line must contain)
+CASES = [
+    # --config and --set, the classes of every subcommand
+    ("config-latin1", S + ["--config", "{in}/latin1.toml"], "latin1.toml: not a UTF-8"),
+    ("config-dir", S + ["--config", "{in}/adir"], "adir: is a directory"),
+    ("config-missing", S + ["--config", "{in}/nope.toml"], "file not found: {in}/nope.toml"),
+    ("config-syntax", S + ["--config", "{in}/bad.toml"], "invalid TOML"),
+    ("config-bool", S + ["--config", "{in}/bool.toml"], "body.mass: value True is a boolean"),
+    ("config-fraction", S + ["--config", "{in}/frac.toml"], "sim.substeps: value 10.7 is not a valid integer"),
+    ("second-config-bad", S + ["--config", "{in}/frac.toml", "--config", "{in}/bool.toml"], "body.mass"),
+    ("set-sim-period", S + ["--set", "sim.control_period=0.5"], "control_period = 0.5 s is outside"),
+    ("set-sim-integrator", S + ["--set", "sim.integrator=euler"], "integrator = 'euler'"),
+    ("set-sim-delay-fraction", S + ["--set", "sim.measurement_delay=1.5"], "sim.measurement_delay"),
+    ("set-gain-negative", S + ["--set", "gains.k=-100"], "gains.k = '-100' is outside the allowed range"),
+    ("set-gain-vector-negative", S + ["--set", "gains.gamma2=-20,-2e6"], "gains.gamma2 = '-20,-2e6' is outside"),
+    ("set-gain-size", S + ["--set", "gains.gamma2=1"], "gains.gamma2: expected 2 value(s)"),
+    ("set-gain-bounds-order", S + ["--set", "gains.beta2_min=5000,0"], "gains.beta2_min must lie below gains.beta2_max"),
+    ("set-gain-text", S + ["--set", "gains.k=fast"], "gains.k: value 'fast' is not a number"),
+    ("set-unknown-gain", S + ["--set", "gains.kk=1"], "unknown gain 'gains.kk'"),
+    ("set-not-number", S + ["--set", "muscle.alpha0=abc"], "muscle.alpha0: value 'abc' is not a number"),
+    ("set-out-of-range", S + ["--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
+    ("set-no-equals", S + ["--set", "muscle.alpha0"], "expects path=value"),
+    ("set-unknown-path", S + ["--set", "muscle.alpa0=0.4"], "did you mean muscle.alpha0"),
+    ("set-nan", S + ["--set", "body.mass=nan"], "body.mass = nan is outside"),
+    # simulate's own inputs
+    ("commands-latin1", S + ["--controller", "open-loop", "--commands", "{in}/latin1.csv"], "latin1.csv: not a UTF-8"),
+    ("commands-with-feedback", S + ["--commands", "{in}/one_row.csv"], "only the open-loop controller plays commands"),
+    ("commands-one-row", S + ["--controller", "open-loop", "--commands", "{in}/one_row.csv"], "1 row(s), but the run has 20"),
+    ("commands-range", S + ["--controller", "open-loop", "--commands", "{in}/big_u.csv"], "must lie in [-1, 1]"),
+    ("commands-dir", S + ["--controller", "open-loop", "--commands", "{in}/adir"], "adir: is a directory"),
+    ("reference-latin1", S + ["--reference", "{in}/latin1.csv"], "latin1.csv: not a UTF-8"),
+    ("reference-dir", S + ["--reference", "{in}/adir"], "--reference"),
+    ("reference-missing", S + ["--reference", "{in}/nope.csv"], "file not found: {in}/nope.csv"),
+    ("seed-too-big", S + ["--seed", str(2**64)], "--seed 18446744073709551616: outside the allowed range"),
+    ("seed-negative", S + ["--seed", "-1"], "--seed -1: outside"),
+    ("seed-text", S + ["--seed", "abc"], "--seed 'abc'"),
+    ("duration-huge", S + ["--duration", "1e7"], "--duration 1e+07: must be at most 3600 s"),
+    ("duration-nan", S + ["--duration", "nan"], "--duration nan: must be a positive"),
+    ("duration-negative", S + ["--duration", "-1"], "--duration -1.0: must be a positive"),
+    ("controller", S + ["--controller", "lqr"], "invalid choice"),
+    ("valve-mode", S + ["--valve-mode", "digital"], "invalid choice"),
+    ("out-below-file", S + ["--out", "{in}/file/run"], "is a file, not a folder"),
+    ("out-force-foreign", S + ["--out", "{root}/foreign", "--force"], "pamjax did not write (thesis.tex)"),
+    ("out-not-empty", S + ["--out", "{root}/own"], "directory is not empty"),
+    ("out-force-cwd", S + ["--out", ".", "--force"], "it is the working directory"),
+    ("out-force-parent", S + ["--out", "..", "--force"], "it contains the working directory"),
+    ("unknown-flag", S + ["--colour", "red"], "unrecognized arguments"),
+    # reproduce
+    ("reproduce-set", ["reproduce", "--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
+    ("reproduce-config", ["reproduce", "--config", "{in}/latin1.toml"], "not a UTF-8"),
+    ("reproduce-out-cwd", ["reproduce", "--out", ".", "--force"], "it is the working directory"),
+    # sweep
+    ("sweep-uncertainty-type", W + ["--uncertainty", "{in}/wrongtype.toml"], "param #1: expected a [[param]] table"),
+    ("sweep-uncertainty-latin1", W + ["--uncertainty", "{in}/latin1.toml"], "not a UTF-8"),
+    ("sweep-uncertainty-dir", W + ["--uncertainty", "{in}/adir"], "is a directory"),
+    ("sweep-uncertainty-missing", W + ["--uncertainty", "{in}/nope.toml"], "file not found"),
+    ("sweep-spec-nan", W + ["--spec", "L2_deg<=nan"], "bound must be a finite number"),
+    ("sweep-spec-metric", W + ["--spec", "L2<=1"], "unknown metric 'L2'"),
+    ("sweep-spec-form", W + ["--spec", "L2_deg"], "expected METRIC<=VALUE"),
+    ("sweep-n", W + ["--n", "0"], "--n 0: must be at least 1"),
+    ("sweep-chunk", W + ["--chunk", "0"], "--chunk 0: must be at least 1"),
+    ("sweep-duration", W + ["--duration", "1e7"], "must be at most 3600 s"),
+    ("sweep-worst-starts", W + ["--worst-starts", "0"], "--worst-starts 0"),
+    ("sweep-resume-nothing", W + ["--resume"], "no interrupted sweep"),
+    ("sweep-resume-corrupt", W + ["--resume", "--out", "{root}/sweep_corrupt"], "chunk-00000000.npz is unreadable"),
+    ("sweep-gain", W + ["--set", "gains.k3=-1"], "gains.k3"),
+    # tune
+    ("tune-steps", T + ["--steps", "0"], "--steps 0: must be at least 1"),
+    ("tune-checkpoint-every", T + ["--checkpoint-every", "0"], "--checkpoint-every 0"),
+    ("tune-box-zero", T + ["--box", "0"], "--box 0.0: must be a finite factor above 1"),
+    ("tune-box-one", T + ["--box", "1"], "--box 1.0"),
+    ("tune-w-tv", T + ["--w-tv", "-1"], "--w-tv -1.0: a weight must be"),
+    ("tune-alpha", T + ["--alpha", "0"], "alpha = 0.0 must lie in (0, 1]"),
+    ("tune-lr", T + ["--lr", "0"], "--lr 0.0: must be a positive"),
+    ("tune-duplicate", T + ["--tune", "k,k"], "--tune 'k,k': a gain is listed twice"),
+    ("tune-empty", T + ["--tune", ""], "--tune '': expected comma-separated gain names"),
+    ("tune-unknown", T + ["--tune", "kk"], "unknown gain 'kk'"),
+    ("tune-window", T + ["--window", "5"], "--window 5.0: must lie in (0,"),
+    ("tune-select-every", T + ["--select-every", "-1"], "--select-every -1"),
+    ("tune-resume-nothing", T + ["--resume"], "no checkpoint"),
+    ("tune-resume-corrupt", T + ["--resume", "--out", "{root}/tune_corrupt"], "checkpoint.npz is unreadable"),
+    ("tune-resume-other-settings", T + ["--resume", "--out", "{root}/tune_seed"], "was made with other settings"),
+    ("tune-force-bad-steps", T + ["--steps", "0", "--force", "--out", "{root}/own"], "--steps 0"),
+    ("tune-gain", T + ["--set", "gains.k=-100"], "gains.k = '-100'"),
+    # fit
+    ("fit-force-latin1", F + ["{in}/latin1.csv"], "latin1.csv: not a UTF-8"),
+    ("fit-force-duplicate-column", F + ["{in}/dup.csv"], "duplicated column(s) force_n"),
+    ("fit-force-corrupt-npz", F + ["{in}/corrupt.npz"], "corrupt.npz: cannot read NPZ"),
+    ("fit-force-dir", F + ["{in}/adir"], "adir: is a directory"),
+    ("fit-force-missing-log", F + ["{in}/nope.csv"], "nope.csv: file not found"),
+    ("fit-force-missing-column", F + ["{in}/noforce.csv"], "missing column force_n"),
+    ("fit-force-config", F + ["{in}/dup.csv", "--config", "{in}/bad.toml"], "invalid TOML"),
+    ("fit-force-gains", F + ["{in}/dup.csv", "--set", "gains.k=1"], "gains.k: controller gains and simulation settings"),
+    ("fit-force-folds", F + ["{in}/noforce.csv", "--folds", "1"], "--folds 1"),
+    ("fit-volume-sim", ["fit", "volume", "{in}/ts.csv", "--set", "sim.control_period=0.5"], "sim.control_period: controller gains"),
+    ("fit-volume-free-empty", ["fit", "volume", "{in}/ts.csv", "--free", ""], "--free '': expected comma-separated"),
+    ("fit-volume-free-unknown", ["fit", "volume", "{in}/ts.csv", "--free", "body.mass"], "cannot fit 'body.mass'"),
+    ("fit-kind", ["fit", "stiffness", "{in}/ts.csv"], "invalid choice"),
+    # params and bench
+    ("params-set", ["params", "--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
+    ("params-config-dir", ["params", "--config", "{in}/adir"], "is a directory"),
+    ("bench-no-out", ["bench"], "--out DIR is required"),
+    ("bench-out-file", ["bench", "--out", "{in}/file"], "exists and is not a directory"),
+    ("no-command", ["frobnicate"], "invalid choice"),
+]
+
+
+def _snapshot(root):
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else "dir") for p in sorted(root.rglob("*"))}
+
+
+@pytest.mark.parametrize("argv, pattern", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_input(tmp_path, monkeypatch, capsys, argv, pattern):
+    d = _make_inputs(tmp_path)
+    work = tmp_path / "work"  # the working directory holds a user's file too
+    work.mkdir()
+    (work / "notes.txt").write_text("mine")
+    monkeypatch.chdir(work)
+    sub = {"{in}": str(d), "{root}": str(tmp_path)}
+    fill = lambda s: s.replace("{in}", sub["{in}"]).replace("{root}", sub["{root}"])
+    argv = [fill(a) for a in argv]
+    if "--out" not in argv and argv[0] not in ("bench", "params", "frobnicate"):
+        argv += ["--out", str(tmp_path / "out")]
+    before = _snapshot(tmp_path)
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2, err
+    assert len(err) == 1 and err[0].startswith("pamjax: error:"), err
+    assert "Traceback" not in err[0]
+    assert fill(pattern) in err[0], err[0]
+    assert _snapshot(tmp_path) == before  # nothing written, moved or deleted anywhere around --out
+
+
+def test_the_table_covers_every_subcommand_with_at_least_60_inputs():
+    assert len(CASES) >= 60
+    assert {c[1][0] for c in CASES} >= {"simulate", "reproduce", "sweep", "tune", "fit", "params", "bench"}
