@@ -299,7 +299,7 @@ def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int, integ
     b = u.shape[0]
     t_on, close, inlet = valve_timing(u, period, rig.valve)
     grid = np.broadcast_to(np.arange(substeps + 1) * (period / substeps), (b, substeps + 1))
-    bounds = np.sort(np.concatenate([grid, np.full((b, 1), t_on), close], 1), 1)
+    bounds = np.sort(np.concatenate([close, np.full((b, 1), t_on), grid], 1), 1, kind="stable")  # as pamjax.plant.segments
     mv = lambda a, v: np.einsum("bij,bj->bi", a, v)
     for j in range(bounds.shape[1] - 1):
         h = (bounds[:, j + 1] - bounds[:, j])[:, None]

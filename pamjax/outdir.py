@@ -95,6 +95,8 @@ def check_out(out: str, force: bool) -> Path:
     if path.is_dir():
         entries = sorted(p.name for p in path.iterdir())
         if entries and not force:
+            if set(entries) <= set(RUN_STATE):
+                raise OutDirError(f"--out {out}: holds an interrupted run (--resume continues it, --force starts over)")
             raise OutDirError(f"--out {out}: directory is not empty (use --force to replace pamjax's outputs there)")
         foreign = [n for n in entries if n not in owned_entries(path)]
         if foreign:

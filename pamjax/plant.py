@@ -258,7 +258,10 @@ def segments(u, rig: Rig, config: SimConfig):
     t_on = jnp.clip(jnp.asarray(rig.valve.t_on, close.dtype), 0.0, period)
     close = jnp.clip(close, t_on, period)
     grid = jnp.arange(n + 1, dtype=close.dtype) * (period / n)
-    bounds = jnp.sort(jnp.concatenate([grid, t_on[None], close]))
+    # closing times first, and a stable sort: where a closing time equals a grid point (u = −0.5
+    # closes at 4 ms, a point of the 1 ms grid) it sorts before it, so the zero-length step after it
+    # is the closed one and d/du moves the end of the open step (grid-first gave d/du ≈ 0 there)
+    bounds = jnp.sort(jnp.concatenate([close, t_on[None], grid]), stable=True)
     lengths_ = bounds[1:] - bounds[:-1]
     mid = jax.lax.stop_gradient(0.5 * (bounds[1:] + bounds[:-1]))
     # a valve is open in a step iff the step lies in [t_on, close_i]
