@@ -330,7 +330,7 @@ def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int, integ
     return theta, theta_dot, p
 
 
-def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: float = 5e-3, substeps: int = 5,
+def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: float = 5e-3, substeps: int = 8,
             delay: int = 1, seed: int = 0, integrator: str = "lawson"):
     """Run B closed loops from rest at (θ0 (B, 2), p0 (B, 3)); returns θ (T, B, 2), p (T, B, 3), u (T, B, 3).
 

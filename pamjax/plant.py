@@ -40,8 +40,10 @@ class SimConfig:
     control_period: s, 1–10 ms; the PWM period equals it.
     substeps: steps of the uniform grid per period; ``pwm`` adds the 4 switching instants, so a
       period takes substeps + 4 steps, none longer than control_period / substeps. The default
-      5 (1 ms) keeps the nominal rig in the range where the step is plain, fourth-order RK4;
-      stiffer rigs stay stable (``integrator``), see docs/model.md, "Integration".
+      8 (0.625 ms) keeps the nominal rig at every pressure up to the supply in the range where
+      the step is plain, fourth-order RK4, and matched a 4×-refined step on every rig of a
+      16-rig sweep of the default set (5 and 6 did not: docs/model.md §8); stiffer rigs stay
+      stable (``integrator``).
     integrator: ``"lawson"`` (default): RK4 with the friction's stiffness beyond RK4's stability
       interval taken out as an exact integrating factor (:func:`lawson_rk4_step`), stable at
       any step; ``"rk4"``: classical RK4, unstable once h|λ| > 2.79 (kept for comparison).
@@ -56,7 +58,7 @@ class SimConfig:
     """
 
     control_period: float = 5e-3
-    substeps: int = 5
+    substeps: int = 8
     valve_mode: Literal["pwm", "average"] = "pwm"
     smooth: bool = False
     measurement_delay: int = 1

@@ -89,13 +89,13 @@ def test_expm2_matches_scipy_and_has_finite_gradients_at_equal_eigenvalues(seed)
 
 
 def test_gradient_through_the_stiff_step_matches_finite_differences(rig):
-    """Reverse mode through a period in the integrating-factor regime (520 kPa, h = 1 ms), with
+    """Reverse mode through a period in the integrating-factor regime (520 kPa, h = 1.25 ms), with
     respect to the command (which moves the switching instants) and to the starting pressure."""
     x = PlantState(jnp.array([0.01, -0.02]), jnp.array([0.002, 0.001]), jnp.array([5.2e5, 5.0e5, 5.4e5]))
-    u = jnp.array([0.45, -0.35, 0.55])  # pulses well past t_on: no minimum-pulse jump nearby
+    u = jnp.array([0.43, -0.37, 0.57])  # pulses well past t_on, closing times off the grid points
 
     def f(s, q):
-        y = plant.step_period(rig, PlantState(x.theta, x.theta_dot, x.p * q), u * s, SimConfig())
+        y = plant.step_period(rig, PlantState(x.theta, x.theta_dot, x.p * q), u * s, SimConfig(substeps=4))
         return jnp.sum(y.theta_dot) + 1e-7 * jnp.sum(y.p)
 
     for arg in (0, 1):
@@ -108,7 +108,7 @@ def test_gradient_through_the_stiff_step_matches_finite_differences(rig):
 @pytest.mark.slow
 def test_closed_loop_metrics_converge_at_the_default_step(rig):
     """The reproduce metrics (POARC, paper sine and step, 8 s) at the default step are within 3 % of
-    the same runs with the step refined 4× (substeps 5 → 20)."""
+    the same runs with the step refined 4× (substeps 8 → 32)."""
     from pamjax import metrics as M
 
     def run(ref, substeps):
