@@ -135,16 +135,17 @@ def test_pwm_is_differentiable_in_u(rig):
     x = plant.PlantState(jnp.zeros(2), jnp.zeros(2), jnp.full(3, 3e5))
     cfg = pj.SimConfig()
     f = lambda u: plant.step_period(rig, x, u, cfg).p
-    u = jnp.array([0.6, -0.45, 0.35])
+    u = jnp.array([0.6, -0.43, 0.35])  # closing times 4.5, 3.65, 3.25 ms: off the grid
     jac = jax.jacfwd(f)(u)
     h = 1e-6
     fd = jnp.stack([(f(u + h * e) - f(u - h * e)) / (2 * h) for e in jnp.eye(3)], axis=1)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-3)
     # more u always means more air: inlet opens longer, or exhaust shorter
     assert float(jac[0, 0]) > 0 and float(jac[1, 1]) > 0
-    # u2 = −0.5 closes at exactly 4 ms, a point of the grid: the step structure changes there, so
-    # autodiff must equal one of the one-sided differences (it once gave ≈ 0 at such ties)
-    tie = jnp.array([0.6, -0.5, 0.35])
+    # u2 chosen to close exactly on a grid point: the step structure changes there, so autodiff
+    # must equal one of the one-sided differences (it once gave ≈ 0 at such ties)
+    grid_point = 7 * cfg.control_period / cfg.substeps
+    tie = jnp.array([0.6, -(grid_point - float(rig.valve.t_off)) / cfg.control_period, 0.35])
     d = jax.jacfwd(f)(tie)[:, 1]
     e = jnp.eye(3)[1]
     right, left = (f(tie + h * e) - f(tie)) / h, (f(tie) - f(tie - h * e)) / h

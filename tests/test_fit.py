@@ -112,7 +112,7 @@ def test_bad_force_logs_exit_2_naming_the_problem(tmp_path, capsys, text, extra,
 
 def test_missing_file_and_headerless_and_npz(tmp_path, capsys):
     assert main(["fit", "force", str(tmp_path / "none.csv"), "--out", str(tmp_path / "o")]) == 2
-    assert "cannot read" in capsys.readouterr().err
+    assert "none.csv: file not found" in capsys.readouterr().err
     e, p, f = read_force_log(_write(tmp_path, GOOD_ROWS), columns="contraction,pressure_kpa,force_n")
     assert e.size == 9 and p.max() == 4e5
     np.savez(tmp_path / "bad.npz", contraction=np.array([0.0, np.nan]), pressure_kpa=np.zeros(2), force_n=np.zeros(2))
@@ -120,7 +120,8 @@ def test_missing_file_and_headerless_and_npz(tmp_path, capsys):
         read_force_log(str(tmp_path / "bad.npz"))
     np.savez(tmp_path / "good.npz", length_m=np.array([0.6, 0.57]), pressure_bar=np.array([1.0, 2.0]), force_n=np.ones(2))
     e, p, _ = read_force_log(str(tmp_path / "good.npz"), nominal_length=0.6)
-    np.testing.assert_allclose(e, [0.0, 0.05]) and np.testing.assert_allclose(p, [1e5, 2e5])
+    np.testing.assert_allclose(e, [0.0, 0.05])
+    np.testing.assert_allclose(p, [1e5, 2e5])
 
 
 TS_HEADER = "t_s,l1_m,l2_m,l3_m,p1_kpa,p2_kpa,p3_kpa,u1,u2,u3\n"

@@ -1,0 +1,627 @@
+"""Identify the rig from its own logs: multiple shooting of the full plant through JAX.
+
+What a running rig records every control period: the two posture angles θ_k, the three valve
+commands u_k and, where pressure sensors are fitted, the three chamber pressures p_k. The log is
+cut into windows of W periods. Each window starts from the logged posture θ_s with its own
+initial rate θ̇_s (and, without pressure columns, its own pressures p_s) as *nuisance*
+parameters, and the plant (:func:`pamjax.plant.step_period`, the same one the simulations use)
+is integrated open loop under the logged commands. The residuals are the logged postures (and
+pressures) minus the predicted ones, each divided by its sensor's standard deviation
+σ = √(noise² + quantum²/12), so a residual of 1 is one sensor sigma.
+
+Solver: ``scipy.optimize.least_squares`` (``trf``, box bounds from the parameters' allowed
+ranges, optional robust loss). The Jacobian comes from JAX in forward mode: one ``jvp`` per free
+parameter over the whole batch of windows, and one per nuisance *kind* (each window's nuisance
+touches only its own window, so a single all-ones tangent fills every window's column at once).
+Parameters are fitted in units of their starting value.
+
+Identifiability: the parameters' part of the Jacobian with the nuisance directions projected out
+(the information that is left about the rig once every window's initial state is free), scaled
+to relative changes. Its singular values say how many combinations the log determines; each
+right singular vector with a small singular value is a combination of parameters the log cannot
+see (for example equal forces in all three muscles at θ = 0 push on the joint, not on the
+posture). Standard errors come from σ̂² (JᵀJ)⁻¹ of the full problem with σ̂² the residual variance.
+
+Held-out score: on windows the fit never saw (a second log, or every ``holdout_every``-th
+window), each window's nuisance is fitted on its first fifth with the rig held fixed and the
+error is measured on the rest, for the starting rig and the fitted one alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pamjax import plant
+from pamjax.params import field_specs, get_path, set_path
+from pamjax.plant import PlantState, SimConfig
+
+RIG_DEFAULT_FREE = ("muscle.alpha0", "muscle.k", "muscle.c1", "muscle.c2", "muscle.volume_scale",
+                    "muscle.friction_coulomb", "muscle.friction_coulomb_per_pa", "muscle.friction_viscous")
+MIN_WINDOW_PERIODS = 5
+WARMUP_FRACTION = 0.2  # held-out windows: nuisance fitted on this first part, error on the rest
+DETERMINED_REL_STDERR = 0.1  # a parameter is "determined" when its relative standard error is below this
+POOR_SINGULAR_RATIO = 1e-3  # a direction is "poorly determined" below this fraction of the largest singular value
+
+
+class IdentifyError(ValueError):
+    """The log or the request cannot be used (the message names the problem)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RigLog:
+    """A rig log on a uniform grid: t (T,) s, theta (T, 2) rad, u (T, 3), p (T, 3) Pa or None."""
+
+    t: np.ndarray
+    theta: np.ndarray
+    u: np.ndarray
+    p: np.ndarray | None
+    source: str = "log"
+
+    @property
+    def period(self) -> float:
+        return float(self.t[1] - self.t[0])
+
+
+def read_rig_log(path, columns: str | None = None) -> RigLog:
+    """Read the rig-log CSV (``pamjax simulate``'s trace format; pressures optional)."""
+    from pamjax.logs import LogError, _pressure_column, _read_table, parse_columns
+
+    try:
+        data, lines = _read_table(path, parse_columns(columns) if columns else None)
+    except LogError as e:
+        raise IdentifyError(str(e)) from None
+    need = ["t_s", "theta_x_deg", "theta_y_deg", "u1", "u2", "u3"]
+    missing = [c for c in need if c not in data]
+    if missing:
+        raise IdentifyError(f"{path}: missing column(s) {', '.join(missing)} (posture and valve commands are required)")
+    t = data["t_s"]
+    if t.size < 2:
+        raise IdentifyError(f"{path}: needs at least two samples")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.nonzero(dt <= 0)[0][0]) + 1
+        raise IdentifyError(f"{path}: line {lines['t_s'][i]}: time t_s = {t[i]:g} does not increase (after {t[i - 1]:g})")
+    period = float(np.median(dt))
+    if np.max(np.abs(dt - period)) > 1e-6 * period + 1e-9:
+        i = int(np.argmax(np.abs(dt - period))) + 1
+        raise IdentifyError(f"{path}: line {lines['t_s'][i]}: non-uniform time step ({dt[i - 1]:g} s, the log's is {period:g} s); "
+                            "fit rig needs one sample per control period")
+    u = np.column_stack([data[f"u{i}"] for i in (1, 2, 3)])
+    if np.any(np.abs(u) > 1):
+        raise IdentifyError(f"{path}: commands u1..u3 must lie in [-1, 1]")
+    theta = np.deg2rad(np.column_stack([data["theta_x_deg"], data["theta_y_deg"]]))
+    have_p = [any(c.startswith(f"p{i}_") for c in data) for i in (1, 2, 3)]
+    if any(have_p) and not all(have_p):
+        raise IdentifyError(f"{path}: pressure columns for some muscles only; give all three or none")
+    p = None
+    if all(have_p):
+        try:
+            p = np.column_stack([_pressure_column(path, data, prefix=f"p{i}")[1] for i in (1, 2, 3)])
+        except LogError as e:
+            raise IdentifyError(str(e)) from None
+    return RigLog(t=t, theta=theta, u=u, p=p, source=str(path))
+
+
+def check_free(free, base) -> tuple[str, ...]:
+    specs = field_specs(base)
+    out = []
+    for name in free:
+        if name not in specs:
+            import difflib
+
+            close = difflib.get_close_matches(name, list(specs), n=3, cutoff=0.5)
+            raise IdentifyError(f"--free: unknown parameter {name!r}" + (f"; did you mean {', '.join(close)}?" if close else ""))
+        if name in out:
+            raise IdentifyError(f"--free: {name} is listed twice")
+        out.append(name)
+    if not out:
+        raise IdentifyError("--free: no parameter to fit")
+    return tuple(out)
+
+
+def windows(log: RigLog, periods: int, start: int = 0):
+    """Cut a log into windows of ``periods`` control periods: θ (N, W+1, 2), u (N, W, 3), p (N, W+1, 3) or None."""
+    n = (log.t.size - 1 - start) // periods
+    idx = start + np.arange(n)[:, None] * periods + np.arange(periods + 1)[None, :]
+    theta = log.theta[idx]
+    u = log.u[idx[:, :-1]]
+    p = None if log.p is None else log.p[idx]
+    return theta, u, p
+
+
+def _sigmas(rig):
+    s = rig.sensors
+    sig_theta = math.sqrt(float(s.angle_noise) ** 2 + float(s.angle_quantum) ** 2 / 12) or 1e-5
+    sig_p = math.sqrt(float(s.pressure_noise) ** 2 + float(s.pressure_quantum) ** 2 / 12) or 100.0
+    return sig_theta, sig_p
+
+
+def _predict(rig, theta0, rate0, p0, u, config):
+    """Open-loop prediction of one window: θ (W, 2) and p (W, 3) after each period."""
+
+    def step(x, uk):
+        x = plant.step_period(rig, x, uk, config)
+        return x, (x.theta, x.p)
+
+    _, (th, p) = jax.lax.scan(step, PlantState(theta0, rate0, p0), u)
+    return th, p
+
+
+@dataclasses.dataclass(frozen=True)
+class _Problem:
+    free: tuple
+    scale: np.ndarray
+    base: object
+    config: SimConfig
+    with_p: bool  # pressures are logged: they enter the residuals (and a prior on each window's p0)
+
+    def rig_of(self, x):
+        r = self.base
+        for j, name in enumerate(self.free):
+            r = set_path(r, name, x[j] * self.scale[j])
+        return r
+
+    def n_nuisance(self):
+        return NUISANCE
+
+    def initial_state(self, nu, th_w):
+        """Window start (θ0, θ̇0, p0) from the nuisance (N_u,): θ0 = logged + offset, θ̇0, p0."""
+        return th_w[0] + nu[:2] * THETA_UNIT, nu[2:4], nu[4:7] * P_UNIT
+
+    def residuals(self, x, nuis, theta, u, p, sig_theta, sig_p, skip: int = 0):
+        """(N, R) residuals of N windows; nuis (N, 7): θ0 offset (mrad), θ̇0 (rad/s), p0 (100 kPa).
+
+        The window's first sample enters as a prior on θ0 (and p0 when logged) rather than as an
+        exact initial condition: the posture under fixed pressures is so stiff that 0.5 kPa of
+        pressure-sensor noise in a fixed p0 moves it by ~0.1°, thirty times the angle sensor's σ
+        (errors in variables; measured: 9σ of posture residual at the true rig with p0 fixed)."""
+        rig = self.rig_of(x)
+
+        def one(nu, th_w, u_w, p_w):
+            theta0, rate0, p0 = self.initial_state(nu, th_w)
+            th, pp = _predict(rig, theta0, rate0, p0, u_w, self.config)
+            r = [((th - th_w[1:]) / sig_theta)[skip:].reshape(-1)]
+            if skip == 0:
+                r.append((theta0 - th_w[0]) / sig_theta)
+            if self.with_p:
+                r.append(((pp - p_w[1:]) / sig_p)[skip:].reshape(-1))
+                if skip == 0:
+                    r.append((p0 - p_w[0]) / sig_p)
+            return jnp.concatenate(r)
+
+        p_arg = p if self.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
+        return jax.vmap(one)(nuis, theta, u, p_arg)
+
+
+NUISANCE = 7  # per window: θ0 offset (2), θ̇0 (2), p0 (3)
+THETA_UNIT = 1e-3  # rad: the θ0 offset's unit
+P_UNIT = 1e5  # Pa: p0's unit
+
+
+def _initial_nuisance(theta, p_log, period, p_guess=3e5):
+    """No θ0 offset; θ̇0 from a difference of the logged posture; p0 logged, or a guess."""
+    k = min(4, theta.shape[1] - 1)
+    rate = (theta[:, k] - theta[:, 0]) / (k * period)
+    p0 = np.full((theta.shape[0], 3), p_guess) if p_log is None else np.asarray(p_log)[:, 0]
+    return np.concatenate([np.zeros_like(rate), rate, p0 / P_UNIT], axis=1)
+
+
+def _nuisance_bounds(n):
+    lo = [-50.0, -50.0, -5.0, -5.0, -1.0, -1.0, -1.0]
+    hi = [50.0, 50.0, 5.0, 5.0, 10.0, 10.0, 10.0]
+    return np.tile(lo, n), np.tile(hi, n)
+
+
+def _fit_nuisance_only(prob, x, theta, u, p, sig_theta, sig_p, period, warm):
+    """Fit each window's nuisance on its first ``warm`` periods with the rig fixed (held-out scoring)."""
+    from scipy.optimize import least_squares
+
+    nn = prob.n_nuisance()
+    n = theta.shape[0]
+    th_w, u_w = theta[:, : warm + 1], u[:, :warm]
+    p_w = None if p is None else p[:, : warm + 1]
+    res_fn = jax.jit(lambda nu: prob.residuals(x, nu.reshape(n, nn), th_w, u_w, p_w, sig_theta, sig_p).reshape(-1))
+
+    def jac_fn(nu):
+        nu = nu.reshape(n, nn)
+        cols = []
+        for c in range(nn):
+            t = jnp.zeros_like(nu).at[:, c].set(1.0)
+            cols.append(jax.jvp(lambda v: prob.residuals(x, v, th_w, u_w, p_w, sig_theta, sig_p), (nu,), (t,))[1])
+        return jnp.stack(cols, axis=-1)  # (N, R, nn)
+
+    jac_fn = jax.jit(jac_fn)
+    r_per = res_fn(jnp.zeros(n * nn)).size // n
+
+    def dense(nu):
+        blocks = np.asarray(jac_fn(jnp.asarray(nu)))
+        out = np.zeros((n * r_per, n * nn))
+        for w in range(n):
+            out[w * r_per:(w + 1) * r_per, w * nn:(w + 1) * nn] = blocks[w]
+        return out
+
+    nu0 = _initial_nuisance(np.asarray(theta), p, period).reshape(-1)
+    lo, hi = _nuisance_bounds(n)
+    sol = least_squares(lambda v: np.asarray(res_fn(jnp.asarray(v))), np.clip(nu0, lo, hi), jac=dense,
+                        bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=50)
+    return sol.x.reshape(n, nn)
+
+
+def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
+    """RMS posture error (deg) and pressure error (kPa, or None) of windows after ``skip`` periods."""
+    rig = prob.rig_of(x)
+
+    def one(nu, th_w, u_w, p_w):
+        th, pp = _predict(rig, *prob.initial_state(nu, th_w), u_w, prob.config)
+        e_th = (th - th_w[1:])[skip:]
+        e_p = (pp - p_w[1:])[skip:] if prob.with_p else jnp.zeros((1, 3))
+        return jnp.mean(e_th**2), jnp.mean(e_p**2)
+
+    p_arg = p if prob.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
+    mth, mp = jax.jit(jax.vmap(one))(jnp.asarray(nuis), theta, u, p_arg)
+    th = float(np.rad2deg(np.sqrt(np.mean(np.asarray(mth)))))
+    return th, (float(np.sqrt(np.mean(np.asarray(mp))) / 1e3) if prob.with_p else None)
+
+
+def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0, validate: RigLog | None = None,
+             valve_mode: str = "pwm", holdout_every: int = 5, loss: str = "linear", max_nfev: int = 60,
+             substeps: int | None = None, progress: bool = True) -> dict:
+    """Fit the ``free`` rig parameters to a rig log by multiple shooting (see the module docstring).
+
+    Returns a dict with ``params``, ``stderr``, ``correlation``, ``identifiability``, ``rms``,
+    ``nominal`` (the same residuals with the starting rig), ``heldout``, ``n_windows``,
+    ``converged``, ``seconds`` and the fitted rig under ``"_rig"``.
+    """
+    from scipy.optimize import least_squares
+
+    t_start = time.perf_counter()
+    free = check_free(free, base)
+    period = log.period
+    if validate is not None and abs(validate.period - period) > 1e-9 * period:
+        raise IdentifyError(f"--validate {validate.source}: time step {validate.period:g} s differs from the log's {period:g} s")
+    if validate is not None and (validate.p is None) != (log.p is None):
+        raise IdentifyError("--validate: the two logs must both have pressure columns or both lack them")
+    w = int(round(window_s / period))
+    duration = log.t[-1] - log.t[0]
+    if w < MIN_WINDOW_PERIODS:
+        raise IdentifyError(f"--window {window_s:g}: shorter than {MIN_WINDOW_PERIODS} control periods "
+                            f"({MIN_WINDOW_PERIODS * period:g} s)")
+    if window_s > duration + 1e-12:
+        raise IdentifyError(f"--window {window_s:g}: longer than the log ({duration:g} s)")
+    config = SimConfig(control_period=period, valve_mode=valve_mode, **({} if substeps is None else {"substeps": substeps}))
+    with_p = log.p is not None
+    sig_theta, sig_p = _sigmas(base)
+    theta_all, u_all, p_all = windows(log, w)
+    n_all = theta_all.shape[0]
+    if validate is None:
+        held = np.arange(n_all) % holdout_every == holdout_every - 1
+        if held.all() or not held.any():
+            held = np.zeros(n_all, bool)
+            if n_all >= 2:
+                held[-1] = True
+    else:
+        held = np.zeros(n_all, bool)
+    train = ~held
+    if train.sum() < 1:
+        raise IdentifyError("the log is too short for one training window")
+    scale = np.array([abs(float(get_path(base, f))) or 1.0 for f in free])
+    specs = field_specs(base)
+    lo_p = np.array([specs[f].metadata["lo"] for f in free]) / scale
+    hi_p = np.array([specs[f].metadata["hi"] for f in free]) / scale
+    x0 = np.array([float(get_path(base, f)) for f in free]) / scale
+    prob = _Problem(free, scale, base, config, with_p)
+    nn = prob.n_nuisance()
+    k = len(free)
+    th_t, u_t = jnp.asarray(theta_all[train]), jnp.asarray(u_all[train])
+    p_t = None if p_all is None else jnp.asarray(p_all[train])
+    nw = int(train.sum())
+
+    def split(z):
+        return z[:k], z[k:].reshape(nw, nn)
+
+    res = jax.jit(lambda z: prob.residuals(*split(z), th_t, u_t, p_t, sig_theta, sig_p).reshape(-1))
+
+    @jax.jit
+    def jac_parts(z):
+        x, nu = split(z)
+        f = lambda xx, vv: prob.residuals(xx, vv, th_t, u_t, p_t, sig_theta, sig_p)
+        jp = jax.jacfwd(lambda xx: f(xx, nu))(x)  # (N, R, k)
+        jn = jnp.stack([jax.jvp(lambda vv: f(x, vv), (nu,), (jnp.zeros_like(nu).at[:, c].set(1.0),))[1]
+                        for c in range(nn)], axis=-1)  # (N, R, nn)
+        return jp, jn
+
+    def dense_jac(z):
+        jp, jn = (np.asarray(a) for a in jac_parts(jnp.asarray(z)))
+        n, r = jp.shape[:2]
+        out = np.zeros((n * r, k + n * nn))
+        out[:, :k] = jp.reshape(n * r, k)
+        for i in range(n):
+            out[i * r:(i + 1) * r, k + i * nn:k + (i + 1) * nn] = jn[i]
+        return out
+
+    nu0 = _initial_nuisance(theta_all[train], None if p_all is None else p_all[train], period).reshape(-1)
+    lo_n, hi_n = _nuisance_bounds(nw)
+    z0 = np.concatenate([x0, np.clip(nu0, lo_n, hi_n)])
+    lo, hi = np.concatenate([lo_p, lo_n]), np.concatenate([hi_p, hi_n])
+    evals = {"n": 0, "t0": time.perf_counter()}
+
+    def fun(z):
+        r = np.asarray(res(jnp.asarray(z)))
+        evals["n"] += 1
+        if progress:
+            cost = 0.5 * float(r @ r)
+            print(f"\rfit rig: evaluation {evals['n']}, cost {cost:.6g}, {time.perf_counter() - evals['t0']:.0f} s",
+                  end="", file=sys.stderr, flush=True)
+        return r
+
+    if progress:
+        print(f"fit rig: {nw} training windows × {w} periods, {k} parameters + {nw * nn} nuisance; compiling ...",
+              file=sys.stderr, flush=True)
+    # the starting rig's residuals, with its own best nuisance (a fair "before")
+    nominal_nu = _fit_nuisance_only(prob, x0, th_t, u_t, p_t, sig_theta, sig_p, period, w)
+    r_nom = np.asarray(prob.residuals(jnp.asarray(x0), jnp.asarray(nominal_nu), th_t, u_t, p_t, sig_theta, sig_p))
+    sol = least_squares(fun, z0, jac=dense_jac, bounds=(lo, hi), method="trf", x_scale="jac", loss=loss,
+                        max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+    if progress:
+        print(file=sys.stderr)
+    z = sol.x
+    x, nu = z[:k], z[k:].reshape(nw, nn)
+    jm = dense_jac(z)
+    r = np.asarray(res(jnp.asarray(z)))
+    dof = max(r.size - z.size, 1)
+    sigma2 = float(r @ r) / dof
+    # standard errors of the rig parameters (nuisance marginalised through the full information)
+    info = jm.T @ jm
+    cov = sigma2 * np.linalg.pinv(info, rcond=1e-15)[:k, :k]
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(se, se)
+    # identifiability: parameter columns with the nuisance directions projected out, relative scale
+    jp, jn = jm[:, :k] * np.where(x != 0, np.abs(x), 1.0)[None, :], jm[:, k:]
+    q, _ = np.linalg.qr(jn)
+    jp_perp = jp - q @ (q.T @ jp)
+    sv, vt = np.linalg.svd(jp_perp, full_matrices=False)[1:]
+    poor = []
+    for s_i, v in zip(sv, vt):
+        if s_i < POOR_SINGULAR_RATIO * sv[0]:
+            comp = sorted(zip(free, v), key=lambda a: -abs(a[1]))
+            poor.append({"singular_value_ratio": float(s_i / sv[0]),
+                         "combination": {n_: round(float(c), 4) for n_, c in comp if abs(c) > 0.05}})
+    params = {f: float(x[j] * scale[j]) for j, f in enumerate(free)}
+    stderr = {f: float(se[j] * scale[j]) for j, f in enumerate(free)}
+    rel = {f: (stderr[f] / abs(params[f]) if params[f] else math.inf) for f in free}
+    determined = [f for f in free if rel[f] < DETERMINED_REL_STDERR]
+
+    # training RMS: fitted rig with its nuisance; starting rig with its own fitted nuisance
+    skip0 = 0
+    rms_fit = _rms(prob, x, nu, th_t, u_t, p_t, sig_theta, sig_p, skip0)
+    rms_nom = _rms(prob, x0, nominal_nu, th_t, u_t, p_t, sig_theta, sig_p, skip0)
+    # held-out windows
+    if validate is not None:
+        th_h, u_h, p_h = windows(validate, w)
+    else:
+        th_h, u_h, p_h = theta_all[held], u_all[held], (None if p_all is None else p_all[held])
+    heldout = None
+    if th_h.shape[0]:
+        warm = max(MIN_WINDOW_PERIODS, int(round(WARMUP_FRACTION * w)))
+        th_h, u_h = jnp.asarray(th_h), jnp.asarray(u_h)
+        p_h = None if p_h is None else jnp.asarray(p_h)
+        scores = {}
+        for name, xx in (("fitted", x), ("start", x0)):
+            nu_h = _fit_nuisance_only(prob, xx, th_h, u_h, p_h, sig_theta, sig_p, period, warm)
+            scores[name] = _rms(prob, xx, nu_h, th_h, u_h, p_h, sig_theta, sig_p, warm)
+        heldout = {"theta_deg": scores["fitted"][0], "p_kpa": scores["fitted"][1],
+                   "start_theta_deg": scores["start"][0], "start_p_kpa": scores["start"][1],
+                   "n_windows": int(th_h.shape[0]), "source": validate.source if validate is not None else "held-out windows of the log",
+                   "warmup_periods": warm}
+    rig = prob.rig_of(jnp.asarray(x))
+    at_bounds = [f for j, f in enumerate(free) if abs(x[j] - lo_p[j]) <= 1e-6 * (hi_p[j] - lo_p[j])
+                 or abs(hi_p[j] - x[j]) <= 1e-6 * (hi_p[j] - lo_p[j])]
+    return {
+        "params": params,
+        "start": {f: float(x0[j] * scale[j]) for j, f in enumerate(free)},
+        "stderr": stderr,
+        "relative_stderr": rel,
+        "correlation": [[(float(v) if math.isfinite(v) else None) for v in row] for row in corr],
+        "identifiability": {
+            "singular_values_relative": [float(s_i / sv[0]) for s_i in sv],
+            "determined": determined,
+            "undetermined": [f for f in free if f not in determined],
+            "poorly_determined_directions": poor,
+            "rule": f"determined: relative standard error < {DETERMINED_REL_STDERR}; poor direction: singular value "
+                    f"< {POOR_SINGULAR_RATIO} of the largest (parameters scaled to relative changes, window initial "
+                    "states projected out)",
+        },
+        "rms": {"theta_deg": rms_fit[0], "p_kpa": rms_fit[1]},
+        "nominal": {"theta_deg": rms_nom[0], "p_kpa": rms_nom[1]},
+        "heldout": heldout,
+        "n_windows": int(nw),
+        "window_periods": int(w),
+        "pressures_logged": bool(with_p),
+        "valve_mode": valve_mode,
+        "sensor_sigma": {"theta_rad": sig_theta, "p_pa": sig_p},
+        "converged": bool(sol.success),
+        "solver_status": sol.message,
+        "nfev": int(sol.nfev),
+        "at_bounds": at_bounds,
+        "seconds": time.perf_counter() - t_start,
+        "_rig": rig,
+        "_windows": {"theta": np.asarray(th_h), "u": np.asarray(u_h), "p": None if p_h is None else np.asarray(p_h)},
+        "_problem": prob,
+    }
+
+
+# ---- synthetic identification logs -------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Dithered:
+    """A feedback controller plus a pseudo-random binary dither on its command (identification runs).
+
+    The dither table lives in the gains (:class:`DitheredGains`), so the wrapper stays a static,
+    hashable controller like the others.
+    """
+
+    inner: object
+    period: float = 5e-3
+    smooth: bool = False
+    name: str = "dithered"
+
+    def _inner(self):
+        return dataclasses.replace(self.inner, period=self.period, smooth=self.smooth)
+
+    def init(self, gains, model, measurement):
+        return (self._inner().init(gains.inner, model, measurement), jnp.zeros((), jnp.int32))
+
+    def step(self, gains, model, state, measurement, reference):
+        inner_state, k = state
+        u, inner_state, diag = self._inner().step(gains.inner, model, inner_state, measurement, reference)
+        d = gains.table[jnp.minimum(k, gains.table.shape[0] - 1)]
+        return jnp.clip(u + d, -1.0, 1.0), (inner_state, k + 1), diag
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DitheredGains:
+    inner: object
+    table: jax.Array  # (T, 3) dither added to u at each period
+
+
+def prbs(steps: int, key, amplitude: float = 0.15, hold: int = 6) -> np.ndarray:
+    """Pseudo-random binary dither ±amplitude, each muscle switching at random multiples of ``hold`` periods."""
+    n = -(-steps // hold)
+    signs = np.where(np.asarray(jax.random.bernoulli(key, 0.5, (n, 3))), 1.0, -1.0)
+    return amplitude * np.repeat(signs, hold, axis=0)[:steps]
+
+
+def synthetic_rig_log(true_rig, *, duration: float = 20.0, key=None, model=None, dither: float = 0.15,
+                      with_pressures: bool = True, config: SimConfig | None = None) -> RigLog:
+    """What the rig's own sensors would log while it runs an identification experiment.
+
+    The POARC (on ``model``, default the nominal rig) tracks a slow two-axis sinusoid
+    (θx 2°, θy 3°, periods 7 s and 5 s) while a PRBS of ±``dither`` is added to every valve
+    command, so the log excites the muscles across pressure and velocity. The log holds what the
+    sensors report: posture with the rig's angle noise and quantization, the commands, and (if
+    ``with_pressures``) the pressures with the pressure sensors' noise and quantization.
+    Design your own run the same way: slow posture motion for the static force balance, a dither
+    rich in frequencies for the dynamics and the friction, and a range of mean pressures.
+    """
+    from pamjax import POARC, Sinusoid, default_poarc_gains, nominal_rig, simulate
+    from pamjax import sensors as sensor_model
+
+    key = jax.random.PRNGKey(0) if key is None else key
+    config = SimConfig() if config is None else config
+    model = nominal_rig() if model is None else model
+    steps = int(round(duration / config.control_period))
+    table = prbs(steps, jax.random.fold_in(key, 1), dither)
+    ref = Sinusoid(jnp.deg2rad(jnp.array([2.0, 3.0])), jnp.array([7.0, 5.0]), jnp.zeros(2))
+    tr = simulate(Dithered(POARC()), DitheredGains(default_poarc_gains(), jnp.asarray(table)), true_rig, ref,
+                  duration=duration, model=model, config=config, key=jax.random.fold_in(key, 2))
+    if bool(tr.diverged):
+        raise IdentifyError("the identification run diverged; lower the dither")
+    ka, kp = jax.random.split(jax.random.fold_in(key, 3))
+    s = true_rig.sensors
+    th = np.asarray(tr.theta) + float(s.angle_noise) * np.asarray(jax.random.normal(ka, tr.theta.shape))
+    th = np.asarray(sensor_model.quantize(jnp.asarray(th), s.angle_quantum))
+    p = None
+    if with_pressures:
+        p = np.asarray(tr.p) + float(s.pressure_noise) * np.asarray(jax.random.normal(kp, tr.p.shape))
+        p = np.asarray(sensor_model.quantize(jnp.asarray(p), s.pressure_quantum))
+    return RigLog(t=np.asarray(tr.t), theta=th, u=np.asarray(tr.u), p=p, source="synthetic")
+
+
+def write_rig_log(path, log: RigLog, comment: str = "") -> None:
+    """Write a :class:`RigLog` as the rig-log CSV (``t_s``, ``p{i}_kpa`` if logged, ``u{i}``, posture)."""
+    import csv
+
+    cols = ["t_s"] + ([f"p{i}_kpa" for i in (1, 2, 3)] if log.p is not None else []) + ["u1", "u2", "u3",
+                                                                                         "theta_x_deg", "theta_y_deg"]
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        for line in comment.splitlines():
+            fh.write(f"# {line}\n")
+        w = csv.writer(fh)
+        w.writerow(cols)
+        deg = np.rad2deg(log.theta)
+        for k in range(log.t.size):
+            row = [log.t[k]] + (list(log.p[k] / 1e3) if log.p is not None else []) + list(log.u[k]) + list(deg[k])
+            w.writerow([repr(float(v)) for v in row])
+
+
+# ---- outputs --------------------------------------------------------------------------------
+
+
+def uncertainty_toml(result: dict, inflate: float = 1.0) -> str:
+    """An uncertainty set centred on the fit: a normal of the fitted standard error per parameter."""
+    lines = ["# uncertainty set centred on the identified rig (pamjax fit rig): one normal per fitted",
+             "# parameter with its standard error; use with --config rig.toml so the centre is the fit", "mismatch = true", ""]
+    for f, se in result["stderr"].items():
+        if not (se > 0 and math.isfinite(se)):
+            continue
+        lines += ["[[param]]", f'path = "{f}"', 'dist = "normal"', f"mean = {result['params'][f]!r}",
+                  f"sigma = {inflate * se!r}", f'why = "fitted standard error ({result["relative_stderr"][f]:.2%} relative)"', ""]
+    return "\n".join(lines)
+
+
+def plot_rig_fit(path, result: dict, base) -> None:
+    """Held-out windows before and after, and the fitted force curves with their bands."""
+    import matplotlib.pyplot as plt
+
+    from pamjax import muscle as muscle_model
+
+    prob = result["_problem"]
+    wins = result["_windows"]
+    fig, ax = plt.subplots(2, 2, figsize=(12, 8))
+    n_show = min(3, wins["theta"].shape[0])
+    t = np.arange(wins["theta"].shape[1]) * prob.config.control_period
+    sig_theta, sig_p = result["sensor_sigma"]["theta_rad"], result["sensor_sigma"]["p_pa"]
+    for label, xx, style in (("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--"),
+                             ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-")):
+        if n_show == 0:
+            break
+        th, u = jnp.asarray(wins["theta"][:n_show]), jnp.asarray(wins["u"][:n_show])
+        p = None if wins["p"] is None else jnp.asarray(wins["p"][:n_show])
+        warm = max(MIN_WINDOW_PERIODS, int(round(WARMUP_FRACTION * th.shape[1])))
+        nu = _fit_nuisance_only(prob, jnp.asarray(xx), th, u, p, sig_theta, sig_p, prob.config.control_period, warm)
+        rig = prob.rig_of(jnp.asarray(xx))
+        for i in range(n_show):
+            pred, _ = _predict(rig, *prob.initial_state(jnp.asarray(nu[i]), th[i]), u[i], prob.config)
+            for a in (0, 1):
+                ax[0, a].plot(t[1:] + i * t[-1], np.rad2deg(np.asarray(pred[:, a])), style, lw=1,
+                              label=label if i == 0 else None)
+    for i in range(n_show):
+        for a in (0, 1):
+            ax[0, a].plot(t + i * t[-1], np.rad2deg(wins["theta"][i, :, a]), "k.", ms=1.5, label="logged" if i == 0 else None)
+    for a, name in ((0, "θx"), (1, "θy")):
+        ax[0, a].set_title(f"held-out windows: {name} (deg)")
+        ax[0, a].set_xlabel("time within the shown windows (s)")
+        ax[0, a].legend(fontsize=8)
+    eps = np.linspace(0.0, 0.25, 60)
+    fitted = result["_rig"]
+    l0 = float(base.muscle.rest_length)
+    for pk, colour in ((100e3, "C0"), (300e3, "C1"), (500e3, "C2")):
+        f0 = np.asarray(muscle_model.static_force(jnp.asarray(eps * l0), pk, base.muscle))
+        f1 = np.asarray(muscle_model.static_force(jnp.asarray(eps * l0), pk, fitted.muscle))
+        ax[1, 0].plot(eps, f0, "--", color=colour, lw=1)
+        ax[1, 0].plot(eps, f1, "-", color=colour, lw=1.5, label=f"{pk / 1e3:.0f} kPa")
+    ax[1, 0].set_xlabel("contraction ε"), ax[1, 0].set_ylabel("static force (N)")
+    ax[1, 0].set_title("force curve: start (dashed), fitted (solid)")
+    ax[1, 0].legend(fontsize=8)
+    names = list(result["params"])
+    rel = [result["relative_stderr"][n] for n in names]
+    moved = [result["params"][n] / result["start"][n] - 1 if result["start"][n] else 0.0 for n in names]
+    ax[1, 1].barh(names, moved, xerr=[2 * r * (1 + m) for r, m in zip(rel, moved)], color="C0", alpha=0.7)
+    ax[1, 1].axvline(0, color="k", lw=0.5)
+    ax[1, 1].set_xlabel("fitted / start − 1 (bars: ±2 standard errors)")
+    ax[1, 1].set_title("what moved")
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
