@@ -564,6 +564,8 @@ def cmd_fit(args):
     base = build_rig(rig_over)
     if args.kind == "volume":
         return _fit_volume(args, out, base, rig_over)
+    if args.kind == "rig":
+        return _fit_rig(args, out, base)
     if args.nominal_diameter is not None and not 1e-3 <= args.nominal_diameter <= 0.5:
         raise UsageError(f"--nominal-diameter {args.nominal_diameter}: outside the allowed range [0.001, 0.5] m")
     if args.nominal_length is not None and not 0.01 <= args.nominal_length <= 10:
@@ -661,6 +663,51 @@ def _fit_volume(args, out, base, rig_over):
     print(prm)
     print(f"RMS {result['rms_kpa']:.3g} kPa, held-out RMS {result['heldout_rms_kpa']:.3g} kPa, n = {result['n']}")
     print(f"wrote {out}/fit.json, fit.png, rig.toml")
+    return fit_verdict(result, args.allow_unconverged)
+
+
+def _fit_rig(args, out, base):
+    """``pamjax fit rig``: the rig's parameters from its own log (tuning.identify)."""
+    from tuning import identify as ident
+    from tuning.fit import write_rig_toml
+
+    from .params import to_table
+
+    window = 1.0 if args.window is None else args.window
+    if not (window > 0 and math.isfinite(window)):
+        raise UsageError(f"--window {args.window}: must be a positive number of seconds")
+    try:
+        free = ident.check_free(parse_free(args.free, ident.RIG_DEFAULT_FREE), base)
+        log = ident.read_rig_log(args.log, args.columns)
+        val = ident.read_rig_log(args.validate, args.columns) if args.validate else None
+        ident.check_request(log, window, val)
+    except ident.IdentifyError as e:
+        raise UsageError(str(e)) from None
+    try:
+        result = ident.identify(log, base, free=free, window_s=window, validate=val, valve_mode=args.valve_mode,
+                                loss=args.loss, progress=not args.quiet)
+    except ident.IdentifyError as e:
+        raise UsageError(str(e)) from None
+    report = {k: v for k, v in result.items() if not k.startswith("_")}
+    report.update({"log": str(args.log), "validate": args.validate, "window_s": window, "seed": args.seed,
+                   "loss": args.loss, "free": list(free)})
+    with staged_output(out) as tmp:
+        write_json(tmp / "fit.json", _json_clean(report))
+        held = result["heldout"] or {}
+        write_rig_toml(tmp / "rig.toml", to_table(result["_rig"]),
+                       f"rig identified by pamjax fit rig from {args.log}\nfree: {', '.join(free)}\n"
+                       f"held-out posture RMS {held.get('theta_deg', float('nan')):.4g} deg "
+                       f"(start {held.get('start_theta_deg', float('nan')):.4g} deg)")
+        (tmp / "uncertainty.toml").write_text(ident.uncertainty_toml(result), encoding="utf-8")
+        ident.plot_rig_fit(tmp / "fit.png", result, base)
+    for f in free:
+        print(f"{f} = {result['params'][f]:.6g} ± {result['stderr'][f]:.2g} (start {result['start'][f]:.6g})")
+    print(f"posture RMS {result['rms']['theta_deg']:.4g}° (start {result['nominal']['theta_deg']:.4g}°)"
+          + (f"; held-out {held['theta_deg']:.4g}° (start {held['start_theta_deg']:.4g}°)" if held else ""))
+    und = result["identifiability"]["undetermined"]
+    print(f"determined: {', '.join(result['identifiability']['determined']) or 'none'}"
+          + (f"; not determined by this log: {', '.join(und)}" if und else ""))
+    print(f"wrote {out}/fit.json, rig.toml, uncertainty.toml, fit.png ({result['seconds']:.0f} s)")
     return fit_verdict(result, args.allow_unconverged)
 
 
@@ -916,7 +963,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories")
     t.set_defaults(func=cmd_tune)
     f = sub.add_parser("fit", help="fit the muscle force curve (or volume curve) to a rig log")
-    f.add_argument("kind", choices=["force", "volume"])
+    f.add_argument("kind", choices=["force", "volume", "rig"], help="force: static bench log; volume: pressure "
+                   "transients; rig: the rig's own running log (posture, commands, optional pressures)")
     f.add_argument("log", help="rig log: CSV (units in column names, # comments) or NPZ")
     _common(f)
     f.add_argument("--model", choices=["tondu", "poly"], default="tondu", help="force model (default: the paper's Eq. (2))")
@@ -930,6 +978,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--segment", type=int, default=20, help="volume: control periods per shooting window (default 20)")
     f.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm", help="volume: valve model of the fit")
     f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
+    f.add_argument("--validate", metavar="LOG2", help="rig: a second log to score the fit on (default: every 5th window of LOG)")
+    f.add_argument("--window", type=float, help="rig: shooting window in s (default 1; at least 5 control periods)")
+    f.add_argument("--loss", choices=["linear", "soft_l1", "huber"], default="linear", help="rig: least-squares loss")
+    f.add_argument("--quiet", action="store_true", help="no progress on stderr")
     f.add_argument("--allow-unconverged", action="store_true", help="exit 0 even when the fit did not converge or a "
                    "parameter ended on a bound (default: exit code 3, outputs still written)")
     f.set_defaults(func=cmd_fit)

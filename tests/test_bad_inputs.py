@@ -31,6 +31,17 @@ def _make_inputs(root):
     (d / "file").write_text("x")
     (d / "ts.csv").write_text("t_s,l1_m,l2_m,l3_m,p1_kpa,p2_kpa,p3_kpa,u1,u2,u3\n"
                               + "".join(f"{i * 0.005},0.05,0.05,0.05,300,300,300,0,0,0\n" for i in range(50)))
+    head = "t_s,u1,u2,u3,theta_x_deg,theta_y_deg\n"
+    rows = lambda n, dt=0.005: "".join(f"{i * dt:.6f},0.1,0,-0.1,0.01,0.02\n" for i in range(n))
+    (d / "rig.csv").write_text(head + rows(400))
+    (d / "rig_noposture.csv").write_text("t_s,u1,u2,u3\n0,0,0,0\n0.005,0,0,0\n")
+    (d / "rig_nocommands.csv").write_text("t_s,theta_x_deg,theta_y_deg\n0,0,0\n0.005,0,0\n")
+    (d / "rig_nan.csv").write_text(head + rows(10) + "0.05,nan,0,0,0,0\n")
+    (d / "rig_text.csv").write_text(head + rows(10) + "0.05,open,0,0,0,0\n")
+    (d / "rig_nonuniform.csv").write_text(head + rows(10) + "0.0502,0,0,0,0,0\n0.0552,0,0,0,0,0\n")
+    (d / "rig_decreasing.csv").write_text(head + rows(10) + "0.01,0,0,0,0,0\n")
+    (d / "rig_short.csv").write_text(head + rows(100))
+    (d / "rig_partial_p.csv").write_text("t_s,p1_kpa,u1,u2,u3,theta_x_deg,theta_y_deg\n0,300,0,0,0,0,0\n0.005,300,0,0,0,0,0\n")
     # an existing pamjax output folder, and one holding a user's file
     own = root / "own"
     own.mkdir()
@@ -155,6 +166,22 @@ CASES = [
     ("fit-volume-free-empty", ["fit", "volume", "{in}/ts.csv", "--free", ""], "--free '': expected comma-separated"),
     ("fit-volume-free-unknown", ["fit", "volume", "{in}/ts.csv", "--free", "body.mass"], "cannot fit 'body.mass'"),
     ("fit-kind", ["fit", "stiffness", "{in}/ts.csv"], "invalid choice"),
+    ("fit-rig-no-posture", ["fit", "rig", "{in}/rig_noposture.csv"], "missing column(s) theta_x_deg, theta_y_deg"),
+    ("fit-rig-no-commands", ["fit", "rig", "{in}/rig_nocommands.csv"], "missing column(s) u1, u2, u3"),
+    ("fit-rig-nan", ["fit", "rig", "{in}/rig_nan.csv"], "line 12: column u1: NaN or infinite value"),
+    ("fit-rig-text", ["fit", "rig", "{in}/rig_text.csv"], "line 12: column u1: non-numeric value 'open'"),
+    ("fit-rig-nonuniform", ["fit", "rig", "{in}/rig_nonuniform.csv"], "non-uniform time step"),
+    ("fit-rig-decreasing", ["fit", "rig", "{in}/rig_decreasing.csv"], "does not increase"),
+    ("fit-rig-shorter-than-window", ["fit", "rig", "{in}/rig_short.csv"], "--window 1: longer than the log"),
+    ("fit-rig-partial-pressures", ["fit", "rig", "{in}/rig_partial_p.csv"], "pressure columns for some muscles only"),
+    ("fit-rig-free-unknown", ["fit", "rig", "{in}/rig.csv", "--free", "muscle.alpa0"], "did you mean muscle.alpha0"),
+    ("fit-rig-free-group", ["fit", "rig", "{in}/rig.csv", "--free", "muscle"], "unknown parameter 'muscle'"),
+    ("fit-rig-free-empty", ["fit", "rig", "{in}/rig.csv", "--free", ""], "--free ''"),
+    ("fit-rig-window-short", ["fit", "rig", "{in}/rig.csv", "--window", "0.01"], "shorter than 5 control periods"),
+    ("fit-rig-window-long", ["fit", "rig", "{in}/rig.csv", "--window", "3"], "--window 3: longer than the log"),
+    ("fit-rig-window-nan", ["fit", "rig", "{in}/rig.csv", "--window", "nan"], "--window nan"),
+    ("fit-rig-validate-missing", ["fit", "rig", "{in}/rig.csv", "--validate", "{in}/nope.csv"], "nope.csv: file not found"),
+    ("fit-rig-gains", ["fit", "rig", "{in}/rig.csv", "--set", "gains.k=1"], "do not enter a fit"),
     # params and bench
     ("params-set", ["params", "--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
     ("params-config-dir", ["params", "--config", "{in}/adir"], "is a directory"),

@@ -270,6 +270,27 @@ def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
     return th, (float(np.sqrt(np.mean(np.asarray(mp))) / 1e3) if prob.with_p else None)
 
 
+def check_request(log: RigLog, window_s: float, validate: RigLog | None = None) -> None:
+    """Everything about the logs and the window that can be checked before any compilation."""
+    period = log.period
+    w = int(round(window_s / period))
+    duration = log.t[-1] - log.t[0]
+    if w < MIN_WINDOW_PERIODS:
+        raise IdentifyError(f"--window {window_s:g}: shorter than {MIN_WINDOW_PERIODS} control periods "
+                            f"({MIN_WINDOW_PERIODS * period:g} s)")
+    if window_s > duration + 1e-12:
+        raise IdentifyError(f"--window {window_s:g}: longer than the log ({duration:g} s)")
+    if not 1e-3 - 1e-12 <= period <= 10e-3 + 1e-12:
+        raise IdentifyError(f"{log.source}: time step {period:g} s is not a control period in [0.001, 0.01] s")
+    if validate is not None:
+        if abs(validate.period - period) > 1e-9 * period:
+            raise IdentifyError(f"--validate {validate.source}: time step {validate.period:g} s differs from the log's {period:g} s")
+        if (validate.p is None) != (log.p is None):
+            raise IdentifyError("--validate: the two logs must both have pressure columns or both lack them")
+        if validate.t[-1] - validate.t[0] < window_s:
+            raise IdentifyError(f"--validate {validate.source}: shorter than one window ({window_s:g} s)")
+
+
 def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0, validate: RigLog | None = None,
              valve_mode: str = "pwm", holdout_every: int = 5, loss: str = "linear", max_nfev: int = 60,
              substeps: int | None = None, progress: bool = True) -> dict:
@@ -284,17 +305,8 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
     t_start = time.perf_counter()
     free = check_free(free, base)
     period = log.period
-    if validate is not None and abs(validate.period - period) > 1e-9 * period:
-        raise IdentifyError(f"--validate {validate.source}: time step {validate.period:g} s differs from the log's {period:g} s")
-    if validate is not None and (validate.p is None) != (log.p is None):
-        raise IdentifyError("--validate: the two logs must both have pressure columns or both lack them")
+    check_request(log, window_s, validate)
     w = int(round(window_s / period))
-    duration = log.t[-1] - log.t[0]
-    if w < MIN_WINDOW_PERIODS:
-        raise IdentifyError(f"--window {window_s:g}: shorter than {MIN_WINDOW_PERIODS} control periods "
-                            f"({MIN_WINDOW_PERIODS * period:g} s)")
-    if window_s > duration + 1e-12:
-        raise IdentifyError(f"--window {window_s:g}: longer than the log ({duration:g} s)")
     config = SimConfig(control_period=period, valve_mode=valve_mode, **({} if substeps is None else {"substeps": substeps}))
     with_p = log.p is not None
     sig_theta, sig_p = _sigmas(base)
