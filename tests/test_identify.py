@@ -1,0 +1,82 @@
+"""Identifying the rig from its own logs (pamjax fit rig): round trips with known ground truth."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import pamjax as pj
+from pamjax.cli import main
+from tuning import identify as I
+
+# the eight default free parameters, each moved by 15–30 % from the nominal rig
+MOVES = {"muscle.alpha0": 1.15, "muscle.k": 0.85, "muscle.c1": 1.25, "muscle.c2": 0.8, "muscle.volume_scale": 1.2,
+         "muscle.friction_coulomb": 1.3, "muscle.friction_coulomb_per_pa": 0.75, "muscle.friction_viscous": 1.25}
+Z_MAX = 3.0  # a determined parameter must lie within this many standard errors of the truth
+
+
+def _true_rig():
+    nominal = pj.nominal_rig()
+    return pj.with_overrides(nominal, {k: float(pj.params.get_path(nominal, k)) * v for k, v in MOVES.items()})
+
+
+def test_read_rig_log_round_trip(tmp_path):
+    log = I.RigLog(t=np.arange(5) * 0.005, theta=np.deg2rad(np.tile([0.5, -1.0], (5, 1))),
+                   u=np.tile([0.2, -0.3, 0.0], (5, 1)), p=np.full((5, 3), 3e5))
+    I.write_rig_log(tmp_path / "log.csv", log, comment="test")
+    back = I.read_rig_log(tmp_path / "log.csv")
+    np.testing.assert_allclose(back.theta, log.theta, rtol=1e-12)
+    np.testing.assert_allclose(back.p, log.p, rtol=1e-12)
+    assert back.period == pytest.approx(0.005)
+
+
+def test_prbs_is_binary_and_reproducible():
+    a = I.prbs(100, jax.random.PRNGKey(3), 0.2, hold=5)
+    assert set(np.unique(np.abs(a))) == {0.2} and a.shape == (100, 3)
+    np.testing.assert_array_equal(a, I.prbs(100, jax.random.PRNGKey(3), 0.2, hold=5))
+    assert np.all(a[:5] == a[0])  # held for `hold` periods
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("with_pressures, ratio", [(True, 1 / 5), (False, 1 / 3)])
+def test_round_trip_recovers_the_rig(with_pressures, ratio):
+    true = _true_rig()
+    log = I.synthetic_rig_log(true, duration=20.0, key=jax.random.PRNGKey(0), with_pressures=with_pressures)
+    val = I.synthetic_rig_log(true, duration=10.0, key=jax.random.PRNGKey(1), with_pressures=with_pressures)
+    res = I.identify(log, pj.nominal_rig(), validate=val, window_s=1.0, progress=False)
+    held = res["heldout"]
+    assert held["theta_deg"] <= ratio * held["start_theta_deg"], held
+    ident = res["identifiability"]
+    assert set(ident["determined"]) | set(ident["undetermined"]) == set(MOVES)
+    for name in ident["determined"]:
+        truth = float(pj.params.get_path(true, name))
+        z = (res["params"][name] - truth) / res["stderr"][name]
+        assert abs(z) <= Z_MAX, (name, res["params"][name], truth, res["stderr"][name])
+    if with_pressures:
+        assert res["rms"]["p_kpa"] < res["nominal"]["p_kpa"]
+
+
+@pytest.mark.slow
+def test_fit_rig_command_feeds_simulate_sweep_and_tune(tmp_path, capsys):
+    # only the two freed parameters differ from the starting rig, so a short log identifies them
+    true = pj.with_overrides(pj.nominal_rig(), {"muscle.volume_scale": 1.2, "muscle.friction_viscous": 375.0})
+    log = I.synthetic_rig_log(true, duration=4.0, key=jax.random.PRNGKey(2))
+    I.write_rig_log(tmp_path / "log.csv", log, comment="synthetic identification run")
+    out = tmp_path / "fit"
+    code = main(["fit", "rig", str(tmp_path / "log.csv"), "--free", "muscle.volume_scale,muscle.friction_viscous",
+                 "--window", "0.5", "--quiet", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    assert {"fit.json", "rig.toml", "uncertainty.toml", "fit.png"} <= {p.name for p in out.iterdir()}
+    rep = json.loads((out / "fit.json").read_text())
+    assert {"params", "stderr", "correlation", "identifiability", "rms", "nominal", "heldout", "n_windows",
+            "converged", "seconds"} <= set(rep)
+    for name, truth in (("muscle.volume_scale", 1.2), ("muscle.friction_viscous", 375.0)):
+        assert abs(rep["params"][name] - truth) <= Z_MAX * rep["stderr"][name], (name, rep["params"][name])
+    cfg, unc = str(out / "rig.toml"), str(out / "uncertainty.toml")
+    assert main(["simulate", "--duration", "0.2", "--config", cfg, "--out", str(tmp_path / "sim")]) == 0
+    assert main(["sweep", "--n", "2", "--duration", "0.2", "--config", cfg, "--uncertainty", unc,
+                 "--out", str(tmp_path / "sweep")]) == 0
+    assert main(["tune", "--steps", "1", "--batch", "1", "--duration", "0.2", "--validate", "1", "--no-paper-check",
+                 "--select-every", "0", "--tune", "k", "--config", cfg, "--uncertainty", unc,
+                 "--out", str(tmp_path / "tune")]) == 0
