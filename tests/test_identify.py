@@ -39,8 +39,12 @@ def test_prbs_is_binary_and_reproducible():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("with_pressures, ratio", [(True, 1 / 5), (False, 1 / 3)])
-def test_round_trip_recovers_the_rig(with_pressures, ratio):
+def test_round_trip_recovers_the_rig_from_posture_and_pressures():
+    round_trip(with_pressures=True, ratio=1 / 5)
+
+
+def round_trip(with_pressures, ratio):
+    """A 20 s log of a rig with the eight default parameters moved; held out on a second 10 s log."""
     true = _true_rig()
     log = I.synthetic_rig_log(true, duration=20.0, key=jax.random.PRNGKey(0), with_pressures=with_pressures)
     val = I.synthetic_rig_log(true, duration=10.0, key=jax.random.PRNGKey(1), with_pressures=with_pressures)

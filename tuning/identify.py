@@ -582,14 +582,15 @@ def uncertainty_toml(result: dict, inflate: float = 1.0) -> str:
 
 
 def plot_rig_fit(path, result: dict, base) -> None:
-    """Held-out windows before and after, and the fitted force curves with their bands."""
+    """Held-out windows before and after (posture, and pressures when logged), the fitted force
+    curves with ±2σ bands from the parameters' covariance, and what moved."""
     import matplotlib.pyplot as plt
 
     from pamjax import muscle as muscle_model
 
     prob = result["_problem"]
     wins = result["_windows"]
-    fig, ax = plt.subplots(2, 2, figsize=(12, 8))
+    fig, ax = plt.subplots(2, 3, figsize=(16, 8))
     n_show = min(3, wins["theta"].shape[0])
     t = np.arange(wins["theta"].shape[1]) * prob.config.control_period
     sig_theta, sig_p = result["sensor_sigma"]["theta_rad"], result["sensor_sigma"]["p_pa"]
@@ -603,35 +604,61 @@ def plot_rig_fit(path, result: dict, base) -> None:
         nu = _fit_nuisance_only(prob, jnp.asarray(xx), th, u, p, sig_theta, sig_p, prob.config.control_period, warm)
         rig = prob.rig_of(jnp.asarray(xx))
         for i in range(n_show):
-            pred, _ = _predict(rig, *prob.initial_state(jnp.asarray(nu[i]), th[i]), u[i], prob.config)
+            pred, pp = _predict(rig, *prob.initial_state(jnp.asarray(nu[i]), th[i]), u[i], prob.config)
             for a in (0, 1):
                 ax[0, a].plot(t[1:] + i * t[-1], np.rad2deg(np.asarray(pred[:, a])), style, lw=1,
                               label=label if i == 0 else None)
+            if p is not None:
+                ax[0, 2].plot(t[1:] + i * t[-1], np.asarray(pp[:, 0]) / 1e3, style, lw=1, label=label if i == 0 else None)
     for i in range(n_show):
         for a in (0, 1):
             ax[0, a].plot(t + i * t[-1], np.rad2deg(wins["theta"][i, :, a]), "k.", ms=1.5, label="logged" if i == 0 else None)
-    for a, name in ((0, "θx"), (1, "θy")):
-        ax[0, a].set_title(f"held-out windows: {name} (deg)")
+        if wins["p"] is not None:
+            ax[0, 2].plot(t + i * t[-1], wins["p"][i, :, 0] / 1e3, "k.", ms=1.5, label="logged" if i == 0 else None)
+    for a, name in ((0, "θx (deg)"), (1, "θy (deg)"), (2, "p1 (kPa)")):
+        ax[0, a].set_title(f"held-out windows: {name}")
         ax[0, a].set_xlabel("time within the shown windows (s)")
         ax[0, a].legend(fontsize=8)
+    if wins["p"] is None:
+        ax[0, 2].text(0.5, 0.5, "no pressure columns in the log", ha="center", va="center", transform=ax[0, 2].transAxes)
+    # force curves with the linearised ±2σ band of the fitted parameters
     eps = np.linspace(0.0, 0.25, 60)
-    fitted = result["_rig"]
     l0 = float(base.muscle.rest_length)
+    names = list(result["params"])
+    se = np.array([result["stderr"][n] for n in names])
+    corr = np.array([[0.0 if v is None else v for v in row] for row in result["correlation"]])
+    cov = corr * np.outer(se, se)
+    values = jnp.asarray([result["params"][n] for n in names])
+
+    def force(v, pk):
+        r = base
+        for j, n in enumerate(names):
+            r = set_path(r, n, v[j])
+        return muscle_model.static_force(jnp.asarray(eps * l0), pk, r.muscle)
+
     for pk, colour in ((100e3, "C0"), (300e3, "C1"), (500e3, "C2")):
         f0 = np.asarray(muscle_model.static_force(jnp.asarray(eps * l0), pk, base.muscle))
-        f1 = np.asarray(muscle_model.static_force(jnp.asarray(eps * l0), pk, fitted.muscle))
+        f1 = np.asarray(force(values, pk))
+        g = np.asarray(jax.jacfwd(force)(values, pk))  # (60, P)
+        band = 2 * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, cov, g), 0.0))
         ax[1, 0].plot(eps, f0, "--", color=colour, lw=1)
         ax[1, 0].plot(eps, f1, "-", color=colour, lw=1.5, label=f"{pk / 1e3:.0f} kPa")
+        ax[1, 0].fill_between(eps, f1 - band, f1 + band, color=colour, alpha=0.25)
     ax[1, 0].set_xlabel("contraction ε"), ax[1, 0].set_ylabel("static force (N)")
-    ax[1, 0].set_title("force curve: start (dashed), fitted (solid)")
+    ax[1, 0].set_title("force curve: start (dashed), fitted (solid, ±2σ band)")
     ax[1, 0].legend(fontsize=8)
-    names = list(result["params"])
     rel = [result["relative_stderr"][n] for n in names]
     moved = [result["params"][n] / result["start"][n] - 1 if result["start"][n] else 0.0 for n in names]
     ax[1, 1].barh(names, moved, xerr=[2 * r * (1 + m) for r, m in zip(rel, moved)], color="C0", alpha=0.7)
     ax[1, 1].axvline(0, color="k", lw=0.5)
     ax[1, 1].set_xlabel("fitted / start − 1 (bars: ±2 standard errors)")
     ax[1, 1].set_title("what moved")
+    sv = result["identifiability"]["singular_values_relative"]
+    ax[1, 2].semilogy(np.arange(1, len(sv) + 1), sv, "o-")
+    ax[1, 2].axhline(POOR_SINGULAR_RATIO, color="r", lw=0.8, ls="--", label="poorly determined below")
+    ax[1, 2].set_xlabel("direction"), ax[1, 2].set_ylabel("singular value / largest")
+    ax[1, 2].set_title("identifiability (nuisance projected out)")
+    ax[1, 2].legend(fontsize=8)
     for a in ax.flat:
         a.grid(alpha=0.3)
     fig.tight_layout()
