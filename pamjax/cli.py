@@ -11,6 +11,7 @@ and moved into place only when complete.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -241,7 +242,70 @@ def out_dir(args, resume_marker: str | None = None, missing=None) -> Path:
     return check_out(args.out, args.force)
 
 
-staged_output = outdir.staged_output
+_RUN: dict = {}  # this invocation: argv, parsed args and start time (set by main, read by run.json)
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    out = {}
+    for name in ("pamjax", "jax", "jaxlib", "numpy", "scipy", "optax", "matplotlib"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _git_revision() -> str | None:
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
+                               text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if rev.returncode != 0:
+        return None
+    return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def run_record(args) -> dict:
+    """How an output folder was made: command line, seed, overrides, config files, versions, devices, times."""
+    configs = {}
+    for path in getattr(args, "config", None) or []:
+        try:
+            configs[path] = Path(path).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            configs[path] = None
+    devices = None
+    if "jax" in sys.modules:
+        devices = [str(d) for d in sys.modules["jax"].devices()]
+    return {
+        "argv": ["pamjax", *_RUN.get("argv", [])],
+        "command": getattr(args, "command", None),
+        "seed": getattr(args, "seed", None),
+        "set": list(getattr(args, "set", None) or []),
+        "config_files": configs,
+        "overrides": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in collect_overrides(args).items()}
+        if hasattr(args, "set") else {},
+        "versions": _versions(),
+        "git_revision": _git_revision(),
+        "devices": devices,
+        "started": _RUN.get("started"),
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+@contextlib.contextmanager
+def staged_output(path: Path, keep=()):
+    """:func:`pamjax.outdir.staged_output`, with this run's ``run.json`` added to the outputs."""
+    with outdir.staged_output(path, keep=keep) as tmp:
+        yield tmp
+        if _RUN.get("args") is not None:
+            write_json(tmp / "run.json", _json_clean(run_record(_RUN["args"])))
 
 
 def write_json(path: Path, obj) -> None:
@@ -1003,6 +1067,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        _RUN.update(argv=list(sys.argv[1:] if argv is None else argv), args=args,
+                    started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
         use_all_cores()
         if not getattr(args, "command", None):
             parser.print_help()

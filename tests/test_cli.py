@@ -62,8 +62,13 @@ def test_simulate_writes_trace_metrics_and_plot(tmp_path, capsys):
     code = main(["simulate", "--out", str(out), "--controller", "pid", "--duration", "0.5", "--reference", "step",
                  "--config", str(cfg), "--set", "gains.kd=7", "--seed", "3"])
     assert code == 0, capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == [".pamjax-outputs.json", "metrics.json", "trace.csv", "trace.png"]
-    assert json.loads((out / ".pamjax-outputs.json").read_text()) == ["metrics.json", "trace.csv", "trace.png"]
+    assert sorted(p.name for p in out.iterdir()) == [".pamjax-outputs.json", "metrics.json", "run.json", "trace.csv", "trace.png"]
+    assert json.loads((out / ".pamjax-outputs.json").read_text()) == ["metrics.json", "run.json", "trace.csv", "trace.png"]
+    run = json.loads((out / "run.json").read_text())
+    assert run["argv"][:2] == ["pamjax", "simulate"] and run["seed"] == 3 and run["command"] == "simulate"
+    assert run["overrides"] == {"body.mass": 9.0, "gains.kp": 350.0, "gains.kd": "7"}
+    assert run["config_files"][str(cfg)] == cfg.read_text() and run["versions"]["jax"] and run["devices"]
+    assert run["started"] <= run["finished"]
     cols = read_csv_columns(out / "trace.csv", TRACE_COLUMNS)
     assert cols["t_s"].size == 100 and np.all(np.diff(cols["t_s"]) > 0)
     assert np.all((cols["p1_kpa"] > 0) & (cols["p1_kpa"] < 700))
