@@ -749,7 +749,7 @@ def _fit_rig(args, out, base):
         raise UsageError(str(e)) from None
     try:
         result = ident.identify(log, base, free=free, window_s=window, validate=val, valve_mode=args.valve_mode,
-                                loss=args.loss, progress=not args.quiet)
+                                loss=args.loss, progress=not args.quiet and sys.stderr.isatty())
     except ident.IdentifyError as e:
         raise UsageError(str(e)) from None
     report = {k: v for k, v in result.items() if not k.startswith("_")}
@@ -1045,7 +1045,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--validate", metavar="LOG2", help="rig: a second log to score the fit on (default: every 5th window of LOG)")
     f.add_argument("--window", type=float, help="rig: shooting window in s (default 1; at least 5 control periods)")
     f.add_argument("--loss", choices=["linear", "soft_l1", "huber"], default="linear", help="rig: least-squares loss")
-    f.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    f.add_argument("--quiet", action="store_true", help="no progress on stderr (also off when stderr is not a terminal)")
     f.add_argument("--allow-unconverged", action="store_true", help="exit 0 even when the fit did not converge or a "
                    "parameter ended on a bound (default: exit code 3, outputs still written)")
     f.set_defaults(func=cmd_fit)

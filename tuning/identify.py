@@ -594,8 +594,8 @@ def plot_rig_fit(path, result: dict, base) -> None:
     n_show = min(3, wins["theta"].shape[0])
     t = np.arange(wins["theta"].shape[1]) * prob.config.control_period
     sig_theta, sig_p = result["sensor_sigma"]["theta_rad"], result["sensor_sigma"]["p_pa"]
-    for label, xx, style in (("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--"),
-                             ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-")):
+    for label, xx, style, colour in (("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--", "C0"),
+                                     ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-", "C3")):
         if n_show == 0:
             break
         th, u = jnp.asarray(wins["theta"][:n_show]), jnp.asarray(wins["u"][:n_show])
@@ -606,10 +606,11 @@ def plot_rig_fit(path, result: dict, base) -> None:
         for i in range(n_show):
             pred, pp = _predict(rig, *prob.initial_state(jnp.asarray(nu[i]), th[i]), u[i], prob.config)
             for a in (0, 1):
-                ax[0, a].plot(t[1:] + i * t[-1], np.rad2deg(np.asarray(pred[:, a])), style, lw=1,
+                ax[0, a].plot(t[1:] + i * t[-1], np.rad2deg(np.asarray(pred[:, a])), style, color=colour, lw=1,
                               label=label if i == 0 else None)
             if p is not None:
-                ax[0, 2].plot(t[1:] + i * t[-1], np.asarray(pp[:, 0]) / 1e3, style, lw=1, label=label if i == 0 else None)
+                ax[0, 2].plot(t[1:] + i * t[-1], np.asarray(pp[:, 0]) / 1e3, style, color=colour, lw=1,
+                              label=label if i == 0 else None)
     for i in range(n_show):
         for a in (0, 1):
             ax[0, a].plot(t + i * t[-1], np.rad2deg(wins["theta"][i, :, a]), "k.", ms=1.5, label="logged" if i == 0 else None)
