@@ -40,10 +40,10 @@ def test_prbs_is_binary_and_reproducible():
 
 @pytest.mark.slow
 def test_round_trip_recovers_the_rig_from_posture_and_pressures():
-    round_trip(with_pressures=True, ratio=1 / 5)
+    check_round_trip(with_pressures=True, ratio=1 / 5)
 
 
-def round_trip(with_pressures, ratio):
+def check_round_trip(with_pressures, ratio):
     """A 20 s log of a rig with the eight default parameters moved; held out on a second 10 s log."""
     true = _true_rig()
     log = I.synthetic_rig_log(true, duration=20.0, key=jax.random.PRNGKey(0), with_pressures=with_pressures)

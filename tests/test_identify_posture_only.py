@@ -3,9 +3,9 @@ round trip, on the other worker)."""
 
 import pytest
 
-from test_identify import round_trip
+from test_identify import check_round_trip
 
 
 @pytest.mark.slow
 def test_round_trip_recovers_the_rig_from_posture_alone():
-    round_trip(with_pressures=False, ratio=1 / 3)
+    check_round_trip(with_pressures=False, ratio=1 / 3)
