@@ -72,17 +72,12 @@ def _load_toml(path: str) -> dict:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
-    if os.path.isdir(path):
-        raise UsageError(f"--config {path}: is a directory, not a TOML or JSON file")
+    from .params import ParameterError, read_text_file
+
     try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-    except FileNotFoundError:
-        raise UsageError(f"--config: file not found: {path}") from None
-    except UnicodeDecodeError as e:
-        raise UsageError(f"--config {path}: not a UTF-8 text file (byte {e.start}: {e.reason})") from None
-    except OSError as e:
-        raise UsageError(f"--config {path}: cannot read ({e.strerror})") from None
+        text = read_text_file(path, "--config", "a TOML or JSON file")
+    except ParameterError as e:
+        raise UsageError(str(e)) from None
     if path.endswith(".json"):
         try:
             table = json.loads(text)
@@ -693,15 +688,18 @@ def fit_verdict(result: dict, allow: bool) -> int:
     return 0 if allow else 3
 
 
-def parse_free(text: str | None, default) -> tuple:
-    if text is None:
-        return tuple(default)
-    names = [f.strip() for f in text.split(",")]
+def parse_names(text: str, flag: str, noun: str, what: str) -> tuple:
+    """A comma-separated list of distinct, non-empty names (``--free``, ``--tune``)."""
+    names = tuple(n.strip() for n in text.split(","))
     if not text.strip() or any(not n for n in names):
-        raise UsageError(f"--free {text!r}: expected comma-separated parameter paths")
+        raise UsageError(f"{flag} {text!r}: expected comma-separated {what}")
     if len(set(names)) != len(names):
-        raise UsageError(f"--free {text!r}: a parameter is listed twice")
-    return tuple(names)
+        raise UsageError(f"{flag} {text!r}: a {noun} is listed twice")
+    return names
+
+
+def parse_free(text: str | None, default) -> tuple:
+    return tuple(default) if text is None else parse_names(text, "--free", "parameter", "parameter paths")
 
 
 def _fit_volume(args, out, base, rig_over):
@@ -823,11 +821,7 @@ def cmd_tune(args):
     exact = build_sim_config(SimConfig(valve_mode="pwm"), sim_over)
     ctrl, gains = controller_and_gains(args.controller, n_periods(args.duration, exact), exact.control_period, None)
     gains = apply_gain_overrides(gains, gain_over)
-    names = tuple(n.strip() for n in args.tune.split(","))
-    if not args.tune.strip() or any(not n for n in names):
-        raise UsageError(f"--tune {args.tune!r}: expected comma-separated gain names")
-    if len(set(names)) != len(names):
-        raise UsageError(f"--tune {args.tune!r}: a gain is listed twice")
+    names = parse_names(args.tune, "--tune", "gain", "gain names")
     try:
         T.check_tunable(gains, names)
     except ValueError as e:

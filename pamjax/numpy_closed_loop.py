@@ -258,10 +258,9 @@ def valve_timing(u, period: float, valve):
 RK4_STIFFNESS_MARGIN = 2.5  # as pamjax.plant
 
 
-def _stiff_part(rig, theta, theta_dot, p, h):
+def _stiff_part(rig, theta, jac, l_dot, p, h):
+    """As :func:`pamjax.plant.stiff_part` of :func:`pamjax.plant.friction_damping`, batched."""
     m, bo = rig.muscle, rig.body
-    _, jac = npr.kinematics(theta, rig)
-    l_dot = np.einsum("bij,bj->bi", jac, theta_dot)
     coulomb = npr._col(m.friction_coulomb) + npr._col(m.friction_coulomb_per_pa) * np.maximum(p, 0.0)
     th = np.tanh(l_dot / npr._col(m.friction_vs))
     slope = coulomb / npr._col(m.friction_vs) * (1 - th * th) + npr._col(m.friction_viscous)
@@ -283,10 +282,11 @@ def _expm2(m):
     z = np.maximum((0.5 * (m[:, 0, 0] - m[:, 1, 1])) ** 2 + m[:, 0, 1] * m[:, 1, 0], 0.0)
     small = z < 1e-4
     q = np.sqrt(np.where(small, 1.0, z))
-    ch = np.where(small, 1 + z / 2 + z * z / 24 + z**3 / 720, np.cosh(q))
-    shc = np.where(small, 1 + z / 6 + z * z / 120 + z**3 / 5040, np.sinh(q) / q)
+    up, down, es = np.exp(s + q), np.exp(s - q), np.exp(s)  # as in JAX: no overflow when very stiff
+    ch = np.where(small, es * (1 + z / 2 + z * z / 24 + z**3 / 720), 0.5 * (up + down))
+    shc = np.where(small, es * (1 + z / 6 + z * z / 120 + z**3 / 5040), 0.5 * (up - down) / q)
     eye = np.eye(2)[None]
-    return np.exp(s)[:, None, None] * (ch[:, None, None] * eye + shc[:, None, None] * (m - s[:, None, None] * eye))
+    return ch[:, None, None] * eye + shc[:, None, None] * (m - s[:, None, None] * eye)
 
 
 def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int, integrator: str = "lawson"):
@@ -306,20 +306,15 @@ def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int, integ
         mid = 0.5 * (bounds[:, j + 1] + bounds[:, j])[:, None]
         open_ = ((mid > t_on) & (mid < close)).astype(float)
         oi, oo = open_ * inlet, open_ * (1 - inlet)
-        if integrator == "rk4":
-            a = np.zeros((b, 2, 2))
-        else:
-            a = _stiff_part(rig, theta, theta_dot, p, h)
+        d1, (jac, l_dot) = npr.derivative(rig, theta, theta_dot, p, oi, oo, with_kinematics=True)
+        a = np.zeros((b, 2, 2)) if integrator == "rk4" else _stiff_part(rig, theta, jac, l_dot, p, h)
         e = _expm2(0.5 * h[:, :, None] * a)
-
-        def n(th, thd, pp):  # N = f − A x on the velocity block
-            d = npr.derivative(rig, th, thd, pp, oi, oo)
-            return d[0], d[1] - mv(a, thd), d[2]
-
+        minus_a = lambda d, thd: (d[0], d[1] - mv(a, thd), d[2])  # N = f − A x on the velocity block
+        n = lambda th, thd, pp: minus_a(npr.derivative(rig, th, thd, pp, oi, oo), thd)
         ev = lambda v: (v[0], mv(e, v[1]), v[2])
         axpy = lambda c, k, y: tuple(yi + c * ki for yi, ki in zip(y, k))
         x = (theta, theta_dot, p)
-        k1 = n(*x)
+        k1 = minus_a(d1, theta_dot)
         k2 = n(*ev(axpy(h / 2, k1, x)))
         ex = ev(x)
         k3 = n(*axpy(h / 2, k2, ex))

@@ -98,8 +98,9 @@ def flow(pa, pb, valve, temperature):
     return np.where(fwd, q, -q)
 
 
-def derivative(rig, theta, theta_dot, p, open_in, open_out, friction_on=True):
-    """(θ̇, θ̈, ṗ) of the plant, each with a leading batch axis."""
+def derivative(rig, theta, theta_dot, p, open_in, open_out, friction_on=True, with_kinematics=False):
+    """(θ̇, θ̈, ṗ) of the plant, each with a leading batch axis; with ``with_kinematics`` also
+    (J (B, 3, 2), l̇ (B, 3)), which the integrator's friction Jacobian reuses."""
     theta, theta_dot, p = np.atleast_2d(theta), np.atleast_2d(theta_dot), np.atleast_2d(p)
     l, jac = kinematics(theta, rig)
     l_dot = np.einsum("bij,bj->bi", jac, theta_dot)
@@ -125,4 +126,6 @@ def derivative(rig, theta, theta_dot, p, open_in, open_out, friction_on=True):
     q_out = flow(p + patm, patm + 0 * p, rig.valve, gas.temperature)
     charge = _col(gas.lambda_b_charge) * open_in * q_in - _col(gas.lambda_b_exhaust) * open_out * q_out
     p_dot = -_col(gas.lambda_a) * (p + patm) * dvol * l_dot / vol + _col(gas.gas_constant) * _col(gas.temperature) * charge / vol
+    if with_kinematics:
+        return (theta_dot, theta_ddot, p_dot), (jac, l_dot)
     return theta_dot, theta_ddot, p_dot

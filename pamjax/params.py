@@ -286,3 +286,24 @@ def parameter_markdown(obj: Any = None) -> str:
     for r in parameter_rows(obj):
         lines.append(f"| `{r['path']}` | {r['value']:.6g} | {r['unit']} | [{r['lo']:g}, {r['hi']:g}] | {r['origin']} | {r['doc']} |")
     return "\n".join(lines) + "\n"
+
+
+def read_text_file(path: str, flag: str, kind: str) -> str:
+    """The text of a UTF-8 file named on the command line by ``flag`` (``--config``, ``--uncertainty``).
+
+    A directory, a missing file, bytes that are not UTF-8 or an OS error raise :class:`ParameterError`
+    naming the flag and the path; ``kind`` says what was expected ("a TOML file").
+    """
+    import os
+
+    if os.path.isdir(path):
+        raise ParameterError(f"{flag} {path}: is a directory, not {kind}")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return fh.read()
+    except FileNotFoundError:
+        raise ParameterError(f"{flag}: file not found: {path}") from None
+    except UnicodeDecodeError as e:
+        raise ParameterError(f"{flag} {path}: not a UTF-8 text file (byte {e.start}: {e.reason})") from None
+    except OSError as e:
+        raise ParameterError(f"{flag} {path}: cannot read ({e.strerror})") from None

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics as metrics_mod
-from .params import ParameterError, Rig, check_path, field_specs, get_path, nominal_rig, set_path
+from .params import ParameterError, Rig, check_path, field_specs, get_path, nominal_rig, read_text_file, set_path
 from .plant import SimConfig
 from .simulate import n_periods, simulate
 
@@ -290,17 +290,9 @@ def load_set(path: str | None) -> UncertaintySet:
         import tomli as tomllib
     if path in (None, "default"):
         return parse_set(tomllib.loads(DEFAULT_SET), "default uncertainty set")
-    if os.path.isdir(path):
-        raise ParameterError(f"--uncertainty {path}: is a directory, not a TOML file")
+    text = read_text_file(path, "--uncertainty", "a TOML file")
     try:
-        with open(path, encoding="utf-8") as fh:
-            table = tomllib.loads(fh.read())
-    except FileNotFoundError:
-        raise ParameterError(f"--uncertainty: file not found: {path}") from None
-    except UnicodeDecodeError as e:
-        raise ParameterError(f"--uncertainty {path}: not a UTF-8 text file (byte {e.start}: {e.reason})") from None
-    except OSError as e:
-        raise ParameterError(f"--uncertainty {path}: cannot read ({e.strerror})") from None
+        table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ParameterError(f"--uncertainty {path}: invalid TOML: {e}") from None
     return parse_set(table, path)

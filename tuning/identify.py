@@ -110,14 +110,15 @@ def read_rig_log(path, columns: str | None = None) -> RigLog:
 
 
 def check_free(free, base) -> tuple[str, ...]:
+    from pamjax.params import ParameterError, check_path
+
     specs = field_specs(base)
     out = []
     for name in free:
-        if name not in specs:
-            import difflib
-
-            close = difflib.get_close_matches(name, list(specs), n=3, cutoff=0.5)
-            raise IdentifyError(f"--free: unknown parameter {name!r}" + (f"; did you mean {', '.join(close)}?" if close else ""))
+        try:
+            check_path(name, specs)
+        except ParameterError as e:
+            raise IdentifyError(f"--free: {e}") from None
         if name in out:
             raise IdentifyError(f"--free: {name} is listed twice")
         out.append(name)
@@ -385,8 +386,10 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
         print(file=sys.stderr)
     z = sol.x
     x, nu = z[:k], z[k:].reshape(nw, nn)
-    jm = dense_jac(z)
-    r = np.asarray(res(jnp.asarray(z)))
+    # least_squares returns the residuals and (for the plain loss) the Jacobian at the solution;
+    # a robust loss scales its Jacobian, so the standard errors use the unscaled one
+    jm = np.asarray(sol.jac) if loss == "linear" else dense_jac(z)
+    r = np.asarray(sol.fun)
     dof = max(r.size - z.size, 1)
     sigma2 = float(r @ r) / dof
     # standard errors of the rig parameters (nuisance marginalised through the full information)
@@ -412,30 +415,29 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
     determined = [f for f in free if rel[f] < DETERMINED_REL_STDERR]
 
     # training RMS: fitted rig with its nuisance; starting rig with its own fitted nuisance
-    skip0 = 0
-    rms_fit = _rms(prob, x, nu, th_t, u_t, p_t, sig_theta, sig_p, skip0)
-    rms_nom = _rms(prob, x0, nominal_nu, th_t, u_t, p_t, sig_theta, sig_p, skip0)
+    rms_fit = _rms(prob, x, nu, th_t, u_t, p_t, sig_theta, sig_p, 0)
+    rms_nom = _rms(prob, x0, nominal_nu, th_t, u_t, p_t, sig_theta, sig_p, 0)
     # held-out windows
     if validate is not None:
         th_h, u_h, p_h = windows(validate, w)
     else:
         th_h, u_h, p_h = theta_all[held], u_all[held], (None if p_all is None else p_all[held])
-    heldout = None
+    heldout, heldout_nu = None, {}
     if th_h.shape[0]:
         warm = max(MIN_WINDOW_PERIODS, int(round(WARMUP_FRACTION * w)))
         th_h, u_h = jnp.asarray(th_h), jnp.asarray(u_h)
         p_h = None if p_h is None else jnp.asarray(p_h)
         scores = {}
         for name, xx in (("fitted", x), ("start", x0)):
-            nu_h = _fit_nuisance_only(prob, xx, th_h, u_h, p_h, sig_theta, sig_p, period, warm)
-            scores[name] = _rms(prob, xx, nu_h, th_h, u_h, p_h, sig_theta, sig_p, warm)
+            heldout_nu[name] = _fit_nuisance_only(prob, xx, th_h, u_h, p_h, sig_theta, sig_p, period, warm)
+            scores[name] = _rms(prob, xx, heldout_nu[name], th_h, u_h, p_h, sig_theta, sig_p, warm)
         heldout = {"theta_deg": scores["fitted"][0], "p_kpa": scores["fitted"][1],
                    "start_theta_deg": scores["start"][0], "start_p_kpa": scores["start"][1],
                    "n_windows": int(th_h.shape[0]), "source": validate.source if validate is not None else "held-out windows of the log",
                    "warmup_periods": warm}
     rig = prob.rig_of(jnp.asarray(x))
-    at_bounds = [f for j, f in enumerate(free) if abs(x[j] - lo_p[j]) <= 1e-6 * (hi_p[j] - lo_p[j])
-                 or abs(hi_p[j] - x[j]) <= 1e-6 * (hi_p[j] - lo_p[j])]
+    from tuning.fit import at_bounds
+
     return {
         "params": params,
         "start": {f: float(x0[j] * scale[j]) for j, f in enumerate(free)},
@@ -462,10 +464,11 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
         "converged": bool(sol.success),
         "solver_status": sol.message,
         "nfev": int(sol.nfev),
-        "at_bounds": at_bounds,
+        "at_bounds": at_bounds(free, x, lo_p, hi_p),
         "seconds": time.perf_counter() - t_start,
         "_rig": rig,
-        "_windows": {"theta": np.asarray(th_h), "u": np.asarray(u_h), "p": None if p_h is None else np.asarray(p_h)},
+        "_windows": {"theta": np.asarray(th_h), "u": np.asarray(u_h), "p": None if p_h is None else np.asarray(p_h),
+                     "nuisance": heldout_nu},
         "_problem": prob,
     }
 
@@ -593,15 +596,13 @@ def plot_rig_fit(path, result: dict, base) -> None:
     fig, ax = plt.subplots(2, 3, figsize=(16, 8))
     n_show = min(3, wins["theta"].shape[0])
     t = np.arange(wins["theta"].shape[1]) * prob.config.control_period
-    sig_theta, sig_p = result["sensor_sigma"]["theta_rad"], result["sensor_sigma"]["p_pa"]
     for label, xx, style, colour in (("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--", "C0"),
                                      ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-", "C3")):
         if n_show == 0:
             break
         th, u = jnp.asarray(wins["theta"][:n_show]), jnp.asarray(wins["u"][:n_show])
         p = None if wins["p"] is None else jnp.asarray(wins["p"][:n_show])
-        warm = max(MIN_WINDOW_PERIODS, int(round(WARMUP_FRACTION * th.shape[1])))
-        nu = _fit_nuisance_only(prob, jnp.asarray(xx), th, u, p, sig_theta, sig_p, prob.config.control_period, warm)
+        nu = np.asarray(wins["nuisance"][label])[:n_show]  # the initial states identify() fitted for the score
         rig = prob.rig_of(jnp.asarray(xx))
         for i in range(n_show):
             pred, pp = _predict(rig, *prob.initial_state(jnp.asarray(nu[i]), th[i]), u[i], prob.config)
