@@ -197,6 +197,33 @@ def numpy_peer(batch: int, steps: int, seed: int = 0) -> float:
     return batch * steps / (time.perf_counter() - t0)
 
 
+def numba_peer(batch: int, plan: Plan, log) -> float | None:
+    """Control steps per second of the Numba closed loop (``experiments/numba_peer.py``) on the
+    rigs the JAX rollout gets, parallel over the cores; None without numba. The first call
+    compiles (timed and logged separately); then the best of ``repeats``."""
+    try:
+        from experiments import numba_peer as nbp
+    except ImportError:
+        return None
+    steps = int(round(plan.rate_seconds / 5e-3))
+    rigs, model, gains, _, p0 = _setup(batch, jnp.float64)
+    ref = paper_sine()
+    theta0 = np.asarray(jax.vmap(lambda r, p: initial_state(r, p, ref.posture(0.0)).theta)(rigs, p0))
+    rigs, model, p0 = jax.tree.map(np.asarray, (rigs, model, p0))
+    run = lambda n: nbp.rollout(gains, rigs, model, ref, theta0, p0, n)
+    t0 = time.perf_counter()
+    run(1)
+    tc = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(plan.repeats):
+        t0 = time.perf_counter()
+        run(steps)
+        best = min(best, time.perf_counter() - t0)
+    log(f"  numba batch {batch:5d} float64: {batch * steps / best:12.0f} steps/s ({nbp.numba.get_num_threads()} threads, "
+        f"first call {tc:.1f} s)")
+    return batch * steps / best
+
+
 def scipy_peer(steps: int) -> float | None:
     """Control steps per second of one rollout with solve_ivp between samples (None without SciPy)."""
     try:
@@ -324,17 +351,24 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
     rows = []
     numpy_rate = {}
     log("closed-loop throughput (POARC + plant, pwm, 5 ms):")
+    numba_rate = {}
     for batch in plan.batches:
         numpy_rate[batch] = numpy_peer(batch, plan.numpy_steps)
         log(f"  numpy batch {batch:5d} float64: {numpy_rate[batch]:12.0f} steps/s")
+    for batch in plan.batches:
+        numba_rate[batch] = numba_peer(batch, plan, log)
+    if numba_rate[plan.batches[0]] is None:
+        log("  numba: not installed (pip install numba)")
     for dtype in plan.dtypes:
         for batch in plan.batches:
             if dtype == "float64":
                 rate = jax_throughput(batch, dtype, plan, log)
             else:  # x64 is process-wide: float32 runs in a child process with it off
                 rate = _float32_throughput(batch, quick, log)
+            nb = numba_rate[batch]
             rows.append({"batch": batch, "dtype": dtype, "jax_steps_per_s": rate,
-                         "numpy_steps_per_s": numpy_rate[batch], "speedup": rate / numpy_rate[batch]})
+                         "numpy_steps_per_s": numpy_rate[batch], "speedup": rate / numpy_rate[batch],
+                         "numba_steps_per_s": nb, "jax_over_numba": rate / nb if nb else None})
     scipy_rate = scipy_peer(plan.scipy_steps)
     log(f"  scipy solve_ivp, one rollout: {scipy_rate:.1f} steps/s" if scipy_rate else "  scipy: not installed")
     single = single_rollout_s(plan)
@@ -376,10 +410,13 @@ def format_table(r: dict) -> str:
     lines = [f"# pamjax bench — {m['date']}", "",
              f"{m['cpu']}, {m['cores']} cores, {len(m['devices'])} XLA device(s), jax {m['jax']}, numpy {m['numpy']}"
              + (" (quick)" if r["quick"] else ""), "",
-             "| batch | dtype | JAX steps/s | NumPy f64 steps/s | speed-up |", "|---:|---|---:|---:|---:|"]
+             "| batch | dtype | JAX steps/s | NumPy f64 steps/s | JAX/NumPy | Numba f64 steps/s | JAX/Numba |",
+             "|---:|---|---:|---:|---:|---:|---:|"]
     for row in r["rollout"]:
+        nb = row.get("numba_steps_per_s")
         lines.append(f"| {row['batch']} | {row['dtype']} | {row['jax_steps_per_s']:,.0f} | "
-                     f"{row['numpy_steps_per_s']:,.0f} | {row['speedup']:.1f}× |")
+                     f"{row['numpy_steps_per_s']:,.0f} | {row['speedup']:.1f}× | "
+                     + (f"{nb:,.0f} | {row['jax_over_numba']:.2f}× |" if nb else "– | – |"))
     s = r["single_rollout"]
     g = r["grad"]
     lines += ["",

@@ -103,9 +103,6 @@ def main(argv=None):
         "settings": vars(a),
     }
     (out / "cmaes_compare.json").write_text(json.dumps(results, indent=2, default=float))
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -120,4 +117,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import matplotlib
+
+    matplotlib.use("Agg")  # a script writing files; the functions leave the backend to the caller
     main()

@@ -52,9 +52,6 @@ def main(argv=None):
                      "windowed_grad_norm_over_cost": float(jnp.linalg.norm(grad_w) / cost)})
         print(rows[-1])
     (out / "gradient_horizon.json").write_text(json.dumps({"horizons": rows}, indent=2))
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -69,4 +66,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import matplotlib
+
+    matplotlib.use("Agg")  # a script writing files; the functions leave the backend to the caller
     main()

@@ -303,6 +303,18 @@ def staged_output(path: Path, keep=()):
             write_json(tmp / "run.json", _json_clean(run_record(_RUN["args"])))
 
 
+def provenance(args) -> dict:
+    """What a result depends on, for the result file itself: seed, every parsed option, overrides.
+
+    (``run.json`` has the rest: versions, revision, devices, times, config file contents.)"""
+    settings = {k: v for k, v in vars(args).items() if k not in ("func", "set", "config")
+                and (v is None or isinstance(v, (bool, int, float, str)) or
+                     (isinstance(v, (list, tuple)) and all(isinstance(x, (bool, int, float, str)) for x in v)))}
+    over = collect_overrides(args) if hasattr(args, "set") else {}
+    return {"seed": getattr(args, "seed", None), "settings": settings,
+            "overrides": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in over.items()}}
+
+
 def write_json(path: Path, obj) -> None:
     with open(path, "w") as fh:
         json.dump(obj, fh, indent=2, allow_nan=False)
@@ -457,7 +469,7 @@ def run_simulation(args, out_tmp: Path, log=print):
     elapsed = time.perf_counter() - t0
     m = metrics_mod.to_json(metrics_mod.metrics(trace, rig, config.control_period))
     write_trace_csv(out_tmp / "trace.csv", trace, comment=f"pamjax simulate --controller {args.controller} --seed {args.seed}")
-    write_json(out_tmp / "metrics.json", m)
+    write_json(out_tmp / "metrics.json", {**m, "run": provenance(args)})
     plot_trace(trace, out_tmp / "trace.png", title=f"{args.controller}, {config.valve_mode} valves")
     log(f"done in {elapsed:.1f} s: L2[e] = {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°; "
         f"e_M = {m['eM_deg'][0]:.4f}°, {m['eM_deg'][1]:.4f}°; diverged: {m['diverged']}")
@@ -489,6 +501,8 @@ def cmd_reproduce(args):
             gain_overrides=lambda g: apply_gain_overrides(g, gain_over),
             sim_config=lambda c: build_sim_config(c, sim_over),
         )
+        metrics_path = tmp / "metrics.json"
+        write_json(metrics_path, {**json.loads(metrics_path.read_text()), "run": provenance(args)})
     print(table)
     print(f"wrote {out}/ (metrics.json, report.md, fig2..fig8 PNGs)")
 
@@ -553,7 +567,8 @@ def cmd_sweep(args):
     cols = unc.metric_columns(res["metrics"])
     diverged = np.asarray(res["metrics"]["diverged"], bool)
     ok = ~diverged
-    rank = {p: unc.rank_correlation(res["values"][ok, j], cols["cost_deg2"][ok]) for j, p in enumerate(uset.paths)}
+    rank_p = {p: unc.rank_correlation(res["values"][ok, j], cols["cost_deg2"][ok]) for j, p in enumerate(uset.paths)}
+    rank = {p: rho for p, (rho, _) in rank_p.items()}
     summary = {
         "n": args.n,
         "n_diverged": int(diverged.sum()),
@@ -566,7 +581,10 @@ def cmd_sweep(args):
         "yield": float(unc.meets(res["metrics"], specs).mean()) if specs else None,
         "spec": args.spec or [],
         "rank_correlation_with_cost": {k: (v if math.isfinite(v) else None) for k, v in rank.items()},
+        # two-sided p-value of each ρ (scipy.stats.spearmanr); with 22 parameters, ~1 below 0.05 by chance
+        "rank_correlation_p_value": {k: (pv if math.isfinite(pv) else None) for k, (_, pv) in rank_p.items()},
         "mismatch": uset.mismatch,
+        "run": provenance(args),
     }
     with staged_output(out) as tmp:  # replaces the old outputs and drops the checkpoint
         if args.worst_case or args.sensitivity:
@@ -653,7 +671,8 @@ def cmd_fit(args):
         if overrides:
             fitting.write_rig_toml(tmp / "rig.toml", overrides, f"muscle force fit ({result['model']}) of {args.log}\n"
                                    f"RMS {result['rms_n']:.1f} N, held-out RMS {result['heldout_rms_n']:.1f} N, n = {result['n']}")
-        write_json(tmp / "fit.json", _json_clean({k: v for k, v in result.items() if not k.startswith("_")}))
+        write_json(tmp / "fit.json", _json_clean({**{k: v for k, v in result.items() if not k.startswith("_")},
+                                                  "run": provenance(args)}))
     prm = ", ".join(f"{k} = {v:.6g} ± {result['stderr'][k]:.2g}" for k, v in result["params"].items())
     print(f"{result['model']}: {prm}")
     print(f"RMS {result['rms_n']:.1f} N, R² {result['r2']:.4f}, held-out RMS {result['heldout_rms_n']:.1f} N "
@@ -720,7 +739,8 @@ def _fit_volume(args, out, base, rig_over):
         fitting.write_rig_toml(tmp / "rig.toml", {**rig_over_floats(rig_over), **result["params"]},
                                f"volume fit of {args.log}\nRMS {result['rms_kpa']:.3f} kPa, held-out RMS "
                                f"{result['heldout_rms_kpa']:.3f} kPa, n = {result['n']}")
-        write_json(tmp / "fit.json", _json_clean({k: v for k, v in result.items() if not k.startswith("_")}))
+        write_json(tmp / "fit.json", _json_clean({**{k: v for k, v in result.items() if not k.startswith("_")},
+                                                  "run": provenance(args)}))
     prm = ", ".join(f"{k} = {v:.6g} ± {result['stderr'][k]:.2g}" for k, v in result["params"].items())
     print(prm)
     print(f"RMS {result['rms_kpa']:.3g} kPa, held-out RMS {result['heldout_rms_kpa']:.3g} kPa, n = {result['n']}")
@@ -752,7 +772,7 @@ def _fit_rig(args, out, base):
         raise UsageError(str(e)) from None
     report = {k: v for k, v in result.items() if not k.startswith("_")}
     report.update({"log": str(args.log), "validate": args.validate, "window_s": window, "seed": args.seed,
-                   "loss": args.loss, "free": list(free)})
+                   "loss": args.loss, "free": list(free), "run": provenance(args)})
     with staged_output(out) as tmp:
         write_json(tmp / "fit.json", _json_clean(report))
         held = result["heldout"] or {}
@@ -894,7 +914,7 @@ def cmd_tune(args):
         "selected": res["selected"],
         "tuned": list(names), "mode": args.mode, "gradient_window_s": args.window, "aggregate": args.aggregate, "box_factor": args.box,
     }
-    report["goal"] = _goal_statement(report, before, after)
+    report["run"] = provenance(args)
     with staged_output(out, keep=("checkpoint.npz",)) as tmp:  # the checkpoint stays: --resume can extend the run
         write_json(tmp / "gains.json", T.gains_to_json(res["gains"]))
         write_json(tmp / "report.json", _json_clean(report))
@@ -912,24 +932,6 @@ def cmd_tune(args):
     print(f"held-out exact-path mean cost {before['cost_mean']:.5g} → {after['cost_mean']:.5g} "
           f"({100 * (report['improvement'] or 0):+.1f} % lower)" )
     print(f"wrote {out}/gains.json, history.csv, report.json, tuning.png")
-
-
-def _goal_statement(report: dict, before: dict, after: dict) -> dict:
-    """The tuning issue's goal (≥ 30 % lower held-out cost, p95 L2[e] not raised) and, if missed, why."""
-    imp = report["improvement"]
-    p95_ok = all(a <= b for a, b in zip(after["L2_deg_p95"], before["L2_deg_p95"]))
-    out = {"cost_30_percent_lower": bool(imp is not None and imp >= 0.3), "p95_L2_not_raised": p95_ok}
-    if not out["cost_30_percent_lower"]:
-        bb, ba = report["breakdown"]["before"], report["breakdown"]["after"]
-        change = lambda k: f"{100 * (ba[k] / bb[k] - 1):+.0f} %" if bb[k] else "n/a"
-        total = bb["tracking_and_pressure"] + bb["chattering_penalty"]
-        share = 100 * bb["tracking_and_pressure"] / total if total else float("nan")
-        out["why_not"] = (f"the objective fell by {100 * (imp or 0):.1f} %. It is the sum of a tracking-and-pressure "
-                          f"part ({share:.0f} % of it before tuning), which changed by "
-                          f"{change('tracking_and_pressure')}, and the chattering penalty w_tv · TV(u)/s "
-                          f"({100 - share:.0f} %), which changed by {change('chattering_penalty')}; a 30 % drop "
-                          "needs their share-weighted changes to reach −30 %")
-    return out
 
 
 def _strip(v: dict) -> dict:
@@ -1064,6 +1066,9 @@ def main(argv=None) -> int:
         _RUN.update(argv=list(sys.argv[1:] if argv is None else argv), args=args,
                     started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
         use_all_cores()
+        import matplotlib
+
+        matplotlib.use("Agg")  # the command writes files; the library leaves the backend to its caller
         if not getattr(args, "command", None):
             parser.print_help()
             return EXIT_USAGE

@@ -1,12 +1,13 @@
-"""Plots of a trace (matplotlib, Agg backend: files only, no screen needed)."""
+"""Plots of a trace, written to files.
+
+No backend is chosen here: the ``pamjax`` command selects Agg (files only, no screen needed),
+and in a notebook the figures use whatever backend the notebook set up.
+"""
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def plot_trace(trace, path, title: str = "") -> None:

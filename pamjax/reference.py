@@ -63,15 +63,14 @@ class Samples:
             raise ValueError("reference samples need times (K,) and postures (K, 2) with K >= 2")
         if np.any(np.diff(t) <= 0):
             raise ValueError("reference sample times must be strictly increasing")
-        h = np.diff(t)
-        k = t.size
-        a = np.zeros((k, k))
-        rhs = np.zeros((k, 2))
-        a[0, 0] = a[-1, -1] = 1.0
-        for i in range(1, k - 1):
-            a[i, i - 1], a[i, i], a[i, i + 1] = h[i - 1], 2 * (h[i - 1] + h[i]), h[i]
-            rhs[i] = 6 * ((y[i + 1] - y[i]) / h[i] - (y[i] - y[i - 1]) / h[i - 1])
-        m = np.linalg.solve(a, rhs)
+        if not np.all(np.isfinite(t)) or not np.all(np.isfinite(y)):
+            raise ValueError("reference samples must be finite numbers")
+        # SciPy solves the tridiagonal system in O(K) (a 30 s file at 5 ms has 6000 knots);
+        # its piecewise coefficients give y'' at the knots: 2·c[1], and 0 at the natural end.
+        from scipy.interpolate import CubicSpline
+
+        spline = CubicSpline(t, y, bc_type="natural", axis=0)
+        m = np.concatenate([2.0 * spline.c[1], np.zeros((1, 2))], axis=0)
         return Samples(jnp.asarray(t), jnp.asarray(y), jnp.asarray(m))
 
     def posture(self, t):

@@ -557,18 +557,16 @@ def meets(metrics: Mapping[str, np.ndarray], specs: Sequence[tuple[str, str, flo
     return ok
 
 
-def rank_correlation(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman's ρ (average ranks for ties); NaN if either side is constant."""
-    def ranks(a):
-        order = np.argsort(a, kind="mergesort")
-        r = np.empty(a.size)
-        r[order] = np.arange(a.size)
-        _, inv, counts = np.unique(a, return_inverse=True, return_counts=True)
-        sums = np.bincount(inv, weights=r)
-        return (sums / counts)[inv]
+def rank_correlation(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Spearman's ρ (average ranks for ties) and its two-sided p-value, by ``scipy.stats.spearmanr``;
+    (NaN, NaN) with fewer than 3 samples or a constant side."""
+    from scipy.stats import spearmanr
+
+    x, y = np.asarray(x, float), np.asarray(y, float)
     if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return float("nan")
-    return float(np.corrcoef(ranks(x), ranks(y))[0, 1])
+        return float("nan"), float("nan")
+    res = spearmanr(x, y)
+    return float(res.statistic), float(res.pvalue)
 
 
 def tracking_cost(trace) -> jax.Array:

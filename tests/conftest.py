@@ -1,9 +1,11 @@
 """Shared fixtures: float64 everywhere (gradient checks need it) and explicit PRNG keys."""
 
 import jax
+import matplotlib
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+matplotlib.use("Agg")  # the library chooses no backend; the tests write files only
 
 import pamjax as pj  # noqa: E402
 

@@ -12,6 +12,7 @@ from pamjax import numpy_closed_loop as ncl
 from pamjax import plant
 from pamjax.cli import main
 from pamjax.controllers import POARC, default_poarc_gains
+from pamjax.params import set_path
 from pamjax.simulate import initial_state
 
 PEER_RTOL = 1e-8  # NumPy vs JAX closed loop: same arithmetic up to rounding, over 100 periods
@@ -34,6 +35,39 @@ def test_numpy_closed_loop_equals_jax_rollout(rig):
         np.testing.assert_allclose(theta[:, b], trace.theta, rtol=PEER_RTOL, atol=1e-14)
         np.testing.assert_allclose(p[:, b], trace.p, rtol=PEER_RTOL)
     assert np.max(np.abs(trace.u)) > 0.05  # the loop is doing something
+
+
+def test_numba_peer_equals_numpy_peer_draw_for_draw(rig):
+    """Same closed loop, same scheme, same noise draws (noise and quantization on)."""
+    nbp = pytest.importorskip("experiments.numba_peer")
+    ref, gains = pj.paper_sine(), default_poarc_gains()
+    theta0 = np.tile(_start(rig, ref), (3, 1))
+    p0 = np.full((3, 3), 3e5)
+    want = ncl.rollout(gains, rig, rig, ref, theta0, p0, 100, seed=7)
+    got = nbp.rollout(gains, rig, rig, ref, theta0, p0, 100, seed=7)
+    assert rig.sensors.angle_noise > 0 and np.ptp(want[2][:, :, 0], axis=1).max() > 0  # samples differ
+    for g, w in zip(got[:3], want):
+        np.testing.assert_allclose(g, w, rtol=PEER_RTOL, atol=PEER_RTOL * np.max(np.abs(w)))
+    cost = np.mean(np.sum(np.rad2deg(want[0] - np.asarray(jax.vmap(ref.posture)(jnp.arange(100) * 5e-3))[:, None]) ** 2, -1), 0)
+    np.testing.assert_allclose(got[3], cost, rtol=1e-9)
+
+
+def test_numba_peer_equals_jax_on_rigs_of_the_default_set(rig):
+    """One rig per sample (the benchmark's setting), against pamjax.simulate of each rig."""
+    nbp = pytest.importorskip("experiments.numba_peer")
+    uset = pj.uncertainty.load_set("default")
+    rigs, _ = pj.uncertainty.sample(uset, jax.random.PRNGKey(3), 2)
+    rigs = set_path(rigs, "sensors.angle_noise", jnp.zeros(2))
+    ref, gains = pj.paper_sine(), default_poarc_gains()
+    leaf = lambda b: jax.tree.map(lambda a: a[b] if np.ndim(a) else a, rigs)
+    traces = [pj.simulate(POARC(), gains, leaf(b), ref, duration=0.5, model=rig) for b in range(2)]
+    theta0 = np.stack([np.asarray(initial_state(leaf(b), jnp.full(3, 3e5), ref.posture(0.0)).theta) for b in range(2)])
+    theta, p, u, _ = nbp.rollout(gains, jax.tree.map(np.asarray, rigs), rig, ref, theta0, np.full((2, 3), 3e5), 100)
+    for b, tr in enumerate(traces):
+        np.testing.assert_allclose(u[:, b], tr.u, rtol=PEER_RTOL, atol=PEER_RTOL)
+        np.testing.assert_allclose(theta[:, b], tr.theta, rtol=PEER_RTOL, atol=1e-14)
+        np.testing.assert_allclose(p[:, b], tr.p, rtol=PEER_RTOL)
+    assert not np.allclose(u[:, 0], u[:, 1], rtol=1e-3)  # two different rigs
 
 
 def test_scipy_peer_agrees_with_rk4(quiet_rig):

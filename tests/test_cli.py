@@ -76,7 +76,13 @@ def test_simulate_writes_trace_metrics_and_plot(tmp_path, capsys):
     for key in ("L2_deg", "eM_deg", "eF_deg"):
         assert len(m[key]) == 2 and all(math.isfinite(v) for v in m[key])
     assert m["pressure_rmse_kpa"] is None and m["diverged"] is False
-    assert m["eM_deg"][0] >= m["L2_deg"][0]
+    # the metrics are those of the written trace (csv rounding only)
+    for axis, a in enumerate("xy"):
+        e = cols[f"theta_{a}_deg"] - cols[f"theta_ref_{a}_deg"]
+        np.testing.assert_allclose(m["L2_deg"][axis], np.sqrt(np.mean(e**2)), rtol=1e-6)
+        np.testing.assert_allclose(m["eM_deg"][axis], np.max(np.abs(e)), rtol=1e-6)
+    assert m["run"]["seed"] == 3 and m["run"]["settings"]["controller"] == "pid"
+    assert m["run"]["overrides"]["body.mass"] == 9.0
 
 
 def test_reference_file_is_read(tmp_path, capsys):
@@ -110,6 +116,7 @@ def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):
             assert math.isfinite(metrics["u_tv_per_s"]) and metrics["diverged"] is False
     assert math.isfinite(exp["sine"]["poarc"]["pressure_rmse_kpa"])
     assert "recovery_s" in exp["dither"]["poarc"] and "paper" in m
+    assert m["run"]["seed"] == 1 and m["run"]["settings"]["quick"] is True
     # same seed, same numbers (second run in-process, compiled functions reused)
     again = tmp_path / "r2"
     reproduce.run(again.mkdir() or again, quick=True, seed=1, log=lambda *a, **k: None)
@@ -129,6 +136,9 @@ def test_sweep_command_writes_samples_summary_and_plots(tmp_path, capsys):
     assert {"samples.csv", "summary.json", "histograms.png", "metric_vs_params.png", "sensitivity_ranking.png"} <= names
     s = json.loads((out / "summary.json").read_text())
     assert s["n"] == 6 and s["n_diverged"] == 0 and s["rollouts_per_s"] > 0 and s["yield"] == 1.0
+    assert set(s["rank_correlation_p_value"]) == {"body.mass", "valve.t_on"}
+    assert all(0 <= v <= 1 for v in s["rank_correlation_p_value"].values())
+    assert s["run"]["seed"] == 0 and s["run"]["settings"]["n"] == 6
     assert set(s["metrics"]["L2_deg_x"]) == {"mean", "p50", "p95", "p99", "max"}
     import csv
 

@@ -96,8 +96,10 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     assert rep["validation"]["n"] == 2 and "exact" in rep["validation"]["mode"]
     assert np.isfinite(rep["before"]["cost"]) and np.isfinite(rep["after"]["cost"])
     assert rep["gradient_window_s"] == 0.1
-    assert rep["goal"]["cost_30_percent_lower"] == (rep["improvement"] >= 0.3)
-    assert ("why_not" in rep["goal"]) != rep["goal"]["cost_30_percent_lower"]
+    for when in ("before", "after"):  # the breakdown adds up to the cost it explains
+        parts = rep["breakdown"][when]
+        assert parts["tracking_and_pressure"] + parts["chattering_penalty"] == pytest.approx(rep[when]["cost"], rel=1e-12)
+    assert rep["run"]["seed"] == 0 and rep["run"]["settings"]["steps"] == 2 and "goal" not in rep
     sim = tmp_path / "sim"
     assert main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)]) == 0
     assert main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2

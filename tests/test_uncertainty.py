@@ -149,8 +149,16 @@ def test_specs_and_rank_correlation():
          "eM_deg": np.zeros((3, 2)), "eF_deg": np.zeros((3, 2))}
     np.testing.assert_array_equal(unc.meets(m, [unc.parse_spec("L2_deg<=0.3")]), [True, False, False])
     x = np.arange(10.0)
-    assert unc.rank_correlation(x, x**3) == pytest.approx(1.0)
-    assert unc.rank_correlation(x, -np.exp(x)) == pytest.approx(-1.0)
+    assert unc.rank_correlation(x, x**3)[0] == pytest.approx(1.0)
+    assert unc.rank_correlation(x, -np.exp(x))[0] == pytest.approx(-1.0)
+    # ties take average ranks: Pearson's r of the rank vectors, written out by hand
+    rho, _ = unc.rank_correlation(np.array([1.0, 2, 2, 4, 5]), np.array([2.0, 1, 4, 3, 5]))
+    assert rho == pytest.approx(np.corrcoef([1, 2.5, 2.5, 4, 5], [2, 1, 4, 3, 5])[0, 1], rel=1e-12)
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal(400)
+    assert unc.rank_correlation(a, rng.standard_normal(400))[1] > 0.01  # independent: no evidence
+    assert unc.rank_correlation(a, a + 0.5 * rng.standard_normal(400))[1] < 1e-20  # strongly related
+    assert all(np.isnan(unc.rank_correlation(np.ones(5), a[:5])))
 
 
 @pytest.mark.slow

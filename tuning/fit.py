@@ -210,9 +210,6 @@ def write_rig_toml(path, overrides: dict[str, float], comment: str) -> None:
 
 
 def plot_force_fit(path, eps, p, force, fit: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     m = MODELS[fit["model"]]
@@ -448,9 +445,6 @@ def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key
 
 
 def plot_volume_fit(path, fit: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     r = fit["_residuals"]
