@@ -59,8 +59,18 @@ class Plan:
     repeats: int = 3
 
 
-QUICK = Plan(batches=(1, 64), rate_seconds=0.5, numpy_steps=5, scipy_steps=3, compile_horizons=(0.5, 2.0),
-             compile_batch=8, single_seconds=2.0, grad_batch=4, grad_seconds=0.5, repeats=1)
+QUICK = Plan(
+    batches=(1, 64),
+    rate_seconds=0.5,
+    numpy_steps=5,
+    scipy_steps=3,
+    compile_horizons=(0.5, 2.0),
+    compile_batch=8,
+    single_seconds=2.0,
+    grad_batch=4,
+    grad_seconds=0.5,
+    repeats=1,
+)
 
 
 # ---- machine --------------------------------------------------------------------------------
@@ -174,11 +184,13 @@ def jax_throughput(batch: int, dtype: str, plan: Plan, log) -> float:
 
 
 def _float32_throughput(batch: int, quick: bool, log) -> float:
-    code = ("import jax, json, sys; jax.config.update('jax_enable_x64', False); "
-            "from experiments import bench; "
-            f"plan = bench.QUICK if {quick} else bench.Plan(); "
-            f"print(json.dumps(bench.jax_throughput({batch}, 'float32', plan, "
-            "lambda m: print(m, file=sys.stderr, flush=True))))")
+    code = (
+        "import jax, json, sys; jax.config.update('jax_enable_x64', False); "
+        "from experiments import bench; "
+        f"plan = bench.QUICK if {quick} else bench.Plan(); "
+        f"print(json.dumps(bench.jax_throughput({batch}, 'float32', plan, "
+        "lambda m: print(m, file=sys.stderr, flush=True))))"
+    )
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root)
     if proc.returncode != 0:
@@ -219,8 +231,10 @@ def numba_peer(batch: int, plan: Plan, log) -> float | None:
         t0 = time.perf_counter()
         run(steps)
         best = min(best, time.perf_counter() - t0)
-    log(f"  numba batch {batch:5d} float64: {batch * steps / best:12.0f} steps/s ({nbp.numba.get_num_threads()} threads, "
-        f"first call {tc:.1f} s)")
+    log(
+        f"  numba batch {batch:5d} float64: {batch * steps / best:12.0f} steps/s ({nbp.numba.get_num_threads()} threads, "
+        f"first call {tc:.1f} s)"
+    )
     return batch * steps / best
 
 
@@ -270,7 +284,7 @@ def _objective(batch: int, seconds: float):
     def objective(x):
         parts, i = {}, 0
         for name, size in zip(TUNED, sizes):
-            value = jnp.exp(x[i:i + size])
+            value = jnp.exp(x[i : i + size])
             parts[name] = value.reshape(np.shape(getattr(gains, name)))
             i += size
         return jnp.mean(loop(rigs, model, dataclasses.replace(gains, **parts), keys, p0))
@@ -334,9 +348,18 @@ def flops_per_step(batch: int = 1024) -> dict:
     c = cost(jax.vmap(lambda s, m: ctrl.step(gains, model, s, m, ref)[0]), state, meas)
     seg = cost(jax.vmap(lambda r, uu: plant.segments(uu, r, config)), rigs, u)
     lengths, oi, oo = jax.vmap(lambda r, uu: plant.segments(uu, r, config))(rigs, u)
-    step = cost(jax.vmap(lambda r, x, h, a, b: plant.lawson_rk4_step(
-        lambda s: plant._derivative(r, s, a, b, True, True), lambda s: plant.derivative(r, s, a, b), x, h)),
-        rigs, x0, lengths[:, 0], oi[:, 0], oo[:, 0])
+    step = cost(
+        jax.vmap(
+            lambda r, x, h, a, b: plant.lawson_rk4_step(
+                lambda s: plant._derivative(r, s, a, b, True, True), lambda s: plant.derivative(r, s, a, b), x, h
+            )
+        ),
+        rigs,
+        x0,
+        lengths[:, 0],
+        oi[:, 0],
+        oo[:, 0],
+    )
     k = lengths.shape[1]
     return {"controller": c, "segments": seg, "plant_step": step, "plant_steps_per_period": k, "total": c + seg + k * step}
 
@@ -366,9 +389,17 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
             else:  # x64 is process-wide: float32 runs in a child process with it off
                 rate = _float32_throughput(batch, quick, log)
             nb = numba_rate[batch]
-            rows.append({"batch": batch, "dtype": dtype, "jax_steps_per_s": rate,
-                         "numpy_steps_per_s": numpy_rate[batch], "speedup": rate / numpy_rate[batch],
-                         "numba_steps_per_s": nb, "jax_over_numba": rate / nb if nb else None})
+            rows.append(
+                {
+                    "batch": batch,
+                    "dtype": dtype,
+                    "jax_steps_per_s": rate,
+                    "numpy_steps_per_s": numpy_rate[batch],
+                    "speedup": rate / numpy_rate[batch],
+                    "numba_steps_per_s": nb,
+                    "jax_over_numba": rate / nb if nb else None,
+                }
+            )
     scipy_rate = scipy_peer(plan.scipy_steps)
     log(f"  scipy solve_ivp, one rollout: {scipy_rate:.1f} steps/s" if scipy_rate else "  scipy: not installed")
     single = single_rollout_s(plan)
@@ -379,16 +410,21 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
     log(f"gradient cost (batch {plan.grad_batch}, {plan.grad_seconds:g} s, smooth path):")
     grad = gradient_cost(plan, log)
     flops = flops_per_step()
-    ref_rate = next((r["jax_steps_per_s"] for r in rows if r["batch"] == 1024 and r["dtype"] == "float64"),
-                    max(r["jax_steps_per_s"] for r in rows if r["dtype"] == "float64"))
+    ref_rate = next(
+        (r["jax_steps_per_s"] for r in rows if r["batch"] == 1024 and r["dtype"] == "float64"),
+        max(r["jax_steps_per_s"] for r in rows if r["dtype"] == "float64"),
+    )
     peak = info["peak_flops_f64"]
     result = {
         "machine": info,
         "quick": quick,
         "rollout": rows,
         "scipy_steps_per_s": scipy_rate,
-        "single_rollout": {"horizon_s": plan.single_seconds, "seconds": single,
-                           "speedup_vs_scipy": (single_steps / single) / scipy_rate if scipy_rate else None},
+        "single_rollout": {
+            "horizon_s": plan.single_seconds,
+            "seconds": single,
+            "speedup_vs_scipy": (single_steps / single) / scipy_rate if scipy_rate else None,
+        },
         "compile_s": compiles[-1]["compile_s"],
         "compile_vs_horizon": compiles,
         "grad": grad,
@@ -407,28 +443,36 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
 
 def format_table(r: dict) -> str:
     m = r["machine"]
-    lines = [f"# pamjax bench — {m['date']}", "",
-             f"{m['cpu']}, {m['cores']} cores, {len(m['devices'])} XLA device(s), jax {m['jax']}, numpy {m['numpy']}"
-             + (" (quick)" if r["quick"] else ""), "",
-             "| batch | dtype | JAX steps/s | NumPy f64 steps/s | JAX/NumPy | Numba f64 steps/s | JAX/Numba |",
-             "|---:|---|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"# pamjax bench — {m['date']}",
+        "",
+        f"{m['cpu']}, {m['cores']} cores, {len(m['devices'])} XLA device(s), jax {m['jax']}, numpy {m['numpy']}"
+        + (" (quick)" if r["quick"] else ""),
+        "",
+        "| batch | dtype | JAX steps/s | NumPy f64 steps/s | JAX/NumPy | Numba f64 steps/s | JAX/Numba |",
+        "|---:|---|---:|---:|---:|---:|---:|",
+    ]
     for row in r["rollout"]:
         nb = row.get("numba_steps_per_s")
-        lines.append(f"| {row['batch']} | {row['dtype']} | {row['jax_steps_per_s']:,.0f} | "
-                     f"{row['numpy_steps_per_s']:,.0f} | {row['speedup']:.1f}× | "
-                     + (f"{nb:,.0f} | {row['jax_over_numba']:.2f}× |" if nb else "– | – |"))
+        lines.append(
+            f"| {row['batch']} | {row['dtype']} | {row['jax_steps_per_s']:,.0f} | "
+            f"{row['numpy_steps_per_s']:,.0f} | {row['speedup']:.1f}× | "
+            + (f"{nb:,.0f} | {row['jax_over_numba']:.2f}× |" if nb else "– | – |")
+        )
     s = r["single_rollout"]
     g = r["grad"]
-    lines += ["",
-              f"- SciPy solve_ivp peer (one rollout): {r['scipy_steps_per_s'] or float('nan'):,.1f} steps/s",
-              f"- one {s['horizon_s']:g} s rollout after compile: {1e3 * s['seconds']:.0f} ms"
-              + (f" ({s['speedup_vs_scipy']:,.0f}× SciPy)" if s["speedup_vs_scipy"] else ""),
-              "- compile: " + ", ".join(f"{c['compile_s']:.1f} s at {c['horizon_s']:g} s" for c in r["compile_vs_horizon"]),
-              f"- gradient, batch {g['batch']} × {g['horizon_s']:g} s, {g['n_params']} gains: objective {g['objective_s']:.2f} s, "
-              f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_forward']:.1f}×, {g['reverse_peak_mb']:.0f} MB), "
-              f"forward {g['forward_s']:.2f} s ({g['forward_over_forward']:.1f}×, {g['forward_peak_mb']:.0f} MB)",
-              f"- FLOPs per control step: {r['flops_per_step']:,.0f}; fraction of float64 peak at batch 1024: "
-              + (f"{100 * r['peak_fraction']:.2f} %" if r["peak_fraction"] is not None else "unknown")]
+    lines += [
+        "",
+        f"- SciPy solve_ivp peer (one rollout): {r['scipy_steps_per_s'] or float('nan'):,.1f} steps/s",
+        f"- one {s['horizon_s']:g} s rollout after compile: {1e3 * s['seconds']:.0f} ms"
+        + (f" ({s['speedup_vs_scipy']:,.0f}× SciPy)" if s["speedup_vs_scipy"] else ""),
+        "- compile: " + ", ".join(f"{c['compile_s']:.1f} s at {c['horizon_s']:g} s" for c in r["compile_vs_horizon"]),
+        f"- gradient, batch {g['batch']} × {g['horizon_s']:g} s, {g['n_params']} gains: objective {g['objective_s']:.2f} s, "
+        f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_forward']:.1f}×, {g['reverse_peak_mb']:.0f} MB), "
+        f"forward {g['forward_s']:.2f} s ({g['forward_over_forward']:.1f}×, {g['forward_peak_mb']:.0f} MB)",
+        f"- FLOPs per control step: {r['flops_per_step']:,.0f}; fraction of float64 peak at batch 1024: "
+        + (f"{100 * r['peak_fraction']:.2f} %" if r["peak_fraction"] is not None else "unknown"),
+    ]
     return "\n".join(lines)
 
 

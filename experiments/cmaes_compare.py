@@ -45,15 +45,17 @@ def main(argv=None):
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     names = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
-    setup = T.TuneSetup(c.POARC(), c.default_poarc_gains(), names, unc.load_set("default"), pj.paper_sine(),
-                        a.duration, batch=a.batch)
+    setup = T.TuneSetup(
+        c.POARC(), c.default_poarc_gains(), names, unc.load_set("default"), pj.paper_sine(), a.duration, batch=a.batch
+    )
     key = jax.random.PRNGKey(a.seed)
     val_key = jax.random.fold_in(key, 999_983)
     x0 = np.log(T.flat_gains(setup.base_gains, names))
     lo, hi = x0 - np.log(10.0), x0 + np.log(10.0)
     f = jax.jit(T.batch_cost_fn(setup))
-    score = lambda x: T.validate(setup, T.unflatten(setup.base_gains, names, jnp.exp(jnp.asarray(x))), key=val_key,
-                                 n=a.validate)["cost_mean"]
+    score = lambda x: T.validate(setup, T.unflatten(setup.base_gains, names, jnp.exp(jnp.asarray(x))), key=val_key, n=a.validate)[
+        "cost_mean"
+    ]
     results = {}
 
     # gradient tuner: the library's own loop, scored every `every` rollouts
@@ -70,9 +72,10 @@ def main(argv=None):
     results["gradient"] = {"curve": curve, "wall_s": grad_wall}
 
     # CMA-ES on the same log-gains, same box, same minibatches (generation g uses minibatch g)
-    es = cma.CMAEvolutionStrategy(x0.tolist(), 0.3, {"bounds": [lo.tolist(), hi.tolist()], "popsize": 8,
-                                                       "seed": a.seed + 1, "verbose": -9})
-    used, gen, curve, best_x, best_f = 0, 0, [(0, score(x0))], x0, np.inf
+    es = cma.CMAEvolutionStrategy(
+        x0.tolist(), 0.3, {"bounds": [lo.tolist(), hi.tolist()], "popsize": 8, "seed": a.seed + 1, "verbose": -9}
+    )
+    used, gen, curve, best_f = 0, 0, [(0, score(x0))], np.inf
     best_val = curve[0][1]
     t0 = time.perf_counter()
     next_score = a.every
@@ -85,7 +88,7 @@ def main(argv=None):
         gen += 1
         i = int(np.argmin(fs))
         if fs[i] < best_f:
-            best_f, best_x = fs[i], np.asarray(xs[i])
+            best_f = fs[i]
         if used >= next_score:
             best_val = min(best_val, score(np.asarray(es.result.xfavorite)))
             curve.append((used, best_val))

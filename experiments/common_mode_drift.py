@@ -67,5 +67,7 @@ if __name__ == "__main__":
     a = ap.parse_args()
     r = run(Path(a.out), a.duration)
     for k, m in r.items():
-        print(f"{k:14s} mean p {m['mean_pressure_kpa_start']:.0f} → {m['mean_pressure_kpa_end']:.0f} kPa "
-              f"(max {m['mean_pressure_kpa_max']:.0f}); L2[e] {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°")
+        print(
+            f"{k:14s} mean p {m['mean_pressure_kpa_start']:.0f} → {m['mean_pressure_kpa_end']:.0f} kPa "
+            f"(max {m['mean_pressure_kpa_max']:.0f}); L2[e] {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°"
+        )

@@ -39,8 +39,16 @@ def main(argv=None):
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    setup = T.TuneSetup(c.POARC(), c.default_poarc_gains(), ("k", "kc", "k2", "k3"), unc.load_set("default"),
-                        pj.paper_sine(), 3.0, batch=4, user_objective=my_objective)
+    setup = T.TuneSetup(
+        c.POARC(),
+        c.default_poarc_gains(),
+        ("k", "kc", "k2", "k3"),
+        unc.load_set("default"),
+        pj.paper_sine(),
+        3.0,
+        batch=4,
+        user_objective=my_objective,
+    )
     key = jax.random.PRNGKey(0)
     res = T.tune(setup, steps=a.steps, key=key, checkpoint=out / "checkpoint.npz")
     val = jax.random.fold_in(key, 999_983)

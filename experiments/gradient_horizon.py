@@ -21,7 +21,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
@@ -44,12 +43,22 @@ def main(argv=None):
         x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, names)))
         rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
         cost, grad = T.value_and_grad_fn(setup)(x, rigs, keys)
-        windowed = dataclasses.replace(setup, grad_config=dataclasses.replace(
-            setup.grad_config, gradient_window=int(round(a.window / setup.grad_config.control_period))))
+        windowed = dataclasses.replace(
+            setup,
+            grad_config=dataclasses.replace(
+                setup.grad_config, gradient_window=int(round(a.window / setup.grad_config.control_period))
+            ),
+        )
         _, grad_w = T.value_and_grad_fn(windowed)(x, rigs, keys)
-        rows.append({"horizon_s": h, "cost": float(cost), "grad_norm": float(jnp.linalg.norm(grad)),
-                     "grad_norm_over_cost": float(jnp.linalg.norm(grad) / cost),
-                     "windowed_grad_norm_over_cost": float(jnp.linalg.norm(grad_w) / cost)})
+        rows.append(
+            {
+                "horizon_s": h,
+                "cost": float(cost),
+                "grad_norm": float(jnp.linalg.norm(grad)),
+                "grad_norm_over_cost": float(jnp.linalg.norm(grad) / cost),
+                "windowed_grad_norm_over_cost": float(jnp.linalg.norm(grad_w) / cost),
+            }
+        )
         print(rows[-1])
     (out / "gradient_horizon.json").write_text(json.dumps({"horizons": rows}, indent=2))
     import matplotlib.pyplot as plt

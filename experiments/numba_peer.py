@@ -41,24 +41,107 @@ from pamjax.params import get_path
 # ---- parameters as flat vectors (Numba takes arrays, not dataclasses) ------------------------
 
 PLANT = (
-    "geometry.r_base", "geometry.r_platform", "geometry.platform_offset", "geometry.pole_height",
+    "geometry.r_base",
+    "geometry.r_platform",
+    "geometry.platform_offset",
+    "geometry.pole_height",
     "geometry.fitting_length",
-    "muscle.rest_length", "muscle.alpha0", "muscle.diameter", "muscle.k", "muscle.c1", "muscle.c2",
-    "muscle.contraction_max", "muscle.stop_stiffness", "muscle.friction_coulomb",
-    "muscle.friction_coulomb_per_pa", "muscle.friction_vs", "muscle.friction_viscous",
-    "muscle.volume_scale", "muscle.volume_curvature", "muscle.dead_volume",
-    "body.inertia_xx", "body.inertia_yy", "body.inertia_zz", "body.mass", "body.gravity",
-    "body.com_x", "body.com_y", "body.com_z", "disturbance.torque_x", "disturbance.torque_y",
-    "gas.p_atm", "gas.supply", "gas.lambda_b_charge", "gas.lambda_b_exhaust", "gas.lambda_a",
-    "gas.gas_constant", "gas.temperature",
-    "valve.critical_ratio", "valve.laminar_ratio", "valve.conductance", "valve.rho0", "valve.t_ref",
-    "valve.t_on", "valve.t_off",
-    "sensors.angle_quantum", "sensors.angle_noise", "sensors.dither_amplitude", "sensors.dither_start",
+    "muscle.rest_length",
+    "muscle.alpha0",
+    "muscle.diameter",
+    "muscle.k",
+    "muscle.c1",
+    "muscle.c2",
+    "muscle.contraction_max",
+    "muscle.stop_stiffness",
+    "muscle.friction_coulomb",
+    "muscle.friction_coulomb_per_pa",
+    "muscle.friction_vs",
+    "muscle.friction_viscous",
+    "muscle.volume_scale",
+    "muscle.volume_curvature",
+    "muscle.dead_volume",
+    "body.inertia_xx",
+    "body.inertia_yy",
+    "body.inertia_zz",
+    "body.mass",
+    "body.gravity",
+    "body.com_x",
+    "body.com_y",
+    "body.com_z",
+    "disturbance.torque_x",
+    "disturbance.torque_y",
+    "gas.p_atm",
+    "gas.supply",
+    "gas.lambda_b_charge",
+    "gas.lambda_b_exhaust",
+    "gas.lambda_a",
+    "gas.gas_constant",
+    "gas.temperature",
+    "valve.critical_ratio",
+    "valve.laminar_ratio",
+    "valve.conductance",
+    "valve.rho0",
+    "valve.t_ref",
+    "valve.t_on",
+    "valve.t_off",
+    "sensors.angle_quantum",
+    "sensors.angle_noise",
+    "sensors.dither_amplitude",
+    "sensors.dither_start",
     "sensors.dither_duration",
 )
-(R_BASE, R_PLAT, OFFSET, POLE, FIT, L0, ALPHA0, DIAM, KT, C1, C2, CMAX, STOP, FC0, FC1, VS, FV,
- VSCALE, VCURV, VDEAD, IXX, IYY, IZZ, MASS, GRAV, KX, KY, KZ, DTX, DTY, PATM, SUPPLY, LCHG, LEXH, LA,
- RGAS, TEMP, CRIT, LAM, COND, RHO0, TREF, TON, TOFF, QUANT, NOISE, DITH, DSTART, DDUR) = range(len(PLANT))
+(
+    R_BASE,
+    R_PLAT,
+    OFFSET,
+    POLE,
+    FIT,
+    L0,
+    ALPHA0,
+    DIAM,
+    KT,
+    C1,
+    C2,
+    CMAX,
+    STOP,
+    FC0,
+    FC1,
+    VS,
+    FV,
+    VSCALE,
+    VCURV,
+    VDEAD,
+    IXX,
+    IYY,
+    IZZ,
+    MASS,
+    GRAV,
+    KX,
+    KY,
+    KZ,
+    DTX,
+    DTY,
+    PATM,
+    SUPPLY,
+    LCHG,
+    LEXH,
+    LA,
+    RGAS,
+    TEMP,
+    CRIT,
+    LAM,
+    COND,
+    RHO0,
+    TREF,
+    TON,
+    TOFF,
+    QUANT,
+    NOISE,
+    DITH,
+    DSTART,
+    DDUR,
+) = range(len(PLANT))
 # constants derived from them once per rig (what a speed-minded hand would hoist out of the loop)
 DERIVED = ("area_a", "area_b", "cos2_alpha0", "v0", "flow_k", "psi_laminar")
 (AREA_A, AREA_B, CA2, V0, FLOWK, PSIL) = range(len(PLANT), len(PLANT) + len(DERIVED))
@@ -85,9 +168,14 @@ def pack_rigs(rig, batch: int) -> np.ndarray:
     c = lambda i: p[:, i]
     quarter = np.pi * c(DIAM) ** 2 / 4
     b, rl = c(CRIT), c(LAM)
-    derived = [quarter * 3 / np.tan(c(ALPHA0)) ** 2, quarter / np.sin(c(ALPHA0)) ** 2, np.cos(c(ALPHA0)) ** 2,
-               quarter * c(L0) * c(VSCALE) / np.sin(c(ALPHA0)) ** 2, c(COND) * c(RHO0) * np.sqrt(c(TREF) / c(TEMP)),
-               np.sqrt(1 - ((rl - b) / (1 - b)) ** 2)]
+    derived = [
+        quarter * 3 / np.tan(c(ALPHA0)) ** 2,
+        quarter / np.sin(c(ALPHA0)) ** 2,
+        np.cos(c(ALPHA0)) ** 2,
+        quarter * c(L0) * c(VSCALE) / np.sin(c(ALPHA0)) ** 2,
+        c(COND) * c(RHO0) * np.sqrt(c(TREF) / c(TEMP)),
+        np.sqrt(1 - ((rl - b) / (1 - b)) ** 2),
+    ]
     return np.ascontiguousarray(np.concatenate([p, np.stack(derived, -1)], -1))
 
 
@@ -456,8 +544,19 @@ def _control(M, G, G2, filt, ref, chi, dt, s, t_now, th, cw, cw2, rw, c, u):
         c.z1[i] = s.zeta1[i] + 1j * _H * (-k * s.zeta1[i] + s.eta1[i])
         c.z2[i] = s.zeta2[i] + 1j * _H * (-k * s.zeta2[i] + 1.0)
     ih = 1j * _H
-    _siso(M, th[0] + ih * thd[0], th[1] + ih * thd[1], thd[0] + ih * thdd[0], thd[1] + ih * thdd[1], chi,
-          cw2.t, cw2.ha, cw2.l, cw2.jac, cw2.jdd)
+    _siso(
+        M,
+        th[0] + ih * thd[0],
+        th[1] + ih * thd[1],
+        thd[0] + ih * thdd[0],
+        thd[1] + ih * thdd[1],
+        chi,
+        cw2.t,
+        cw2.ha,
+        cw2.l,
+        cw2.jac,
+        cw2.jdd,
+    )
     _virtual(M, G, G2, ref, t_now + ih, cw2.t, c.z02, c.z1, c.z2, c.b2, rw, c.vd, c.z2out, c.phi2)
     h3 = (G[GB3MAX] - G[GB3MIN]) + G[GDV]
     for i in range(3):
@@ -489,21 +588,65 @@ _Scratch = collections.namedtuple("_Scratch", "thd thdd z02 z1 z2 b2 vd z2out ph
 
 @_jit
 def _cwork():
-    return _CWork(np.zeros((8, 3), np.complex128), np.zeros((3, 3), np.complex128), np.zeros(3, np.complex128),
-                  np.zeros((3, 2), np.complex128), np.zeros(3, np.complex128))
+    return _CWork(
+        np.zeros((8, 3), np.complex128),
+        np.zeros((3, 3), np.complex128),
+        np.zeros(3, np.complex128),
+        np.zeros((3, 2), np.complex128),
+        np.zeros(3, np.complex128),
+    )
 
 
 @_jit
 def _buffers(substeps):
     v = lambda: np.zeros(7)
-    pw = _PlantWork(v(), v(), v(), v(), v(), v(), v(), v(), v(), np.zeros(3), np.zeros((3, 2)), np.zeros(3),
-                    np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(substeps + 5), np.zeros(3), np.zeros(3),
-                    np.zeros(3), np.zeros(3))
-    s = _CtrlState(np.zeros(2), np.zeros(2), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
-                   np.zeros(3), np.zeros(3), np.zeros((3, 2)), np.zeros(3))
+    pw = _PlantWork(
+        v(),
+        v(),
+        v(),
+        v(),
+        v(),
+        v(),
+        v(),
+        v(),
+        v(),
+        np.zeros(3),
+        np.zeros((3, 2)),
+        np.zeros(3),
+        np.zeros((2, 2)),
+        np.zeros((2, 2)),
+        np.zeros(substeps + 5),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+    )
+    s = _CtrlState(
+        np.zeros(2),
+        np.zeros(2),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros((3, 2)),
+        np.zeros(3),
+    )
     z = lambda: np.zeros(3, np.complex128)
-    c = _Scratch(np.zeros(2), np.zeros(2), z(), z(), z(), np.zeros((3, 2), np.complex128), z(), z(),
-                 np.zeros((3, 2), np.complex128), np.zeros(3))
+    c = _Scratch(
+        np.zeros(2),
+        np.zeros(2),
+        z(),
+        z(),
+        z(),
+        np.zeros((3, 2), np.complex128),
+        z(),
+        z(),
+        np.zeros((3, 2), np.complex128),
+        np.zeros(3),
+    )
     return pw, s, c
 
 
@@ -540,8 +683,21 @@ def _rollouts(P, M, G, G2, filt, ref, chi, period, substeps, delay, noise, x0, o
         cost[b] = acc / steps
 
 
-def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: float = 5e-3, substeps: int = 8,
-            delay: int = 1, seed: int = 0, threads: int | None = None):
+def rollout(
+    gains,
+    rig,
+    model,
+    reference,
+    theta0,
+    p0,
+    steps: int,
+    *,
+    period: float = 5e-3,
+    substeps: int = 8,
+    delay: int = 1,
+    seed: int = 0,
+    threads: int | None = None,
+):
     """B closed loops from rest at (θ0 (B, 2), p0 (B, 3)), as :func:`pamjax.numpy_closed_loop.rollout`.
 
     ``rig``: the plant, its leaves scalars (shared) or (B,) arrays (one rig per sample); ``model``:
@@ -557,8 +713,9 @@ def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: flo
     P = pack_rigs(rig, batch)
     M = pack_rigs(model, 1)[0]
     G, G2 = pack_gains(gains)
-    filt = np.array([ctrl.ad[0, 0], ctrl.ad[0, 1], ctrl.ad[1, 0], ctrl.ad[1, 1], ctrl.bd[0], ctrl.bd[1],
-                     float(ctrl.g["bandwidth"])])
+    filt = np.array(
+        [ctrl.ad[0, 0], ctrl.ad[0, 1], ctrl.ad[1, 0], ctrl.ad[1, 1], ctrl.bd[0], ctrl.bd[1], float(ctrl.g["bandwidth"])]
+    )
     amp, per, off = ctrl.ref
     ref = np.array([*np.broadcast_to(amp, (2,)), per, *np.broadcast_to(off, (2,))], np.float64)
     # the NumPy peer's draws, in its order: the first sample, then one (B, 2) per step
@@ -568,6 +725,22 @@ def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: flo
     cost = np.empty(batch)
     if threads is not None:
         numba.set_num_threads(threads)
-    _rollouts(P, M, G, G2, filt, ref, float(ctrl.chi), float(period), int(substeps), int(delay), noise, x0,
-              out_theta, out_p, out_u, cost)
+    _rollouts(
+        P,
+        M,
+        G,
+        G2,
+        filt,
+        ref,
+        float(ctrl.chi),
+        float(period),
+        int(substeps),
+        int(delay),
+        noise,
+        x0,
+        out_theta,
+        out_p,
+        out_u,
+        cost,
+    )
     return out_theta, out_p, out_u, cost

@@ -101,7 +101,7 @@ def _figures(out: Path, traces: dict, dither_window) -> None:
     d = step.diagnostics
     for i in range(3):
         ax[0].plot(t, np.asarray(d["d_hat_x"][:, i]), label=f"d̂x{i + 1}")
-        line, = ax[1].plot(t, np.asarray(step.p[:, i]) / 1e3, label=f"p{i + 1} true")
+        (line,) = ax[1].plot(t, np.asarray(step.p[:, i]) / 1e3, label=f"p{i + 1} true")
         ax[1].plot(t, np.asarray(d["p_hat"][:, i]) / 1e3, ":", color=line.get_color(), label=f"p̂{i + 1}")
         ax[2].plot(t, np.asarray(step.u[:, i]), lw=0.6, label=f"u{i + 1}")
     ax[0].set_ylabel("d̂x0 (m/s²)"), ax[1].set_ylabel("pressure (kPa)"), ax[2].set_ylabel("u"), ax[2].set_xlabel("t (s)")
@@ -183,26 +183,40 @@ def report(metrics: dict) -> str:
     arc_ok = all(a <= p for a, p in zip(sa["eM_deg"], ss["eM_deg"]))
     rows.append(
         f"| ARC vs POARC e_M | ARC {sa['eM_deg'][0]:.4f}°, {sa['eM_deg'][1]:.4f}° | slightly smaller than POARC | "
-        + ("Agrees: measured pressures remove the observer's error." if arc_ok else "Disagrees: here the ARC's e_M is not smaller on every axis (pressure-sensor noise enters its inner loop).")
+        + (
+            "Agrees: measured pressures remove the observer's error."
+            if arc_ok
+            else "Disagrees: here the ARC's e_M is not smaller on every axis (pressure-sensor noise enters its inner loop)."
+        )
         + " |"
     )
     ratio = sm["u_tv_per_s"] / max(ss["u_tv_per_s"], 1e-12)
     rows.append(
         f"| SMC chattering (Σ|Δu|/s) | SMC {sm['u_tv_per_s']:.1f}, POARC {ss['u_tv_per_s']:.1f} ({ratio:.1f}×) | severe chattering | "
-        + ("Agrees: the SMC's command switches far more than the POARC's." if ratio >= 3 else "Only partly: the SMC chatters less than 3× the POARC here.")
+        + (
+            "Agrees: the SMC's command switches far more than the POARC's."
+            if ratio >= 3
+            else "Only partly: the SMC chatters less than 3× the POARC here."
+        )
         + " |"
     )
     d = e["dither"]["poarc"]
     rec = d["recovery_s"]
     rows.append(
         f"| dither recovery | {'not recovered' if rec is None else f'{rec:.3f} s'} (peak {d['dither_eM_deg']:.3f}°, final {d['final_eM_deg']:.4f}°) | back quickly, no fluctuation | "
-        + ("Agrees: the error returns below twice its pre-dither level within 2 s." if rec is not None and rec <= 2 else "Disagrees: recovery takes longer than 2 s here.")
+        + (
+            "Agrees: the error returns below twice its pre-dither level within 2 s."
+            if rec is not None and rec <= 2
+            else "Disagrees: recovery takes longer than 2 s here."
+        )
         + " |"
     )
     return "\n".join(rows)
 
 
-def run(out: Path, *, rig=None, quick: bool = False, seed: int = 0, gain_overrides=lambda g: g, sim_config=lambda c: c, log=print) -> str:
+def run(
+    out: Path, *, rig=None, quick: bool = False, seed: int = 0, gain_overrides=lambda g: g, sim_config=lambda c: c, log=print
+) -> str:
     """Run the four experiments, write metrics.json, report.md and the figures into ``out``."""
     rig = nominal_rig() if rig is None else rig
     duration = 6.0 if quick else 30.0
@@ -239,10 +253,17 @@ def run(out: Path, *, rig=None, quick: bool = False, seed: int = 0, gain_overrid
             "dither": {"poarc": results["dither"]},
         },
         "paper": PAPER,
-        "settings": {"duration_s": duration, "quick": quick, "seed": seed, "valve_mode": config.valve_mode,
-                     "control_period_s": config.control_period, "dither_start_s": dither_start,
-                     "dither_deg": DITHER_DEG, "dither_length_s": DITHER_LEN_S,
-                     "wall_s": round(time.perf_counter() - t_all, 2)},
+        "settings": {
+            "duration_s": duration,
+            "quick": quick,
+            "seed": seed,
+            "valve_mode": config.valve_mode,
+            "control_period_s": config.control_period,
+            "dither_start_s": dither_start,
+            "dither_deg": DITHER_DEG,
+            "dither_length_s": DITHER_LEN_S,
+            "wall_s": round(time.perf_counter() - t_all, 2),
+        },
     }
     with open(out / "metrics.json", "w") as fh:
         json.dump(metrics, fh, indent=2, allow_nan=False)
@@ -250,7 +271,9 @@ def run(out: Path, *, rig=None, quick: bool = False, seed: int = 0, gain_overrid
     table = report(metrics)
     with open(out / "report.md", "w") as fh:
         fh.write("# pamjax reproduce — simulated vs paper (Zhu, Tao, Cao 2007)\n\n")
-        fh.write(f"{'Quick run' if quick else 'Full run'}: {duration:g} s per experiment, `pwm` valves, seed {seed}, "
-                 f"nominal rig; controllers use the nominal model.\n\n")
+        fh.write(
+            f"{'Quick run' if quick else 'Full run'}: {duration:g} s per experiment, `pwm` valves, seed {seed}, "
+            f"nominal rig; controllers use the nominal model.\n\n"
+        )
         fh.write(table + "\n")
     return table

@@ -64,6 +64,7 @@ def main(batch: int = 1024) -> dict:
         def body(i, y):
             ks = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, i))[0])(keys)
             return jax.vmap(lambda t, k, r: sensors.measure_angles(t, 0.0, k, r.sensors))(y, ks, rigs)
+
         return jax.lax.fori_loop(0, N, body, th)
 
     parts = {

@@ -5,23 +5,66 @@ concepts (kinematics, dynamics, muscle, pneumatics, plant, sensors, controllers,
 simulate, metrics, uncertainty, logs). Tuning and fitting live in the ``tuning`` package.
 """
 
-from . import controllers, dynamics, kinematics, metrics, muscle, params, plant, pneumatics, reference, sensors
+from . import controllers, dynamics, kinematics, logs, metrics, muscle, params, plant, pneumatics, reference, sensors, uncertainty  # noqa: E402  (they build on the names above)
 from .controllers import (
-    ARC, PID, POARC, SMC, Measurement, OpenLoop, OpenLoopGains, PIDGains, POARCGains, default_arc_gains,
-    default_pid_gains, default_poarc_gains, default_smc_gains,
+    ARC,
+    PID,
+    POARC,
+    SMC,
+    Measurement,
+    OpenLoop,
+    OpenLoopGains,
+    PIDGains,
+    POARCGains,
+    default_arc_gains,
+    default_pid_gains,
+    default_poarc_gains,
+    default_smc_gains,
 )
 from .metrics import metrics as compute_metrics
 from .params import ParameterError, Rig, nominal_rig, with_overrides
 from .plant import PlantState, SimConfig
 from .reference import Samples, Sinusoid, SmoothStep, paper_sine, paper_step
 from .simulate import Trace, simulate
-from . import logs, uncertainty  # noqa: E402  (they build on the names above)
 
 __all__ = [
-    "ARC", "POARC", "POARCGains", "SMC", "default_arc_gains", "default_poarc_gains", "default_smc_gains",
-    "PID", "Measurement", "OpenLoop", "OpenLoopGains", "PIDGains", "ParameterError", "PlantState", "Rig",
-    "Samples", "SimConfig", "Sinusoid", "SmoothStep", "Trace", "compute_metrics", "default_pid_gains",
-    "nominal_rig", "paper_sine", "paper_step", "simulate", "with_overrides",
-    "controllers", "dynamics", "kinematics", "metrics", "muscle", "params", "plant", "pneumatics",
-    "reference", "sensors", "logs", "uncertainty",
+    "ARC",
+    "POARC",
+    "POARCGains",
+    "SMC",
+    "default_arc_gains",
+    "default_poarc_gains",
+    "default_smc_gains",
+    "PID",
+    "Measurement",
+    "OpenLoop",
+    "OpenLoopGains",
+    "PIDGains",
+    "ParameterError",
+    "PlantState",
+    "Rig",
+    "Samples",
+    "SimConfig",
+    "Sinusoid",
+    "SmoothStep",
+    "Trace",
+    "compute_metrics",
+    "default_pid_gains",
+    "nominal_rig",
+    "paper_sine",
+    "paper_step",
+    "simulate",
+    "with_overrides",
+    "controllers",
+    "dynamics",
+    "kinematics",
+    "metrics",
+    "muscle",
+    "params",
+    "plant",
+    "pneumatics",
+    "reference",
+    "sensors",
+    "logs",
+    "uncertainty",
 ]

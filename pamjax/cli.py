@@ -32,6 +32,7 @@ class UsageError(Exception):
 
 # ---- configuration ---------------------------------------------------------------------------
 
+
 def _exact_int(value):
     """An integer setting: 10 and 10.0 are fine; 10.7, true and "ten" are not."""
     if isinstance(value, bool):
@@ -50,8 +51,13 @@ def _real(value):
 
 _exact_int.__name__ = "integer"
 _real.__name__ = "number"
-SIM_FIELDS = {"control_period": _real, "substeps": _exact_int, "measurement_delay": _exact_int, "chunk": _exact_int,
-              "integrator": str}
+SIM_FIELDS = {
+    "control_period": _real,
+    "substeps": _exact_int,
+    "measurement_delay": _exact_int,
+    "chunk": _exact_int,
+    "integrator": str,
+}
 MAX_SEED = 2**63 - 1
 
 
@@ -146,7 +152,9 @@ def apply_gain_overrides(gains, overrides: dict):
         md = names[f"gains.{name}"].metadata
         lo, hi = md.get("lo", -math.inf), md.get("hi", math.inf)
         if np.any(arr < lo) or np.any(arr > hi):
-            raise UsageError(f"gains.{name} = {value!r} is outside the allowed range [{lo:g}, {hi:g}] {md.get('unit', '')}".rstrip())
+            raise UsageError(
+                f"gains.{name} = {value!r} is outside the allowed range [{lo:g}, {hi:g}] {md.get('unit', '')}".rstrip()
+            )
         gains = dataclasses.replace(gains, **{name: jnp.asarray(arr, dtype=current.dtype)})
     for f in dataclasses.fields(gains):  # paired bounds stay ordered
         if f.name.endswith("_min") and hasattr(gains, f.name[:-4] + "_max"):
@@ -196,8 +204,10 @@ def check_memory(steps: int, rollouts_at_once: int) -> None:
     except (ValueError, OSError, AttributeError):
         return
     if need > total / 2:
-        raise UsageError(f"the traces would need {need / 2**30:.1f} GiB ({rollouts_at_once} rollout(s) × {steps} periods), "
-                         f"more than half of this machine's {total / 2**30:.0f} GiB; shorten --duration or lower --chunk")
+        raise UsageError(
+            f"the traces would need {need / 2**30:.1f} GiB ({rollouts_at_once} rollout(s) × {steps} periods), "
+            f"more than half of this machine's {total / 2**30:.0f} GiB; shorten --duration or lower --chunk"
+        )
 
 
 def build_rig(overrides: dict):
@@ -258,8 +268,9 @@ def _git_revision() -> str | None:
     here = Path(__file__).resolve().parent
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
-                               text=True, timeout=5)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True, timeout=5
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     if rev.returncode != 0:
@@ -285,7 +296,8 @@ def run_record(args) -> dict:
         "set": list(getattr(args, "set", None) or []),
         "config_files": configs,
         "overrides": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in collect_overrides(args).items()}
-        if hasattr(args, "set") else {},
+        if hasattr(args, "set")
+        else {},
         "versions": _versions(),
         "git_revision": _git_revision(),
         "devices": devices,
@@ -307,12 +319,28 @@ def provenance(args) -> dict:
     """What a result depends on, for the result file itself: seed, every parsed option, overrides.
 
     (``run.json`` has the rest: versions, revision, devices, times, config file contents.)"""
-    settings = {k: v for k, v in vars(args).items() if k not in ("func", "set", "config")
-                and (v is None or isinstance(v, (bool, int, float, str)) or
-                     (isinstance(v, (list, tuple)) and all(isinstance(x, (bool, int, float, str)) for x in v)))}
+    settings = {
+        k: v
+        for k, v in vars(args).items()
+        if k not in ("func", "set", "config")
+        and (
+            v is None
+            or isinstance(v, (bool, int, float, str))
+            or (isinstance(v, (list, tuple)) and all(isinstance(x, (bool, int, float, str)) for x in v))
+        )
+    }
     over = collect_overrides(args) if hasattr(args, "set") else {}
-    return {"seed": getattr(args, "seed", None), "settings": settings,
-            "overrides": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in over.items()}}
+    return {
+        "seed": getattr(args, "seed", None),
+        "settings": settings,
+        "overrides": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in over.items()},
+    }
+
+
+def progress_wanted(quiet: bool) -> bool:
+    from .progress import wanted
+
+    return wanted(quiet)
 
 
 def write_json(path: Path, obj) -> None:
@@ -377,7 +405,9 @@ def cmd_params(args):
     for group, rows in groups.items():
         print(f"[{group}]")
         for name, value, md in rows:
-            print(f"{name} = {value!r}  # {md.get('unit', '')}, [{md.get('lo'):g}, {md.get('hi'):g}], {md.get('origin')}: {md.get('doc')}")
+            print(
+                f"{name} = {value!r}  # {md.get('unit', '')}, [{md.get('lo'):g}, {md.get('hi'):g}], {md.get('origin')}: {md.get('doc')}"
+            )
         print()
 
 
@@ -423,8 +453,10 @@ def controller_and_gains(name: str, steps: int, period: float, commands_file: st
             if np.any(np.abs(cmds) > 1):
                 raise UsageError(f"{commands_file}: commands u1..u3 must lie in [-1, 1]")
             if cmds.shape[0] < steps:
-                raise UsageError(f"--commands {commands_file}: {cmds.shape[0]} row(s), but the run has {steps} control "
-                                 f"periods (one row each; shorten --duration or add rows)")
+                raise UsageError(
+                    f"--commands {commands_file}: {cmds.shape[0]} row(s), but the run has {steps} control "
+                    f"periods (one row each; shorten --duration or add rows)"
+                )
         else:
             cmds = default_open_loop_commands(steps, period)
         return c.OpenLoop(), c.OpenLoopGains(jnp.asarray(cmds, float))
@@ -440,7 +472,6 @@ def controller_and_gains(name: str, steps: int, period: float, commands_file: st
 
 def run_simulation(args, out_tmp: Path, log=print):
     jax = _setup_jax()
-    import numpy as np
 
     from . import metrics as metrics_mod
     from .logs import write_trace_csv
@@ -454,8 +485,10 @@ def run_simulation(args, out_tmp: Path, log=print):
     config = build_sim_config(SimConfig(valve_mode=args.valve_mode), sim_over)
     check_duration(args.duration)
     if args.commands and args.controller != "open-loop":
-        raise UsageError(f"--commands {args.commands}: only the open-loop controller plays commands "
-                         f"(--controller {args.controller} computes its own)")
+        raise UsageError(
+            f"--commands {args.commands}: only the open-loop controller plays commands "
+            f"(--controller {args.controller} computes its own)"
+        )
     reference = make_reference(args.reference)
     steps = n_periods(args.duration, config)
     check_memory(steps, 1)
@@ -471,8 +504,10 @@ def run_simulation(args, out_tmp: Path, log=print):
     write_trace_csv(out_tmp / "trace.csv", trace, comment=f"pamjax simulate --controller {args.controller} --seed {args.seed}")
     write_json(out_tmp / "metrics.json", {**m, "run": provenance(args)})
     plot_trace(trace, out_tmp / "trace.png", title=f"{args.controller}, {config.valve_mode} valves")
-    log(f"done in {elapsed:.1f} s: L2[e] = {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°; "
-        f"e_M = {m['eM_deg'][0]:.4f}°, {m['eM_deg'][1]:.4f}°; diverged: {m['diverged']}")
+    log(
+        f"done in {elapsed:.1f} s: L2[e] = {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°; "
+        f"e_M = {m['eM_deg'][0]:.4f}°, {m['eM_deg'][1]:.4f}°; diverged: {m['diverged']}"
+    )
     return m
 
 
@@ -508,8 +543,11 @@ def cmd_reproduce(args):
 
 
 def cmd_sweep(args):
-    out = out_dir(args, ".partial/signature.json",
-                  lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)")
+    out = out_dir(
+        args,
+        ".partial/signature.json",
+        lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)",
+    )
     partial = out / ".partial"
     jax = _setup_jax()
     import csv
@@ -545,9 +583,17 @@ def cmd_sweep(args):
     check_memory(n_periods(args.duration, config), min(args.chunk, args.n))
     key = jax.random.PRNGKey(args.seed)
     signature = unc.checkpoint_signature(
-        n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, controller=args.controller,
-        reference=args.reference, valve_mode=config.valve_mode, uncertainty=repr(uset), overrides=repr(sorted(collect_overrides(args).items())),
-        devices=len(jax.devices()))
+        n=args.n,
+        chunk=args.chunk,
+        seed=args.seed,
+        duration=args.duration,
+        controller=args.controller,
+        reference=args.reference,
+        valve_mode=config.valve_mode,
+        uncertainty=repr(uset),
+        overrides=repr(sorted(collect_overrides(args).items())),
+        devices=len(jax.devices()),
+    )
     if args.resume:
         try:
             unc.check_chunks(partial)
@@ -560,10 +606,25 @@ def cmd_sweep(args):
             shutil.rmtree(partial)
         outdir.make_dirs(partial)
         (partial / "signature.json").write_text(signature)
-    print(f"sweep: {args.n} rigs × {args.duration:g} s, {args.controller}, {config.valve_mode} valves, "
-          f"{len(uset.params)} uncertain parameters, {len(jax.devices())} device(s)", file=sys.stderr)
-    res = unc.sweep(ctrl, gains, uset, reference, n=args.n, key=key, duration=args.duration, config=config,
-                    chunk=args.chunk, base=base, checkpoint_dir=partial)
+    print(
+        f"sweep: {args.n} rigs × {args.duration:g} s, {args.controller}, {config.valve_mode} valves, "
+        f"{len(uset.params)} uncertain parameters, {len(jax.devices())} device(s)",
+        file=sys.stderr,
+    )
+    res = unc.sweep(
+        ctrl,
+        gains,
+        uset,
+        reference,
+        n=args.n,
+        key=key,
+        duration=args.duration,
+        config=config,
+        chunk=args.chunk,
+        base=base,
+        checkpoint_dir=partial,
+        progress=progress_wanted(args.quiet),
+    )
     cols = unc.metric_columns(res["metrics"])
     diverged = np.asarray(res["metrics"]["diverged"], bool)
     ok = ~diverged
@@ -591,13 +652,25 @@ def cmd_sweep(args):
             cfg_g = dataclasses.replace(config, valve_mode="average", smooth=True)
             sens = unc.sensitivity(ctrl, gains, uset, reference, args.duration, cfg_g, base)
             summary["sensitivity"] = {
-                "cost_nominal_deg2": sens["cost"], "path": "average valves, smooth",
+                "cost_nominal_deg2": sens["cost"],
+                "path": "average valves, smooth",
                 "grad": dict(zip(uset.paths, map(float, sens["grad"]))),
                 "grad_times_half_width": dict(zip(uset.paths, map(float, sens["scaled"]))),
             }
         if args.worst_case:
-            wc = unc.worst_case(ctrl, gains, uset, reference, args.duration, config, key=jax.random.fold_in(key, 7),
-                                starts=args.worst_starts, steps=args.worst_steps, base=base)
+            wc = unc.worst_case(
+                ctrl,
+                gains,
+                uset,
+                reference,
+                args.duration,
+                config,
+                key=jax.random.fold_in(key, 7),
+                starts=args.worst_starts,
+                steps=args.worst_steps,
+                base=base,
+                progress=progress_wanted(args.quiet),
+            )
             worst_rig = base
             from .params import set_path
 
@@ -606,10 +679,19 @@ def cmd_sweep(args):
             from . import metrics as metrics_mod
             from .simulate import simulate
 
-            tr = simulate(ctrl, gains, worst_rig, reference, duration=args.duration,
-                          model=base if uset.mismatch else worst_rig, config=config, key=key)
+            tr = simulate(
+                ctrl,
+                gains,
+                worst_rig,
+                reference,
+                duration=args.duration,
+                model=base if uset.mismatch else worst_rig,
+                config=config,
+                key=key,
+            )
             summary["worst_case"] = {
-                "cost_deg2": wc["cost"], "values": dict(zip(uset.paths, map(float, wc["values"]))),
+                "cost_deg2": wc["cost"],
+                "values": dict(zip(uset.paths, map(float, wc["values"]))),
                 "metrics": metrics_mod.to_json(metrics_mod.metrics(tr, worst_rig, config.control_period)),
                 "sweep_max_cost_deg2": float(np.nanmax(cols["cost_deg2"][ok])) if ok.any() else None,
             }
@@ -617,12 +699,21 @@ def cmd_sweep(args):
             w = csv.writer(fh)
             w.writerow(["sample", *uset.paths, *cols, "diverged", "diverged_time_s"])
             for i in range(args.n):
-                w.writerow([i, *map(repr, map(float, res["values"][i])), *(repr(float(cols[c][i])) for c in cols),
-                            int(diverged[i]), repr(float(res["metrics"]["diverged_time_s"][i]))])
+                w.writerow(
+                    [
+                        i,
+                        *map(repr, map(float, res["values"][i])),
+                        *(repr(float(cols[c][i])) for c in cols),
+                        int(diverged[i]),
+                        repr(float(res["metrics"]["diverged_time_s"][i])),
+                    ]
+                )
         write_json(tmp / "summary.json", _json_clean(summary))
         plot_sweep(cols, res["values"], uset.paths, diverged, tmp, rank)
-    print(f"{args.n} rollouts in {res['seconds']:.1f} s ({res['rollouts_per_s']:.1f}/s), {int(diverged.sum())} diverged"
-          + (f", yield {summary['yield']:.3f}" if specs else ""))
+    print(
+        f"{args.n} rollouts in {res['seconds']:.1f} s ({res['rollouts_per_s']:.1f}/s), {int(diverged.sum())} diverged"
+        + (f", yield {summary['yield']:.3f}" if specs else "")
+    )
     print(f"wrote {out}/samples.csv, summary.json, histograms.png, metric_vs_params.png, sensitivity_ranking.png")
 
 
@@ -636,8 +727,9 @@ def cmd_fit(args):
     rig_over, gain_over, sim_over = split_overrides(collect_overrides(args))
     if gain_over or sim_over:
         which = ", ".join(sorted([f"gains.{k}" for k in gain_over] + [f"sim.{k}" for k in sim_over]))
-        raise UsageError(f"fit {args.kind}: {which}: controller gains and simulation settings do not enter a fit "
-                         "(only rig parameters do)")
+        raise UsageError(
+            f"fit {args.kind}: {which}: controller gains and simulation settings do not enter a fit (only rig parameters do)"
+        )
     base = build_rig(rig_over)
     if args.kind == "volume":
         return _fit_volume(args, out, base, rig_over)
@@ -661,22 +753,30 @@ def cmd_fit(args):
             keep = (eps >= lo) & (eps <= hi)
             eps, p, force = eps[keep], p[keep], force[keep]
         diameter = args.nominal_diameter if args.nominal_diameter is not None else float(base.muscle.diameter)
-        result = fitting.fit_force(eps, p, force, model=args.model, diameter=diameter,
-                                   huber=args.huber, folds=args.folds, seed=args.seed)
+        result = fitting.fit_force(
+            eps, p, force, model=args.model, diameter=diameter, huber=args.huber, folds=args.folds, seed=args.seed
+        )
     except (LogError, fitting.FitError) as e:
         raise UsageError(str(e)) from None
     with staged_output(out) as tmp:
         fitting.plot_force_fit(tmp / "fit.png", eps, p, force, result)
         overrides = fitting.rig_overrides(result)
         if overrides:
-            fitting.write_rig_toml(tmp / "rig.toml", overrides, f"muscle force fit ({result['model']}) of {args.log}\n"
-                                   f"RMS {result['rms_n']:.1f} N, held-out RMS {result['heldout_rms_n']:.1f} N, n = {result['n']}")
-        write_json(tmp / "fit.json", _json_clean({**{k: v for k, v in result.items() if not k.startswith("_")},
-                                                  "run": provenance(args)}))
+            fitting.write_rig_toml(
+                tmp / "rig.toml",
+                overrides,
+                f"muscle force fit ({result['model']}) of {args.log}\n"
+                f"RMS {result['rms_n']:.1f} N, held-out RMS {result['heldout_rms_n']:.1f} N, n = {result['n']}",
+            )
+        write_json(
+            tmp / "fit.json", _json_clean({**{k: v for k, v in result.items() if not k.startswith("_")}, "run": provenance(args)})
+        )
     prm = ", ".join(f"{k} = {v:.6g} ± {result['stderr'][k]:.2g}" for k, v in result["params"].items())
     print(f"{result['model']}: {prm}")
-    print(f"RMS {result['rms_n']:.1f} N, R² {result['r2']:.4f}, held-out RMS {result['heldout_rms_n']:.1f} N "
-          f"({result['folds']}-fold), n = {result['n']}")
+    print(
+        f"RMS {result['rms_n']:.1f} N, R² {result['r2']:.4f}, held-out RMS {result['heldout_rms_n']:.1f} N "
+        f"({result['folds']}-fold), n = {result['n']}"
+    )
     print(f"wrote {out}/fit.json, fit.png" + (", rig.toml" if overrides else ""))
     return fit_verdict(result, args.allow_unconverged)
 
@@ -698,12 +798,14 @@ def fit_verdict(result: dict, allow: bool) -> int:
     if not result.get("converged", True):
         problems.append("the solver did not converge")
     if result.get("at_bounds"):
-        problems.append(f"{', '.join(result['at_bounds'])} ended on a bound of the allowed range (the box, not the data, "
-                        "set it)")
+        problems.append(f"{', '.join(result['at_bounds'])} ended on a bound of the allowed range (the box, not the data, set it)")
     if not problems:
         return 0
-    print(f"pamjax: warning: fit not trustworthy: {'; '.join(problems)}. Check the log's units and columns"
-          + ("" if allow else "; outputs written, exit code 3 (--allow-unconverged accepts them)"), file=sys.stderr)
+    print(
+        f"pamjax: warning: fit not trustworthy: {'; '.join(problems)}. Check the log's units and columns"
+        + ("" if allow else "; outputs written, exit code 3 (--allow-unconverged accepts them)"),
+        file=sys.stderr,
+    )
     return 0 if allow else 3
 
 
@@ -736,11 +838,15 @@ def _fit_volume(args, out, base, rig_over):
         raise UsageError(str(e)) from None
     with staged_output(out) as tmp:
         fitting.plot_volume_fit(tmp / "fit.png", result)
-        fitting.write_rig_toml(tmp / "rig.toml", {**rig_over_floats(rig_over), **result["params"]},
-                               f"volume fit of {args.log}\nRMS {result['rms_kpa']:.3f} kPa, held-out RMS "
-                               f"{result['heldout_rms_kpa']:.3f} kPa, n = {result['n']}")
-        write_json(tmp / "fit.json", _json_clean({**{k: v for k, v in result.items() if not k.startswith("_")},
-                                                  "run": provenance(args)}))
+        fitting.write_rig_toml(
+            tmp / "rig.toml",
+            {**rig_over_floats(rig_over), **result["params"]},
+            f"volume fit of {args.log}\nRMS {result['rms_kpa']:.3f} kPa, held-out RMS "
+            f"{result['heldout_rms_kpa']:.3f} kPa, n = {result['n']}",
+        )
+        write_json(
+            tmp / "fit.json", _json_clean({**{k: v for k, v in result.items() if not k.startswith("_")}, "run": provenance(args)})
+        )
     prm = ", ".join(f"{k} = {v:.6g} ± {result['stderr'][k]:.2g}" for k, v in result["params"].items())
     print(prm)
     print(f"RMS {result['rms_kpa']:.3g} kPa, held-out RMS {result['heldout_rms_kpa']:.3g} kPa, n = {result['n']}")
@@ -766,29 +872,53 @@ def _fit_rig(args, out, base):
     except ident.IdentifyError as e:
         raise UsageError(str(e)) from None
     try:
-        result = ident.identify(log, base, free=free, window_s=window, validate=val, valve_mode=args.valve_mode,
-                                loss=args.loss, progress=not args.quiet and sys.stderr.isatty())
+        result = ident.identify(
+            log,
+            base,
+            free=free,
+            window_s=window,
+            validate=val,
+            valve_mode=args.valve_mode,
+            loss=args.loss,
+            progress=progress_wanted(args.quiet),
+        )
     except ident.IdentifyError as e:
         raise UsageError(str(e)) from None
     report = {k: v for k, v in result.items() if not k.startswith("_")}
-    report.update({"log": str(args.log), "validate": args.validate, "window_s": window, "seed": args.seed,
-                   "loss": args.loss, "free": list(free), "run": provenance(args)})
+    report.update(
+        {
+            "log": str(args.log),
+            "validate": args.validate,
+            "window_s": window,
+            "seed": args.seed,
+            "loss": args.loss,
+            "free": list(free),
+            "run": provenance(args),
+        }
+    )
     with staged_output(out) as tmp:
         write_json(tmp / "fit.json", _json_clean(report))
         held = result["heldout"] or {}
-        write_rig_toml(tmp / "rig.toml", to_table(result["_rig"]),
-                       f"rig identified by pamjax fit rig from {args.log}\nfree: {', '.join(free)}\n"
-                       f"held-out posture RMS {held.get('theta_deg', float('nan')):.4g} deg "
-                       f"(start {held.get('start_theta_deg', float('nan')):.4g} deg)")
+        write_rig_toml(
+            tmp / "rig.toml",
+            to_table(result["_rig"]),
+            f"rig identified by pamjax fit rig from {args.log}\nfree: {', '.join(free)}\n"
+            f"held-out posture RMS {held.get('theta_deg', float('nan')):.4g} deg "
+            f"(start {held.get('start_theta_deg', float('nan')):.4g} deg)",
+        )
         (tmp / "uncertainty.toml").write_text(ident.uncertainty_toml(result), encoding="utf-8")
         ident.plot_rig_fit(tmp / "fit.png", result, base)
     for f in free:
         print(f"{f} = {result['params'][f]:.6g} ± {result['stderr'][f]:.2g} (start {result['start'][f]:.6g})")
-    print(f"posture RMS {result['rms']['theta_deg']:.4g}° (start {result['nominal']['theta_deg']:.4g}°)"
-          + (f"; held-out {held['theta_deg']:.4g}° (start {held['start_theta_deg']:.4g}°)" if held else ""))
+    print(
+        f"posture RMS {result['rms']['theta_deg']:.4g}° (start {result['nominal']['theta_deg']:.4g}°)"
+        + (f"; held-out {held['theta_deg']:.4g}° (start {held['start_theta_deg']:.4g}°)" if held else "")
+    )
     und = result["identifiability"]["undetermined"]
-    print(f"determined: {', '.join(result['identifiability']['determined']) or 'none'}"
-          + (f"; not determined by this log: {', '.join(und)}" if und else ""))
+    print(
+        f"determined: {', '.join(result['identifiability']['determined']) or 'none'}"
+        + (f"; not determined by this log: {', '.join(und)}" if und else "")
+    )
     print(f"wrote {out}/fit.json, rig.toml, uncertainty.toml, fit.png ({result['seconds']:.0f} s)")
     return fit_verdict(result, args.allow_unconverged)
 
@@ -846,18 +976,40 @@ def cmd_tune(args):
         T.check_tunable(gains, names)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    setup = T.TuneSetup(ctrl, gains, names, uset, make_reference(args.reference), args.duration, batch=args.batch,
-                        objective=objective, mode=args.mode, base_rig=base,
-                        grad_config=dataclasses.replace(
-                            exact, valve_mode="average", smooth=True,
-                            gradient_window=0 if args.window is None else n_periods(args.window, exact)))
+    setup = T.TuneSetup(
+        ctrl,
+        gains,
+        names,
+        uset,
+        make_reference(args.reference),
+        args.duration,
+        batch=args.batch,
+        objective=objective,
+        mode=args.mode,
+        base_rig=base,
+        grad_config=dataclasses.replace(
+            exact, valve_mode="average", smooth=True, gradient_window=0 if args.window is None else n_periods(args.window, exact)
+        ),
+    )
     key = jax.random.PRNGKey(args.seed)
     # every setting that changes the result; a resumed run must match them all (checked before compiling)
     settings = {
-        "seed": args.seed, "controller": args.controller, "tune": list(names), "batch": args.batch,
-        "duration": args.duration, "lr": args.lr, "schedule": args.schedule, "box": args.box, "mode": args.mode,
-        "window": args.window, "aggregate": args.aggregate, "alpha": args.alpha, "w_tv": args.w_tv,
-        "select_every": args.select_every, "uncertainty": repr(uset), "reference": args.reference,
+        "seed": args.seed,
+        "controller": args.controller,
+        "tune": list(names),
+        "batch": args.batch,
+        "duration": args.duration,
+        "lr": args.lr,
+        "schedule": args.schedule,
+        "box": args.box,
+        "mode": args.mode,
+        "window": args.window,
+        "aggregate": args.aggregate,
+        "alpha": args.alpha,
+        "w_tv": args.w_tv,
+        "select_every": args.select_every,
+        "uncertainty": repr(uset),
+        "reference": args.reference,
         "overrides": repr(sorted(collect_overrides(args).items())),
         **({"steps": args.steps} if args.schedule == "cosine" else {}),  # the cosine schedule depends on it
     }
@@ -879,40 +1031,66 @@ def cmd_tune(args):
         steps = [1e-2 if n.startswith("gamma") else 3e-4 for n in names for _ in range(np.asarray(getattr(gains, n)).size)]
         rows = T.check_gradient(setup, np.log(T.flat_gains(gains, names)), key, rel=steps)
         for r in rows:
-            print(f"coordinate {r['index']}: autodiff {r['autodiff']:+.6e}  finite difference {r['finite_difference']:+.6e}"
-                  f"  rel. error {r['rel_error']:.2e}")
-    print(f"tuning {', '.join(names)} of {args.controller}: {args.steps} steps × {args.batch} rigs × {args.duration:g} s "
-          f"({args.mode} mode)", file=sys.stderr)
-    res = T.tune(setup, steps=args.steps, key=key, lr=args.lr, schedule=args.schedule, box=args.box,
-                 checkpoint=ckpt, checkpoint_every=args.checkpoint_every, resume=args.resume,
-                 select_every=args.select_every, select_batch=args.batch, settings=settings)
+            print(
+                f"coordinate {r['index']}: autodiff {r['autodiff']:+.6e}  finite difference {r['finite_difference']:+.6e}"
+                f"  rel. error {r['rel_error']:.2e}"
+            )
+    print(
+        f"tuning {', '.join(names)} of {args.controller}: {args.steps} steps × {args.batch} rigs × {args.duration:g} s "
+        f"({args.mode} mode)",
+        file=sys.stderr,
+    )
+    res = T.tune(
+        setup,
+        steps=args.steps,
+        key=key,
+        lr=args.lr,
+        schedule=args.schedule,
+        box=args.box,
+        checkpoint=ckpt,
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+        select_every=args.select_every,
+        select_batch=args.batch,
+        settings=settings,
+        progress=progress_wanted(args.quiet),
+    )
     val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
     before = T.validate(setup, gains, key=val_key, n=args.validate, config=exact)
     after = T.validate(setup, res["gains"], key=val_key, n=args.validate, config=exact)
     from .reference import paper_sine, paper_step
 
     paper = {}
-    for rname, ref in (() if args.no_paper_check else (("step", paper_step()), ("sine", paper_sine()))):
+    for rname, ref in () if args.no_paper_check else (("step", paper_step()), ("sine", paper_sine())):
         s2 = dataclasses.replace(setup, reference=ref, duration=30.0)
-        paper[rname] = {"before": _strip(T.validate(s2, gains, key=val_key, n=1, config=exact, nominal=True)),
-                        "after": _strip(T.validate(s2, res["gains"], key=val_key, n=1, config=exact, nominal=True))}
+        paper[rname] = {
+            "before": _strip(T.validate(s2, gains, key=val_key, n=1, config=exact, nominal=True)),
+            "after": _strip(T.validate(s2, res["gains"], key=val_key, n=1, config=exact, nominal=True)),
+        }
     report = {
         "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
         "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
         "improvement": 1 - after["cost_mean"] / before["cost_mean"] if before["cost_mean"] > 0 else None,
         # why the objective moved: its tracking part and its chattering part (default objective)
         "breakdown": {
-            when: {"tracking_and_pressure": v["cost_mean"] - objective.w_tv * v["u_tv_per_s_mean"],
-                   "chattering_penalty": objective.w_tv * v["u_tv_per_s_mean"]}
+            when: {
+                "tracking_and_pressure": v["cost_mean"] - objective.w_tv * v["u_tv_per_s_mean"],
+                "chattering_penalty": objective.w_tv * v["u_tv_per_s_mean"],
+            }
             for when, v in (("before", before), ("after", after))
         },
         # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
-        "n_rollouts": args.steps * args.batch + (len([h for h in res["history"] if math.isfinite(h[-1])]) + 2) * args.batch * bool(args.select_every),
+        "n_rollouts": args.steps * args.batch
+        + (len([h for h in res["history"] if math.isfinite(h[-1])]) + 2) * args.batch * bool(args.select_every),
         "validation": {"n": args.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
         "paper_trajectories": paper,
         "selected_step": res["selected_step"],
         "selected": res["selected"],
-        "tuned": list(names), "mode": args.mode, "gradient_window_s": args.window, "aggregate": args.aggregate, "box_factor": args.box,
+        "tuned": list(names),
+        "mode": args.mode,
+        "gradient_window_s": args.window,
+        "aggregate": args.aggregate,
+        "box_factor": args.box,
     }
     report["run"] = provenance(args)
     with staged_output(out, keep=("checkpoint.npz",)) as tmp:  # the checkpoint stays: --resume can extend the run
@@ -922,15 +1100,27 @@ def cmd_tune(args):
             write_json(tmp / "grad_check.json", _json_clean(rows))
         with open(tmp / "history.csv", "w", newline="") as fh:
             w = csv.writer(fh)
-            flat_names = [f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n for n in names
-                          for i in range(np.asarray(getattr(gains, n)).size)]
+            flat_names = [
+                f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n
+                for n in names
+                for i in range(np.asarray(getattr(gains, n)).size)
+            ]
             w.writerow(["step", "cost", "grad_norm", *flat_names, "selection_cost"])
             for h in res["history"]:
-                w.writerow([int(h[0]), repr(float(h[1])), repr(float(h[2])), *(repr(float(np.exp(v))) for v in h[3:-1]),
-                            repr(float(h[-1]))])
+                w.writerow(
+                    [
+                        int(h[0]),
+                        repr(float(h[1])),
+                        repr(float(h[2])),
+                        *(repr(float(np.exp(v))) for v in h[3:-1]),
+                        repr(float(h[-1])),
+                    ]
+                )
         plot_tuning(tmp, res["history"], before["costs"], after["costs"])
-    print(f"held-out exact-path mean cost {before['cost_mean']:.5g} → {after['cost_mean']:.5g} "
-          f"({100 * (report['improvement'] or 0):+.1f} % lower)" )
+    print(
+        f"held-out exact-path mean cost {before['cost_mean']:.5g} → {after['cost_mean']:.5g} "
+        f"({100 * (report['improvement'] or 0):+.1f} % lower)"
+    )
     print(f"wrote {out}/gains.json, history.csv, report.json, tuning.png")
 
 
@@ -960,8 +1150,11 @@ def _common(p):
     p.add_argument("--out", help="output directory (created; must be empty unless --force)")
     p.add_argument("--force", action="store_true", help="replace the contents of a non-empty --out")
     p.add_argument("--seed", type=seed_arg, default=0, help="seed of the sensor noise and samplers, 0 … 2^63−1 (default 0)")
-    p.add_argument("--config", action="append", help="TOML (or gains.json) file of overrides: rig paths, [gains], [sim]; "
-                   "repeatable, later files win")
+    p.add_argument(
+        "--config",
+        action="append",
+        help="TOML (or gains.json) file of overrides: rig paths, [gains], [sim]; repeatable, later files win",
+    )
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override one parameter (repeatable)")
 
 
@@ -983,6 +1176,7 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help="Monte Carlo over an uncertainty set: samples.csv, summary.json, plots")
     _common(w)
     w.add_argument("--n", type=int, default=256, help="number of sampled rigs (default 256)")
+    w.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     w.add_argument("--uncertainty", default="default", help="uncertainty TOML file, or 'default'")
     w.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     w.add_argument("--reference", default="sine", help="step | sine | FILE.csv")
@@ -998,6 +1192,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_sweep)
     t = sub.add_parser("tune", help="gradient tuning of controller gains over an uncertainty set")
     _common(t)
+    t.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     t.add_argument("--tune", default="k,kc,k2,k3,gamma2,gamma3", help="gains to tune, comma-separated")
     t.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     t.add_argument("--steps", type=int, default=50)
@@ -1009,22 +1204,36 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
     t.add_argument("--box", type=float, default=10.0, help="gains stay within [g0/box, g0·box]")
     t.add_argument("--mode", choices=["reverse", "forward"], default="reverse", help="reverse (checkpointed) or forward (jacfwd)")
-    t.add_argument("--window", type=float, help="truncated gradient windows of this many seconds (default: the whole "
-                   "rollout): the cost is unchanged, derivatives are cut at each window start")
+    t.add_argument(
+        "--window",
+        type=float,
+        help="truncated gradient windows of this many seconds (default: the whole "
+        "rollout): the cost is unchanged, derivatives are cut at each window start",
+    )
     t.add_argument("--aggregate", choices=["mean", "cvar", "softmax"], default="mean")
     t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")
     t.add_argument("--w-tv", type=float, default=1e-4, help="weight of the command total variation (chattering)")
     t.add_argument("--validate", type=int, default=16, help="held-out rigs for before/after (exact path)")
     t.add_argument("--checkpoint-every", type=int, default=5)
-    t.add_argument("--select-every", type=int, default=5, help="score on a fixed selection batch every N steps and "
-                   "keep the best iterate (0: keep the last)")
+    t.add_argument(
+        "--select-every",
+        type=int,
+        default=5,
+        help="score on a fixed selection batch every N steps and keep the best iterate (0: keep the last)",
+    )
     t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     t.add_argument("--check-grad", action="store_true", help="compare the gradient with finite differences first")
-    t.add_argument("--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories")
+    t.add_argument(
+        "--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories"
+    )
     t.set_defaults(func=cmd_tune)
     f = sub.add_parser("fit", help="fit the muscle force curve (or volume curve) to a rig log")
-    f.add_argument("kind", choices=["force", "volume", "rig"], help="force: static bench log; volume: pressure "
-                   "transients; rig: the rig's own running log (posture, commands, optional pressures)")
+    f.add_argument(
+        "kind",
+        choices=["force", "volume", "rig"],
+        help="force: static bench log; volume: pressure "
+        "transients; rig: the rig's own running log (posture, commands, optional pressures)",
+    )
     f.add_argument("log", help="rig log: CSV (units in column names, # comments) or NPZ")
     _common(f)
     f.add_argument("--model", choices=["tondu", "poly"], default="tondu", help="force model (default: the paper's Eq. (2))")
@@ -1033,8 +1242,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--columns", help="column names of a headerless CSV, comma-separated, e.g. contraction,pressure_kpa,force_n")
     f.add_argument("--huber", type=float, help="Huber loss threshold in N (robust fit)")
     f.add_argument("--contraction-range", help="LO,HI: fit only points with LO ≤ ε ≤ HI (e.g. 0,0.25, the model's range)")
-    f.add_argument("--free", help="volume: parameters to fit, comma-separated (default "
-                   "muscle.volume_scale,muscle.volume_curvature,muscle.dead_volume; also valve.conductance, gas.lambda_a)")
+    f.add_argument(
+        "--free",
+        help="volume: parameters to fit, comma-separated (default "
+        "muscle.volume_scale,muscle.volume_curvature,muscle.dead_volume; also valve.conductance, gas.lambda_a)",
+    )
     f.add_argument("--segment", type=int, default=20, help="volume: control periods per shooting window (default 20)")
     f.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm", help="volume: valve model of the fit")
     f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
@@ -1042,8 +1254,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--window", type=float, help="rig: shooting window in s (default 1; at least 5 control periods)")
     f.add_argument("--loss", choices=["linear", "soft_l1", "huber"], default="linear", help="rig: least-squares loss")
     f.add_argument("--quiet", action="store_true", help="no progress on stderr (also off when stderr is not a terminal)")
-    f.add_argument("--allow-unconverged", action="store_true", help="exit 0 even when the fit did not converge or a "
-                   "parameter ended on a bound (default: exit code 3, outputs still written)")
+    f.add_argument(
+        "--allow-unconverged",
+        action="store_true",
+        help="exit 0 even when the fit did not converge or a "
+        "parameter ended on a bound (default: exit code 3, outputs still written)",
+    )
     f.set_defaults(func=cmd_fit)
     q = sub.add_parser("params", help="list every rig parameter: path, nominal value, unit, range, origin")
     q.add_argument("--format", choices=["md", "toml"], default="md", help="md: a table; toml: a --config file to edit")
@@ -1054,7 +1270,11 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="throughput, compile time and gradient cost against NumPy and SciPy peers")
     b.add_argument("--out", help="output directory (created; must be empty unless --force)")
     b.add_argument("--force", action="store_true", help="replace the contents of a non-empty --out")
-    b.add_argument("--quick", action="store_true", help="small batches and horizons: the same protocol as a smoke test (about 4 min, mostly compilation)")
+    b.add_argument(
+        "--quick",
+        action="store_true",
+        help="small batches and horizons: the same protocol as a smoke test (about 4 min, mostly compilation)",
+    )
     b.set_defaults(func=cmd_bench)
     return parser
 
@@ -1063,8 +1283,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        _RUN.update(argv=list(sys.argv[1:] if argv is None else argv), args=args,
-                    started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        _RUN.update(argv=list(sys.argv[1:] if argv is None else argv), args=args, started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
         use_all_cores()
         import matplotlib
 

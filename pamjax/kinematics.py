@@ -24,11 +24,13 @@ def rotation(theta: jax.Array) -> jax.Array:
     cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
     zero = jnp.zeros_like(cx)
     # Rx(θx) Ry(θy) multiplied out (see pamjax.small for why not ``@``)
-    return jnp.stack([
-        jnp.stack([cy, zero, sy]),
-        jnp.stack([sx * sy, cx, -sx * cy]),
-        jnp.stack([-cx * sy, sx, cx * cy]),
-    ])
+    return jnp.stack(
+        [
+            jnp.stack([cy, zero, sy]),
+            jnp.stack([sx * sy, cx, -sx * cy]),
+            jnp.stack([-cx * sy, sx, cx * cy]),
+        ]
+    )
 
 
 def attachment_points(geometry: Geometry) -> tuple[jax.Array, jax.Array]:

@@ -149,7 +149,9 @@ def _check_range(path, name, values, lines, lo, hi, unit=""):
     bad = np.nonzero((values < lo) | (values > hi))[0]
     if bad.size:
         i = bad[0]
-        raise LogError(f"{path}: line {lines[i]}: {name} = {values[i]:g}{unit} is outside the physical range [{lo:g}, {hi:g}]{unit}")
+        raise LogError(
+            f"{path}: line {lines[i]}: {name} = {values[i]:g}{unit} is outside the physical range [{lo:g}, {hi:g}]{unit}"
+        )
 
 
 def read_force_log(path, nominal_length: float | None = None, columns: str | None = None):
@@ -201,5 +203,9 @@ def read_timeseries_log(path, columns: str | None = None):
     for i in (1, 2, 3):
         _check_range(path, f"u{i}", data[f"u{i}"], lines[f"u{i}"], -1.0, 1.0)
         _check_range(path, f"l{i}_m", data[f"l{i}_m"], lines[f"l{i}_m"], -1.0, 1.0, unit=" m")
-    return {"t": t, "l": np.column_stack([data[f"l{i}_m"] for i in (1, 2, 3)]), "p": np.column_stack(p),
-            "u": np.column_stack([data[f"u{i}"] for i in (1, 2, 3)])}
+    return {
+        "t": t,
+        "l": np.column_stack([data[f"l{i}_m"] for i in (1, 2, 3)]),
+        "p": np.column_stack(p),
+        "u": np.column_stack([data[f"u{i}"] for i in (1, 2, 3)]),
+    }

@@ -52,9 +52,14 @@ def kinematics2(theta, theta_dot, rig):
     tx, ty = theta[..., 0:1], theta[..., 1:2]
     cx, sx, cy, sy = np.cos(tx), np.sin(tx), np.cos(ty), np.sin(ty)
     # v = c + R a − b with R = Rx(θx) Ry(θy), and its partial derivatives in θ
-    v = np.stack([cy * ax + sy * az - base[:, 0],
-                  sx * sy * ax + cx * ay - sx * cy * az - base[:, 1],
-                  -cx * sy * ax + sx * ay + cx * cy * az + g.pole_height], -1)
+    v = np.stack(
+        [
+            cy * ax + sy * az - base[:, 0],
+            sx * sy * ax + cx * ay - sx * cy * az - base[:, 1],
+            -cx * sy * ax + sx * ay + cx * cy * az + g.pole_height,
+        ],
+        -1,
+    )
     zero = 0 * cx * ax
     dx = np.stack([zero, cx * sy * ax - sx * ay - cx * cy * az, sx * sy * ax + cx * ay + sx * cy * az], -1)
     dy = np.stack([-sy * ax + cy * az, sx * cy * ax + sx * sy * az, -cx * cy * ax - cx * sy * az], -1)
@@ -104,16 +109,25 @@ def siso_terms(model, theta, theta_dot, chi):
     wx, wy = theta_dot[:, 0], theta_dot[:, 1]
     mg = body.mass * body.gravity
     kx, ky, kz = body.com_x, body.com_y, body.com_z
-    bias = np.stack([dm * wx * wy + mg * (sx * sy * kx + cx * ky - sx * cy * kz),
-                     -0.5 * dm * wx**2 + mg * (-cx * cy * kx - cx * sy * kz)], -1)
+    bias = np.stack(
+        [dm * wx * wy + mg * (sx * sy * kx + cx * ky - sx * cy * kz), -0.5 * dm * wx**2 + mg * (-cx * cy * kx - cx * sy * kz)], -1
+    )
     bias = bias + np.einsum("bij,bi->bj", jac, m.friction_viscous * x2)
     f_b = _matvec(h_a, f_r) + jdot_qdot - _matvec(jac, m_inv * bias)
     vol, dvol = npr.volume(l, m)
     lam_b = 0.5 * (gas.lambda_b_charge + gas.lambda_b_exhaust)
     g_b = -gas.lambda_a * dvol / vol
-    return dict(x1=l, x2=x2, n_a=np.diagonal(h_a, axis1=1, axis2=2) * area, f_b=f_b,
-                g_a=lam_b * gas.gas_constant * gas.temperature * chi / vol, g_b=g_b, g_c=g_b * gas.p_atm,
-                h_a=h_a, area=area)
+    return dict(
+        x1=l,
+        x2=x2,
+        n_a=np.diagonal(h_a, axis1=1, axis2=2) * area,
+        f_b=f_b,
+        g_a=lam_b * gas.gas_constant * gas.temperature * chi / vol,
+        g_b=g_b,
+        g_c=g_b * gas.p_atm,
+        h_a=h_a,
+        area=area,
+    )
 
 
 def _omega(t, k):
@@ -203,8 +217,19 @@ class NumpyPOARC:
         zeta02 = p_ref - omega - zeta1 * beta2[..., 0] - zeta2 * beta2[..., 1]
         eta02, eta1 = self._observer_inputs(theta, np.zeros_like(theta), terms)
         zero = np.zeros((b, 3))
-        return dict(y=theta.copy(), y_dot=np.zeros_like(theta), zeta01=zero, zeta02=zeta02, zeta1=zeta1,
-                    zeta2=zeta2, eta01=zero, eta02=eta02, eta1=eta1, beta2=beta2, beta3=zero)
+        return dict(
+            y=theta.copy(),
+            y_dot=np.zeros_like(theta),
+            zeta01=zero,
+            zeta02=zeta02,
+            zeta1=zeta1,
+            zeta2=zeta2,
+            eta01=zero,
+            eta02=eta02,
+            eta1=eta1,
+            beta2=beta2,
+            beta3=zero,
+        )
 
     def step(self, s, t, theta):
         g, dt = self.g, self.period
@@ -228,8 +253,15 @@ class NumpyPOARC:
         beta2 = np.clip(s["beta2"] + dt * g["gamma2"] * phi2 * z2[..., None], g["beta2_min"], g["beta2_max"])
         dbeta2 = (beta2 - s["beta2"]) / dt
         ih = 1j * _H
-        vd_c, _, _, _ = self._virtual(theta + ih * theta_dot, theta_dot + ih * theta_ddot, zeta02 + ih * dz02,
-                                      zeta1 + ih * dz1, zeta2 + ih * dz2, s["beta2"] + ih * dbeta2, tt + ih)
+        vd_c, _, _, _ = self._virtual(
+            theta + ih * theta_dot,
+            theta_dot + ih * theta_ddot,
+            zeta02 + ih * dz02,
+            zeta1 + ih * dz1,
+            zeta2 + ih * dz2,
+            s["beta2"] + ih * dbeta2,
+            tt + ih,
+        )
         v_d, vdot_dc = np.real(vd_c), np.imag(vd_c) / _H
         z3 = zeta01 - v_d
         h3 = (g["beta3_max"] - g["beta3_min"]) + g["dv_max"]
@@ -238,8 +270,19 @@ class NumpyPOARC:
         u_ds = -(g["k3"] + h3**2 / (4 * g["eps3"])) * z3 / g_a
         u = np.clip(u_da + u_ds, -1.0, 1.0)
         beta3 = np.clip(s["beta3"] - dt * g["gamma3"] * z3, g["beta3_min"], g["beta3_max"])
-        new = dict(y=new_y, y_dot=new_yd, zeta01=zeta01, zeta02=zeta02, zeta1=zeta1, zeta2=zeta2,
-                   eta01=g_a * u, eta02=eta02, eta1=eta1, beta2=beta2, beta3=beta3)
+        new = dict(
+            y=new_y,
+            y_dot=new_yd,
+            zeta01=zeta01,
+            zeta02=zeta02,
+            zeta1=zeta1,
+            zeta2=zeta2,
+            eta01=g_a * u,
+            eta02=eta02,
+            eta1=eta1,
+            beta2=beta2,
+            beta3=beta3,
+        )
         return u, new
 
 
@@ -325,8 +368,21 @@ def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int, integ
     return theta, theta_dot, p
 
 
-def rollout(gains, rig, model, reference, theta0, p0, steps: int, *, period: float = 5e-3, substeps: int = 8,
-            delay: int = 1, seed: int = 0, integrator: str = "lawson"):
+def rollout(
+    gains,
+    rig,
+    model,
+    reference,
+    theta0,
+    p0,
+    steps: int,
+    *,
+    period: float = 5e-3,
+    substeps: int = 8,
+    delay: int = 1,
+    seed: int = 0,
+    integrator: str = "lawson",
+):
     """Run B closed loops from rest at (θ0 (B, 2), p0 (B, 3)); returns θ (T, B, 2), p (T, B, 3), u (T, B, 3).
 
     ``rig`` is the plant (float leaves, shared by the batch); sample k is taken at t_k = k·T

@@ -130,7 +130,7 @@ def clean_stale_partials(path: Path) -> list[Path]:
         return removed
     for cand in parent.glob(f".{path.name}.partial-*"):
         try:
-            pid = int(cand.name[len(f".{path.name}.partial-"):].split("-")[0])
+            pid = int(cand.name[len(f".{path.name}.partial-") :].split("-")[0])
         except ValueError:
             continue
         if pid != os.getpid() and not _pid_alive(pid):

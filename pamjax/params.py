@@ -17,7 +17,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -274,9 +275,17 @@ def parameter_rows(obj: Any = None) -> list[dict]:
     rows = []
     for path, spec in field_specs(obj).items():
         md = spec.metadata
-        rows.append(dict(path=path, value=float(np.asarray(get_path(obj, path))), unit=md.get("unit", ""),
-                         lo=md.get("lo", -math.inf), hi=md.get("hi", math.inf), origin=md.get("origin", ""),
-                         doc=md.get("doc", "")))
+        rows.append(
+            dict(
+                path=path,
+                value=float(np.asarray(get_path(obj, path))),
+                unit=md.get("unit", ""),
+                lo=md.get("lo", -math.inf),
+                hi=md.get("hi", math.inf),
+                origin=md.get("origin", ""),
+                doc=md.get("doc", ""),
+            )
+        )
     return rows
 
 
@@ -284,7 +293,9 @@ def parameter_markdown(obj: Any = None) -> str:
     """The parameter table as Markdown (docs/model.md embeds it; ``pamjax params`` prints it)."""
     lines = ["| path | nominal | unit | allowed range | origin | meaning |", "|---|---|---|---|---|---|"]
     for r in parameter_rows(obj):
-        lines.append(f"| `{r['path']}` | {r['value']:.6g} | {r['unit']} | [{r['lo']:g}, {r['hi']:g}] | {r['origin']} | {r['doc']} |")
+        lines.append(
+            f"| `{r['path']}` | {r['value']:.6g} | {r['unit']} | [{r['lo']:g}, {r['hi']:g}] | {r['origin']} | {r['doc']} |"
+        )
     return "\n".join(lines) + "\n"
 
 

@@ -19,7 +19,8 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from . import dynamics, kinematics, muscle as muscle_model, pneumatics
+from . import dynamics, kinematics, pneumatics
+from . import muscle as muscle_model
 from .params import Rig, pytree_dataclass
 from .small import matvec, solve2, vecmat
 
@@ -300,16 +301,35 @@ def static_residual(theta, rig: Rig, p):
 
 
 def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30):
-    """Posture θ (2,) at which the platform rests under pressures p (3,): Newton on the residual."""
+    """Posture θ (2,) at which the platform rests under pressures p (3,): :func:`static_residual` = 0.
+
+    Newton's method, stopped once a step is below √eps rad (quadratic convergence: the root is
+    then exact to rounding) or after ``iterations``. Derivatives in ``rig`` and ``p`` come from
+    the implicit function theorem (``jax.lax.custom_root``: dθ = −(∂r/∂θ)⁻¹ ∂r/∂(rig, p)), not from
+    differentiating the iterations. If Newton has not converged, the posture is NaN, so a rollout
+    that starts there is flagged diverged at t = 0 instead of starting from a wrong rest.
+    """
     p = jnp.asarray(p)
     theta = jnp.zeros(2, p.dtype) if theta_guess is None else jnp.asarray(theta_guess, p.dtype)
+    tol = jnp.sqrt(jnp.finfo(p.dtype).eps)
 
-    def newton(_, th):
-        r = static_residual(th, rig, p)
-        jac = jax.jacfwd(static_residual)(th, rig, p)
-        return th - solve2(jac, r)
+    def newton(f, th0):
+        def body(carry):
+            i, th, _ = carry
+            step = solve2(jax.jacfwd(f)(th), f(th))
+            return i + 1, th - step, jnp.max(jnp.abs(step))
 
-    return jax.lax.fori_loop(0, iterations, newton, theta)
+        def not_done(carry):
+            i, _, size = carry
+            return (i < iterations) & ~(size <= tol)  # NaN steps stop at the iteration limit
+
+        _, th, size = jax.lax.while_loop(not_done, body, (0, th0, jnp.asarray(jnp.inf, p.dtype)))
+        return jnp.where(size <= tol, th, jnp.nan)
+
+    def tangent_solve(g, y):  # g is the (linear) Jacobian–vector product of the residual
+        return solve2(jax.jacfwd(g)(y), y)
+
+    return jax.lax.custom_root(lambda th: static_residual(th, rig, p), theta, newton, tangent_solve)
 
 
 def energy(rig: Rig, x: PlantState):

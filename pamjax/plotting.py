@@ -24,7 +24,7 @@ def plot_trace(trace, path, title: str = "") -> None:
     p = np.asarray(trace.p) / 1e3
     p_hat = trace.diagnostics.get("p_hat") if isinstance(trace.diagnostics, dict) else None
     for i in range(3):
-        line, = ax[2].plot(t, p[:, i], label=f"p{i + 1}")
+        (line,) = ax[2].plot(t, p[:, i], label=f"p{i + 1}")
         if p_hat is not None:
             ax[2].plot(t, np.asarray(p_hat)[:, i] / 1e3, ":", color=line.get_color(), label=f"p̂{i + 1}")
         ax[3].plot(t, np.asarray(trace.u)[:, i], lw=0.6, label=f"u{i + 1}")
@@ -59,7 +59,7 @@ def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None
         a.hist(x[np.isfinite(x)], bins=40, color="tab:blue", alpha=0.8)
         a.set_title(n, fontsize=9)
         a.grid(alpha=0.3)
-    for a in list(ax.flat)[len(names):]:
+    for a in list(ax.flat)[len(names) :]:
         a.axis("off")
     fig.suptitle(f"metric histograms ({ok.sum()} of {ok.size} samples; {ok.size - ok.sum()} diverged)")
     fig.tight_layout()
@@ -73,10 +73,12 @@ def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None
     for j, (a, p) in enumerate(zip(ax.flat, paths)):
         a.scatter(values[ok, j], cols[target][ok], s=3, alpha=0.5)
         if (~ok).any():
-            a.scatter(values[~ok, j], np.full((~ok).sum(), np.nanmax(cols[target][ok]) if ok.any() else 1.0), s=8, c="r", marker="x")
+            a.scatter(
+                values[~ok, j], np.full((~ok).sum(), np.nanmax(cols[target][ok]) if ok.any() else 1.0), s=8, c="r", marker="x"
+            )
         a.set_title(f"{p} (ρ={rank.get(p, float('nan')):+.2f})", fontsize=8)
         a.tick_params(labelsize=7)
-    for a in list(ax.flat)[len(paths):]:
+    for a in list(ax.flat)[len(paths) :]:
         a.axis("off")
     fig.suptitle(f"{target} vs each parameter (red x: diverged)")
     fig.tight_layout()

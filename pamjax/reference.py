@@ -56,7 +56,7 @@ class Samples:
     m: jax.Array
 
     @staticmethod
-    def from_arrays(t, theta) -> "Samples":
+    def from_arrays(t, theta) -> Samples:
         t = np.asarray(t, float)
         y = np.asarray(theta, float)
         if t.ndim != 1 or y.shape != (t.size, 2) or t.size < 2:

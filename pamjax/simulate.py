@@ -25,7 +25,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import kinematics, plant, sensors as sensor_model
+from . import kinematics, plant
+from . import sensors as sensor_model
 from .controllers.common import Measurement
 from .params import Rig, pytree_dataclass
 from .plant import PlantState, SimConfig
@@ -76,7 +77,9 @@ def divergence_cause(x: PlantState, rig: Rig):
     finite = jnp.all(jnp.isfinite(jnp.concatenate([x.theta, x.theta_dot, x.p])))
     p_bad = jnp.any(x.p < -rig.gas.p_atm) | jnp.any(x.p > 1.5 * rig.gas.supply)
     posture_bad = jnp.any(jnp.abs(x.theta) > rig.geometry.posture_limit)
-    return jnp.where(~finite, DIVERGED_NAN, jnp.where(p_bad, DIVERGED_PRESSURE, jnp.where(posture_bad, DIVERGED_POSTURE, DIVERGED_NONE)))
+    return jnp.where(
+        ~finite, DIVERGED_NAN, jnp.where(p_bad, DIVERGED_PRESSURE, jnp.where(posture_bad, DIVERGED_POSTURE, DIVERGED_NONE))
+    )
 
 
 def initial_state(rig: Rig, p_init, theta_guess=None) -> PlantState:

@@ -23,16 +23,17 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import metrics as metrics_mod
+from . import progress as progress_mod
 from .params import ParameterError, Rig, check_path, field_specs, get_path, nominal_rig, read_text_file, set_path
 from .plant import SimConfig
 from .simulate import n_periods, simulate
@@ -365,16 +366,6 @@ def box(uset: UncertaintySet, base: Rig | None = None) -> tuple[np.ndarray, np.n
 # ---- the batched sweep ------------------------------------------------------------------------
 
 
-def _progress(done, total, t0, stream=sys.stderr):
-    rate = done / max(time.perf_counter() - t0, 1e-9)
-    width = 30
-    fill = int(width * done / total)
-    stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{total} samples, {rate:.1f} samples/s")
-    stream.flush()
-    if done == total:
-        stream.write("\n")
-
-
 def sweep(
     controller,
     gains,
@@ -388,7 +379,7 @@ def sweep(
     chunk: int = 64,
     devices: Sequence | None = None,
     base: Rig | None = None,
-    progress: bool = True,
+    progress: bool | None = None,
     checkpoint_dir=None,
 ) -> dict:
     """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample.
@@ -414,22 +405,32 @@ def sweep(
 
     def one(rig, idx):
         model = base if uset.mismatch else rig
-        tr = simulate(controller, gains, rig, reference, duration=duration, model=model, config=config,
-                      key=jax.random.fold_in(key_noise, idx))
+        tr = simulate(
+            controller,
+            gains,
+            rig,
+            reference,
+            duration=duration,
+            model=model,
+            config=config,
+            key=jax.random.fold_in(key_noise, idx),
+        )
         return {**metrics_mod.metrics(tr, rig, period), "cost_deg2": tracking_cost(tr)}
 
     run = jax.jit(jax.vmap(one))
     out: list[dict] = []
     t0 = time.perf_counter()
     computed = 0
+    # one compiled call per chunk: the bar moves per chunk (a smaller --chunk moves it more often)
+    progress = progress_mod.wanted() if progress is None else progress
+    bar = progress_mod.bar(n, "sweep (the first chunk compiles)", "rollouts", enabled=progress)
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         saved = None if checkpoint_dir is None else Path(checkpoint_dir) / f"chunk-{start:08d}.npz"
         if saved is not None and saved.exists():
             with np.load(saved) as z:
                 out.append({k: z[k] for k in z.files})
-            if progress:
-                _progress(stop, n, t0)
+            bar.update(stop - start)
             continue
         idx = np.arange(start, start + chunk)
         take = np.minimum(idx, n - 1)  # pad the last chunk with copies; their results are dropped
@@ -442,13 +443,19 @@ def sweep(
             tmp = saved.with_name(saved.stem + ".tmp.npz")
             np.savez(tmp, **res)
             os.replace(tmp, saved)
-        if progress:
-            _progress(stop, n, t0)
+        bar.set_description("sweep")
+        bar.update(stop - start)
+    bar.close()
     seconds = time.perf_counter() - t0
     merged = {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}
-    return {"values": values, "metrics": merged, "seconds": seconds,
-            "rollouts_per_s": computed / seconds if computed else float("nan"),
-            "steps": n_periods(duration, config), "computed": computed}
+    return {
+        "values": values,
+        "metrics": merged,
+        "seconds": seconds,
+        "rollouts_per_s": computed / seconds if computed else float("nan"),
+        "steps": n_periods(duration, config),
+        "computed": computed,
+    }
 
 
 def shard_batch(tree, devices: Sequence | None = None):
@@ -462,8 +469,7 @@ def shard_batch(tree, devices: Sequence | None = None):
     n = leaves[0].shape[0] if leaves and np.ndim(leaves[0]) else 0
     if len(devices) < 2 or n == 0 or n % len(devices):
         return tree
-    sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)),
-                                          jax.sharding.PartitionSpec("batch"))
+    sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)), jax.sharding.PartitionSpec("batch"))
     return jax.device_put(tree, sharding)
 
 
@@ -484,20 +490,33 @@ def check_chunks(checkpoint_dir) -> int:
                 for k in z.files:
                     z[k]
         except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
-            raise CheckpointError(f"--resume: saved chunk {f} is unreadable ({type(e).__name__}); delete it to recompute it") from None
+            raise CheckpointError(
+                f"--resume: saved chunk {f} is unreadable ({type(e).__name__}); delete it to recompute it"
+            ) from None
         n += 1
     return n
 
 
 def checkpoint_signature(**settings) -> str:
     """A stable text naming the sweep (settings that change its numbers), stored beside its chunks."""
-    return json.dumps({k: (v if isinstance(v, (int, float, str, bool, type(None), list)) else repr(v))
-                       for k, v in sorted(settings.items())}, sort_keys=True)
+    return json.dumps(
+        {k: (v if isinstance(v, (int, float, str, bool, type(None), list)) else repr(v)) for k, v in sorted(settings.items())},
+        sort_keys=True,
+    )
 
 
 # ---- summaries ---------------------------------------------------------------------------------
 
-SCALAR_METRICS = ("cost_deg2", "L2_deg", "eM_deg", "eF_deg", "u_tv_per_s", "u_reversals_per_s", "valve_switches_per_s", "pressure_rmse_kpa")
+SCALAR_METRICS = (
+    "cost_deg2",
+    "L2_deg",
+    "eM_deg",
+    "eF_deg",
+    "u_tv_per_s",
+    "u_reversals_per_s",
+    "valve_switches_per_s",
+    "pressure_rmse_kpa",
+)
 
 
 def metric_columns(metrics: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -520,8 +539,13 @@ def statistics(cols: Mapping[str, np.ndarray], ok: np.ndarray) -> dict:
         if x.size == 0:
             out[name] = {k: None for k in ("mean", "p50", "p95", "p99", "max")}
         else:
-            out[name] = {"mean": float(x.mean()), "p50": float(np.percentile(x, 50)), "p95": float(np.percentile(x, 95)),
-                         "p99": float(np.percentile(x, 99)), "max": float(x.max())}
+            out[name] = {
+                "mean": float(x.mean()),
+                "p50": float(np.percentile(x, 50)),
+                "p95": float(np.percentile(x, 95)),
+                "p99": float(np.percentile(x, 99)),
+                "max": float(x.max()),
+            }
     return out
 
 
@@ -574,7 +598,9 @@ def tracking_cost(trace) -> jax.Array:
     return jnp.mean(jnp.sum(jnp.rad2deg(trace.theta - trace.theta_ref) ** 2, axis=-1))
 
 
-def cost_of_values(controller, gains, uset: UncertaintySet, reference, duration, config, base: Rig | None = None, key=None) -> Callable:
+def cost_of_values(
+    controller, gains, uset: UncertaintySet, reference, duration, config, base: Rig | None = None, key=None
+) -> Callable:
     """values (P,) → tracking cost of the rig with those parameter values (differentiable)."""
     base = nominal_rig() if base is None else base
     key = jax.random.PRNGKey(0) if key is None else key
@@ -583,8 +609,9 @@ def cost_of_values(controller, gains, uset: UncertaintySet, reference, duration,
         rig = base
         for j, s in enumerate(uset.params):
             rig = set_path(rig, s.path, values[j])
-        tr = simulate(controller, gains, rig, reference, duration=duration, model=base if uset.mismatch else rig,
-                      config=config, key=key)
+        tr = simulate(
+            controller, gains, rig, reference, duration=duration, model=base if uset.mismatch else rig, config=config, key=key
+        )
         return tracking_cost(tr)
 
     return f
@@ -600,8 +627,21 @@ def sensitivity(controller, gains, uset, reference, duration, config, base=None)
     return {"cost": float(cost), "grad": np.asarray(grad), "scaled": np.asarray(grad) * (hi - lo) / 2}
 
 
-def worst_case(controller, gains, uset, reference, duration, config, *, key, starts: int = 4, steps: int = 20,
-               lr: float = 0.1, base=None, progress: bool = True) -> dict:
+def worst_case(
+    controller,
+    gains,
+    uset,
+    reference,
+    duration,
+    config,
+    *,
+    key,
+    starts: int = 4,
+    steps: int = 20,
+    lr: float = 0.1,
+    base=None,
+    progress: bool | None = None,
+) -> dict:
     """Projected gradient ascent of the tracking cost inside the uncertainty box, from several starts.
 
     Coordinates are normalised to the box (u ∈ [0, 1]^P); each step moves by ``lr`` along the
@@ -615,6 +655,8 @@ def worst_case(controller, gains, uset, reference, duration, config, *, key, sta
     u0 = np.array(jax.random.uniform(key, (starts, lo.size)))
     u0[0] = np.clip((np.array([float(get_path(base, p)) for p in uset.paths]) - lo) / (hi - lo), 0, 1)
     best_cost, best_u, history = -np.inf, None, []
+    progress = progress_mod.wanted() if progress is None else progress
+    bar = progress_mod.bar(starts * steps, "worst-case search (compiling)", "steps", enabled=progress)
     for s in range(starts):
         u = u0[s]
         for it in range(steps):
@@ -626,9 +668,8 @@ def worst_case(controller, gains, uset, reference, duration, config, *, key, sta
             if not np.all(np.isfinite(grad)):
                 break
             u = np.clip(u + lr * np.sign(grad), 0.0, 1.0)
-            if progress:
-                sys.stderr.write(f"\rworst-case search: start {s + 1}/{starts}, step {it + 1}/{steps}, best cost {best_cost:.4g} deg²")
-                sys.stderr.flush()
-    if progress:
-        sys.stderr.write("\n")
+            bar.set_description("worst-case search")
+            bar.set_postfix_str(f"start {s + 1}/{starts}, best cost {best_cost:.4g} deg²")
+            bar.update(1)
+    bar.close()
     return {"cost": best_cost, "values": lo + best_u * (hi - lo), "history": history}

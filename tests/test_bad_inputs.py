@@ -29,8 +29,10 @@ def _make_inputs(root):
     (d / "noforce.csv").write_text("contraction,pressure_kpa\n0.1,300\n")
     (d / "corrupt.npz").write_bytes(b"PK\x03\x04 this is not a zip archive")
     (d / "file").write_text("x")
-    (d / "ts.csv").write_text("t_s,l1_m,l2_m,l3_m,p1_kpa,p2_kpa,p3_kpa,u1,u2,u3\n"
-                              + "".join(f"{i * 0.005},0.05,0.05,0.05,300,300,300,0,0,0\n" for i in range(50)))
+    (d / "ts.csv").write_text(
+        "t_s,l1_m,l2_m,l3_m,p1_kpa,p2_kpa,p3_kpa,u1,u2,u3\n"
+        + "".join(f"{i * 0.005},0.05,0.05,0.05,300,300,300,0,0,0\n" for i in range(50))
+    )
     head = "t_s,u1,u2,u3,theta_x_deg,theta_y_deg\n"
     rows = lambda n, dt=0.005: "".join(f"{i * dt:.6f},0.1,0,-0.1,0.01,0.02\n" for i in range(n))
     (d / "rig.csv").write_text(head + rows(400))
@@ -60,13 +62,23 @@ def _make_inputs(root):
     (tc / "checkpoint.npz").write_bytes(b"PK\x03\x04 truncated")
     ts = root / "tune_seed"
     ts.mkdir()
-    np.savez(ts / "checkpoint.npz", step=2, x=np.zeros(6), key=np.zeros(2, np.uint32), history=np.zeros((2, 10)),
-             settings=np.asarray('{"seed": 99}'))
+    np.savez(
+        ts / "checkpoint.npz",
+        step=2,
+        x=np.zeros(6),
+        key=np.zeros(2, np.uint32),
+        history=np.zeros((2, 10)),
+        settings=np.asarray('{"seed": 99}'),
+    )
     return d
 
 
-S, W, T, F = (["simulate", "--duration", "0.1"], ["sweep", "--n", "2", "--duration", "0.1"],
-              ["tune", "--steps", "1", "--duration", "0.1"], ["fit", "force"])
+S, W, T, F = (
+    ["simulate", "--duration", "0.1"],
+    ["sweep", "--n", "2", "--duration", "0.1"],
+    ["tune", "--steps", "1", "--duration", "0.1"],
+    ["fit", "force"],
+)
 
 # (id, argv with {in}/{root} placeholders, text the error line must contain)
 CASES = [
@@ -162,7 +174,11 @@ CASES = [
     ("fit-force-config", F + ["{in}/dup.csv", "--config", "{in}/bad.toml"], "invalid TOML"),
     ("fit-force-gains", F + ["{in}/dup.csv", "--set", "gains.k=1"], "gains.k: controller gains and simulation settings"),
     ("fit-force-folds", F + ["{in}/noforce.csv", "--folds", "1"], "--folds 1"),
-    ("fit-volume-sim", ["fit", "volume", "{in}/ts.csv", "--set", "sim.control_period=0.5"], "sim.control_period: controller gains"),
+    (
+        "fit-volume-sim",
+        ["fit", "volume", "{in}/ts.csv", "--set", "sim.control_period=0.5"],
+        "sim.control_period: controller gains",
+    ),
     ("fit-volume-free-empty", ["fit", "volume", "{in}/ts.csv", "--free", ""], "--free '': expected comma-separated"),
     ("fit-volume-free-unknown", ["fit", "volume", "{in}/ts.csv", "--free", "body.mass"], "cannot fit 'body.mass'"),
     ("fit-kind", ["fit", "stiffness", "{in}/ts.csv"], "invalid choice"),

@@ -114,7 +114,12 @@ def test_bench_quick_writes_the_report(tmp_path):
     assert main(["bench", "--quick", "--out", str(out)]) == 0
     result = json.loads((out / "bench.json").read_text())
     assert {"machine", "rollout", "scipy_steps_per_s", "compile_s", "grad", "flops_per_step", "peak_fraction"} <= set(result)
-    assert {(r["batch"], r["dtype"]) for r in result["rollout"]} == {(1, "float64"), (64, "float64"), (1, "float32"), (64, "float32")}
+    assert {(r["batch"], r["dtype"]) for r in result["rollout"]} == {
+        (1, "float64"),
+        (64, "float64"),
+        (1, "float32"),
+        (64, "float32"),
+    }
     for row in result["rollout"]:
         assert row["jax_steps_per_s"] > 0 and row["numpy_steps_per_s"] > 0
         assert row["speedup"] == pytest.approx(row["jax_steps_per_s"] / row["numpy_steps_per_s"])

@@ -2,7 +2,6 @@
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,8 +58,25 @@ def test_simulate_writes_trace_metrics_and_plot(tmp_path, capsys):
     cfg = tmp_path / "rig.toml"
     cfg.write_text("[body]\nmass = 9.0\n[gains]\nkp = 350.0\n")
     out = tmp_path / "run"
-    code = main(["simulate", "--out", str(out), "--controller", "pid", "--duration", "0.5", "--reference", "step",
-                 "--config", str(cfg), "--set", "gains.kd=7", "--seed", "3"])
+    code = main(
+        [
+            "simulate",
+            "--out",
+            str(out),
+            "--controller",
+            "pid",
+            "--duration",
+            "0.5",
+            "--reference",
+            "step",
+            "--config",
+            str(cfg),
+            "--set",
+            "gains.kd=7",
+            "--seed",
+            "3",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == [".pamjax-outputs.json", "metrics.json", "run.json", "trace.csv", "trace.png"]
     assert json.loads((out / ".pamjax-outputs.json").read_text()) == ["metrics.json", "run.json", "trace.csv", "trace.png"]
@@ -94,7 +110,9 @@ def test_reference_file_is_read(tmp_path, capsys):
     np.testing.assert_allclose(cols["theta_ref_x_deg"][40], 0.5, atol=1e-9)  # the knot at t = 0.2 s
     bad = tmp_path / "bad.csv"
     bad.write_text("t_s,theta_x_deg,theta_y_deg\n0,0,0\n0.2,x,1\n")
-    _fails(capsys, ["simulate", "--out", str(tmp_path / "o2"), "--reference", str(bad)], "line 3: column theta_x_deg: non-numeric")
+    _fails(
+        capsys, ["simulate", "--out", str(tmp_path / "o2"), "--reference", str(bad)], "line 3: column theta_x_deg: non-numeric"
+    )
 
 
 def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):
@@ -105,8 +123,17 @@ def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| sine L2[e] x |" in printed
     names = {p.name for p in out.iterdir()}
-    assert {"metrics.json", "report.md", "fig2_step.png", "fig3_step_estimates.png", "fig4_sine.png",
-            "fig5_sine_pressures.png", "fig6_sine_inputs.png", "fig7_smc.png", "fig8_dither.png"} <= names
+    assert {
+        "metrics.json",
+        "report.md",
+        "fig2_step.png",
+        "fig3_step_estimates.png",
+        "fig4_sine.png",
+        "fig5_sine_pressures.png",
+        "fig6_sine_inputs.png",
+        "fig7_smc.png",
+        "fig8_dither.png",
+    } <= names
     m = json.loads((out / "metrics.json").read_text())
     exp = m["experiments"]
     assert set(exp) == {"step", "sine", "dither"} and set(exp["sine"]) == {"poarc", "arc", "smc"}
@@ -126,11 +153,30 @@ def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):
 
 def test_sweep_command_writes_samples_summary_and_plots(tmp_path, capsys):
     uset = tmp_path / "u.toml"
-    uset.write_text('[[param]]\npath = "body.mass"\ndist = "uniform_rel"\nrel = 0.2\nwhy = "payload"\n'
-                    '[[param]]\npath = "valve.t_on"\ndist = "uniform"\nlo = 0.8e-3\nhi = 1.2e-3\n')
+    uset.write_text(
+        '[[param]]\npath = "body.mass"\ndist = "uniform_rel"\nrel = 0.2\nwhy = "payload"\n'
+        '[[param]]\npath = "valve.t_on"\ndist = "uniform"\nlo = 0.8e-3\nhi = 1.2e-3\n'
+    )
     out = tmp_path / "s"
-    argv = ["sweep", "--n", "6", "--chunk", "3", "--duration", "0.4", "--controller", "pid", "--reference", "step",
-            "--uncertainty", str(uset), "--spec", "L2_deg<=0.3", "--out", str(out)]
+    argv = [
+        "sweep",
+        "--n",
+        "6",
+        "--chunk",
+        "3",
+        "--duration",
+        "0.4",
+        "--controller",
+        "pid",
+        "--reference",
+        "step",
+        "--uncertainty",
+        str(uset),
+        "--spec",
+        "L2_deg<=0.3",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0, capsys.readouterr().err
     names = {p.name for p in out.iterdir()}
     assert {"samples.csv", "summary.json", "histograms.png", "metric_vs_params.png", "sensitivity_ranking.png"} <= names
@@ -160,8 +206,11 @@ def test_sweep_command_writes_samples_summary_and_plots(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "extra, pattern",
-    [(["--n", "0"], "--n 0: must be at least 1"), (["--uncertainty", "nope.toml"], "file not found: nope.toml"),
-     (["--spec", "L2<=1"], "unknown metric 'L2'")],
+    [
+        (["--n", "0"], "--n 0: must be at least 1"),
+        (["--uncertainty", "nope.toml"], "file not found: nope.toml"),
+        (["--spec", "L2<=1"], "unknown metric 'L2'"),
+    ],
 )
 def test_sweep_bad_input(tmp_path, capsys, extra, pattern):
     _fails(capsys, ["sweep", "--out", str(tmp_path / "o"), *extra], pattern)

@@ -44,8 +44,15 @@ def test_observer_error_decays_at_rate_k(rig):
         return np.array([n_a * x3 + f_b + dx0, g_a * u(t) + g_b * x2 * x3 + g_c * x2 + dp0])
 
     def terms_at(x2):
-        return dataclasses.replace(terms0, x2=jnp.asarray(x2), n_a=jnp.asarray(n_a), f_b=jnp.asarray(f_b),
-                                   g_a=jnp.asarray(g_a), g_b=jnp.asarray(g_b), g_c=jnp.asarray(g_c))
+        return dataclasses.replace(
+            terms0,
+            x2=jnp.asarray(x2),
+            n_a=jnp.asarray(n_a),
+            f_b=jnp.asarray(f_b),
+            g_a=jnp.asarray(g_a),
+            g_b=jnp.asarray(g_b),
+            g_c=jnp.asarray(g_c),
+        )
 
     beta = jnp.array([dx0, dp0])
     s = np.array([0.0, p_eq])
@@ -60,8 +67,10 @@ def test_observer_error_decays_at_rate_k(rig):
         eta02, eta1 = P.observer_inputs(tm, k, 0.0)  # ∂ω/∂x1 = 0: the terms are constant
         zetas = P.propagate_filters(zetas, (g_a * u(t), eta02, eta1, 1.0), k, dt)
         # truth by RK4 over the same step
-        k1 = truth_rhs(t, s); k2 = truth_rhs(t + dt / 2, s + dt / 2 * k1)
-        k3 = truth_rhs(t + dt / 2, s + dt / 2 * k2); k4 = truth_rhs(t + dt, s + dt * k3)
+        k1 = truth_rhs(t, s)
+        k2 = truth_rhs(t + dt / 2, s + dt / 2 * k1)
+        k3 = truth_rhs(t + dt / 2, s + dt / 2 * k2)
+        k4 = truth_rhs(t + dt, s + dt * k3)
         s = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     errs = np.abs(np.array(errs))
     t = np.arange(steps) * dt
@@ -185,8 +194,15 @@ def test_init_matches_prior_and_equal_pressures_estimate(rig):
 def test_matched_model_poarc_tracks_sinusoid_below_0_05_deg(quiet_rig):
     """Controller model = plant, no noise, average valves (the MIMO coupling remains)."""
     rig = pj.with_overrides(quiet_rig, {"sensors.pressure_noise": 0.0})
-    tr = pj.simulate(c.POARC(), c.default_poarc_gains(), rig, pj.paper_sine(), duration=15.0,
-                     config=pj.SimConfig(valve_mode="average"), model=rig)
+    tr = pj.simulate(
+        c.POARC(),
+        c.default_poarc_gains(),
+        rig,
+        pj.paper_sine(),
+        duration=15.0,
+        config=pj.SimConfig(valve_mode="average"),
+        model=rig,
+    )
     m = pj.compute_metrics(tr, rig, 5e-3)
     assert not bool(m["diverged"])
     assert np.all(np.asarray(m["L2_deg"]) < 0.05), m["L2_deg"]
@@ -197,8 +213,11 @@ def test_full_plant_30s_poarc_arc_smc(rig, key):
     """Nominal plant (delays, friction, quantization, PWM, noise): the paper's three claims."""
     nominal = pj.nominal_rig()
     runs = {}
-    for name, ctrl, gains in (("poarc", c.POARC(), c.default_poarc_gains()), ("arc", c.ARC(), c.default_arc_gains()),
-                              ("smc", c.SMC(), c.default_smc_gains())):
+    for name, ctrl, gains in (
+        ("poarc", c.POARC(), c.default_poarc_gains()),
+        ("arc", c.ARC(), c.default_arc_gains()),
+        ("smc", c.SMC(), c.default_smc_gains()),
+    ):
         tr = pj.simulate(ctrl, gains, rig, pj.paper_sine(), duration=30.0, model=nominal, key=key)
         runs[name] = pj.compute_metrics(tr, rig, 5e-3)
         assert not bool(runs[name]["diverged"]), name
@@ -227,10 +246,12 @@ def test_poarc_gradients_match_finite_differences(quiet_rig):
         value = np.asarray(getattr(base, name), float)
         grad = np.asarray(getattr(grads, name)).reshape(-1)
         for j in range(value.size):
+
             def at(x):
                 v = value.copy().reshape(-1)
                 v[j] = x
                 return float(cost(dataclasses.replace(base, **{name: jnp.asarray(v.reshape(value.shape))})))
+
             x0 = value.reshape(-1)[j]
             # Richardson-extrapolated central differences: some gains (the adaptation rates)
             # move the cost by ~1e-9 relative, so the step must be large enough to beat

@@ -25,8 +25,8 @@ def test_every_referenced_document_is_in_the_repository():
         if not rel.endswith((".py", ".md", ".toml")):
             continue
         text = (ROOT / rel).read_text(encoding="utf-8", errors="replace")
-        if "../" "shared" in text:  # spelled in two parts so this file does not match itself
-            missing.add(f"{rel}: ../" "shared")
+        if "../shared" in text:  # spelled in two parts so this file does not match itself
+            missing.add(f"{rel}: ../shared")
         # documents: capitalised names (README.md) and anything under docs/; not generated
         # outputs such as bench.md or report.md
         for doc in re.findall(r"\b(docs/[\w-]+\.md|[A-Z][\w-]*\.md)\b", text):

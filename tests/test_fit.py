@@ -64,12 +64,16 @@ def test_real_datasheet_fits(tmp_path, capsys):
     # restricted to the model's range 0 ≤ ε ≤ 0.25 the fit is far better: the stretched points
     # follow a steeper elastic force than c1 ε + c2 ε² can
     out2 = tmp_path / "fit2"
-    assert main(["fit", "force", DATASHEET, "--nominal-diameter", "0.02", "--contraction-range", "0,0.25", "--out", str(out2)]) == 0
+    assert (
+        main(["fit", "force", DATASHEET, "--nominal-diameter", "0.02", "--contraction-range", "0,0.25", "--out", str(out2)]) == 0
+    )
     r2 = json.loads((out2 / "fit.json").read_text())
     assert r2["n"] == 39 and r2["rms_n"] < 0.5 * r["rms_n"]
     # fit → simulate closes the loop: rig.toml is an override file the other commands accept
     sim = tmp_path / "sim"
-    assert main(["simulate", "--controller", "pid", "--duration", "0.2", "--config", str(out2 / "rig.toml"), "--out", str(sim)]) == 0
+    assert (
+        main(["simulate", "--controller", "pid", "--duration", "0.2", "--config", str(out2 / "rig.toml"), "--out", str(sim)]) == 0
+    )
     assert (sim / "trace.csv").exists()
 
 
@@ -185,7 +189,10 @@ def test_noisy_volume_truth_within_three_standard_errors():
 
 def test_volume_round_trip_through_simulate_and_the_log(tmp_path, capsys):
     sim = tmp_path / "sim"
-    assert main(["simulate", "--controller", "open-loop", "--duration", "3", "--set", "muscle.volume_scale=1.15", "--out", str(sim)]) == 0
+    assert (
+        main(["simulate", "--controller", "open-loop", "--duration", "3", "--set", "muscle.volume_scale=1.15", "--out", str(sim)])
+        == 0
+    )
     out = tmp_path / "fit"
     assert main(["fit", "volume", str(sim / "trace.csv"), "--out", str(out)]) == 0
     import json

@@ -11,8 +11,16 @@ from pamjax.cli import main
 from tuning import identify as I
 
 # the eight default free parameters, each moved by 15–30 % from the nominal rig
-MOVES = {"muscle.alpha0": 1.15, "muscle.k": 0.85, "muscle.c1": 1.25, "muscle.c2": 0.8, "muscle.volume_scale": 1.2,
-         "muscle.friction_coulomb": 1.3, "muscle.friction_coulomb_per_pa": 0.75, "muscle.friction_viscous": 1.25}
+MOVES = {
+    "muscle.alpha0": 1.15,
+    "muscle.k": 0.85,
+    "muscle.c1": 1.25,
+    "muscle.c2": 0.8,
+    "muscle.volume_scale": 1.2,
+    "muscle.friction_coulomb": 1.3,
+    "muscle.friction_coulomb_per_pa": 0.75,
+    "muscle.friction_viscous": 1.25,
+}
 Z_MAX = 3.0  # a determined parameter must lie within this many standard errors of the truth
 
 
@@ -22,8 +30,12 @@ def _true_rig():
 
 
 def test_read_rig_log_round_trip(tmp_path):
-    log = I.RigLog(t=np.arange(5) * 0.005, theta=np.deg2rad(np.tile([0.5, -1.0], (5, 1))),
-                   u=np.tile([0.2, -0.3, 0.0], (5, 1)), p=np.full((5, 3), 3e5))
+    log = I.RigLog(
+        t=np.arange(5) * 0.005,
+        theta=np.deg2rad(np.tile([0.5, -1.0], (5, 1))),
+        u=np.tile([0.2, -0.3, 0.0], (5, 1)),
+        p=np.full((5, 3), 3e5),
+    )
     I.write_rig_log(tmp_path / "log.csv", log, comment="test")
     back = I.read_rig_log(tmp_path / "log.csv")
     np.testing.assert_allclose(back.theta, log.theta, rtol=1e-12)
@@ -68,19 +80,67 @@ def test_fit_rig_command_feeds_simulate_sweep_and_tune(tmp_path, capsys):
     log = I.synthetic_rig_log(true, duration=4.0, key=jax.random.PRNGKey(2))
     I.write_rig_log(tmp_path / "log.csv", log, comment="synthetic identification run")
     out = tmp_path / "fit"
-    code = main(["fit", "rig", str(tmp_path / "log.csv"), "--free", "muscle.volume_scale,muscle.friction_viscous",
-                 "--window", "0.5", "--quiet", "--out", str(out)])
+    code = main(
+        [
+            "fit",
+            "rig",
+            str(tmp_path / "log.csv"),
+            "--free",
+            "muscle.volume_scale,muscle.friction_viscous",
+            "--window",
+            "0.5",
+            "--quiet",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     assert {"fit.json", "rig.toml", "uncertainty.toml", "fit.png"} <= {p.name for p in out.iterdir()}
     rep = json.loads((out / "fit.json").read_text())
-    assert {"params", "stderr", "correlation", "identifiability", "rms", "nominal", "heldout", "n_windows",
-            "converged", "seconds"} <= set(rep)
+    assert {
+        "params",
+        "stderr",
+        "correlation",
+        "identifiability",
+        "rms",
+        "nominal",
+        "heldout",
+        "n_windows",
+        "converged",
+        "seconds",
+    } <= set(rep)
     for name, truth in (("muscle.volume_scale", 1.2), ("muscle.friction_viscous", 375.0)):
         assert abs(rep["params"][name] - truth) <= Z_MAX * rep["stderr"][name], (name, rep["params"][name])
     cfg, unc = str(out / "rig.toml"), str(out / "uncertainty.toml")
     assert main(["simulate", "--duration", "0.2", "--config", cfg, "--out", str(tmp_path / "sim")]) == 0
-    assert main(["sweep", "--n", "2", "--duration", "0.2", "--config", cfg, "--uncertainty", unc,
-                 "--out", str(tmp_path / "sweep")]) == 0
-    assert main(["tune", "--steps", "1", "--batch", "1", "--duration", "0.2", "--validate", "1", "--no-paper-check",
-                 "--select-every", "0", "--tune", "k", "--config", cfg, "--uncertainty", unc,
-                 "--out", str(tmp_path / "tune")]) == 0
+    assert (
+        main(["sweep", "--n", "2", "--duration", "0.2", "--config", cfg, "--uncertainty", unc, "--out", str(tmp_path / "sweep")])
+        == 0
+    )
+    assert (
+        main(
+            [
+                "tune",
+                "--steps",
+                "1",
+                "--batch",
+                "1",
+                "--duration",
+                "0.2",
+                "--validate",
+                "1",
+                "--no-paper-check",
+                "--select-every",
+                "0",
+                "--tune",
+                "k",
+                "--config",
+                cfg,
+                "--uncertainty",
+                unc,
+                "--out",
+                str(tmp_path / "tune"),
+            ]
+        )
+        == 0
+    )

@@ -2,7 +2,6 @@
 round trip, on the other worker)."""
 
 import pytest
-
 from test_identify import check_round_trip
 
 

@@ -30,7 +30,7 @@ def _kick_residual(rig, p_mean, config):
         return x, jnp.max(jnp.abs(x.theta_dot))
 
     _, rates = jax.lax.scan(body, x, None, length=n)
-    return rates[-n // 4:].max()
+    return rates[-n // 4 :].max()
 
 
 @pytest.mark.parametrize("kpa", [200, 300, 400, 520])
@@ -84,7 +84,9 @@ def test_expm2_matches_scipy_and_has_finite_gradients_at_equal_eigenvalues(seed)
     equal = jnp.array([[-2.0, 0.0], [0.0, -2.0]])  # the nominal rig at θ = 0
     np.testing.assert_allclose(plant.expm2_real(equal), scipy.linalg.expm(np.asarray(equal)), rtol=1e-14)
     g = jax.grad(lambda s: jnp.sum(plant.expm2_real(equal * s)))(1.0)
-    fd = (np.sum(scipy.linalg.expm(np.asarray(equal) * (1 + 1e-6))) - np.sum(scipy.linalg.expm(np.asarray(equal) * (1 - 1e-6)))) / 2e-6
+    fd = (
+        np.sum(scipy.linalg.expm(np.asarray(equal) * (1 + 1e-6))) - np.sum(scipy.linalg.expm(np.asarray(equal) * (1 - 1e-6)))
+    ) / 2e-6
     assert np.isfinite(float(g)) and float(g) == pytest.approx(fd, rel=1e-7)
 
 
@@ -113,8 +115,9 @@ def test_closed_loop_metrics_converge_at_the_default_step(rig):
 
     def run(ref, substeps):
         cfg = SimConfig(substeps=substeps)
-        tr = pj.simulate(pj.POARC(), pj.default_poarc_gains(), rig, ref, duration=8.0, model=rig, config=cfg,
-                         key=jax.random.PRNGKey(0))
+        tr = pj.simulate(
+            pj.POARC(), pj.default_poarc_gains(), rig, ref, duration=8.0, model=rig, config=cfg, key=jax.random.PRNGKey(0)
+        )
         m = M.metrics(tr, rig, cfg.control_period)
         return np.array([*m["L2_deg"], *m["eM_deg"], m["pressure_rmse_kpa"]])
 

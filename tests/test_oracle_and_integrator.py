@@ -5,15 +5,20 @@ import jax.numpy as jnp
 import numpy as np
 
 import pamjax as pj
-from pamjax import plant
 from pamjax import numpy_reference as npr
+from pamjax import plant
 
 ORACLE_RTOL = 1e-10
 
 
 def _random_states(rng, b):
-    return (rng.uniform(-0.15, 0.15, (b, 2)), rng.uniform(-1.5, 1.5, (b, 2)), rng.uniform(-5e4, 6.5e5, (b, 3)),
-            rng.uniform(0, 1, (b, 3)), rng.uniform(0, 1, (b, 3)))
+    return (
+        rng.uniform(-0.15, 0.15, (b, 2)),
+        rng.uniform(-1.5, 1.5, (b, 2)),
+        rng.uniform(-5e4, 6.5e5, (b, 3)),
+        rng.uniform(0, 1, (b, 3)),
+        rng.uniform(0, 1, (b, 3)),
+    )
 
 
 def _random_rigs(rng, b):
@@ -21,7 +26,9 @@ def _random_rigs(rng, b):
     scale = lambda x: np.asarray(x) * rng.uniform(0.8, 1.2, b)
     rigs = jax.tree.map(scale, base)
     # r_l must stay inside (b, 1): keep the laminar ratio nominal
-    return jax.tree.map(np.asarray, pj.params._replace_path(rigs, ["valve", "laminar_ratio"], np.full(b, base.valve.laminar_ratio)))
+    return jax.tree.map(
+        np.asarray, pj.params._replace_path(rigs, ["valve", "laminar_ratio"], np.full(b, base.valve.laminar_ratio))
+    )
 
 
 def test_jax_derivative_equals_numpy_oracle_on_random_states_and_rigs():

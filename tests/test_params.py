@@ -1,7 +1,6 @@
 import dataclasses
 
 import jax
-import numpy as np
 import pytest
 
 import pamjax as pj
@@ -31,7 +30,9 @@ def test_unknown_path_suggests_closest(rig):
         pj.with_overrides(rig, {"muscle.alpa0": 0.4})
 
 
-@pytest.mark.parametrize("value, pattern", [(3.0, r"outside the allowed range \[0.05, 1.2\] rad"), ("abc", "not a number"), (float("nan"), "outside")])
+@pytest.mark.parametrize(
+    "value, pattern", [(3.0, r"outside the allowed range \[0.05, 1.2\] rad"), ("abc", "not a number"), (float("nan"), "outside")]
+)
 def test_bad_values_name_field_and_range(rig, value, pattern):
     with pytest.raises(ParameterError, match=pattern) as e:
         pj.with_overrides(rig, {"muscle.alpha0": value})
@@ -45,7 +46,10 @@ def test_cross_field_validation(rig):
 
 def test_toml_tables_flatten_to_paths():
     assert flatten_table({"muscle": {"alpha0": 0.4, "k": 1.0}, "gains": {"k": 3}}) == {
-        "muscle.alpha0": 0.4, "muscle.k": 1.0, "gains.k": 3}
+        "muscle.alpha0": 0.4,
+        "muscle.k": 1.0,
+        "gains.k": 3,
+    }
     assert parse_assignment("muscle.alpha0 = 0.45") == ("muscle.alpha0", "0.45")
     with pytest.raises(ParameterError, match="path=value"):
         parse_assignment("muscle.alpha0")

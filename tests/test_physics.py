@@ -30,8 +30,16 @@ def test_jacobian_equals_central_difference(rig, theta):
     jac = kinematics.jacobian(theta, rig.geometry, rig.muscle)
     h = 1e-6
     fd = jnp.stack(
-        [(kinematics.lengths(theta + h * e, rig.geometry, rig.muscle) - kinematics.lengths(theta - h * e, rig.geometry, rig.muscle)) / (2 * h)
-         for e in jnp.eye(2)], axis=1)
+        [
+            (
+                kinematics.lengths(theta + h * e, rig.geometry, rig.muscle)
+                - kinematics.lengths(theta - h * e, rig.geometry, rig.muscle)
+            )
+            / (2 * h)
+            for e in jnp.eye(2)
+        ],
+        axis=1,
+    )
     np.testing.assert_allclose(jac, fd, rtol=1e-8, atol=1e-11)
 
 
@@ -66,7 +74,11 @@ def test_rigid_body_terms_equal_closed_form(rig):
         np.testing.assert_allclose(dynamics.coriolis(jnp.asarray(th), jnp.asarray(thd), body), c_expected, rtol=TOL, atol=1e-14)
         # G = ∂U/∂θ against a central difference of U
         h = 1e-6
-        g_fd = [(dynamics.potential_energy(jnp.asarray(th) + h * e, body) - dynamics.potential_energy(jnp.asarray(th) - h * e, body)) / (2 * h) for e in np.eye(2)]
+        g_fd = [
+            (dynamics.potential_energy(jnp.asarray(th) + h * e, body) - dynamics.potential_energy(jnp.asarray(th) - h * e, body))
+            / (2 * h)
+            for e in np.eye(2)
+        ]
         np.testing.assert_allclose(dynamics.gravity(jnp.asarray(th), body), g_fd, rtol=1e-7)
         # and the closed forms against Lagrange's equations differentiated by JAX
         m_l, c_l, g_l = dynamics.lagrangian_terms(jnp.asarray(th), jnp.asarray(thd), body)
@@ -96,6 +108,15 @@ def test_iso6358_flow_continuous_at_critical_ratio_and_zero_at_one(rig):
     # choked flow: q = C ρ0 p_up
     q = pneumatics.mass_flow(jnp.array(7e5), jnp.array(1e5), 293.15, v)
     np.testing.assert_allclose(q, v.conductance * v.rho0 * 7e5, rtol=TOL)
+
+
+def test_valve_passes_its_rated_100_l_per_min(rig):
+    """The datasheet's rating: 100 L/min (ANR) at 6 bar gauge upstream and a 1 bar drop (the
+    ISO 6358 / Festo definition of the standard nominal flow), at the reference temperature."""
+    v, patm = rig.valve, rig.gas.p_atm
+    q = pneumatics.mass_flow(jnp.array(6e5 + patm), jnp.array(5e5 + patm), v.t_ref, v)
+    litres_per_min = float(q) / v.rho0 * 1e3 * 60
+    np.testing.assert_allclose(litres_per_min, 100.0, rtol=0.01)
 
 
 def test_closed_chamber_is_polytropic(quiet_rig):
@@ -170,6 +191,32 @@ def test_static_equilibrium_of_the_engine_start(rig):
     p = jnp.array([3.2e5, 2.6e5, 3.9e5])
     x0 = initial_state(rig, p)
     assert float(jnp.max(jnp.abs(x0.theta))) > 0.01  # unequal pressures tilt the platform
-    _, theta_ddot, _ = npr.derivative(rig, np.asarray(x0.theta)[None], np.zeros((1, 2)), np.asarray(p)[None], np.zeros((1, 3)), np.zeros((1, 3)))
+    _, theta_ddot, _ = npr.derivative(
+        rig, np.asarray(x0.theta)[None], np.zeros((1, 2)), np.asarray(p)[None], np.zeros((1, 3)), np.zeros((1, 3))
+    )
     # θ̈ = M⁻¹(JᵀF − G) = 0 at rest
     np.testing.assert_allclose(theta_ddot, 0.0, atol=1e-8)
+
+
+def test_equilibrium_derivatives_are_the_implicit_function_theorem(rig):
+    """dθ/dp and dθ/d(mass) of the rest posture: forward and reverse mode against central
+    differences of the converged root, under jit and vmap."""
+    p = jnp.array([3.2e5, 2.6e5, 3.9e5])
+    f = jax.jit(lambda pp, m: plant.equilibrium(pj.params.set_path(rig, "body.mass", m), pp))
+    jac_p = jax.jacfwd(f)(p, 8.0)
+    jac_rev = jax.jacrev(f)(p, 8.0)
+    h = 10.0
+    fd = np.stack([(f(p.at[j].add(h), 8.0) - f(p.at[j].add(-h), 8.0)) / (2 * h) for j in range(3)], -1)
+    np.testing.assert_allclose(jac_p, fd, rtol=1e-6)
+    np.testing.assert_allclose(jac_rev, jac_p, rtol=1e-12)
+    dm = jax.grad(lambda m: f(p, m)[0])(8.0)
+    np.testing.assert_allclose(dm, (f(p, 8.0 + 1e-4)[0] - f(p, 8.0 - 1e-4)[0]) / 2e-4, rtol=1e-6)
+    batched = jax.vmap(jax.jacfwd(f), in_axes=(0, None))(jnp.stack([p, p[::-1]]), 8.0)
+    np.testing.assert_allclose(batched[0], jac_p, rtol=1e-12)
+
+
+def test_equilibrium_that_does_not_converge_is_nan(rig):
+    """One Newton step from far away is not a root: NaN, which flags the rollout at t = 0."""
+    p = jnp.array([3.2e5, 2.6e5, 3.9e5])
+    assert bool(jnp.all(jnp.isnan(plant.equilibrium(rig, p, iterations=1))))
+    assert bool(jnp.all(jnp.isfinite(plant.equilibrium(rig, p))))

@@ -15,8 +15,14 @@ from pamjax.cli import main
 from tuning import tune as T
 
 STEP = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.2)
-USET = unc.parse_set({"param": [{"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
-                                {"path": "valve.t_on", "dist": "uniform", "lo": 0.8e-3, "hi": 1.2e-3}]})
+USET = unc.parse_set(
+    {
+        "param": [
+            {"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
+            {"path": "valve.t_on", "dist": "uniform", "lo": 0.8e-3, "hi": 1.2e-3},
+        ]
+    }
+)
 
 
 def _setup(mode="reverse", rig=None, duration=0.3):
@@ -79,16 +85,53 @@ def test_user_objective_plugs_in(tmp_path):
     setup = T.TuneSetup(pj.PID(), pj.default_pid_gains(), ("kp",), USET, STEP, 0.2, batch=2, user_objective=user)
     res = T.tune(setup, steps=2, key=jax.random.PRNGKey(0), progress=False)
     rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
-    direct = float(jnp.mean(jax.vmap(lambda r, k: user(pj.simulate(pj.PID(), pj.default_pid_gains(), r, STEP, duration=0.2,
-                   model=pj.nominal_rig(), config=setup.grad_config, key=k)))(rigs, keys)))
+    direct = float(
+        jnp.mean(
+            jax.vmap(
+                lambda r, k: user(
+                    pj.simulate(
+                        pj.PID(),
+                        pj.default_pid_gains(),
+                        r,
+                        STEP,
+                        duration=0.2,
+                        model=pj.nominal_rig(),
+                        config=setup.grad_config,
+                        key=k,
+                    )
+                )
+            )(rigs, keys)
+        )
+    )
     assert res["history"][0][1] == pytest.approx(direct, rel=1e-12)
 
 
 def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys, monkeypatch):
     out = tmp_path / "t"
-    argv = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "2", "--batch", "2", "--duration", "0.3",
-            "--reference", "step", "--validate", "2", "--no-paper-check", "--select-every", "0", "--window", "0.1",
-            "--out", str(out)]
+    argv = [
+        "tune",
+        "--controller",
+        "pid",
+        "--tune",
+        "kp,kd",
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--duration",
+        "0.3",
+        "--reference",
+        "step",
+        "--validate",
+        "2",
+        "--no-paper-check",
+        "--select-every",
+        "0",
+        "--window",
+        "0.1",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0, capsys.readouterr().err
     assert {"gains.json", "history.csv", "report.json", "tuning.png", "checkpoint.npz"} <= {p.name for p in out.iterdir()}
     rep = json.loads((out / "report.json").read_text())
@@ -101,7 +144,10 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
         assert parts["tracking_and_pressure"] + parts["chattering_penalty"] == pytest.approx(rep[when]["cost"], rel=1e-12)
     assert rep["run"]["seed"] == 0 and rep["run"]["settings"]["steps"] == 2 and "goal" not in rep
     sim = tmp_path / "sim"
-    assert main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)]) == 0
+    assert (
+        main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)])
+        == 0
+    )
     assert main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
     # history.csv holds plain numbers, also after a resume restores rows from the checkpoint
@@ -131,8 +177,9 @@ def test_poarc_tuning_gradient_forward_mode_matches_finite_differences(quiet_rig
     from pamjax import controllers as c
 
     names = ("k", "kc", "k2", "k3", "gamma3")
-    setup = T.TuneSetup(c.POARC(), c.default_poarc_gains(), names, USET, pj.paper_sine(), 1.0, batch=2,
-                        mode="forward", base_rig=quiet_rig)
+    setup = T.TuneSetup(
+        c.POARC(), c.default_poarc_gains(), names, USET, pj.paper_sine(), 1.0, batch=2, mode="forward", base_rig=quiet_rig
+    )
     x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, names)))
     # feedback gains: small steps (truncation); adaptation rates: large steps (rounding)
     rel = [3e-4] * 4 + [1e-2]

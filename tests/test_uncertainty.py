@@ -6,7 +6,6 @@ import subprocess
 import sys
 import textwrap
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -68,7 +67,9 @@ def test_samples_follow_their_distributions(key):
     assert cz.min() >= 0.015 and cz.max() <= 0.045 and abs(cz.mean() - 0.03) < se(0.03 / np.sqrt(12))
     assert abs(c1.mean() + 5729.0) < se(300.0) and abs(c1.std() - 300.0) < 0.03 * 300
     assert abs(np.median(np.log(fv)) - np.log(300.0)) < 0.02 and abs(np.log(fv).std() - 0.4) < 0.02
-    assert set(np.unique(ton)) == {0.5e-3, 1e-3, 2e-3} and all(abs((ton == v).mean() - 1 / 3) < 0.02 for v in (0.5e-3, 1e-3, 2e-3))
+    assert set(np.unique(ton)) == {0.5e-3, 1e-3, 2e-3} and all(
+        abs((ton == v).mean() - 1 / 3) < 0.02 for v in (0.5e-3, 1e-3, 2e-3)
+    )
     assert abs(k.mean() - 1.035) < se(0.01035)
     np.testing.assert_array_equal(np.asarray(rigs.body.mass), m)  # the rigs carry the draws
     assert np.asarray(rigs.gas.supply).shape == (n,)
@@ -78,10 +79,22 @@ def test_samples_follow_their_distributions(key):
 
 
 def _small_sweep(key, n=6, chunk=4, uset=None, base=None, duration=0.3, checkpoint_dir=None):
-    uset = uset or _set({"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
-                        {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2})
-    return unc.sweep(PID, pj.default_pid_gains(), uset, STEP, n=n, key=key, duration=duration,
-                     chunk=chunk, base=base, progress=False, checkpoint_dir=checkpoint_dir)
+    uset = uset or _set(
+        {"path": "body.mass", "dist": "uniform_rel", "rel": 0.3}, {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2}
+    )
+    return unc.sweep(
+        PID,
+        pj.default_pid_gains(),
+        uset,
+        STEP,
+        n=n,
+        key=key,
+        duration=duration,
+        chunk=chunk,
+        base=base,
+        progress=False,
+        checkpoint_dir=checkpoint_dir,
+    )
 
 
 def test_sweep_deterministic_and_independent_of_chunk_size(key):
@@ -97,10 +110,14 @@ def test_sweep_deterministic_and_independent_of_chunk_size(key):
 
 def test_unstable_rigs_are_counted_and_the_rest_unchanged(key):
     base = pj.with_overrides(pj.nominal_rig(), {"body.com_z": 0.3})
-    stable = _set({"path": "body.mass", "dist": "choice", "values": [7.0, 9.0]},
-                  {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2})
-    mixed = _set({"path": "body.mass", "dist": "choice", "values": [7.0, 600.0]},  # 600 kg at 0.3 m topples
-                 {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2})
+    stable = _set(
+        {"path": "body.mass", "dist": "choice", "values": [7.0, 9.0]},
+        {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2},
+    )
+    mixed = _set(
+        {"path": "body.mass", "dist": "choice", "values": [7.0, 600.0]},  # 600 kg at 0.3 m topples
+        {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2},
+    )
     n = 8
     res = _small_sweep(key, n=n, chunk=4, uset=mixed, base=base, duration=1.0)
     heavy = res["values"][:, 0] == 600.0
@@ -144,9 +161,13 @@ def test_specs_and_rank_correlation():
     assert unc.parse_spec("L2_deg<=0.3") == ("L2_deg", "<=", 0.3)
     with pytest.raises(ParameterError, match="unknown metric"):
         unc.parse_spec("L3_deg<=1")
-    m = {"diverged": np.array([False, False, True]), "L2_deg": np.array([[0.1, 0.2], [0.1, 0.4], [0.0, 0.0]]),
-         **{k: np.zeros(3) for k in ("cost_deg2", "u_tv_per_s", "u_reversals_per_s", "valve_switches_per_s", "pressure_rmse_kpa")},
-         "eM_deg": np.zeros((3, 2)), "eF_deg": np.zeros((3, 2))}
+    m = {
+        "diverged": np.array([False, False, True]),
+        "L2_deg": np.array([[0.1, 0.2], [0.1, 0.4], [0.0, 0.0]]),
+        **{k: np.zeros(3) for k in ("cost_deg2", "u_tv_per_s", "u_reversals_per_s", "valve_switches_per_s", "pressure_rmse_kpa")},
+        "eM_deg": np.zeros((3, 2)),
+        "eF_deg": np.zeros((3, 2)),
+    }
     np.testing.assert_array_equal(unc.meets(m, [unc.parse_spec("L2_deg<=0.3")]), [True, False, False])
     x = np.arange(10.0)
     assert unc.rank_correlation(x, x**3)[0] == pytest.approx(1.0)
@@ -163,15 +184,16 @@ def test_specs_and_rank_correlation():
 
 @pytest.mark.slow
 def test_worst_case_is_at_least_as_bad_as_a_random_sweep(key):
-    uset = _set({"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
-                {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.3},
-                {"path": "valve.t_on", "dist": "uniform", "lo": 0.5e-3, "hi": 2e-3})
+    uset = _set(
+        {"path": "body.mass", "dist": "uniform_rel", "rel": 0.3},
+        {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.3},
+        {"path": "valve.t_on", "dist": "uniform", "lo": 0.5e-3, "hi": 2e-3},
+    )
     cfg = pj.SimConfig(valve_mode="average")
     # a step inside the 1 s horizon (the paper's step starts at 1 s: before it the PID holds the
     # symmetric equilibrium exactly and every cost is rounding noise, ~1e-24 deg²)
     ref = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.3)
-    res = unc.sweep(PID, pj.default_pid_gains(), uset, ref, n=256, key=key, duration=1.0, config=cfg, chunk=128,
-                    progress=False)
+    res = unc.sweep(PID, pj.default_pid_gains(), uset, ref, n=256, key=key, duration=1.0, config=cfg, chunk=128, progress=False)
     wc = unc.worst_case(PID, pj.default_pid_gains(), uset, ref, 1.0, cfg, key=key, starts=3, steps=10, progress=False)
     # the sweep's noise differs per sample, the search uses one key: compare on the noise-free cost scale
     assert wc["cost"] >= 0.98 * np.max(res["metrics"]["cost_deg2"]), (wc["cost"], np.max(res["metrics"]["cost_deg2"]))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -50,10 +50,10 @@ def _poly(theta, eps, p, diameter):
 
 
 MODELS = {
-    "tondu": ForceModel("tondu", ("alpha0", "k", "c1", "c2"), (0.44, 1.0, 0.0, 0.0),
-                        (0.05, 0.5, -1e6, -1e7), (1.2, 2.0, 1e6, 1e7), _tondu),
-    "poly": ForceModel("poly", ("a00", "a10", "a20", "a01", "a11", "a21"), (0.0,) * 6,
-                       (-math.inf,) * 6, (math.inf,) * 6, _poly),
+    "tondu": ForceModel(
+        "tondu", ("alpha0", "k", "c1", "c2"), (0.44, 1.0, 0.0, 0.0), (0.05, 0.5, -1e6, -1e7), (1.2, 2.0, 1e6, 1e7), _tondu
+    ),
+    "poly": ForceModel("poly", ("a00", "a10", "a20", "a01", "a11", "a21"), (0.0,) * 6, (-math.inf,) * 6, (math.inf,) * 6, _poly),
 }
 
 
@@ -115,8 +115,9 @@ def _huber_weights(r, delta):
     return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
 
 
-def fit_force(eps, p, force, *, model: str = "tondu", diameter: float = 0.04, huber: float | None = None,
-              folds: int = 5, seed: int = 0) -> dict:
+def fit_force(
+    eps, p, force, *, model: str = "tondu", diameter: float = 0.04, huber: float | None = None, folds: int = 5, seed: int = 0
+) -> dict:
     """Fit ``model`` to the data; returns the ``fit.json`` dictionary plus arrays for plots."""
     m = MODELS[model]
     eps, p, force = (jnp.asarray(np.asarray(a, float)) for a in (eps, p, force))
@@ -191,8 +192,13 @@ def rig_overrides(fit: dict) -> dict[str, float]:
     if fit["model"] != "tondu":
         return {}
     prm = fit["params"]
-    return {"muscle.diameter": fit["diameter_m"], "muscle.alpha0": prm["alpha0"], "muscle.k": prm["k"],
-            "muscle.c1": prm["c1"], "muscle.c2": prm["c2"]}
+    return {
+        "muscle.diameter": fit["diameter_m"],
+        "muscle.alpha0": prm["alpha0"],
+        "muscle.k": prm["k"],
+        "muscle.c1": prm["c1"],
+        "muscle.c2": prm["c2"],
+    }
 
 
 def write_rig_toml(path, overrides: dict[str, float], comment: str) -> None:
@@ -220,9 +226,14 @@ def plot_force_fit(path, eps, p, force, fit: dict) -> None:
     grid = np.linspace(eps.min(), eps.max(), 100)
     for level in np.unique(p):
         sel = p == level
-        line, = ax[0].plot(eps[sel], force[sel], "o", ms=4, label=f"{level / 1e3:.0f} kPa")
-        ax[0].plot(grid, np.asarray(m.predict(theta, jnp.asarray(grid), jnp.full_like(jnp.asarray(grid), level), fit["diameter_m"])),
-                   "-", color=line.get_color(), lw=1)
+        (line,) = ax[0].plot(eps[sel], force[sel], "o", ms=4, label=f"{level / 1e3:.0f} kPa")
+        ax[0].plot(
+            grid,
+            np.asarray(m.predict(theta, jnp.asarray(grid), jnp.full_like(jnp.asarray(grid), level), fit["diameter_m"])),
+            "-",
+            color=line.get_color(),
+            lw=1,
+        )
     ax[0].set_xlabel("contraction ε"), ax[0].set_ylabel("force (N)")
     ax[0].set_title(f"{fit['model']} fit: RMS {fit['rms_n']:.1f} N, held-out {fit['heldout_rms_n']:.1f} N")
     ax[0].legend(fontsize=7)
@@ -293,6 +304,7 @@ def _shoot(rig, windows, config):
         def body(q, k):
             q = _pressure_period(rig, q, lw[k], lw[k + 1], uw[k], config)
             return q, q
+
         _, pred = jax.lax.scan(body, pw[0], jnp.arange(uw.shape[0]))
         return pred
 
@@ -315,8 +327,9 @@ def _windows(log, segment: int):
     return np.array(ls), np.array(ps), np.array(us)
 
 
-def fit_volume(log: dict, base, *, free=VOLUME_DEFAULT, segment: int = 20, valve_mode: str = "pwm",
-               holdout_every: int = 5) -> dict:
+def fit_volume(
+    log: dict, base, *, free=VOLUME_DEFAULT, segment: int = 20, valve_mode: str = "pwm", holdout_every: int = 5
+) -> dict:
     """Fit the volume curve (and optionally conductance, λa) by multiple shooting of Eq. (5).
 
     The log's lengths and commands drive each muscle's pressure ODE over windows of ``segment``
@@ -367,7 +380,9 @@ def fit_volume(log: dict, base, *, free=VOLUME_DEFAULT, segment: int = 20, valve
         _, jd = jax.jvp(lambda q: residual(jnp.concatenate([z[:k], q])), (z[k:],), (jnp.ones(n_win),))
         rows_pred = jd[: n_win * segment].reshape(n_win, segment)
         block = jnp.zeros((n_win, segment, n_win)).at[jnp.arange(n_win), :, jnp.arange(n_win)].set(rows_pred)
-        return jnp.concatenate([jp, jnp.concatenate([block.reshape(n_win * segment, n_win), jnp.eye(n_win) * jd[n_win * segment:]], 0)], 1)
+        return jnp.concatenate(
+            [jp, jnp.concatenate([block.reshape(n_win * segment, n_win), jnp.eye(n_win) * jd[n_win * segment :]], 0)], 1
+        )
 
     lo = np.concatenate([np.array([VOLUME_FREE[f][0] for f in free]) / scale, np.full(n_win, -101.325)])
     hi = np.concatenate([np.array([VOLUME_FREE[f][1] for f in free]) / scale, np.full(n_win, 2e3)])
@@ -379,8 +394,10 @@ def fit_volume(log: dict, base, *, free=VOLUME_DEFAULT, segment: int = 20, valve
     jm = np.asarray(jm)
     info = jm.T @ jm
     if np.linalg.cond(info) > 1e14:
-        raise FitError("the log does not determine the chosen volume parameters (singular information matrix); "
-                       "fix some with --free or log larger pressure transients")
+        raise FitError(
+            "the log does not determine the chosen volume parameters (singular information matrix); "
+            "fix some with --free or log larger pressure transients"
+        )
     cov = (sigma2 * np.linalg.inv(info))[:k, :k]
     sd = np.sqrt(np.diag(cov))
     corr = cov / np.outer(sd, sd)
@@ -432,16 +449,25 @@ def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key
     config = SimConfig()
     steps = int(round(duration / config.control_period))
     cmds = identification_commands(steps, config.control_period, key)
-    plant = rig if moving else set_path(set_path(rig, "body.inertia_xx", 50 * rig.body.inertia_xx), "body.inertia_yy", 50 * rig.body.inertia_yy)
+    plant = (
+        rig
+        if moving
+        else set_path(set_path(rig, "body.inertia_xx", 50 * rig.body.inertia_xx), "body.inertia_yy", 50 * rig.body.inertia_yy)
+    )
     hold = Sinusoid(jnp.zeros(2), 1.0, jnp.zeros(2))  # open loop ignores the reference; θ_d ≡ 0
-    tr = simulate(OpenLoop(), OpenLoopGains(jnp.asarray(cmds)), plant, hold, duration=duration, config=config,
-                  key=jax.random.fold_in(key, 1))
+    tr = simulate(
+        OpenLoop(),
+        OpenLoopGains(jnp.asarray(cmds)),
+        plant,
+        hold,
+        duration=duration,
+        config=config,
+        key=jax.random.fold_in(key, 1),
+    )
     p = np.asarray(tr.p)
     if pressure_noise:
         p = p + pressure_noise * np.asarray(jax.random.normal(jax.random.fold_in(key, 2), p.shape))
     return {"t": np.asarray(tr.t), "l": np.asarray(tr.l), "p": p, "u": np.asarray(tr.u), "diverged": bool(tr.diverged)}
-
-
 
 
 def plot_volume_fit(path, fit: dict) -> None:

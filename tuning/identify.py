@@ -42,8 +42,16 @@ from pamjax import plant
 from pamjax.params import field_specs, get_path, set_path
 from pamjax.plant import PlantState, SimConfig
 
-RIG_DEFAULT_FREE = ("muscle.alpha0", "muscle.k", "muscle.c1", "muscle.c2", "muscle.volume_scale",
-                    "muscle.friction_coulomb", "muscle.friction_coulomb_per_pa", "muscle.friction_viscous")
+RIG_DEFAULT_FREE = (
+    "muscle.alpha0",
+    "muscle.k",
+    "muscle.c1",
+    "muscle.c2",
+    "muscle.volume_scale",
+    "muscle.friction_coulomb",
+    "muscle.friction_coulomb_per_pa",
+    "muscle.friction_viscous",
+)
 MIN_WINDOW_PERIODS = 5
 WARMUP_FRACTION = 0.2  # held-out windows: nuisance fitted on this first part, error on the rest
 DETERMINED_REL_STDERR = 0.1  # a parameter is "determined" when its relative standard error is below this
@@ -91,8 +99,10 @@ def read_rig_log(path, columns: str | None = None) -> RigLog:
     period = float(np.median(dt))
     if np.max(np.abs(dt - period)) > 1e-6 * period + 1e-9:
         i = int(np.argmax(np.abs(dt - period))) + 1
-        raise IdentifyError(f"{path}: line {lines['t_s'][i]}: non-uniform time step ({dt[i - 1]:g} s, the log's is {period:g} s); "
-                            "fit rig needs one sample per control period")
+        raise IdentifyError(
+            f"{path}: line {lines['t_s'][i]}: non-uniform time step ({dt[i - 1]:g} s, the log's is {period:g} s); "
+            "fit rig needs one sample per control period"
+        )
     u = np.column_stack([data[f"u{i}"] for i in (1, 2, 3)])
     if np.any(np.abs(u) > 1):
         raise IdentifyError(f"{path}: commands u1..u3 must lie in [-1, 1]")
@@ -245,13 +255,20 @@ def _fit_nuisance_only(prob, x, theta, u, p, sig_theta, sig_p, period, warm):
         blocks = np.asarray(jac_fn(jnp.asarray(nu)))
         out = np.zeros((n * r_per, n * nn))
         for w in range(n):
-            out[w * r_per:(w + 1) * r_per, w * nn:(w + 1) * nn] = blocks[w]
+            out[w * r_per : (w + 1) * r_per, w * nn : (w + 1) * nn] = blocks[w]
         return out
 
     nu0 = _initial_nuisance(np.asarray(theta), p, period).reshape(-1)
     lo, hi = _nuisance_bounds(n)
-    sol = least_squares(lambda v: np.asarray(res_fn(jnp.asarray(v))), np.clip(nu0, lo, hi), jac=dense,
-                        bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=50)
+    sol = least_squares(
+        lambda v: np.asarray(res_fn(jnp.asarray(v))),
+        np.clip(nu0, lo, hi),
+        jac=dense,
+        bounds=(lo, hi),
+        method="trf",
+        x_scale="jac",
+        max_nfev=50,
+    )
     return sol.x.reshape(n, nn)
 
 
@@ -277,24 +294,38 @@ def check_request(log: RigLog, window_s: float, validate: RigLog | None = None) 
     w = int(round(window_s / period))
     duration = log.t[-1] - log.t[0]
     if w < MIN_WINDOW_PERIODS:
-        raise IdentifyError(f"--window {window_s:g}: shorter than {MIN_WINDOW_PERIODS} control periods "
-                            f"({MIN_WINDOW_PERIODS * period:g} s)")
+        raise IdentifyError(
+            f"--window {window_s:g}: shorter than {MIN_WINDOW_PERIODS} control periods ({MIN_WINDOW_PERIODS * period:g} s)"
+        )
     if window_s > duration + 1e-12:
         raise IdentifyError(f"--window {window_s:g}: longer than the log ({duration:g} s)")
     if not 1e-3 - 1e-12 <= period <= 10e-3 + 1e-12:
         raise IdentifyError(f"{log.source}: time step {period:g} s is not a control period in [0.001, 0.01] s")
     if validate is not None:
         if abs(validate.period - period) > 1e-9 * period:
-            raise IdentifyError(f"--validate {validate.source}: time step {validate.period:g} s differs from the log's {period:g} s")
+            raise IdentifyError(
+                f"--validate {validate.source}: time step {validate.period:g} s differs from the log's {period:g} s"
+            )
         if (validate.p is None) != (log.p is None):
             raise IdentifyError("--validate: the two logs must both have pressure columns or both lack them")
         if validate.t[-1] - validate.t[0] < window_s:
             raise IdentifyError(f"--validate {validate.source}: shorter than one window ({window_s:g} s)")
 
 
-def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0, validate: RigLog | None = None,
-             valve_mode: str = "pwm", holdout_every: int = 5, loss: str = "linear", max_nfev: int = 60,
-             substeps: int | None = None, progress: bool = True) -> dict:
+def identify(
+    log: RigLog,
+    base,
+    *,
+    free=RIG_DEFAULT_FREE,
+    window_s: float = 1.0,
+    validate: RigLog | None = None,
+    valve_mode: str = "pwm",
+    holdout_every: int = 5,
+    loss: str = "linear",
+    max_nfev: int = 60,
+    substeps: int | None = None,
+    progress: bool = True,
+) -> dict:
     """Fit the ``free`` rig parameters to a rig log by multiple shooting (see the module docstring).
 
     Returns a dict with ``params``, ``stderr``, ``correlation``, ``identifiability``, ``rms``,
@@ -346,8 +377,9 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
         x, nu = split(z)
         f = lambda xx, vv: prob.residuals(xx, vv, th_t, u_t, p_t, sig_theta, sig_p)
         jp = jax.jacfwd(lambda xx: f(xx, nu))(x)  # (N, R, k)
-        jn = jnp.stack([jax.jvp(lambda vv: f(x, vv), (nu,), (jnp.zeros_like(nu).at[:, c].set(1.0),))[1]
-                        for c in range(nn)], axis=-1)  # (N, R, nn)
+        jn = jnp.stack(
+            [jax.jvp(lambda vv: f(x, vv), (nu,), (jnp.zeros_like(nu).at[:, c].set(1.0),))[1] for c in range(nn)], axis=-1
+        )  # (N, R, nn)
         return jp, jn
 
     def dense_jac(z):
@@ -356,7 +388,7 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
         out = np.zeros((n * r, k + n * nn))
         out[:, :k] = jp.reshape(n * r, k)
         for i in range(n):
-            out[i * r:(i + 1) * r, k + i * nn:k + (i + 1) * nn] = jn[i]
+            out[i * r : (i + 1) * r, k + i * nn : k + (i + 1) * nn] = jn[i]
         return out
 
     nu0 = _initial_nuisance(theta_all[train], None if p_all is None else p_all[train], period).reshape(-1)
@@ -370,18 +402,25 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
         evals["n"] += 1
         if progress:
             cost = 0.5 * float(r @ r)
-            print(f"\rfit rig: evaluation {evals['n']}, cost {cost:.6g}, {time.perf_counter() - evals['t0']:.0f} s",
-                  end="", file=sys.stderr, flush=True)
+            print(
+                f"\rfit rig: evaluation {evals['n']}, cost {cost:.6g}, {time.perf_counter() - evals['t0']:.0f} s",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
         return r
 
     if progress:
-        print(f"fit rig: {nw} training windows × {w} periods, {k} parameters + {nw * nn} nuisance; compiling ...",
-              file=sys.stderr, flush=True)
+        print(
+            f"fit rig: {nw} training windows × {w} periods, {k} parameters + {nw * nn} nuisance; compiling ...",
+            file=sys.stderr,
+            flush=True,
+        )
     # the starting rig's residuals, with its own best nuisance (a fair "before")
     nominal_nu = _fit_nuisance_only(prob, x0, th_t, u_t, p_t, sig_theta, sig_p, period, w)
-    r_nom = np.asarray(prob.residuals(jnp.asarray(x0), jnp.asarray(nominal_nu), th_t, u_t, p_t, sig_theta, sig_p))
-    sol = least_squares(fun, z0, jac=dense_jac, bounds=(lo, hi), method="trf", x_scale="jac", loss=loss,
-                        max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+    sol = least_squares(
+        fun, z0, jac=dense_jac, bounds=(lo, hi), method="trf", x_scale="jac", loss=loss, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10
+    )
     if progress:
         print(file=sys.stderr)
     z = sol.x
@@ -407,8 +446,12 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
     for s_i, v in zip(sv, vt):
         if s_i < POOR_SINGULAR_RATIO * sv[0]:
             comp = sorted(zip(free, v), key=lambda a: -abs(a[1]))
-            poor.append({"singular_value_ratio": float(s_i / sv[0]),
-                         "combination": {n_: round(float(c), 4) for n_, c in comp if abs(c) > 0.05}})
+            poor.append(
+                {
+                    "singular_value_ratio": float(s_i / sv[0]),
+                    "combination": {n_: round(float(c), 4) for n_, c in comp if abs(c) > 0.05},
+                }
+            )
     params = {f: float(x[j] * scale[j]) for j, f in enumerate(free)}
     stderr = {f: float(se[j] * scale[j]) for j, f in enumerate(free)}
     rel = {f: (stderr[f] / abs(params[f]) if params[f] else math.inf) for f in free}
@@ -431,10 +474,15 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
         for name, xx in (("fitted", x), ("start", x0)):
             heldout_nu[name] = _fit_nuisance_only(prob, xx, th_h, u_h, p_h, sig_theta, sig_p, period, warm)
             scores[name] = _rms(prob, xx, heldout_nu[name], th_h, u_h, p_h, sig_theta, sig_p, warm)
-        heldout = {"theta_deg": scores["fitted"][0], "p_kpa": scores["fitted"][1],
-                   "start_theta_deg": scores["start"][0], "start_p_kpa": scores["start"][1],
-                   "n_windows": int(th_h.shape[0]), "source": validate.source if validate is not None else "held-out windows of the log",
-                   "warmup_periods": warm}
+        heldout = {
+            "theta_deg": scores["fitted"][0],
+            "p_kpa": scores["fitted"][1],
+            "start_theta_deg": scores["start"][0],
+            "start_p_kpa": scores["start"][1],
+            "n_windows": int(th_h.shape[0]),
+            "source": validate.source if validate is not None else "held-out windows of the log",
+            "warmup_periods": warm,
+        }
     rig = prob.rig_of(jnp.asarray(x))
     from tuning.fit import at_bounds
 
@@ -450,8 +498,8 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
             "undetermined": [f for f in free if f not in determined],
             "poorly_determined_directions": poor,
             "rule": f"determined: relative standard error < {DETERMINED_REL_STDERR}; poor direction: singular value "
-                    f"< {POOR_SINGULAR_RATIO} of the largest (parameters scaled to relative changes, window initial "
-                    "states projected out)",
+            f"< {POOR_SINGULAR_RATIO} of the largest (parameters scaled to relative changes, window initial "
+            "states projected out)",
         },
         "rms": {"theta_deg": rms_fit[0], "p_kpa": rms_fit[1]},
         "nominal": {"theta_deg": rms_nom[0], "p_kpa": rms_nom[1]},
@@ -467,8 +515,12 @@ def identify(log: RigLog, base, *, free=RIG_DEFAULT_FREE, window_s: float = 1.0,
         "at_bounds": at_bounds(free, x, lo_p, hi_p),
         "seconds": time.perf_counter() - t_start,
         "_rig": rig,
-        "_windows": {"theta": np.asarray(th_h), "u": np.asarray(u_h), "p": None if p_h is None else np.asarray(p_h),
-                     "nuisance": heldout_nu},
+        "_windows": {
+            "theta": np.asarray(th_h),
+            "u": np.asarray(u_h),
+            "p": None if p_h is None else np.asarray(p_h),
+            "nuisance": heldout_nu,
+        },
         "_problem": prob,
     }
 
@@ -516,8 +568,16 @@ def prbs(steps: int, key, amplitude: float = 0.15, hold: int = 6) -> np.ndarray:
     return amplitude * np.repeat(signs, hold, axis=0)[:steps]
 
 
-def synthetic_rig_log(true_rig, *, duration: float = 20.0, key=None, model=None, dither: float = 0.15,
-                      with_pressures: bool = True, config: SimConfig | None = None) -> RigLog:
+def synthetic_rig_log(
+    true_rig,
+    *,
+    duration: float = 20.0,
+    key=None,
+    model=None,
+    dither: float = 0.15,
+    with_pressures: bool = True,
+    config: SimConfig | None = None,
+) -> RigLog:
     """What the rig's own sensors would log while it runs an identification experiment.
 
     The POARC (on ``model``, default the nominal rig) tracks a slow two-axis sinusoid
@@ -537,8 +597,16 @@ def synthetic_rig_log(true_rig, *, duration: float = 20.0, key=None, model=None,
     steps = int(round(duration / config.control_period))
     table = prbs(steps, jax.random.fold_in(key, 1), dither)
     ref = Sinusoid(jnp.deg2rad(jnp.array([2.0, 3.0])), jnp.array([7.0, 5.0]), jnp.zeros(2))
-    tr = simulate(Dithered(POARC()), DitheredGains(default_poarc_gains(), jnp.asarray(table)), true_rig, ref,
-                  duration=duration, model=model, config=config, key=jax.random.fold_in(key, 2))
+    tr = simulate(
+        Dithered(POARC()),
+        DitheredGains(default_poarc_gains(), jnp.asarray(table)),
+        true_rig,
+        ref,
+        duration=duration,
+        model=model,
+        config=config,
+        key=jax.random.fold_in(key, 2),
+    )
     if bool(tr.diverged):
         raise IdentifyError("the identification run diverged; lower the dither")
     ka, kp = jax.random.split(jax.random.fold_in(key, 3))
@@ -556,8 +624,11 @@ def write_rig_log(path, log: RigLog, comment: str = "") -> None:
     """Write a :class:`RigLog` as the rig-log CSV (``t_s``, ``p{i}_kpa`` if logged, ``u{i}``, posture)."""
     import csv
 
-    cols = ["t_s"] + ([f"p{i}_kpa" for i in (1, 2, 3)] if log.p is not None else []) + ["u1", "u2", "u3",
-                                                                                         "theta_x_deg", "theta_y_deg"]
+    cols = (
+        ["t_s"]
+        + ([f"p{i}_kpa" for i in (1, 2, 3)] if log.p is not None else [])
+        + ["u1", "u2", "u3", "theta_x_deg", "theta_y_deg"]
+    )
     with open(path, "w", newline="", encoding="utf-8") as fh:
         for line in comment.splitlines():
             fh.write(f"# {line}\n")
@@ -574,13 +645,24 @@ def write_rig_log(path, log: RigLog, comment: str = "") -> None:
 
 def uncertainty_toml(result: dict, inflate: float = 1.0) -> str:
     """An uncertainty set centred on the fit: a normal of the fitted standard error per parameter."""
-    lines = ["# uncertainty set centred on the identified rig (pamjax fit rig): one normal per fitted",
-             "# parameter with its standard error; use with --config rig.toml so the centre is the fit", "mismatch = true", ""]
+    lines = [
+        "# uncertainty set centred on the identified rig (pamjax fit rig): one normal per fitted",
+        "# parameter with its standard error; use with --config rig.toml so the centre is the fit",
+        "mismatch = true",
+        "",
+    ]
     for f, se in result["stderr"].items():
         if not (se > 0 and math.isfinite(se)):
             continue
-        lines += ["[[param]]", f'path = "{f}"', 'dist = "normal"', f"mean = {result['params'][f]!r}",
-                  f"sigma = {inflate * se!r}", f'why = "fitted standard error ({result["relative_stderr"][f]:.2%} relative)"', ""]
+        lines += [
+            "[[param]]",
+            f'path = "{f}"',
+            'dist = "normal"',
+            f"mean = {result['params'][f]!r}",
+            f"sigma = {inflate * se!r}",
+            f'why = "fitted standard error ({result["relative_stderr"][f]:.2%} relative)"',
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -596,8 +678,10 @@ def plot_rig_fit(path, result: dict, base) -> None:
     fig, ax = plt.subplots(2, 3, figsize=(16, 8))
     n_show = min(3, wins["theta"].shape[0])
     t = np.arange(wins["theta"].shape[1]) * prob.config.control_period
-    for label, xx, style, colour in (("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--", "C0"),
-                                     ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-", "C3")):
+    for label, xx, style, colour in (
+        ("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--", "C0"),
+        ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-", "C3"),
+    ):
         if n_show == 0:
             break
         th, u = jnp.asarray(wins["theta"][:n_show]), jnp.asarray(wins["u"][:n_show])
@@ -607,11 +691,18 @@ def plot_rig_fit(path, result: dict, base) -> None:
         for i in range(n_show):
             pred, pp = _predict(rig, *prob.initial_state(jnp.asarray(nu[i]), th[i]), u[i], prob.config)
             for a in (0, 1):
-                ax[0, a].plot(t[1:] + i * t[-1], np.rad2deg(np.asarray(pred[:, a])), style, color=colour, lw=1,
-                              label=label if i == 0 else None)
+                ax[0, a].plot(
+                    t[1:] + i * t[-1],
+                    np.rad2deg(np.asarray(pred[:, a])),
+                    style,
+                    color=colour,
+                    lw=1,
+                    label=label if i == 0 else None,
+                )
             if p is not None:
-                ax[0, 2].plot(t[1:] + i * t[-1], np.asarray(pp[:, 0]) / 1e3, style, color=colour, lw=1,
-                              label=label if i == 0 else None)
+                ax[0, 2].plot(
+                    t[1:] + i * t[-1], np.asarray(pp[:, 0]) / 1e3, style, color=colour, lw=1, label=label if i == 0 else None
+                )
     for i in range(n_show):
         for a in (0, 1):
             ax[0, a].plot(t + i * t[-1], np.rad2deg(wins["theta"][i, :, a]), "k.", ms=1.5, label="logged" if i == 0 else None)

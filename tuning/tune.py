@@ -23,16 +23,15 @@ import dataclasses
 import json
 import math
 import os
-import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from pamjax import progress as progress_mod
 from pamjax import uncertainty as unc
 from pamjax.metrics import metrics as rollout_metrics
 from pamjax.params import nominal_rig
@@ -128,8 +127,10 @@ def check_tunable(gains, names):
             import difflib
 
             close = difflib.get_close_matches(n, sorted(fields), n=3)
-            raise ValueError(f"--tune: unknown gain {n!r}" + (f"; did you mean {', '.join(close)}?" if close else
-                                                              f"; known: {', '.join(sorted(fields))}"))
+            raise ValueError(
+                f"--tune: unknown gain {n!r}"
+                + (f"; did you mean {', '.join(close)}?" if close else f"; known: {', '.join(sorted(fields))}")
+            )
         if np.any(np.asarray(getattr(gains, n)) <= 0):
             raise ValueError(f"--tune: gain {n!r} must be positive to be tuned in log space")
 
@@ -141,8 +142,7 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None) -> Callable
 
     def one(gains, rig, key):
         model = base if setup.uset.mismatch else rig
-        tr = simulate(setup.controller, gains, rig, setup.reference, duration=setup.duration, model=model,
-                      config=config, key=key)
+        tr = simulate(setup.controller, gains, rig, setup.reference, duration=setup.duration, model=model, config=config, key=key)
         return setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
 
     def f(log_gains, rigs, keys):
@@ -184,8 +184,10 @@ def _make_value_and_grad(setup: TuneSetup):
     if setup.mode == "reverse":
         return jax.jit(jax.value_and_grad(f))
     if setup.mode == "forward":
+
         def vg(x, rigs, keys):
             return f(x, rigs, keys), jax.jacfwd(f)(x, rigs, keys)
+
         return jax.jit(vg)
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
@@ -193,8 +195,15 @@ def _make_value_and_grad(setup: TuneSetup):
 def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}"):
     leaves = jax.tree_util.tree_leaves(opt_state)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, step=step, x=np.asarray(x), key=np.asarray(key), history=np.asarray(history, float).reshape(-1, 4 + len(x)),
-             settings=np.asarray(settings), **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+    np.savez(
+        tmp,
+        step=step,
+        x=np.asarray(x),
+        key=np.asarray(key),
+        history=np.asarray(history, float).reshape(-1, 4 + len(x)),
+        settings=np.asarray(settings),
+        **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)},
+    )
     os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
 
 
@@ -209,7 +218,9 @@ def checkpoint_settings(path: Path) -> dict:
                 z[k]
             return json.loads(str(z["settings"])) if "settings" in z.files else {}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
-        raise ValueError(f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume") from None
+        raise ValueError(
+            f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume"
+        ) from None
 
 
 def _load_checkpoint(path: Path, opt_state_template):
@@ -219,10 +230,24 @@ def _load_checkpoint(path: Path, opt_state_template):
         return int(z["step"]), jnp.asarray(z["x"]), opt_state, [list(r) for r in z["history"]], jnp.asarray(z["key"])
 
 
-def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1.0, schedule: str = "constant",
-         box: float = 10.0, checkpoint: Path | None = None, checkpoint_every: int = 5, resume: bool = False,
-         progress: bool = True, outlier_factor: float = 100.0, select_every: int = 0, select_batch: int = 8,
-         settings: dict | None = None) -> dict:
+def tune(
+    setup: TuneSetup,
+    *,
+    steps: int,
+    key,
+    lr: float = 0.05,
+    clip: float = 1.0,
+    schedule: str = "constant",
+    box: float = 10.0,
+    checkpoint: Path | None = None,
+    checkpoint_every: int = 5,
+    resume: bool = False,
+    progress: bool | None = None,
+    outlier_factor: float = 100.0,
+    select_every: int = 0,
+    select_batch: int = 8,
+    settings: dict | None = None,
+) -> dict:
     """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box.
 
     Closed loops with saturations can have exploding sensitivities on some rigs (see
@@ -252,7 +277,14 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
         sel = lambda z: float(sel_cost(z, sel_rigs, sel_keys))
     # history rows: step, cost, grad norm, log-gains..., selection score (NaN when not scored)
     best = min(((r[-1], i) for i, r in enumerate(history) if np.isfinite(r[-1])), default=(np.inf, None))
-    t0 = time.perf_counter()
+    # progress: default on where stderr is a terminal; the first step compiles the gradient
+    bar = progress_mod.bar(
+        steps,
+        "tune (compiling the gradient)",
+        "steps",
+        enabled=progress_mod.wanted() if progress is None else progress,
+        initial=start,
+    )
     for step in range(start, steps):
         rigs, keys = minibatch(setup, key, step)
         cost, grad = vg(x, rigs, keys)
@@ -271,14 +303,12 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
             if np.isfinite(score) and score < best[0]:
                 best = (score, len(history))
         history.append([step, float(cost), gnorm, *map(float, x), score])
-        if progress:
-            rate = (step + 1 - start) / (time.perf_counter() - t0)
-            sys.stderr.write(f"\rstep {step + 1}/{steps}  cost {float(cost):.5g}  |grad| {gnorm:.3g}  ({rate:.2f} steps/s)")
-            sys.stderr.flush()
+        bar.set_description("tune")
+        bar.set_postfix_str(f"cost {float(cost):.5g}, |grad| {gnorm:.3g}")
+        bar.update(1)
         if checkpoint is not None and ((step + 1) % checkpoint_every == 0 or step + 1 == steps):
             _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
-    if progress and steps > start:
-        sys.stderr.write("\n")
+    bar.close()
     choice, selected_step = "last", None
     if sel is not None:
         # candidates: the scored iterates, the final one and the starting gains
@@ -291,8 +321,15 @@ def tune(setup: TuneSetup, *, steps: int, key, lr: float = 0.05, clip: float = 1
         else:
             choice = "final"
     gains = unflatten(setup.base_gains, setup.names, jnp.exp(x))
-    return {"gains": gains, "log_gains": np.asarray(x), "history": history, "lo": np.asarray(lo), "hi": np.asarray(hi),
-            "selected_step": selected_step, "selected": choice}
+    return {
+        "gains": gains,
+        "log_gains": np.asarray(x),
+        "history": history,
+        "lo": np.asarray(lo),
+        "hi": np.asarray(hi),
+        "selected_step": selected_step,
+        "selected": choice,
+    }
 
 
 _VALIDATOR_CACHE: dict[tuple, tuple] = {}
@@ -316,8 +353,9 @@ def _validator(setup: TuneSetup, config: SimConfig):
     return run
 
 
-def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimConfig(valve_mode="pwm"),
-             nominal: bool = False) -> dict:
+def validate(
+    setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimConfig(valve_mode="pwm"), nominal: bool = False
+) -> dict:
     """Metrics and objective of ``gains`` on ``n`` held-out rigs (or the nominal rig) on the exact path."""
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     if nominal:
@@ -330,10 +368,15 @@ def validate(setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimCon
     costs, m = _validator(setup, config)(gains, rigs, keys)
     costs = np.asarray(costs)
     l2 = np.asarray(m["L2_deg"])
-    return {"cost_mean": float(np.nanmean(costs)), "cost_p95": float(np.nanpercentile(costs, 95)),
-            "L2_deg_mean": np.nanmean(l2, axis=0).tolist(), "L2_deg_p95": np.nanpercentile(l2, 95, axis=0).tolist(),
-            "u_tv_per_s_mean": float(np.nanmean(np.asarray(m["u_tv_per_s"]))),
-            "n_diverged": int(np.asarray(m["diverged"]).sum()), "costs": costs}
+    return {
+        "cost_mean": float(np.nanmean(costs)),
+        "cost_p95": float(np.nanpercentile(costs, 95)),
+        "L2_deg_mean": np.nanmean(l2, axis=0).tolist(),
+        "L2_deg_p95": np.nanpercentile(l2, 95, axis=0).tolist(),
+        "u_tv_per_s_mean": float(np.nanmean(np.asarray(m["u_tv_per_s"]))),
+        "n_diverged": int(np.asarray(m["diverged"]).sum()),
+        "costs": costs,
+    }
 
 
 def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict]:
@@ -352,8 +395,14 @@ def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict
         e = jnp.zeros_like(gains_flat_log).at[j].set(1.0)
         d = lambda h: (float(f(gains_flat_log + h * e, rigs, keys)) - float(f(gains_flat_log - h * e, rigs, keys))) / (2 * h)
         fd = (4 * d(rel[j] / 2) - d(rel[j])) / 3
-        rows.append({"index": j, "autodiff": float(g[j]), "finite_difference": fd,
-                     "rel_error": abs(float(g[j]) - fd) / max(abs(fd), 1e-300)})
+        rows.append(
+            {
+                "index": j,
+                "autodiff": float(g[j]),
+                "finite_difference": fd,
+                "rel_error": abs(float(g[j]) - fd) / max(abs(fd), 1e-300),
+            }
+        )
     return rows
 
 

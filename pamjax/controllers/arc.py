@@ -20,8 +20,8 @@ import jax.numpy as jnp
 
 from .. import kinematics
 from ..params import Rig, pytree_dataclass
-from ..small import matvec
 from ..reference import muscle_reference
+from ..small import matvec
 from .common import FilterState, Measurement, filter_init, filter_update, gain, project, saturate
 from .poarc import robust_gain
 from .siso import coupling_prior, flow_gain, siso_terms
@@ -49,8 +49,16 @@ def default_arc_gains() -> ARCGains:
     """The POARC's feedback gains, so the comparison isolates the pressure observer."""
     f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))
     return ARCGains(
-        kc=f(60.0), k2=f(60.0), k3=f(80.0), gamma=f([20.0, 500.0]), eps2=f(1e3), eps3=f(1e12),
-        bandwidth=f(150.0), beta_min=f([-3000.0, -2e6]), beta_max=f([3000.0, 2e6]), p_ref=f(3e5),
+        kc=f(60.0),
+        k2=f(60.0),
+        k3=f(80.0),
+        gamma=f([20.0, 500.0]),
+        eps2=f(1e3),
+        eps3=f(1e12),
+        bandwidth=f(150.0),
+        beta_min=f([-3000.0, -2e6]),
+        beta_max=f([3000.0, 2e6]),
+        p_ref=f(3e5),
     )
 
 
@@ -75,7 +83,9 @@ class ARC:
         e_dot = terms.x2 - l_d_dot
         z2 = e_dot + gains.kc * z1
         h2 = gains.beta_max[0] - gains.beta_min[0]
-        alpha = (-terms.f_b - beta[:, 0] + l_d_ddot - gains.kc * e_dot - (gains.k2 + robust_gain(h2, gains.eps2)) * z2) / terms.n_a
+        alpha = (
+            -terms.f_b - beta[:, 0] + l_d_ddot - gains.kc * e_dot - (gains.k2 + robust_gain(h2, gains.eps2)) * z2
+        ) / terms.n_a
         return alpha, (z2, terms)
 
     def init(self, gains: ARCGains, model: Rig, measurement: Measurement) -> ARCState:
@@ -101,7 +111,11 @@ class ARC:
         )
         h3 = gains.beta_max[1] - gains.beta_min[1]
         u = (
-            -terms.g_b * terms.x2 * p - terms.g_c * terms.x2 - state.beta[:, 1] + alpha_dot - terms.n_a * z2
+            -terms.g_b * terms.x2 * p
+            - terms.g_c * terms.x2
+            - state.beta[:, 1]
+            + alpha_dot
+            - terms.n_a * z2
             - (gains.k3 + robust_gain(h3, gains.eps3)) * z3
         ) / terms.g_a
         u = saturate(u, self.smooth)

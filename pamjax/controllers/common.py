@@ -22,13 +22,13 @@ import jax.numpy as jnp
 from ..params import pytree_dataclass
 from ..small import matmul
 
+
 def gain(unit: str, lo: float, hi: float, doc: str):
     """A gain field with unit, allowed closed range [lo, hi] (every element) and meaning.
 
     ``--set gains.NAME=...`` is checked against it, and ``pamjax params --gains CONTROLLER``
     lists it, as for the rig parameters."""
     return dataclasses.field(metadata=dict(unit=unit, lo=lo, hi=hi, doc=doc))
-
 
 
 @pytree_dataclass

@@ -46,7 +46,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from .. import kinematics
 from ..params import Rig, pytree_dataclass
 from ..reference import muscle_reference
 from .common import FilterState, Measurement, filter_init, filter_update, gain, project, saturate
@@ -87,13 +86,21 @@ def default_poarc_gains() -> POARCGains:
     """Defaults chosen on the nominal rig (see README, "Choosing the POARC gains")."""
     f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))
     return POARCGains(
-        k=f(80.0), kc=f(60.0), k2=f(60.0), k3=f(80.0),
-        gamma2=f([20.0, 2e6]), gamma3=f(500.0),
-        eps2=f(1e3), eps3=f(1e12),
+        k=f(80.0),
+        kc=f(60.0),
+        k2=f(60.0),
+        k3=f(80.0),
+        gamma2=f([20.0, 2e6]),
+        gamma3=f(500.0),
+        eps2=f(1e3),
+        eps3=f(1e12),
         bandwidth=f(150.0),
-        beta2_min=f([-3000.0, -2e6]), beta2_max=f([3000.0, 2e6]),
-        beta3_min=f(-5e6), beta3_max=f(5e6),
-        zeta_err_max=f(5e4), dv_max=f(1e6),
+        beta2_min=f([-3000.0, -2e6]),
+        beta2_max=f([3000.0, 2e6]),
+        beta3_min=f(-5e6),
+        beta3_max=f(5e6),
+        zeta_err_max=f(5e4),
+        dv_max=f(1e6),
         p_ref=f(3e5),
     )
 
@@ -225,7 +232,9 @@ class POARC:
         # observer filters, Eq. (18), over the period that just ended
         zeta01, zeta02, zeta1, zeta2 = propagate_filters(
             (state.zeta01, state.zeta02, state.zeta1, state.zeta2),
-            (state.eta01, state.eta02, state.eta1, jnp.ones(3)), gains.k, dt,
+            (state.eta01, state.eta02, state.eta1, jnp.ones(3)),
+            gains.k,
+            dt,
         )
         terms_now = siso_terms(model, theta, theta_dot, chi)
         eta02, eta1 = self._observer_inputs(gains, model, chi, theta, theta_dot, terms_now)

@@ -18,8 +18,8 @@ import jax.numpy as jnp
 
 from .. import kinematics
 from ..params import pytree_dataclass
-from ..small import matvec
 from ..reference import muscle_reference
+from ..small import matvec
 from .common import FilterState, Measurement, filter_init, filter_update, gain, saturate
 
 

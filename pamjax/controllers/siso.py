@@ -18,7 +18,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .. import dynamics, kinematics, muscle as muscle_model, pneumatics
+from .. import dynamics, kinematics, pneumatics
+from .. import muscle as muscle_model
 from ..params import Rig, pytree_dataclass
 from ..small import inverse2, matmul, matvec, vecmat
 
