@@ -8,6 +8,7 @@ from pathlib import Path
 from pamjax.params import parameter_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
+SHARED = "/".join(["..", "shared"])  # built, so that this file does not match itself
 
 
 def test_model_doc_lists_every_parameter_as_the_code_has_it():
@@ -25,8 +26,8 @@ def test_every_referenced_document_is_in_the_repository():
         if not rel.endswith((".py", ".md", ".toml")):
             continue
         text = (ROOT / rel).read_text(encoding="utf-8", errors="replace")
-        if "../shared" in text:  # spelled in two parts so this file does not match itself
-            missing.add(f"{rel}: ../shared")
+        if SHARED in text:
+            missing.add(f"{rel}: {SHARED}")
         # documents: capitalised names (README.md) and anything under docs/; not generated
         # outputs such as bench.md or report.md
         for doc in re.findall(r"\b(docs/[\w-]+\.md|[A-Z][\w-]*\.md)\b", text):
