@@ -221,11 +221,22 @@ def test_full_plant_30s_poarc_arc_smc(rig, key):
         tr = pj.simulate(ctrl, gains, rig, pj.paper_sine(), duration=30.0, model=nominal, key=key)
         runs[name] = pj.compute_metrics(tr, rig, 5e-3)
         assert not bool(runs[name]["diverged"]), name
-    assert np.all(np.asarray(runs["poarc"]["L2_deg"]) < 0.3)
+        if name == "poarc":
+            p_hat, p = np.asarray(tr.diagnostics["p_hat"]), np.asarray(tr.p)
+    # pinned to the run measured on 2026-12-13 (key 1234): L2 0.0184° / 0.0318°, estimate RMS
+    # 17.2 kPa; MEASURED_RTOL absorbs rounding across machines in a closed loop with noise
+    np.testing.assert_allclose(runs["poarc"]["L2_deg"], [0.0184, 0.0318], rtol=MEASURED_RTOL)
     assert np.all(np.asarray(runs["arc"]["L2_deg"]) <= np.asarray(runs["poarc"]["L2_deg"]))
     assert float(runs["smc"]["u_tv_per_s"]) >= 3 * float(runs["poarc"]["u_tv_per_s"])
-    assert np.isfinite(float(runs["poarc"]["pressure_rmse_kpa"]))
+    # the observer's estimate against the plant's true pressure: the metric is that RMS, and the
+    # estimate stays within 6 % of the operating pressure (about 310 kPa)
+    rms_kpa = np.sqrt(np.mean((p_hat - p) ** 2)) / 1e3
+    np.testing.assert_allclose(float(runs["poarc"]["pressure_rmse_kpa"]), rms_kpa, rtol=1e-12)
+    np.testing.assert_allclose(rms_kpa, 17.2, rtol=MEASURED_RTOL)
+    assert rms_kpa < 0.06 * np.mean(p) / 1e3
 
+
+MEASURED_RTOL = 0.10
 
 POARC_TUNED = ("k", "kc", "k2", "k3", "gamma2", "gamma3", "eps2", "eps3", "bandwidth")
 
