@@ -337,6 +337,76 @@ def provenance(args) -> dict:
     }
 
 
+class _ClusterFailure(RuntimeError):
+    """The processes of a multi-process run could not start together (exit code 1)."""
+
+
+def join_cluster(args) -> None:
+    """Join the processes named by --coordinator/--num-processes/--process-id or the environment
+    (:mod:`pamjax.distributed`); records the cluster in ``args.cluster`` (None: alone)."""
+    from . import distributed
+
+    try:
+        cluster = distributed.from_flags_and_env(args.coordinator, args.num_processes, args.process_id, args.dist_timeout)
+    except distributed.ClusterError as e:
+        raise UsageError(str(e)) from None
+    args.cluster = cluster
+    if cluster is None:
+        return
+    _setup_jax()
+    try:
+        distributed.initialize(cluster)
+    except distributed.ClusterError as e:
+        raise _ClusterFailure(str(e)) from None
+    import jax
+
+    print(
+        f"process {jax.process_index()} of {jax.process_count()}: {len(jax.devices())} devices in all, "
+        f"{jax.local_device_count()} here",
+        file=sys.stderr,
+    )
+
+
+def is_writer(args) -> bool:
+    """False on the processes of a multi-process run other than 0: they compute but write nothing."""
+    if getattr(args, "cluster", None) is None:
+        return True
+    from . import distributed
+
+    return distributed.is_writer()
+
+
+def agree_to_start(args, check) -> None:
+    """Run ``check()`` (the --out and --resume checks) on the writer and tell every process whether it
+    passed, so that a refusal by process 0 stops the others with a message instead of a hang."""
+    error = None
+    if is_writer(args):
+        try:
+            check()
+        except UsageError as e:
+            error = e
+    if getattr(args, "cluster", None) is not None:
+        import numpy as np
+
+        from . import distributed
+
+        ok = bool(distributed.agree(np.array([error is None]))[0])
+        if not ok and error is None:
+            raise UsageError("process 0 refused to start (its reason is on its stderr); nothing was written")
+    if error is not None:
+        raise error
+
+
+def not_the_writer(args) -> bool:
+    """On a process other than 0: say so on stderr and return True (the caller writes nothing)."""
+    if is_writer(args):
+        return False
+    import jax
+
+    print(f"process {jax.process_index()} of {jax.process_count()}: done; process 0 writes {args.out}", file=sys.stderr)
+    return True
+
+
 def progress_wanted(quiet: bool) -> bool:
     from .progress import wanted
 
@@ -543,11 +613,19 @@ def cmd_reproduce(args):
 
 
 def cmd_sweep(args):
-    out = out_dir(
+    found = {}
+    agree_to_start(
         args,
-        ".partial/signature.json",
-        lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)",
+        lambda: found.update(
+            out=out_dir(
+                args,
+                ".partial/signature.json",
+                lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)",
+            )
+        ),
     )
+    writer = is_writer(args)
+    out = found.get("out", Path(args.out or "."))
     partial = out / ".partial"
     jax = _setup_jax()
     import csv
@@ -594,18 +672,22 @@ def cmd_sweep(args):
         overrides=repr(sorted(collect_overrides(args).items())),
         devices=len(jax.devices()),
     )
-    if args.resume:
-        try:
-            unc.check_chunks(partial)
-        except unc.CheckpointError as e:
-            raise UsageError(str(e)) from None
-        if (partial / "signature.json").read_text(errors="replace") != signature:
-            raise UsageError(f"--resume: {out} holds a different sweep (other --n, --chunk, --seed, set or settings)")
-    else:  # a fresh sweep: drop the checkpoint of an earlier one (pamjax's own state), keep its outputs until ours are done
-        if partial.exists():
-            shutil.rmtree(partial)
-        outdir.make_dirs(partial)
-        (partial / "signature.json").write_text(signature)
+
+    def prepare_checkpoint():
+        if args.resume:
+            try:
+                unc.check_chunks(partial)
+            except unc.CheckpointError as e:
+                raise UsageError(str(e)) from None
+            if (partial / "signature.json").read_text(errors="replace") != signature:
+                raise UsageError(f"--resume: {out} holds a different sweep (other --n, --chunk, --seed, set or settings)")
+        else:  # a fresh sweep: drop the checkpoint of an earlier one (pamjax's own state), keep its outputs until ours are done
+            if partial.exists():
+                shutil.rmtree(partial)
+            outdir.make_dirs(partial)
+            (partial / "signature.json").write_text(signature)
+
+    agree_to_start(args, prepare_checkpoint)
     print(
         f"sweep: {args.n} rigs × {args.duration:g} s, {args.controller}, {config.valve_mode} valves, "
         f"{len(uset.params)} uncertain parameters, {len(jax.devices())} device(s)",
@@ -622,9 +704,11 @@ def cmd_sweep(args):
         config=config,
         chunk=args.chunk,
         base=base,
-        checkpoint_dir=partial,
-        progress=progress_wanted(args.quiet),
+        checkpoint_dir=partial if writer else None,
+        progress=progress_wanted(args.quiet) and writer,
     )
+    if not_the_writer(args):
+        return 0
     cols = unc.metric_columns(res["metrics"])
     diverged = np.asarray(res["metrics"]["diverged"], bool)
     ok = ~diverged
@@ -633,7 +717,8 @@ def cmd_sweep(args):
     summary = {
         "n": args.n,
         "n_diverged": int(diverged.sum()),
-        "seconds": res["seconds"],
+        "seconds": res["seconds"],  # the rollouts, compilation excluded
+        "compile_s": res["compile_s"],
         "rollouts_per_s": res["rollouts_per_s"],
         "control_steps_per_s": res["rollouts_per_s"] * res["steps"],
         "computed_this_run": res["computed"],
@@ -711,8 +796,8 @@ def cmd_sweep(args):
         write_json(tmp / "summary.json", _json_clean(summary))
         plot_sweep(cols, res["values"], uset.paths, diverged, tmp, rank)
     print(
-        f"{args.n} rollouts in {res['seconds']:.1f} s ({res['rollouts_per_s']:.1f}/s), {int(diverged.sum())} diverged"
-        + (f", yield {summary['yield']:.3f}" if specs else "")
+        f"{args.n} rollouts in {res['seconds']:.1f} s ({res['rollouts_per_s']:.1f}/s) after {res['compile_s']:.1f} s of "
+        f"compilation, {int(diverged.sum())} diverged" + (f", yield {summary['yield']:.3f}" if specs else "")
     )
     print(f"wrote {out}/samples.csv, summary.json, histograms.png, metric_vs_params.png, sensitivity_ranking.png")
 
@@ -929,7 +1014,20 @@ def rig_over_floats(overrides: dict) -> dict:
 
 
 def cmd_tune(args):
-    out = out_dir(args, "checkpoint.npz", lambda _, marker: f"--resume: no checkpoint at {marker}")
+    found = {}
+    agree_to_start(
+        args, lambda: found.update(out=out_dir(args, "checkpoint.npz", lambda _, marker: f"--resume: no checkpoint at {marker}"))
+    )
+    writer = is_writer(args)
+    if not writer and args.resume:  # every process resumes from the same state: it must see the file
+        found["out"] = out_dir(
+            args,
+            "checkpoint.npz",
+            lambda _, marker: (
+                f"--resume: no checkpoint at {marker} on this host; with several processes the folder must be shared"
+            ),
+        )
+    out = found.get("out", Path(args.out or "."))
     ckpt = out / "checkpoint.npz"
     jax = _setup_jax()
     import csv
@@ -1013,18 +1111,22 @@ def cmd_tune(args):
         "overrides": repr(sorted(collect_overrides(args).items())),
         **({"steps": args.steps} if args.schedule == "cosine" else {}),  # the cosine schedule depends on it
     }
-    if args.resume:
-        try:
-            saved = T.checkpoint_settings(ckpt)
-        except ValueError as e:
-            raise UsageError(str(e)) from None
-        differ = sorted(k for k in set(saved) | set(settings) if saved.get(k) != json.loads(json.dumps(settings.get(k))))
-        if differ:
-            shown = "; ".join(f"{k}: {saved.get(k)!r} there, {settings.get(k)!r} now" for k in differ[:2])
-            raise UsageError(f"--resume: {ckpt} was made with other settings ({', '.join(differ)}): {shown}")
-    elif ckpt.exists():  # a fresh run: the old checkpoint (pamjax's own) would be resumed by nobody
-        ckpt.unlink()
-    outdir.make_dirs(out)
+
+    def prepare_checkpoint():
+        if args.resume:
+            try:
+                saved = T.checkpoint_settings(ckpt)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+            differ = sorted(k for k in set(saved) | set(settings) if saved.get(k) != json.loads(json.dumps(settings.get(k))))
+            if differ:
+                shown = "; ".join(f"{k}: {saved.get(k)!r} there, {settings.get(k)!r} now" for k in differ[:2])
+                raise UsageError(f"--resume: {ckpt} was made with other settings ({', '.join(differ)}): {shown}")
+        elif ckpt.exists():  # a fresh run: the old checkpoint (pamjax's own) would be resumed by nobody
+            ckpt.unlink()
+        outdir.make_dirs(out)
+
+    agree_to_start(args, prepare_checkpoint)
     rows = None
     if args.check_grad:
         # adaptation rates barely move the cost: a larger step lifts their difference above rounding
@@ -1053,7 +1155,8 @@ def cmd_tune(args):
         select_every=args.select_every,
         select_batch=args.batch,
         settings=settings,
-        progress=progress_wanted(args.quiet),
+        progress=progress_wanted(args.quiet) and writer,
+        write_checkpoint=writer,
     )
     val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
     before = T.validate(setup, gains, key=val_key, n=args.validate, config=exact)
@@ -1092,6 +1195,8 @@ def cmd_tune(args):
         "aggregate": args.aggregate,
         "box_factor": args.box,
     }
+    if not_the_writer(args):
+        return 0
     report["run"] = provenance(args)
     with staged_output(out, keep=("checkpoint.npz",)) as tmp:  # the checkpoint stays: --resume can extend the run
         write_json(tmp / "gains.json", T.gains_to_json(res["gains"]))
@@ -1158,6 +1263,20 @@ def _common(p):
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override one parameter (repeatable)")
 
 
+def _cluster_flags(p):
+    g = p.add_argument_group("several processes (docs/distributed.md)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address (or JAX_COORDINATOR_ADDRESS)")
+    g.add_argument("--num-processes", type=int, metavar="P", help="processes in all (or PAMJAX_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0 … P−1 (or PAMJAX_PROCESS_ID)")
+    g.add_argument(
+        "--dist-timeout",
+        type=int,
+        default=120,
+        metavar="S",
+        help="seconds to wait for the other processes, and to declare a silent one dead (default 120)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="pamjax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
@@ -1177,6 +1296,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(w)
     w.add_argument("--n", type=int, default=256, help="number of sampled rigs (default 256)")
     w.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
+    _cluster_flags(w)
     w.add_argument("--uncertainty", default="default", help="uncertainty TOML file, or 'default'")
     w.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     w.add_argument("--reference", default="sine", help="step | sine | FILE.csv")
@@ -1193,6 +1313,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="gradient tuning of controller gains over an uncertainty set")
     _common(t)
     t.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
+    _cluster_flags(t)
     t.add_argument("--tune", default="k,kc,k2,k3,gamma2,gamma3", help="gains to tune, comma-separated")
     t.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     t.add_argument("--steps", type=int, default=50)
@@ -1291,6 +1412,8 @@ def main(argv=None) -> int:
         if not getattr(args, "command", None):
             parser.print_help()
             return EXIT_USAGE
+        if hasattr(args, "coordinator"):
+            join_cluster(args)
         code = args.func(args) or 0
     except UsageError as e:
         print(f"pamjax: error: {e}", file=sys.stderr)
@@ -1298,6 +1421,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("pamjax: interrupted; nothing was written", file=sys.stderr)
         return 130
+    except _ClusterFailure as e:
+        print(f"pamjax: error: {e}", file=sys.stderr)
+        return 1
     return code
 
 

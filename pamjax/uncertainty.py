@@ -23,6 +23,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -32,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import distributed
 from . import metrics as metrics_mod
 from . import progress as progress_mod
 from .params import ParameterError, Rig, check_path, field_specs, get_path, nominal_rig, read_text_file, set_path
@@ -384,8 +386,10 @@ def sweep(
 ) -> dict:
     """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample.
 
-    Returns ``{"values": (n, P) drawn parameters, "metrics": {name: (n, ...)}, "seconds",
-    "rollouts_per_s"}``. Divergent samples are flagged in ``metrics["diverged"]``, never fatal.
+    Returns ``{"values": (n, P) drawn parameters, "metrics": {name: (n, ...)}, "seconds" (the
+    rollouts), "compile_s", "rollouts_per_s", "steps", "computed"}``; with several processes
+    ``metrics`` is None on a process other than 0 that resumed chunks only process 0 holds.
+    Divergent samples are flagged in ``metrics["diverged"]``, never fatal.
     With ``checkpoint_dir``, each finished chunk is saved there atomically and chunks already
     there are loaded instead of recomputed, so an interrupted sweep resumes to the same numbers
     (every sample's draws and noise depend only on the key and its index). The caller makes sure
@@ -417,41 +421,60 @@ def sweep(
         )
         return {**metrics_mod.metrics(tr, rig, period), "cost_deg2": tracking_cost(tr)}
 
-    run = jax.jit(jax.vmap(one))
     out: list[dict] = []
-    t0 = time.perf_counter()
     computed = 0
-    # one compiled call per chunk: the bar moves per chunk (a smaller --chunk moves it more often)
     progress = progress_mod.wanted() if progress is None else progress
-    bar = progress_mod.bar(n, "sweep (the first chunk compiles)", "rollouts", enabled=progress)
-    for start in range(0, n, chunk):
-        stop = min(start + chunk, n)
-        saved = None if checkpoint_dir is None else Path(checkpoint_dir) / f"chunk-{start:08d}.npz"
-        if saved is not None and saved.exists():
-            with np.load(saved) as z:
-                out.append({k: z[k] for k in z.files})
-            bar.update(stop - start)
-            continue
+    starts = range(0, n, chunk)
+    path = lambda start: None if checkpoint_dir is None else Path(checkpoint_dir) / f"chunk-{start:08d}.npz"
+    # with several processes, process 0's checkpoint decides which chunks are skipped everywhere
+    # (the others may not see its disk), so every process joins the same collectives
+    skip = distributed.agree(np.array([path(s) is not None and path(s).exists() for s in starts], bool))
+    host_rigs = jax.tree.map(np.asarray, rigs)  # identical on every process: the draws depend on the key only
+
+    def inputs(start):
         idx = np.arange(start, start + chunk)
         take = np.minimum(idx, n - 1)  # pad the last chunk with copies; their results are dropped
-        batch = jax.tree.map(lambda x: jax.device_put(x[take], sharding), rigs)
-        res = run(batch, jax.device_put(jnp.asarray(idx), sharding))
-        res = jax.tree.map(lambda x: np.asarray(x)[: stop - start], res)
+        return jax.tree.map(lambda x: jax.device_put(x[take], sharding), host_rigs), jax.device_put(idx, sharding)
+
+    # compiled ahead of the loop, so that the rate below is the rollouts' alone
+    t0 = time.perf_counter()
+    todo = [s for s, k in zip(starts, skip) if not k]
+    if todo:
+        if progress:
+            print("sweep: compiling the batched rollout ...", file=sys.stderr, flush=True)
+        run = jax.jit(jax.vmap(one)).lower(*inputs(todo[0])).compile()
+    compile_s = time.perf_counter() - t0
+    # one compiled call per chunk: the bar moves per chunk (a smaller --chunk moves it more often)
+    bar = progress_mod.bar(n, "sweep", "rollouts", enabled=progress)
+    t0 = time.perf_counter()
+    for start, skipped in zip(starts, skip):
+        stop = min(start + chunk, n)
+        saved = path(start)
+        if skipped:
+            if saved is not None and saved.exists():
+                with np.load(saved) as z:
+                    out.append({k: z[k] for k in z.files})
+            else:  # another process holds this chunk's results and writes them
+                out.append(None)
+            bar.update(stop - start)
+            continue
+        res = run(*inputs(start))
+        res = jax.tree.map(lambda x: x[: stop - start], distributed.gather(res))
         out.append(res)
         computed += stop - start
         if saved is not None:
             tmp = saved.with_name(saved.stem + ".tmp.npz")
             np.savez(tmp, **res)
             os.replace(tmp, saved)
-        bar.set_description("sweep")
         bar.update(stop - start)
     bar.close()
     seconds = time.perf_counter() - t0
-    merged = {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}
+    merged = None if any(o is None for o in out) else {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}
     return {
         "values": values,
         "metrics": merged,
         "seconds": seconds,
+        "compile_s": compile_s,
         "rollouts_per_s": computed / seconds if computed else float("nan"),
         "steps": n_periods(duration, config),
         "computed": computed,
@@ -470,7 +493,8 @@ def shard_batch(tree, devices: Sequence | None = None):
     if len(devices) < 2 or n == 0 or n % len(devices):
         return tree
     sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)), jax.sharding.PartitionSpec("batch"))
-    return jax.device_put(tree, sharding)
+    # from host copies: with several processes each passes the same full batch and keeps its shards
+    return jax.device_put(jax.tree.map(np.asarray, tree), sharding)
 
 
 class CheckpointError(ValueError):

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from pamjax import distributed
 from pamjax import progress as progress_mod
 from pamjax import uncertainty as unc
 from pamjax.metrics import metrics as rollout_metrics
@@ -247,6 +248,7 @@ def tune(
     select_every: int = 0,
     select_batch: int = 8,
     settings: dict | None = None,
+    write_checkpoint: bool = True,
 ) -> dict:
     """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box.
 
@@ -306,7 +308,7 @@ def tune(
         bar.set_description("tune")
         bar.set_postfix_str(f"cost {float(cost):.5g}, |grad| {gnorm:.3g}")
         bar.update(1)
-        if checkpoint is not None and ((step + 1) % checkpoint_every == 0 or step + 1 == steps):
+        if checkpoint is not None and write_checkpoint and ((step + 1) % checkpoint_every == 0 or step + 1 == steps):
             _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
     bar.close()
     choice, selected_step = "last", None
@@ -365,9 +367,9 @@ def validate(
         rigs, _ = unc.sample(setup.uset, key, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
     rigs, keys = unc.shard_batch((rigs, keys))
-    costs, m = _validator(setup, config)(gains, rigs, keys)
-    costs = np.asarray(costs)
-    l2 = np.asarray(m["L2_deg"])
+    # sharded over every device (of every process, in a multi-process run): gather the results
+    costs, m = distributed.gather(_validator(setup, config)(gains, rigs, keys))
+    l2 = m["L2_deg"]
     return {
         "cost_mean": float(np.nanmean(costs)),
         "cost_p95": float(np.nanpercentile(costs, 95)),
