@@ -1,20 +1,27 @@
-"""Gradient tuning vs CMA-ES (the gradient-free optimiser a control engineer would use).
+"""Gradient tuning against CMA-ES at equal wall time: the race a user should look at first.
 
-Same objective (the tuner's default, smooth path), same uncertainty set, same minibatch of rigs per
-iteration, same rollout budget. Rollouts are counted as forward simulations: one gradient step
-costs ``batch`` rollouts (its reverse pass is extra wall time, reported separately), one CMA-ES
-candidate costs ``batch`` rollouts. Every few iterations both are scored on the same held-out
-rigs on the *exact* path; the plot shows the best held-out cost so far vs rollouts used.
+Both optimisers solve the same problem — the six POARC gains of the README in log space, the
+same box (×/÷10), objective, default uncertainty set, paper sinusoid, and the same minibatch
+sequence (step or generation g uses the rigs and noise of ``fold_in(seed, g)``):
 
-    pip install cma        # optional extra: pip install -e '.[cmaes]'
-    python -m experiments.cmaes_compare --out results/cmaes --budget 480 --batch 4 --duration 3
+* **gradient**: :func:`tuning.tune.tune` (reverse mode on the smooth path, adam, clip 1);
+* **CMA-ES, exact path**: :func:`tuning.cmaes.tune_cmaes`, population 8, each generation one
+  vmapped batch of 8 candidates × the minibatch, on the ``pwm`` path (it needs no gradients);
+* **CMA-ES, smooth path**: the same on the gradient's smooth path, for reference.
+
+Each runs for ``--budget-s`` seconds of optimisation; compilation is done first and reported
+apart. Afterwards the iterate each method held at fixed fractions of the budget is scored on the
+same held-out rigs on the exact path (scoring is not counted in the wall time); the curves are the
+best held-out cost so far against wall time and against rollouts, for every seed.
+
+    pip install -e '.[cmaes]'
+    python -m experiments.cmaes_compare --out results/race --budget-s 60 --seeds 0,1,2
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import jax
@@ -27,96 +34,127 @@ import numpy as np  # noqa: E402
 import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
+from tuning import cmaes as CM  # noqa: E402
 from tuning import tune as T  # noqa: E402
+
+NAMES = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
+METHODS = ("gradient", "cmaes_exact", "cmaes_smooth")
+
+
+def run_method(method: str, setup, seed: int, budget_s: float, lr: float, popsize: int) -> dict:
+    key = jax.random.PRNGKey(seed)
+    if method == "gradient":
+        res = T.tune(setup, steps=None, key=key, lr=lr, budget_s=budget_s, select_every=0, progress=False)
+        per_step = setup.batch
+    else:
+        res = CM.tune_cmaes(
+            setup, key=key, budget_s=budget_s, popsize=popsize, exact=method == "cmaes_exact", seed=seed, progress=False
+        )
+        per_step = popsize * setup.batch
+    return {
+        "times": list(res["times"]),
+        "xs": [list(h[3:-1]) for h in res["history"]],
+        "compile_s": res["compile_s"],
+        "rollouts_per_step": per_step,
+        "steps": res["steps_done"],
+    }
+
+
+def curve(run: dict, x0, score, points: int, budget_s: float) -> list:
+    """(wall time s, rollouts, best held-out cost so far) at ``points`` fractions of the budget."""
+    out, best = [(0.0, 0, score(x0))], score(x0)
+    times = np.asarray(run["times"])
+    for t in np.linspace(budget_s / points, budget_s, points):
+        i = int(np.searchsorted(times, t, side="right")) - 1  # the last step finished by t
+        if i < 0:
+            continue
+        best = min(best, score(np.asarray(run["xs"][i])))
+        out.append((float(t), (i + 1) * run["rollouts_per_step"], best))
+    return out
+
+
+def time_to_reach(cv: list, target: float):
+    return next((t for t, _, v in cv if v <= target), None)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results/cmaes")
-    ap.add_argument("--budget", type=int, default=480, help="rollouts per method")
-    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--out", default="results/race")
+    ap.add_argument("--budget-s", type=float, default=60.0, help="seconds of optimisation per method and seed")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--batch", type=int, default=4, help="rigs per step / per candidate")
     ap.add_argument("--duration", type=float, default=3.0)
-    ap.add_argument("--validate", type=int, default=16)
-    ap.add_argument("--every", type=int, default=40, help="score on the held-out set every this many rollouts")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--validate", type=int, default=16, help="held-out rigs (exact path)")
+    ap.add_argument("--points", type=int, default=10, help="scored points per curve")
+    ap.add_argument("--lr", type=float, default=0.1)
+    ap.add_argument("--popsize", type=int, default=8)
     a = ap.parse_args(argv)
-    import cma
-
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    names = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
     setup = T.TuneSetup(
-        c.POARC(), c.default_poarc_gains(), names, unc.load_set("default"), pj.paper_sine(), a.duration, batch=a.batch
+        c.POARC(), c.default_poarc_gains(), NAMES, unc.load_set("default"), pj.paper_sine(), a.duration, batch=a.batch
     )
-    key = jax.random.PRNGKey(a.seed)
-    val_key = jax.random.fold_in(key, 999_983)
-    x0 = np.log(T.flat_gains(setup.base_gains, names))
-    lo, hi = x0 - np.log(10.0), x0 + np.log(10.0)
-    f = jax.jit(T.batch_cost_fn(setup))
-    score = lambda x: T.validate(setup, T.unflatten(setup.base_gains, names, jnp.exp(jnp.asarray(x))), key=val_key, n=a.validate)[
-        "cost_mean"
-    ]
-    results = {}
+    x0 = np.log(T.flat_gains(setup.base_gains, NAMES))
+    results = {"settings": vars(a), "seeds": {}}
+    for seed in map(int, a.seeds.split(",")):
+        key = jax.random.PRNGKey(seed)
+        val_key = jax.random.fold_in(key, 999_983)
+        score = lambda x, vk=val_key: T.validate(
+            setup, T.unflatten(setup.base_gains, NAMES, jnp.exp(jnp.asarray(x))), key=vk, n=a.validate
+        )["cost_mean"]
+        per = {}
+        for m in METHODS:
+            run = run_method(m, setup, seed, a.budget_s, a.lr, a.popsize)
+            per[m] = {**run, "curve": curve(run, x0, score, a.points, a.budget_s)}
+            print(
+                f"seed {seed} {m}: {run['steps']} steps, compile {run['compile_s']:.1f} s, "
+                f"final held-out {per[m]['curve'][-1][2]:.5g}",
+                flush=True,
+            )
+        target = per["cmaes_exact"]["curve"][-1][2]
+        t_cma = time_to_reach(per["cmaes_exact"]["curve"], target)
+        t_grad = time_to_reach(per["gradient"]["curve"], target)
+        results["seeds"][seed] = {
+            **{m: {k: v for k, v in per[m].items() if k != "xs"} for m in METHODS},
+            "cmaes_final_heldout_cost": target,
+            "gradient_final_heldout_cost": per["gradient"]["curve"][-1][2],
+            "cmaes_smooth_final_heldout_cost": per["cmaes_smooth"]["curve"][-1][2],
+            "start_heldout_cost": per["gradient"]["curve"][0][2],
+            "cmaes_s_to_its_final": t_cma,
+            "gradient_s_to_cmaes_final": t_grad,  # None: never reached within the budget
+        }
+        (out / "cmaes_compare.json").write_text(json.dumps(results, indent=2, default=float))
+    plot(results, out / "cmaes_compare.png")
+    for seed, r in results["seeds"].items():
+        print(
+            f"seed {seed}: start {r['start_heldout_cost']:.5g}; final gradient {r['gradient_final_heldout_cost']:.5g}, "
+            f"CMA-ES exact {r['cmaes_final_heldout_cost']:.5g}, smooth {r['cmaes_smooth_final_heldout_cost']:.5g}; "
+            f"gradient reaches CMA-ES's final at {r['gradient_s_to_cmaes_final']} s (CMA-ES: {r['cmaes_s_to_its_final']} s)"
+        )
 
-    # gradient tuner: the library's own loop, scored every `every` rollouts
-    steps = a.budget // a.batch
-    t0 = time.perf_counter()
-    res = T.tune(setup, steps=steps, key=key, lr=0.1)
-    grad_wall = time.perf_counter() - t0
-    curve, best = [(0, score(x0))], np.inf
-    for h in res["history"]:
-        used = (int(h[0]) + 1) * a.batch
-        if used % a.every == 0 or used == steps * a.batch:
-            best = min(best, score(np.asarray(h[3:])))
-            curve.append((used, best))
-    results["gradient"] = {"curve": curve, "wall_s": grad_wall}
 
-    # CMA-ES on the same log-gains, same box, same minibatches (generation g uses minibatch g)
-    es = cma.CMAEvolutionStrategy(
-        x0.tolist(), 0.3, {"bounds": [lo.tolist(), hi.tolist()], "popsize": 8, "seed": a.seed + 1, "verbose": -9}
-    )
-    used, gen, curve, best_f = 0, 0, [(0, score(x0))], np.inf
-    best_val = curve[0][1]
-    t0 = time.perf_counter()
-    next_score = a.every
-    while used + es.popsize * a.batch <= a.budget:
-        rigs, keys = T.minibatch(setup, key, gen)
-        xs = es.ask()
-        fs = [float(f(jnp.asarray(x), rigs, keys)) for x in xs]
-        es.tell(xs, fs)
-        used += len(xs) * a.batch
-        gen += 1
-        i = int(np.argmin(fs))
-        if fs[i] < best_f:
-            best_f = fs[i]
-        if used >= next_score:
-            best_val = min(best_val, score(np.asarray(es.result.xfavorite)))
-            curve.append((used, best_val))
-            next_score += a.every
-    results["cmaes"] = {"curve": curve, "wall_s": time.perf_counter() - t0}
-
-    final_cma = results["cmaes"]["curve"][-1][1]
-    reach = next((u for u, v in results["gradient"]["curve"] if v <= final_cma), None)
-    results["summary"] = {
-        "cmaes_final_heldout_cost": final_cma,
-        "gradient_final_heldout_cost": results["gradient"]["curve"][-1][1],
-        "gradient_rollouts_to_reach_cmaes_final": reach,
-        "cmaes_rollouts": results["cmaes"]["curve"][-1][0],
-        "ratio": (reach / results["cmaes"]["curve"][-1][0]) if reach else None,
-        "settings": vars(a),
-    }
-    (out / "cmaes_compare.json").write_text(json.dumps(results, indent=2, default=float))
+def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name, r in (("gradient (pamjax)", results["gradient"]), ("CMA-ES", results["cmaes"])):
-        u, v = zip(*r["curve"])
-        ax.step(u, v, where="post", label=f"{name} ({r['wall_s']:.0f} s)")
-    ax.set_xlabel("rollouts used"), ax.set_ylabel("best held-out cost (exact path)")
-    ax.grid(alpha=0.3), ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    colours = {"gradient": "tab:red", "cmaes_exact": "tab:blue", "cmaes_smooth": "tab:green"}
+    for seed, r in results["seeds"].items():
+        for m in METHODS:
+            t, n, v = zip(*r[m]["curve"])
+            label = f"{m} (compile {r[m]['compile_s']:.0f} s)" if seed == next(iter(results["seeds"])) else None
+            axes[0].step(t, v, where="post", color=colours[m], alpha=0.8, label=label)
+            axes[1].step(n, v, where="post", color=colours[m], alpha=0.8)
+    axes[0].set_xlabel("wall time of optimisation (s), compilation excluded")
+    axes[1].set_xlabel("rollouts used")
+    axes[1].set_xscale("log")
+    for ax in axes:
+        ax.set_ylabel("best held-out cost so far (exact path)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"gradient vs CMA-ES, seeds {', '.join(map(str, results['seeds']))}")
     fig.tight_layout()
-    fig.savefig(out / "cmaes_compare.png", dpi=110)
-    print(json.dumps(results["summary"], indent=2, default=float))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

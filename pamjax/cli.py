@@ -1014,26 +1014,28 @@ def rig_over_floats(overrides: dict) -> dict:
 
 
 def cmd_tune(args):
+    ckpt_name = "checkpoint.pkl" if args.method == "cmaes" else "checkpoint.npz"  # CMA-ES pickles its strategy
     found = {}
     agree_to_start(
-        args, lambda: found.update(out=out_dir(args, "checkpoint.npz", lambda _, marker: f"--resume: no checkpoint at {marker}"))
+        args, lambda: found.update(out=out_dir(args, ckpt_name, lambda _, marker: f"--resume: no checkpoint at {marker}"))
     )
     writer = is_writer(args)
     if not writer and args.resume:  # every process resumes from the same state: it must see the file
         found["out"] = out_dir(
             args,
-            "checkpoint.npz",
+            ckpt_name,
             lambda _, marker: (
                 f"--resume: no checkpoint at {marker} on this host; with several processes the folder must be shared"
             ),
         )
     out = found.get("out", Path(args.out or "."))
-    ckpt = out / "checkpoint.npz"
+    ckpt = out / ckpt_name
     jax = _setup_jax()
     import csv
 
     import numpy as np
 
+    from tuning import cmaes as CM
     from tuning import tune as T
 
     from . import uncertainty as unc
@@ -1041,9 +1043,37 @@ def cmd_tune(args):
     from .plant import SimConfig
     from .plotting import plot_tuning
 
-    for name, v, lo in (("--steps", args.steps, 1), ("--batch", args.batch, 1), ("--validate", args.validate, 1)):
-        if v < lo:
+    if args.budget_s is not None and not (args.budget_s > 0 and math.isfinite(args.budget_s)):
+        raise UsageError(f"--budget-s {args.budget_s}: must be a positive number of seconds")
+    if args.steps is None and args.budget_s is None:
+        args.steps = 50  # the default when neither a step count nor a time budget is given
+    given_select = args.select_every is not None
+    if args.select_every is None:
+        args.select_every = 0 if args.method == "cmaes" else 5
+    for name, v, lo in (
+        ("--steps", args.steps, 1),
+        ("--batch", args.batch, 1),
+        ("--validate", args.validate, 1),
+        ("--popsize", args.popsize, 2),
+    ):
+        if v is not None and v < lo:
             raise UsageError(f"{name} {v}: must be at least {lo}")
+    if not (args.sigma0 > 0 and math.isfinite(args.sigma0)):
+        raise UsageError(f"--sigma0 {args.sigma0}: must be a positive step in log-gain units")
+    if args.method == "cmaes":
+        for flag, given in (
+            ("--check-grad", args.check_grad),
+            ("--select-every", given_select),
+            ("--window", args.window is not None),
+        ):
+            if given:
+                raise UsageError(f"{flag}: a gradient option; --method cmaes does not use gradients")
+        try:
+            import cma  # noqa: F401
+        except ImportError:
+            raise UsageError("--method cmaes needs the cma package: pip install cma (or pip install -e '.[cmaes]')") from None
+    if args.schedule == "cosine" and args.steps is None:
+        raise UsageError("--schedule cosine needs --steps (its decay is spread over them)")
     if not (args.lr > 0 and math.isfinite(args.lr)):
         raise UsageError(f"--lr {args.lr}: must be a positive number")
     if args.checkpoint_every < 1:
@@ -1092,6 +1122,8 @@ def cmd_tune(args):
     key = jax.random.PRNGKey(args.seed)
     # every setting that changes the result; a resumed run must match them all (checked before compiling)
     settings = {
+        "method": args.method,
+        **({"popsize": args.popsize, "sigma0": args.sigma0, "cmaes_path": args.cmaes_path} if args.method == "cmaes" else {}),
         "seed": args.seed,
         "controller": args.controller,
         "tune": list(names),
@@ -1115,7 +1147,7 @@ def cmd_tune(args):
     def prepare_checkpoint():
         if args.resume:
             try:
-                saved = T.checkpoint_settings(ckpt)
+                saved = (CM.checkpoint_settings if args.method == "cmaes" else T.checkpoint_settings)(ckpt)
             except ValueError as e:
                 raise UsageError(str(e)) from None
             differ = sorted(k for k in set(saved) | set(settings) if saved.get(k) != json.loads(json.dumps(settings.get(k))))
@@ -1137,27 +1169,32 @@ def cmd_tune(args):
                 f"coordinate {r['index']}: autodiff {r['autodiff']:+.6e}  finite difference {r['finite_difference']:+.6e}"
                 f"  rel. error {r['rel_error']:.2e}"
             )
+    length = " and ".join(([f"{args.steps} steps"] if args.steps else []) + ([f"{args.budget_s:g} s"] if args.budget_s else []))
+    how = (
+        f"CMA-ES, population {args.popsize}, {args.cmaes_path} path" if args.method == "cmaes" else f"gradient, {args.mode} mode"
+    )
     print(
-        f"tuning {', '.join(names)} of {args.controller}: {args.steps} steps × {args.batch} rigs × {args.duration:g} s "
-        f"({args.mode} mode)",
+        f"tuning {', '.join(names)} of {args.controller}: {length} × {args.batch} rigs × {args.duration:g} s ({how})",
         file=sys.stderr,
     )
-    res = T.tune(
-        setup,
-        steps=args.steps,
+    common = dict(
         key=key,
-        lr=args.lr,
-        schedule=args.schedule,
+        steps=args.steps,
+        budget_s=args.budget_s,
         box=args.box,
         checkpoint=ckpt,
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
-        select_every=args.select_every,
-        select_batch=args.batch,
         settings=settings,
         progress=progress_wanted(args.quiet) and writer,
         write_checkpoint=writer,
     )
+    if args.method == "cmaes":
+        res = CM.tune_cmaes(
+            setup, popsize=args.popsize, sigma0=args.sigma0, exact=args.cmaes_path == "exact", seed=args.seed, **common
+        )
+    else:
+        res = T.tune(setup, lr=args.lr, schedule=args.schedule, select_every=args.select_every, select_batch=args.batch, **common)
     val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
     before = T.validate(setup, gains, key=val_key, n=args.validate, config=exact)
     after = T.validate(setup, res["gains"], key=val_key, n=args.validate, config=exact)
@@ -1183,8 +1220,14 @@ def cmd_tune(args):
             for when, v in (("before", before), ("after", after))
         },
         # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
-        "n_rollouts": args.steps * args.batch
+        "n_rollouts": res["n_rollouts"]
+        if "n_rollouts" in res
+        else len(res["history"]) * args.batch
         + (len([h for h in res["history"] if math.isfinite(h[-1])]) + 2) * args.batch * bool(args.select_every),
+        "method": args.method,
+        "optimisation_s": res["times"][-1] if res["times"] else 0.0,  # this run's steps, compilation excluded
+        "compile_s": res["compile_s"],
+        "steps_done": res["steps_done"],
         "validation": {"n": args.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
         "paper_trajectories": paper,
         "selected_step": res["selected_step"],
@@ -1198,7 +1241,7 @@ def cmd_tune(args):
     if not_the_writer(args):
         return 0
     report["run"] = provenance(args)
-    with staged_output(out, keep=("checkpoint.npz",)) as tmp:  # the checkpoint stays: --resume can extend the run
+    with staged_output(out, keep=(ckpt_name,)) as tmp:  # the checkpoint stays: --resume can extend the run
         write_json(tmp / "gains.json", T.gains_to_json(res["gains"]))
         write_json(tmp / "report.json", _json_clean(report))
         if rows is not None:
@@ -1316,7 +1359,30 @@ def build_parser() -> argparse.ArgumentParser:
     _cluster_flags(t)
     t.add_argument("--tune", default="k,kc,k2,k3,gamma2,gamma3", help="gains to tune, comma-separated")
     t.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
-    t.add_argument("--steps", type=int, default=50)
+    t.add_argument(
+        "--method",
+        choices=["gradient", "cmaes"],
+        default="gradient",
+        help="gradient (adam on smooth-path gradients) or cmaes (CMA-ES, no gradients; pip install cma)",
+    )
+    t.add_argument(
+        "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"
+    )
+    t.add_argument(
+        "--budget-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of optimisation (compilation not counted), then validate as usual",
+    )
+    t.add_argument("--popsize", type=int, default=8, help="CMA-ES population per generation (default 8)")
+    t.add_argument("--sigma0", type=float, default=0.3, help="CMA-ES initial step in log-gain units (default 0.3)")
+    t.add_argument(
+        "--cmaes-path",
+        choices=["exact", "smooth"],
+        default="exact",
+        help="CMA-ES evaluates on the exact pwm path (default) or the smooth one",
+    )
     t.add_argument("--batch", type=int, default=8, help="rigs per step (fresh minibatch each step)")
     t.add_argument("--uncertainty", default="default")
     t.add_argument("--reference", default="sine")
@@ -1339,10 +1405,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--select-every",
         type=int,
-        default=5,
-        help="score on a fixed selection batch every N steps and keep the best iterate (0: keep the last)",
+        default=None,
+        help="score on a fixed selection batch every N steps and keep the best iterate (0: keep the last; default 5, "
+        "CMA-ES: off)",
     )
-    t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+    t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (CMA-ES: DIR/checkpoint.pkl)")
     t.add_argument("--check-grad", action="store_true", help="compare the gradient with finite differences first")
     t.add_argument(
         "--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories"

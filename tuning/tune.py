@@ -23,6 +23,7 @@ import dataclasses
 import json
 import math
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -231,10 +232,25 @@ def _load_checkpoint(path: Path, opt_state_template):
         return int(z["step"]), jnp.asarray(z["x"]), opt_state, [list(r) for r in z["history"]], jnp.asarray(z["key"])
 
 
+def compiled_value_and_grad(setup: TuneSetup, x, rigs, keys):
+    """(compiled (cost, gradient) function, seconds it took to compile; 0 when cached)."""
+    shapes = tuple((np.shape(a), str(np.asarray(a).dtype)) for a in jax.tree_util.tree_leaves((x, rigs, keys)))
+    hit = _COMPILED_CACHE.get((id(setup), shapes))
+    if hit is not None and hit[0] is setup:
+        return hit[1], 0.0
+    t0 = time.perf_counter()
+    compiled = value_and_grad_fn(setup).lower(x, rigs, keys).compile()
+    _COMPILED_CACHE[(id(setup), shapes)] = (setup, compiled)
+    return compiled, time.perf_counter() - t0
+
+
+_COMPILED_CACHE: dict[tuple, tuple] = {}
+
+
 def tune(
     setup: TuneSetup,
     *,
-    steps: int,
+    steps: int | None,
     key,
     lr: float = 0.05,
     clip: float = 1.0,
@@ -249,8 +265,14 @@ def tune(
     select_batch: int = 8,
     settings: dict | None = None,
     write_checkpoint: bool = True,
+    budget_s: float | None = None,
 ) -> dict:
     """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box.
+
+    ``steps``: gradient steps (None: until ``budget_s`` is spent). ``budget_s``: stop after that
+    many seconds of optimisation — compilation is done ahead of the loop and not counted; the
+    selection scoring is. ``times`` in the result: seconds of optimisation at the end of each
+    step, ``compile_s`` the compilation.
 
     Closed loops with saturations can have exploding sensitivities on some rigs (see
     ``experiments/gradient_horizon.py``): a minibatch gradient whose norm exceeds ``outlier_factor``
@@ -262,6 +284,10 @@ def tune(
     check_tunable(setup.base_gains, setup.names)
     x0 = jnp.log(jnp.asarray(flat_gains(setup.base_gains, setup.names)))
     lo, hi = x0 - math.log(box), x0 + math.log(box)
+    if steps is None and budget_s is None:
+        raise ValueError("tune needs steps, budget_s or both")
+    if schedule == "cosine" and steps is None:
+        raise ValueError("the cosine schedule needs a number of steps")
     sched = optax.cosine_decay_schedule(lr, max(steps, 1)) if schedule == "cosine" else optax.constant_schedule(lr)
     opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(sched))
     x, opt_state, history, start = x0, opt.init(x0), [], 0
@@ -271,23 +297,21 @@ def tune(
         start, x, opt_state, history, saved_key = _load_checkpoint(checkpoint, opt_state)
         if not np.array_equal(np.asarray(saved_key), np.asarray(key)):
             raise ValueError("--resume: the checkpoint was made with another --seed")
-    vg = value_and_grad_fn(setup)
+    t_compile = time.perf_counter()
+    vg, _ = compiled_value_and_grad(setup, x, *minibatch(setup, key, start))
     sel = None
     if select_every:
         sel_rigs, sel_keys = minibatch(setup, jax.random.fold_in(key, 424_242), 0, select_batch)
-        sel_cost = jax.jit(batch_cost_fn(setup))
+        sel_cost = jax.jit(batch_cost_fn(setup)).lower(x, sel_rigs, sel_keys).compile()
         sel = lambda z: float(sel_cost(z, sel_rigs, sel_keys))
+    compile_s = time.perf_counter() - t_compile
     # history rows: step, cost, grad norm, log-gains..., selection score (NaN when not scored)
     best = min(((r[-1], i) for i, r in enumerate(history) if np.isfinite(r[-1])), default=(np.inf, None))
     # progress: default on where stderr is a terminal; the first step compiles the gradient
-    bar = progress_mod.bar(
-        steps,
-        "tune (compiling the gradient)",
-        "steps",
-        enabled=progress_mod.wanted() if progress is None else progress,
-        initial=start,
-    )
-    for step in range(start, steps):
+    bar = progress_mod.bar(steps, "tune", "steps", enabled=progress_mod.wanted() if progress is None else progress, initial=start)
+    times, t0, step = [], time.perf_counter(), start
+    # the budget is checked after each step: at least one step is always made
+    while (steps is None or step < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
         rigs, keys = minibatch(setup, key, step)
         cost, grad = vg(x, rigs, keys)
         gnorm = float(jnp.linalg.norm(grad))
@@ -305,11 +329,13 @@ def tune(
             if np.isfinite(score) and score < best[0]:
                 best = (score, len(history))
         history.append([step, float(cost), gnorm, *map(float, x), score])
-        bar.set_description("tune")
+        times.append(time.perf_counter() - t0)
         bar.set_postfix_str(f"cost {float(cost):.5g}, |grad| {gnorm:.3g}")
         bar.update(1)
-        if checkpoint is not None and write_checkpoint and ((step + 1) % checkpoint_every == 0 or step + 1 == steps):
-            _save_checkpoint(checkpoint, step + 1, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+        step += 1
+        last = step == steps or (budget_s is not None and times[-1] >= budget_s)
+        if checkpoint is not None and write_checkpoint and (step % checkpoint_every == 0 or last):
+            _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
     bar.close()
     choice, selected_step = "last", None
     if sel is not None:
@@ -331,6 +357,9 @@ def tune(
         "hi": np.asarray(hi),
         "selected_step": selected_step,
         "selected": choice,
+        "times": times,
+        "compile_s": compile_s,
+        "steps_done": step,
     }
 
 

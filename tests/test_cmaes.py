@@ -1,0 +1,89 @@
+"""CMA-ES tuning (tuning.cmaes): the same problem as the gradient tuner, one batch per generation."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from pamjax.cli import main
+from tuning import cmaes as CM
+from tuning import tune as T
+
+pytest.importorskip("cma")
+from test_tune import _setup  # noqa: E402
+
+
+def test_a_generation_is_one_batch_equal_to_its_candidates_one_by_one():
+    setup = _setup(duration=0.2)
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
+    x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
+    xs = x0 + 0.2 * np.random.default_rng(0).standard_normal((4, x0.size))
+    batched = np.asarray(CM.population_cost_fn(setup, CM.EXACT)(xs, rigs, keys))
+    one = jax.jit(T.batch_cost_fn(setup, CM.EXACT))
+    np.testing.assert_allclose(batched, [float(one(x, rigs, keys)) for x in xs], rtol=1e-12)
+    assert np.ptp(batched) > 0
+
+
+def test_cmaes_lowers_the_cost_and_resumes_to_the_same_gains(tmp_path):
+    setup = _setup(duration=0.2)
+    key = jax.random.PRNGKey(4)
+    full = CM.tune_cmaes(setup, key=key, steps=6, popsize=4, progress=False)
+    ckpt = tmp_path / "checkpoint.pkl"
+    CM.tune_cmaes(setup, key=key, steps=3, popsize=4, checkpoint=ckpt, checkpoint_every=3, progress=False)
+    resumed = CM.tune_cmaes(setup, key=key, steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
+    np.testing.assert_array_equal(full["log_gains"], resumed["log_gains"])
+    assert [h[0] for h in resumed["history"]] == list(range(6)) and full["n_rollouts"] == 6 * 4 * 2
+    # the mean moved away from the start, inside the box
+    x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
+    assert np.all(full["log_gains"] >= full["lo"]) and np.all(full["log_gains"] <= full["hi"])
+    assert np.max(np.abs(full["log_gains"] - x0)) > 1e-3
+    with pytest.raises(ValueError, match="another --seed"):
+        CM.tune_cmaes(setup, key=jax.random.PRNGKey(5), steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
+
+
+def test_budget_counts_optimisation_time_only():
+    """A tiny budget: exactly one generation/step, and the compile time is reported apart."""
+    setup = _setup(duration=0.2)
+    key = jax.random.PRNGKey(1)
+    for res in (
+        CM.tune_cmaes(setup, key=key, budget_s=1e-9, popsize=4, progress=False),
+        T.tune(setup, steps=None, key=key, budget_s=1e-9, progress=False),
+    ):
+        assert res["steps_done"] == 1 and len(res["times"]) == 1 and res["compile_s"] >= 0
+    capped = T.tune(setup, steps=3, key=key, budget_s=1e6, progress=False)  # steps end it first
+    assert capped["steps_done"] == 3 and capped["times"] == sorted(capped["times"])
+
+
+def test_tune_command_with_cmaes(tmp_path, capsys):
+    out = tmp_path / "c"
+    argv = [
+        "tune",
+        "--method",
+        "cmaes",
+        "--controller",
+        "pid",
+        "--tune",
+        "kp,kd",
+        "--steps",
+        "2",
+        "--popsize",
+        "4",
+        "--batch",
+        "2",
+        "--duration",
+        "0.3",
+        "--reference",
+        "step",
+        "--validate",
+        "2",
+        "--no-paper-check",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0, capsys.readouterr().err
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["method"] == "cmaes" and rep["n_rollouts"] == 2 * 4 * 2 and rep["steps_done"] == 2
+    assert rep["selected"] == "final (CMA-ES mean)" and np.isfinite(rep["after"]["cost"])
+    assert (out / "checkpoint.pkl").exists() and not (out / "checkpoint.npz").exists()
+    assert rep["run"]["settings"]["method"] == "cmaes"

@@ -1,0 +1,168 @@
+"""CMA-ES tuning of controller gains on the same simulator: the gradient-free alternative.
+
+The same problem as :func:`tuning.tune.tune` — the same log-gains, box, objective, uncertainty
+set and minibatch sequence (generation g draws the rigs and noise of gradient step g) — solved by
+the covariance matrix adaptation evolution strategy of the ``cma`` package (Hansen). What makes
+it competitive on wall time: it needs no gradient, so it runs on the **exact** path (``pwm``
+valves, exact saturations) by default, and a whole generation — ``popsize`` candidates × the
+minibatch's rigs — is **one** batched rollout (``vmap`` over candidates of the ``vmap`` over rigs),
+sharded over the devices when the population divides their number.
+
+The returned gains are the distribution mean (``xfavorite``), CMA-ES's estimate of the optimum
+for a noisy objective (each generation sees other rigs, so the best single evaluation is a lucky
+draw as often as a good candidate). Checkpoints pickle the whole strategy atomically; resuming
+continues the same deterministic sequence.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pamjax import progress as progress_mod
+from pamjax.plant import SimConfig
+
+from .tune import TuneSetup, batch_cost_fn, check_tunable, flat_gains, minibatch, unflatten
+
+EXACT = SimConfig(valve_mode="pwm")
+
+
+def population_cost_fn(setup: TuneSetup, config: SimConfig):
+    """Jitted (log-gains (K, P), rigs, keys) → (K,) objectives: one batched rollout per generation."""
+    return jax.jit(jax.vmap(batch_cost_fn(setup, config), in_axes=(0, None, None)))
+
+
+def _shard_population(xs: np.ndarray):
+    devices = jax.devices()
+    if len(devices) < 2 or xs.shape[0] % len(devices):
+        return jnp.asarray(xs)
+    mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
+    return jax.device_put(xs, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pop")))
+
+
+def tune_cmaes(
+    setup: TuneSetup,
+    *,
+    key,
+    steps: int | None = None,
+    budget_s: float | None = None,
+    popsize: int = 8,
+    sigma0: float = 0.3,
+    box: float = 10.0,
+    exact: bool = True,
+    seed: int = 0,
+    checkpoint: Path | None = None,
+    checkpoint_every: int = 5,
+    resume: bool = False,
+    write_checkpoint: bool = True,
+    settings: dict | None = None,
+    progress: bool | None = None,
+) -> dict:
+    """Run CMA-ES for ``steps`` generations and/or ``budget_s`` seconds (compilation excluded).
+
+    ``sigma0``: initial step size in log-gain units (0.3: about ±35 %). ``exact``: evaluate on the
+    exact ``pwm`` path (default) or on the tuner's smooth path. Returns the same fields as
+    :func:`tuning.tune.tune` (history rows: generation, best objective of the generation, NaN for
+    the gradient norm, the mean's log-gains, NaN) plus ``times``, ``compile_s``, ``n_rollouts``.
+    """
+    try:
+        import cma
+    except ImportError as e:
+        raise ImportError("--method cmaes needs the cma package: pip install cma (or pip install -e '.[cmaes]')") from e
+    if steps is None and budget_s is None:
+        raise ValueError("tune_cmaes needs steps, budget_s or both")
+    if popsize < 2:
+        raise ValueError(f"popsize = {popsize}: must be at least 2")
+    if not (sigma0 > 0 and math.isfinite(sigma0)):
+        raise ValueError(f"sigma0 = {sigma0}: must be a positive number")
+    check_tunable(setup.base_gains, setup.names)
+    x0 = np.log(flat_gains(setup.base_gains, setup.names))
+    lo, hi = x0 - math.log(box), x0 + math.log(box)
+    if resume:
+        if checkpoint is None or not checkpoint.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
+        with open(checkpoint, "rb") as fh:
+            state = pickle.load(fh)
+        if not np.array_equal(state["key"], np.asarray(key)):
+            raise ValueError("--resume: the checkpoint was made with another --seed")
+        es, gen, history = state["es"], state["gen"], state["history"]
+    else:
+        opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize, "seed": seed + 1, "verbose": -9}
+        es, gen, history = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts), 0, []
+    config = EXACT if exact else setup.grad_config
+    t_compile = time.perf_counter()
+    rigs, keys = minibatch(setup, key, gen)
+    pop = population_cost_fn(setup, config).lower(_shard_population(np.tile(x0, (popsize, 1))), rigs, keys).compile()
+    compile_s = time.perf_counter() - t_compile
+    bar = progress_mod.bar(
+        steps, "tune (CMA-ES)", "generations", enabled=progress_mod.wanted() if progress is None else progress, initial=gen
+    )
+    times, t0 = [], time.perf_counter()
+    while (steps is None or gen < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
+        rigs, keys = minibatch(setup, key, gen)
+        xs = np.asarray(es.ask())
+        fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)
+        # a diverged candidate (NaN/inf) ranks last instead of poisoning the update
+        es.tell(list(xs), np.where(np.isfinite(fs), fs, np.finfo(float).max).tolist())
+        history.append(
+            [
+                gen,
+                float(np.nanmin(fs)) if np.isfinite(fs).any() else float("nan"),
+                float("nan"),
+                *map(float, es.result.xfavorite),
+                float("nan"),
+            ]
+        )
+        times.append(time.perf_counter() - t0)
+        bar.set_postfix_str(f"best {history[-1][1]:.5g}, σ {es.sigma:.3g}")
+        bar.update(1)
+        gen += 1
+        last = gen == steps or (budget_s is not None and times[-1] >= budget_s)
+        if checkpoint is not None and write_checkpoint and (gen % checkpoint_every == 0 or last):
+            tmp = checkpoint.with_name(checkpoint.name + ".tmp")
+            with open(tmp, "wb") as fh:
+                pickle.dump(
+                    {
+                        "es": es,
+                        "gen": gen,
+                        "history": history,
+                        "key": np.asarray(key),
+                        "settings": json.dumps(settings or {}, sort_keys=True),
+                    },
+                    fh,
+                )
+            os.replace(tmp, checkpoint)  # atomic
+    bar.close()
+    x = np.clip(np.asarray(es.result.xfavorite), lo, hi)
+    return {
+        "gains": unflatten(setup.base_gains, setup.names, jnp.exp(jnp.asarray(x))),
+        "log_gains": x,
+        "history": history,
+        "lo": lo,
+        "hi": hi,
+        "selected_step": None,
+        "selected": "final (CMA-ES mean)",
+        "times": times,
+        "compile_s": compile_s,
+        "steps_done": gen,
+        "n_rollouts": gen * popsize * setup.batch,
+    }
+
+
+def checkpoint_settings(path: Path) -> dict:
+    """The settings a CMA-ES checkpoint was made with; ValueError naming the file if unreadable."""
+    try:
+        with open(path, "rb") as fh:
+            return json.loads(pickle.load(fh)["settings"])
+    except (OSError, EOFError, KeyError, ValueError, pickle.UnpicklingError) as e:
+        raise ValueError(
+            f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume"
+        ) from None
