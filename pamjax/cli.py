@@ -1357,7 +1357,13 @@ def build_parser() -> argparse.ArgumentParser:
     _common(t)
     t.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     _cluster_flags(t)
-    t.add_argument("--tune", default="k,kc,k2,k3,gamma2,gamma3", help="gains to tune, comma-separated")
+    t.add_argument(
+        "--tune",
+        default="k,kc,k2,k3,gamma2,gamma3",
+        help="gains to tune, comma-separated. gamma2[0] (the rate of d̂x0) barely moves the cost: its regressor "
+        "φ2[0] = n_a ζθ1 + 1 is nearly zero by construction (≈ −g_b x2/k); measured, 1 %% of it moves a 1 s cost by "
+        "~1e-13 relative, so leave it out to save budget",
+    )
     t.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     t.add_argument(
         "--method",
