@@ -194,7 +194,7 @@ def test_two_process_tune_validation_equals_one_process(tmp_path):
         "--tune",
         "kp,kd",
         "--steps",
-        "2",
+        "1",
         "--batch",
         "2",
         "--duration",

@@ -40,6 +40,21 @@ def population_cost_fn(setup: TuneSetup, config: SimConfig):
     return jax.jit(jax.vmap(batch_cost_fn(setup, config), in_axes=(0, None, None)))
 
 
+_COMPILED: dict[tuple, tuple] = {}
+
+
+def compiled_population_cost(setup: TuneSetup, config: SimConfig, xs, rigs, keys):
+    """(compiled :func:`population_cost_fn`, seconds it took; 0 when cached for this setup and shapes)."""
+    shapes = tuple((np.shape(a), str(np.asarray(a).dtype)) for a in jax.tree_util.tree_leaves((xs, rigs, keys)))
+    hit = _COMPILED.get((id(setup), config, shapes))
+    if hit is not None and hit[0] is setup:
+        return hit[1], 0.0
+    t0 = time.perf_counter()
+    compiled = population_cost_fn(setup, config).lower(xs, rigs, keys).compile()
+    _COMPILED[(id(setup), config, shapes)] = (setup, compiled)
+    return compiled, time.perf_counter() - t0
+
+
 def _shard_population(xs: np.ndarray):
     devices = jax.devices()
     if len(devices) < 2 or xs.shape[0] % len(devices):
@@ -98,10 +113,9 @@ def tune_cmaes(
         opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize, "seed": seed + 1, "verbose": -9}
         es, gen, history = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts), 0, []
     config = EXACT if exact else setup.grad_config
-    t_compile = time.perf_counter()
-    rigs, keys = minibatch(setup, key, gen)
-    pop = population_cost_fn(setup, config).lower(_shard_population(np.tile(x0, (popsize, 1))), rigs, keys).compile()
-    compile_s = time.perf_counter() - t_compile
+    pop, compile_s = compiled_population_cost(
+        setup, config, _shard_population(np.tile(x0, (popsize, 1))), *minibatch(setup, key, gen)
+    )
     bar = progress_mod.bar(
         steps, "tune (CMA-ES)", "generations", enabled=progress_mod.wanted() if progress is None else progress, initial=gen
     )
