@@ -62,6 +62,23 @@ def _launch(argv: list, processes: int, timeout: float = 600) -> list:
     return done
 
 
+def _one_and_two(argv: list, tmp_path: Path, timeout: float = 900):
+    """``pamjax ARGV`` once as one process (two devices, --out one) and once as two cooperating
+    processes (one device each, --out two); returns the two processes' results."""
+    one = subprocess.run(
+        [sys.executable, "-m", "pamjax.cli", *argv, "--out", str(tmp_path / "one")],
+        cwd=ROOT,
+        env=_env(devices=2),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert one.returncode == 0, one.stderr[-2000:]
+    p0, p1 = _launch([*argv, "--out", str(tmp_path / "two")], 2, timeout=timeout)
+    assert p0.returncode == 0 and p1.returncode == 0, (p0.stderr[-2000:], p1.stderr[-2000:])
+    return p0, p1
+
+
 @pytest.mark.parametrize(
     "kwargs, env, pattern",
     [
@@ -165,17 +182,7 @@ def test_two_process_sweep_equals_one_process(tmp_path):
         "--seed",
         "5",
     ]
-    one = subprocess.run(
-        [sys.executable, "-m", "pamjax.cli", *argv, "--out", str(tmp_path / "one")],
-        cwd=ROOT,
-        env=_env(devices=2),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert one.returncode == 0, one.stderr[-2000:]
-    p0, p1 = _launch([*argv, "--out", str(tmp_path / "two")], 2)
-    assert p0.returncode == 0 and p1.returncode == 0, (p0.stderr[-2000:], p1.stderr[-2000:])
+    p0, p1 = _one_and_two(argv, tmp_path)
     assert "process 1 of 2: done; process 0 writes" in p1.stderr
     assert "2 devices in all, 1 here" in p0.stderr
     assert (tmp_path / "one" / "samples.csv").read_bytes() == (tmp_path / "two" / "samples.csv").read_bytes()
@@ -209,17 +216,7 @@ def test_two_process_tune_validation_equals_one_process(tmp_path):
         "--seed",
         "2",
     ]
-    one = subprocess.run(
-        [sys.executable, "-m", "pamjax.cli", *argv, "--out", str(tmp_path / "one")],
-        cwd=ROOT,
-        env=_env(devices=2),
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert one.returncode == 0, one.stderr[-2000:]
-    p0, p1 = _launch([*argv, "--out", str(tmp_path / "two")], 2, timeout=900)
-    assert p0.returncode == 0 and p1.returncode == 0, (p0.stderr[-2000:], p1.stderr[-2000:])
+    p0, p1 = _one_and_two(argv, tmp_path)
     r1, r2 = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("one", "two"))
     assert r1["before"] == r2["before"] and r1["after"] == r2["after"]
     assert (tmp_path / "one" / "gains.json").read_text() == (tmp_path / "two" / "gains.json").read_text()
