@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 import time
 
-from pamjax.cli import use_all_cores
+from pamjax.distributed import use_all_cores
 
 use_all_cores()  # before JAX creates its backend, as the pamjax command does
 

@@ -429,18 +429,6 @@ def _setup_jax():
     return jax
 
 
-def use_all_cores() -> None:
-    """One XLA host device per core, unless the user's XLA_FLAGS already choose.
-
-    XLA's CPU backend runs one computation on one device with intra-op threading, which on this
-    model's small fused loops was slower on two cores than on one (BENCHMARKS.md); batches
-    sharded over one device per core run 3× faster. Must run before JAX creates its backend.
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
-
-
 def cmd_bench(args):
     out = out_dir(args)
     _setup_jax()
@@ -1478,6 +1466,8 @@ def main(argv=None) -> int:
     try:
         args = parser.parse_args(argv)
         _RUN.update(argv=list(sys.argv[1:] if argv is None else argv), args=args, started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        from .distributed import use_all_cores
+
         use_all_cores()
         import matplotlib
 

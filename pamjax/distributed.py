@@ -30,6 +30,18 @@ import os
 import numpy as np
 
 
+def use_all_cores() -> None:
+    """One XLA host device per core, unless the user's XLA_FLAGS already choose.
+
+    XLA's CPU backend runs one computation on one device with intra-op threading, which on this
+    model's small fused loops was slower on two cores than on one (BENCHMARKS.md); batches
+    sharded over one device per core run 3× faster. Must run before JAX creates its backend.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+
+
 class ClusterError(ValueError):
     """A bad cluster description, or the processes could not find each other."""
 
