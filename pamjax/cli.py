@@ -376,13 +376,14 @@ def is_writer(args) -> bool:
     return distributed.is_writer()
 
 
-def agree_to_start(args, check) -> None:
+def agree_to_start(args, check):
     """Run ``check()`` (the --out and --resume checks) on the writer and tell every process whether it
-    passed, so that a refusal by process 0 stops the others with a message instead of a hang."""
-    error = None
+    passed, so that a refusal by process 0 stops the others with a message instead of a hang.
+    Returns what ``check()`` returned on the writer, None on the other processes."""
+    error, result = None, None
     if is_writer(args):
         try:
-            check()
+            result = check()
         except UsageError as e:
             error = e
     if getattr(args, "cluster", None) is not None:
@@ -395,6 +396,7 @@ def agree_to_start(args, check) -> None:
             raise UsageError("process 0 refused to start (its reason is on its stderr); nothing was written")
     if error is not None:
         raise error
+    return result
 
 
 def not_the_writer(args) -> bool:
@@ -601,19 +603,16 @@ def cmd_reproduce(args):
 
 
 def cmd_sweep(args):
-    found = {}
-    agree_to_start(
+    out = agree_to_start(
         args,
-        lambda: found.update(
-            out=out_dir(
-                args,
-                ".partial/signature.json",
-                lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)",
-            )
+        lambda: out_dir(
+            args,
+            ".partial/signature.json",
+            lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)",
         ),
     )
     writer = is_writer(args)
-    out = found.get("out", Path(args.out or "."))
+    out = out or Path(args.out or ".")  # the other processes only name it in messages
     partial = out / ".partial"
     jax = _setup_jax()
     import csv
@@ -1003,20 +1002,17 @@ def rig_over_floats(overrides: dict) -> dict:
 
 def cmd_tune(args):
     ckpt_name = "checkpoint.pkl" if args.method == "cmaes" else "checkpoint.npz"  # CMA-ES pickles its strategy
-    found = {}
-    agree_to_start(
-        args, lambda: found.update(out=out_dir(args, ckpt_name, lambda _, marker: f"--resume: no checkpoint at {marker}"))
-    )
+    out = agree_to_start(args, lambda: out_dir(args, ckpt_name, lambda _, marker: f"--resume: no checkpoint at {marker}"))
     writer = is_writer(args)
     if not writer and args.resume:  # every process resumes from the same state: it must see the file
-        found["out"] = out_dir(
+        out = out_dir(
             args,
             ckpt_name,
             lambda _, marker: (
                 f"--resume: no checkpoint at {marker} on this host; with several processes the folder must be shared"
             ),
         )
-    out = found.get("out", Path(args.out or "."))
+    out = out or Path(args.out or ".")
     ckpt = out / ckpt_name
     jax = _setup_jax()
     import csv

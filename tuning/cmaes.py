@@ -30,7 +30,7 @@ import numpy as np
 from pamjax import progress as progress_mod
 from pamjax.plant import SimConfig
 
-from .tune import TuneSetup, batch_cost_fn, check_tunable, flat_gains, minibatch, unflatten
+from .tune import TuneSetup, batch_cost_fn, check_tunable, compile_cached, flat_gains, minibatch, unflatten
 
 EXACT = SimConfig(valve_mode="pwm")
 
@@ -40,19 +40,9 @@ def population_cost_fn(setup: TuneSetup, config: SimConfig):
     return jax.jit(jax.vmap(batch_cost_fn(setup, config), in_axes=(0, None, None)))
 
 
-_COMPILED: dict[tuple, tuple] = {}
-
-
 def compiled_population_cost(setup: TuneSetup, config: SimConfig, xs, rigs, keys):
     """(compiled :func:`population_cost_fn`, seconds it took; 0 when cached for this setup and shapes)."""
-    shapes = tuple((np.shape(a), str(np.asarray(a).dtype)) for a in jax.tree_util.tree_leaves((xs, rigs, keys)))
-    hit = _COMPILED.get((id(setup), config, shapes))
-    if hit is not None and hit[0] is setup:
-        return hit[1], 0.0
-    t0 = time.perf_counter()
-    compiled = population_cost_fn(setup, config).lower(xs, rigs, keys).compile()
-    _COMPILED[(id(setup), config, shapes)] = (setup, compiled)
-    return compiled, time.perf_counter() - t0
+    return compile_cached(setup, ("population", config), lambda: population_cost_fn(setup, config), xs, rigs, keys)
 
 
 def _shard_population(xs: np.ndarray):

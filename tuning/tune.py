@@ -232,19 +232,26 @@ def _load_checkpoint(path: Path, opt_state_template):
         return int(z["step"]), jnp.asarray(z["x"]), opt_state, [list(r) for r in z["history"]], jnp.asarray(z["key"])
 
 
-def compiled_value_and_grad(setup: TuneSetup, x, rigs, keys):
-    """(compiled (cost, gradient) function, seconds it took to compile; 0 when cached)."""
-    shapes = tuple((np.shape(a), str(np.asarray(a).dtype)) for a in jax.tree_util.tree_leaves((x, rigs, keys)))
-    hit = _COMPILED_CACHE.get((id(setup), shapes))
+_COMPILED_CACHE: dict[tuple, tuple] = {}
+
+
+def compile_cached(setup: TuneSetup, tag, make: Callable, *args):
+    """(``make()`` lowered and compiled for ``args``, seconds the compilation took), cached per
+    setup, ``tag`` and argument shapes (0 s when cached): resumed and repeated runs compile once,
+    and the optimisers compile ahead of their loops so that budgets count optimisation only."""
+    shapes = tuple((np.shape(a), str(np.asarray(a).dtype)) for a in jax.tree_util.tree_leaves(args))
+    hit = _COMPILED_CACHE.get((id(setup), tag, shapes))
     if hit is not None and hit[0] is setup:
         return hit[1], 0.0
     t0 = time.perf_counter()
-    compiled = value_and_grad_fn(setup).lower(x, rigs, keys).compile()
-    _COMPILED_CACHE[(id(setup), shapes)] = (setup, compiled)
+    compiled = make().lower(*args).compile()
+    _COMPILED_CACHE[(id(setup), tag, shapes)] = (setup, compiled)
     return compiled, time.perf_counter() - t0
 
 
-_COMPILED_CACHE: dict[tuple, tuple] = {}
+def compiled_value_and_grad(setup: TuneSetup, x, rigs, keys):
+    """(compiled (cost, gradient) function, seconds it took to compile; 0 when cached)."""
+    return compile_cached(setup, "value_and_grad", lambda: value_and_grad_fn(setup), x, rigs, keys)
 
 
 def tune(
