@@ -34,6 +34,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from pamjax import controllers, metrics, numpy_closed_loop, uncertainty
+from pamjax import progress as progress_mod
 from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
 from pamjax.reference import paper_sine
@@ -367,8 +368,14 @@ def flops_per_step(batch: int = 1024) -> dict:
 # ---- the run --------------------------------------------------------------------------------
 
 
-def run(out: Path, quick: bool = False, log=print) -> dict:
+def run(out: Path, quick: bool = False, log=print, progress: bool = False) -> dict:
+    """Measure everything in the plan (``quick``: :data:`QUICK`), write ``bench.json`` and ``bench.md``
+    into ``out``. ``progress``: a bar over the stages (rate, ETA), the stage lines printed above it."""
     plan = QUICK if quick else Plan()
+    stages = len(plan.batches) * (2 + len(plan.dtypes)) + 4
+    bar = progress_mod.bar(stages, "bench", "stages", enabled=progress)
+    if progress:
+        log = bar.write
     info = machine()
     log(f"machine: {info['cpu']}, {info['cores']} cores, devices {len(info['devices'])}, jax {info['jax']}")
     rows = []
@@ -377,9 +384,11 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
     numba_rate = {}
     for batch in plan.batches:
         numpy_rate[batch] = numpy_peer(batch, plan.numpy_steps)
+        bar.update(1)
         log(f"  numpy batch {batch:5d} float64: {numpy_rate[batch]:12.0f} steps/s")
     for batch in plan.batches:
         numba_rate[batch] = numba_peer(batch, plan, log)
+        bar.update(1)
     if numba_rate[plan.batches[0]] is None:
         log("  numba: not installed (pip install numba)")
     for dtype in plan.dtypes:
@@ -388,6 +397,7 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
                 rate = jax_throughput(batch, dtype, plan, log)
             else:  # x64 is process-wide: float32 runs in a child process with it off
                 rate = _float32_throughput(batch, quick, log)
+            bar.update(1)
             nb = numba_rate[batch]
             rows.append(
                 {
@@ -401,14 +411,19 @@ def run(out: Path, quick: bool = False, log=print) -> dict:
                 }
             )
     scipy_rate = scipy_peer(plan.scipy_steps)
+    bar.update(1)
     log(f"  scipy solve_ivp, one rollout: {scipy_rate:.1f} steps/s" if scipy_rate else "  scipy: not installed")
     single = single_rollout_s(plan)
+    bar.update(1)
     single_steps = int(round(plan.single_seconds / 5e-3))
     log(f"  one {plan.single_seconds:g} s rollout after compile: {1e3 * single:.0f} ms")
     log("compile time vs horizon:")
     compiles = compile_times(plan, log)
+    bar.update(1)
     log(f"gradient cost (batch {plan.grad_batch}, {plan.grad_seconds:g} s, smooth path):")
     grad = gradient_cost(plan, log)
+    bar.update(1)
+    bar.close()
     flops = flops_per_step()
     ref_rate = next(
         (r["jax_steps_per_s"] for r in rows if r["batch"] == 1024 and r["dtype"] == "float64"),

@@ -277,10 +277,12 @@ def run(
     sim_config=lambda c: c,
     log=print,
     progress: bool = False,
+    run: dict | None = None,
 ) -> str:
     """Run the four experiments, write metrics.json, report.md and the figures into ``out``.
 
-    ``progress``: a bar over the runs (with rate and ETA) instead of the line per run."""
+    ``progress``: a bar over the runs (with rate and ETA) instead of the line per run; ``run``:
+    how the command was made (:meth:`pamjax.provenance.Invocation.provenance`), kept in metrics.json."""
     rig = nominal_rig() if rig is None else rig
     duration = 6.0 if quick else 30.0
     dither_start = 3.0 if quick else 12.0
@@ -366,6 +368,7 @@ def run(
             "dither_length_s": DITHER_LEN_S,
             "wall_s": round(time.perf_counter() - t_all, 2),
         },
+        **({"run": run} if run is not None else {}),
     }
     with open(out / "metrics.json", "w") as fh:
         json.dump(metrics, fh, indent=2, allow_nan=False)

@@ -29,6 +29,8 @@ import os
 
 import numpy as np
 
+from .errors import InputError
+
 
 def use_all_cores() -> None:
     """One XLA host device per core, unless the user's XLA_FLAGS already choose.
@@ -42,7 +44,7 @@ def use_all_cores() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
-class ClusterError(ValueError):
+class ClusterError(InputError):
     """A bad cluster description, or the processes could not find each other."""
 
 
@@ -99,6 +101,10 @@ def from_flags_and_env(coordinator=None, num_processes=None, process_id=None, ti
     return Cluster(coordinator, num_processes, process_id, timeout)
 
 
+class JoinError(RuntimeError):
+    """The processes of a multi-process run could not start together (not the user's input: exit code 1)."""
+
+
 def initialize(cluster: Cluster) -> None:
     """Join the cluster; must run before JAX creates a backend (the ``pamjax`` command does)."""
     import sys
@@ -125,7 +131,7 @@ def initialize(cluster: Cluster) -> None:
         )
     except Exception as e:  # JAX raises XlaRuntimeError/RuntimeError/ValueError here
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ClusterError(
+        raise JoinError(
             f"process {cluster.process_id} of {cluster.num_processes} could not join the cluster at "
             f"{where} within {cluster.timeout} s (--dist-timeout): {first}"
         ) from None
@@ -166,3 +172,58 @@ def agree(values: np.ndarray) -> np.ndarray:
     from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.broadcast_one_to_all(np.asarray(values)))
+
+
+def join(cluster: Cluster | None) -> None:
+    """Join ``cluster`` (None: alone, nothing to do) and say on stderr how many devices there are."""
+    if cluster is None:
+        return
+    import sys
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    initialize(cluster)
+    print(
+        f"process {jax.process_index()} of {jax.process_count()}: {len(jax.devices())} devices in all, "
+        f"{jax.local_device_count()} here",
+        file=sys.stderr,
+    )
+
+
+def writes(cluster: Cluster | None) -> bool:
+    """False on the processes of a multi-process run other than 0: they compute but write nothing."""
+    return cluster is None or is_writer()
+
+
+def start_together(cluster: Cluster | None, check):
+    """Run ``check()`` (the output-folder and resume checks) on the writer and tell every process
+    whether it passed, so that a refusal by process 0 stops the others with a message instead of
+    a hang. Returns what ``check()`` returned on the writer, None on the other processes."""
+    from .errors import InputError, UsageError
+
+    error, result = None, None
+    if writes(cluster):
+        try:
+            result = check()
+        except InputError as e:
+            error = e
+    if cluster is not None:
+        ok = bool(agree(np.array([error is None]))[0])
+        if not ok and error is None:
+            raise UsageError("process 0 refused to start (its reason is on its stderr); nothing was written")
+    if error is not None:
+        raise error
+    return result
+
+
+def not_the_writer(cluster: Cluster | None, out) -> bool:
+    """On a process other than 0: say so on stderr and return True (the caller writes nothing)."""
+    if writes(cluster):
+        return False
+    import sys
+
+    import jax
+
+    print(f"process {jax.process_index()} of {jax.process_count()}: done; process 0 writes {out}", file=sys.stderr)
+    return True

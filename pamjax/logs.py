@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from .errors import InputError
+
 TRACE_COLUMNS = (
     ["t_s"]
     + [f"l{i}_m" for i in (1, 2, 3)]
@@ -21,7 +23,7 @@ TRACE_COLUMNS = (
 )
 
 
-class LogError(ValueError):
+class LogError(InputError):
     """A log file is malformed; the message names the file and line."""
 
 

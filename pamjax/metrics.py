@@ -9,7 +9,8 @@
 * ``valve_switches_per_s`` = valve open + close transitions per second (a period whose pulse
   exceeds t_on opens and closes one valve), summed over muscles
 * ``pressure_rmse_kpa`` = RMS of the pressure estimate error (observer controllers), else NaN
-* ``diverged``, ``diverged_time_s``
+* ``diverged``, ``diverged_time_s``, ``diverged_cause`` (an index into :data:`DIVERGENCE_CAUSES`;
+  :func:`to_json` writes its name)
 * :func:`tracking_cost` = (1/T)∫‖e‖² dt in deg², the objective of sweeps and tuning
 """
 
@@ -25,6 +26,9 @@ from .controllers.common import pressure_estimate
 from .params import Rig
 
 REVERSAL_BAND = 0.02
+# the order of pamjax.simulate's DIVERGED_* codes: none, a non-finite state, a pressure below
+# vacuum or above 1.5 p_s, |θ| past the posture limit
+DIVERGENCE_CAUSES = ("none", "nan", "pressure", "posture")
 FINAL_WINDOW_S = 2.0
 
 
@@ -72,13 +76,16 @@ def metrics(trace, rig: Rig, period: float) -> dict:
         "pressure_rmse_kpa": p_rmse,
         "diverged": trace.diverged,
         "diverged_time_s": trace.diverged_time,
+        "diverged_cause": trace.diverged_cause,
     }
 
 
 def to_json(m: dict) -> dict:
     """Plain-Python form for ``metrics.json``: lists for axes, ``None`` for NaN/inf/not applicable."""
 
-    def conv(v):
+    def conv(k, v):
+        if k == "diverged_cause":
+            return DIVERGENCE_CAUSES[int(v)]
         a = np.asarray(v)
         if a.dtype == bool:
             return bool(a) if a.ndim == 0 else a.tolist()
@@ -87,4 +94,4 @@ def to_json(m: dict) -> dict:
             return x if math.isfinite(x) else None
         return [float(x) if math.isfinite(float(x)) else None for x in a]
 
-    return {k: conv(v) for k, v in m.items()}
+    return {k: conv(k, v) for k, v in m.items()}

@@ -22,17 +22,20 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import tempfile
 from pathlib import Path
+
+from .errors import InputError
 
 MANIFEST = ".pamjax-outputs.json"
 # Resumable state of an interrupted run: pamjax's own even before a manifest exists.
 RUN_STATE = (".partial", "checkpoint.npz", ".checkpoint.npz.tmp.npz")
 
 
-class OutDirError(ValueError):
+class OutDirError(InputError):
     """An ``--out`` folder pamjax must not or cannot use (a usage error: exit code 2)."""
 
 
@@ -176,3 +179,21 @@ def staged_output(path: Path, keep=()):
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def json_clean(obj):
+    """``obj`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
+    if isinstance(obj, dict):
+        return {k: json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json(path: Path, obj) -> None:
+    """Indented JSON, non-finite floats as null."""
+    with open(path, "w") as fh:
+        json.dump(json_clean(obj), fh, indent=2, allow_nan=False)
+        fh.write("\n")

@@ -23,6 +23,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from .errors import InputError
+
 
 def _f(default: float, unit: str, lo: float, hi: float, origin: str, doc: str):
     """A float field with unit, allowed closed range [lo, hi], origin and a one-line meaning."""
@@ -308,7 +310,7 @@ def preset_rig(name: str) -> Rig:
 # --------------------------------------------------------------------------------------------
 
 
-class ParameterError(ValueError):
+class ParameterError(InputError):
     """A parameter path or value is invalid; the message names the field and the allowed range."""
 
 
@@ -441,6 +443,22 @@ def parameter_markdown(obj: Any = None) -> str:
             f"| `{r['path']}` | {r['value']:.6g} | {r['unit']} | [{r['lo']:g}, {r['hi']:g}] | {r['origin']} | {r['doc']} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def parameter_toml(obj: Any = None) -> str:
+    """Every parameter as a TOML ``--config`` file to edit: one table per group, each value with
+    its unit, range, origin and meaning as a comment (``pamjax params --format toml``)."""
+    groups: dict = {}
+    for r in parameter_rows(obj):
+        group, name = r["path"].split(".", 1)
+        groups.setdefault(group, []).append((name, r))
+    out = []
+    for group, rows in groups.items():
+        out.append(f"[{group}]")
+        for name, r in rows:
+            out.append(f"{name} = {float(r['value'])!r}  # {r['unit']}, [{r['lo']:g}, {r['hi']:g}], {r['origin']}: {r['doc']}")
+        out.append("")
+    return "\n".join(out) + "\n"
 
 
 def read_text_file(path: str, flag: str, kind: str) -> str:

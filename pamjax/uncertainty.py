@@ -37,6 +37,7 @@ from . import distributed, unmodelled
 from . import metrics as metrics_mod
 from . import progress as progress_mod
 from .distributions import RELATIVE, ParamSpec, draw, parse_entry, support
+from .errors import InputError
 from .metrics import tracking_cost
 from .params import ParameterError, Rig, check_path, field_specs, get_path, nominal_rig, read_text_file, set_path
 from .plant import SimConfig
@@ -285,8 +286,30 @@ def shard_batch(tree, devices: Sequence | None = None):
     return jax.device_put(jax.tree.map(np.asarray, tree), sharding)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A saved chunk or checkpoint cannot be read (corrupt, truncated, or another sweep's)."""
+
+
+def prepare_checkpoint(partial: Path, signature: str, resume: bool, out=None) -> None:
+    """The checkpoint folder of a sweep before it starts. With ``resume``: every saved chunk must
+    open and ``partial/signature.json`` must equal ``signature`` (:func:`checkpoint_signature`).
+    Without: an earlier sweep's checkpoint (pamjax's own state) is dropped and a new one begun;
+    the earlier outputs stay until the new ones are complete."""
+    import shutil
+
+    if resume:
+        check_chunks(partial)
+        if (partial / "signature.json").read_text(errors="replace") != signature:
+            raise CheckpointError(
+                f"--resume: {out or partial.parent} holds a different sweep (other --n, --chunk, --seed, set or settings)"
+            )
+        return
+    if partial.exists():
+        shutil.rmtree(partial)
+    from .outdir import make_dirs
+
+    make_dirs(partial)
+    (partial / "signature.json").write_text(signature)
 
 
 def check_chunks(checkpoint_dir) -> int:

@@ -29,6 +29,7 @@ import numpy as np
 
 from pamjax import progress as progress_mod
 from pamjax.plant import SimConfig
+from pamjax.uncertainty import CheckpointError
 
 from .tune import TuneSetup, batch_cost_fn, check_tunable, compile_cached, flat_gains, minibatch, unflatten
 
@@ -97,7 +98,7 @@ def tune_cmaes(
         with open(checkpoint, "rb") as fh:
             state = pickle.load(fh)
         if not np.array_equal(state["key"], np.asarray(key)):
-            raise ValueError("--resume: the checkpoint was made with another --seed")
+            raise CheckpointError("--resume: the checkpoint was made with another --seed")
         es, gen, history = state["es"], state["gen"], state["history"]
     else:
         opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize, "seed": seed + 1, "verbose": -9}
@@ -167,6 +168,6 @@ def checkpoint_settings(path: Path) -> dict:
         with open(path, "rb") as fh:
             return json.loads(pickle.load(fh)["settings"])
     except (OSError, EOFError, KeyError, ValueError, pickle.UnpicklingError) as e:
-        raise ValueError(
+        raise CheckpointError(
             f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume"
         ) from None

@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
+from pamjax.errors import InputError
+
 
 @dataclasses.dataclass(frozen=True)
 class ForceModel:
@@ -61,7 +63,7 @@ MODELS = {
 }
 
 
-class FitError(ValueError):
+class FitError(InputError):
     """The data cannot support the requested fit (too few points, singular problem)."""
 
 

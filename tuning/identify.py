@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pamjax import plant
+from pamjax.errors import InputError
 from pamjax.params import field_specs, get_path, set_path
 from pamjax.plant import PlantState, SimConfig
 
@@ -58,7 +59,7 @@ DETERMINED_REL_STDERR = 0.1  # a parameter is "determined" when its relative sta
 POOR_SINGULAR_RATIO = 1e-3  # a direction is "poorly determined" below this fraction of the largest singular value
 
 
-class IdentifyError(ValueError):
+class IdentifyError(InputError):
     """The log or the request cannot be used (the message names the problem)."""
 
 

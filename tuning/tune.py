@@ -38,6 +38,7 @@ from pamjax import distributed
 from pamjax import progress as progress_mod
 from pamjax import uncertainty as unc
 from pamjax.controllers import pressure_estimate
+from pamjax.errors import InputError
 from pamjax.metrics import metrics as rollout_metrics
 from pamjax.metrics import tracking_cost
 from pamjax.params import nominal_rig
@@ -59,15 +60,15 @@ class Objective:
 
     def __post_init__(self):
         if self.aggregate not in ("mean", "cvar", "softmax"):
-            raise ValueError(f"aggregate = {self.aggregate!r}; allowed: mean, cvar, softmax")
+            raise InputError(f"aggregate = {self.aggregate!r}; allowed: mean, cvar, softmax")
         if not 0 < self.alpha <= 1:
-            raise ValueError(f"alpha = {self.alpha} must lie in (0, 1]")
+            raise InputError(f"alpha = {self.alpha} must lie in (0, 1]")
         if not self.temperature > 0:
-            raise ValueError(f"temperature = {self.temperature} must be positive")
+            raise InputError(f"temperature = {self.temperature} must be positive")
         for name in ("w_tv", "w_pressure", "w_observer", "observer_limit_kpa"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} = {v}: a weight must be a finite number ≥ 0")
+                raise InputError(f"{name} = {v}: a weight must be a finite number ≥ 0")
 
 
 def rollout_cost(trace, rig, obj: Objective) -> jax.Array:
@@ -134,12 +135,12 @@ def check_tunable(gains, names):
             import difflib
 
             close = difflib.get_close_matches(n, sorted(fields), n=3)
-            raise ValueError(
+            raise InputError(
                 f"--tune: unknown gain {n!r}"
                 + (f"; did you mean {', '.join(close)}?" if close else f"; known: {', '.join(sorted(fields))}")
             )
         if np.any(np.asarray(getattr(gains, n)) <= 0):
-            raise ValueError(f"--tune: gain {n!r} must be positive to be tuned in log space")
+            raise InputError(f"--tune: gain {n!r} must be positive to be tuned in log space")
 
 
 def scenario_of(setup: TuneSetup, config: SimConfig) -> Scenario:
@@ -233,7 +234,7 @@ def checkpoint_settings(path: Path) -> dict:
                 z[k]
             return json.loads(str(z["settings"])) if "settings" in z.files else {}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
-        raise ValueError(
+        raise unc.CheckpointError(
             f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume"
         ) from None
 
@@ -350,7 +351,7 @@ def tune(
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
         start, x, opt_state, history, saved_key = _load_checkpoint(checkpoint, opt_state)
         if not np.array_equal(np.asarray(saved_key), np.asarray(key)):
-            raise ValueError("--resume: the checkpoint was made with another --seed")
+            raise unc.CheckpointError("--resume: the checkpoint was made with another --seed")
     t_compile = time.perf_counter()
     vg, _ = compiled_value_and_grad(setup, x, *minibatch(setup, key, start))
     sel = None

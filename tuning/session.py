@@ -1,0 +1,343 @@
+"""One tuning job from settings to report: what ``pamjax tune`` runs, as a library call.
+
+:class:`TuneOptions` holds every setting of a job and checks each on construction (the message
+names the flag and the allowed range); :func:`prepare` builds the problem (the controller, the
+uncertainty set around the base rig, :class:`tuning.tune.TuneSetup`, the settings a resumed run
+must match); :func:`run` optimises (gradient or CMA-ES), validates the start and the result on
+held-out rigs on the exact path, scores both on the paper's two trajectories and returns a
+:class:`TuneReport`, which :meth:`TuneReport.write` turns into the files of ``--out``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from pamjax import inputs
+from pamjax import uncertainty as unc
+from pamjax.errors import UsageError
+from pamjax.outdir import make_dirs, write_json
+from pamjax.plant import SimConfig
+from pamjax.simulate import n_periods
+
+from . import cmaes as CM
+from . import tune as T
+
+DEFAULT_STEPS = 50  # when neither a step count nor a time budget is given
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneOptions:
+    """Every setting of a tuning job (the ``pamjax tune`` flags of the same names)."""
+
+    method: str = "gradient"  # gradient | cmaes
+    tune: str = "k,kc,k2,k3,gamma2,gamma3"  # gains, comma-separated
+    controller: str = "poarc"
+    steps: int | None = None  # gradient steps or CMA-ES generations (default 50, or unlimited with budget_s)
+    budget_s: float | None = None  # seconds of optimisation, compilation not counted
+    popsize: int = 8
+    sigma0: float = 0.3
+    cmaes_path: str = "exact"
+    batch: int = 8
+    uncertainty: str = "default"
+    reference: str = "sine"
+    duration: float = 10.0
+    lr: float = 0.05
+    schedule: str = "constant"
+    box: float = 10.0
+    mode: str = "reverse"
+    window: float | None = None
+    aggregate: str = "mean"
+    alpha: float = 0.2
+    w_tv: float = 1e-4
+    validate: int = 16
+    checkpoint_every: int = 5
+    select_every: int | None = None  # default 5 (gradient), 0 (CMA-ES)
+    check_grad: bool = False
+    no_paper_check: bool = False
+    seed: int = 0
+
+    @classmethod
+    def from_namespace(cls, ns) -> TuneOptions:
+        """From any object with attributes of these names (an argparse namespace)."""
+        return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)})
+
+    def __post_init__(self):
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: defaults filled once)
+        inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
+        if self.steps is None and self.budget_s is None:
+            put("steps", DEFAULT_STEPS)
+        given_select = self.select_every is not None
+        if self.select_every is None:
+            put("select_every", 0 if self.method == "cmaes" else 5)
+        for flag, v, lo in (("--steps", self.steps, 1), ("--batch", self.batch, 1), ("--validate", self.validate, 1)):
+            inputs.at_least(flag, v, lo)
+        inputs.at_least("--popsize", self.popsize, 2)
+        inputs.positive("--sigma0", self.sigma0, "a positive step in log-gain units")
+        if self.method == "cmaes":
+            for flag, given in (
+                ("--check-grad", self.check_grad),
+                ("--select-every", given_select),
+                ("--window", self.window is not None),
+            ):
+                if given:
+                    raise UsageError(f"{flag}: a gradient option; --method cmaes does not use gradients")
+            try:
+                import cma  # noqa: F401
+            except ImportError:
+                raise UsageError("--method cmaes needs the cma package: pip install cma (or pip install -e '.[cmaes]')") from None
+        if self.schedule == "cosine" and self.steps is None:
+            raise UsageError("--schedule cosine needs --steps (its decay is spread over them)")
+        inputs.positive("--lr", self.lr)
+        inputs.at_least("--checkpoint-every", self.checkpoint_every, 1, " step")
+        if self.select_every < 0:
+            raise UsageError(f"--select-every {self.select_every}: must be 0 (off) or a number of steps")
+        if not (self.box > 1 and math.isfinite(self.box)):
+            raise UsageError(f"--box {self.box}: must be a finite factor above 1 (gains stay within [g0/box, g0·box])")
+        if not (self.w_tv >= 0 and math.isfinite(self.w_tv)):
+            raise UsageError(f"--w-tv {self.w_tv}: a weight must be a finite number ≥ 0")
+        inputs.check_duration(self.duration)
+        if self.window is not None and not (0 < self.window <= self.duration):
+            raise UsageError(f"--window {self.window}: must lie in (0, --duration = {self.duration:g}] s")
+
+    @property
+    def checkpoint_name(self) -> str:
+        return "checkpoint.pkl" if self.method == "cmaes" else "checkpoint.npz"  # CMA-ES pickles its strategy
+
+    @property
+    def names(self) -> tuple:
+        return inputs.names(self.tune, "--tune", "gain", "gain names")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneProblem:
+    """What :func:`prepare` built: the setup, the starting gains, the exact-path config, and the
+    ``settings`` a checkpoint records (a resumed run must match them all)."""
+
+    options: TuneOptions
+    setup: T.TuneSetup
+    gains: object
+    names: tuple
+    exact: SimConfig
+    settings: dict
+
+    def header(self) -> str:
+        o = self.options
+        length = " and ".join(([f"{o.steps} steps"] if o.steps else []) + ([f"{o.budget_s:g} s"] if o.budget_s else []))
+        how = f"CMA-ES, population {o.popsize}, {o.cmaes_path} path" if o.method == "cmaes" else f"gradient, {o.mode} mode"
+        return f"tuning {', '.join(self.names)} of {o.controller}: {length} × {o.batch} rigs × {o.duration:g} s ({how})"
+
+
+def prepare(options: TuneOptions, base, overrides: inputs.Overrides) -> TuneProblem:
+    """The tuning problem around ``base`` (a rig) with ``overrides`` (gains and sim settings used here)."""
+    o = options
+    uset = unc.load_set(o.uncertainty).free_on(base)[0]
+    objective = T.Objective(aggregate=o.aggregate, alpha=o.alpha, w_tv=o.w_tv)
+    exact = inputs.sim_config(SimConfig(valve_mode="pwm"), overrides.sim)
+    ctrl, gains = inputs.controller_and_gains(
+        o.controller, n_periods(o.duration, exact), exact.control_period, None, overrides.gains
+    )
+    names = o.names
+    T.check_tunable(gains, names)
+    window = 0 if o.window is None else n_periods(o.window, exact)
+    setup = T.TuneSetup(
+        ctrl,
+        gains,
+        names,
+        uset,
+        inputs.reference(o.reference),
+        o.duration,
+        batch=o.batch,
+        objective=objective,
+        mode=o.mode,
+        base_rig=base,
+        grad_config=dataclasses.replace(exact, valve_mode="average", smooth=True, gradient_window=window),
+    )
+    settings = {
+        "method": o.method,
+        **({"popsize": o.popsize, "sigma0": o.sigma0, "cmaes_path": o.cmaes_path} if o.method == "cmaes" else {}),
+        "seed": o.seed,
+        "controller": o.controller,
+        "tune": list(names),
+        "batch": o.batch,
+        "duration": o.duration,
+        "lr": o.lr,
+        "schedule": o.schedule,
+        "box": o.box,
+        "mode": o.mode,
+        "window": o.window,
+        "aggregate": o.aggregate,
+        "alpha": o.alpha,
+        "w_tv": o.w_tv,
+        "select_every": o.select_every,
+        "uncertainty": repr(uset),
+        "reference": o.reference,
+        "overrides": repr(sorted(overrides.all.items())),
+        **({"steps": o.steps} if o.schedule == "cosine" else {}),  # the cosine schedule depends on it
+    }
+    return TuneProblem(o, setup, gains, names, exact, settings)
+
+
+def prepare_checkpoint(problem: TuneProblem, checkpoint: Path, resume: bool) -> None:
+    """With ``resume``: the checkpoint must exist and match every setting. Without: an old one is removed."""
+    if resume:
+        saved = (CM.checkpoint_settings if problem.options.method == "cmaes" else T.checkpoint_settings)(checkpoint)
+        now = problem.settings
+        differ = sorted(k for k in set(saved) | set(now) if saved.get(k) != json.loads(json.dumps(now.get(k))))
+        if differ:
+            shown = "; ".join(f"{k}: {saved.get(k)!r} there, {now.get(k)!r} now" for k in differ[:2])
+            raise UsageError(f"--resume: {checkpoint} was made with other settings ({', '.join(differ)}): {shown}")
+    elif checkpoint.exists():  # a fresh run: the old checkpoint (pamjax's own) would be resumed by nobody
+        checkpoint.unlink()
+    make_dirs(checkpoint.parent)
+
+
+def _strip(v: dict) -> dict:
+    return {k: val for k, val in v.items() if k != "costs"}
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneReport:
+    """A finished tuning job: the tuned ``gains`` (the full gains pytree), ``report`` (what
+    ``report.json`` holds: before/after held-out numbers, their breakdown, rollouts, times, the
+    paper trajectories), the optimiser ``history`` rows (step, cost, |∇|, log-gains…, selection
+    cost), the held-out costs ``before_costs``/``after_costs`` and the gradient check rows."""
+
+    gains: object
+    report: dict
+    history: list
+    flat_names: tuple
+    before_costs: np.ndarray
+    after_costs: np.ndarray
+    grad_check: list | None = None
+
+    @property
+    def improvement(self) -> float | None:
+        return self.report["improvement"]
+
+    def write(self, folder: Path, run: dict | None = None) -> list[str]:
+        """``gains.json``, ``report.json`` (with ``run``), ``history.csv``, ``tuning.png`` (and ``grad_check.json``)."""
+        from pamjax.plotting import plot_tuning
+
+        write_json(folder / "gains.json", T.gains_to_json(self.gains))
+        write_json(folder / "report.json", {**self.report, **({"run": run} if run is not None else {})})
+        if self.grad_check is not None:
+            write_json(folder / "grad_check.json", self.grad_check)
+        with open(folder / "history.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["step", "cost", "grad_norm", *self.flat_names, "selection_cost"])
+            for h in self.history:
+                w.writerow(
+                    [
+                        int(h[0]),
+                        repr(float(h[1])),
+                        repr(float(h[2])),
+                        *(repr(float(np.exp(v))) for v in h[3:-1]),
+                        repr(float(h[-1])),
+                    ]
+                )
+        plot_tuning(folder, self.history, self.before_costs, self.after_costs)
+        return ["gains.json", "history.csv", "report.json", "tuning.png"]
+
+    def line(self) -> str:
+        b, a = self.report["before"]["cost"], self.report["after"]["cost"]
+        return f"held-out exact-path mean cost {b:.5g} → {a:.5g} ({100 * (self.improvement or 0):+.1f} % lower)"
+
+
+def run(
+    problem: TuneProblem,
+    *,
+    checkpoint: Path | None = None,
+    resume: bool = False,
+    progress: bool | None = None,
+    write_checkpoint: bool = True,
+    log=print,
+) -> TuneReport:
+    """Optimise, then validate the start and the result on ``options.validate`` held-out rigs
+    (exact path, a key the optimiser never uses) and, unless ``no_paper_check``, on the paper's
+    step and sinusoid (30 s, nominal rig)."""
+    o, setup, gains, names = problem.options, problem.setup, problem.gains, problem.names
+    key = jax.random.PRNGKey(o.seed)
+    rows = None
+    if o.check_grad:
+        # adaptation rates barely move the cost: a larger step lifts their difference above rounding
+        steps = [1e-2 if n.startswith("gamma") else 3e-4 for n in names for _ in range(np.asarray(getattr(gains, n)).size)]
+        rows = T.check_gradient(setup, np.log(T.flat_gains(gains, names)), key, rel=steps)
+        for r in rows:
+            log(
+                f"coordinate {r['index']}: autodiff {r['autodiff']:+.6e}  finite difference {r['finite_difference']:+.6e}"
+                f"  rel. error {r['rel_error']:.2e}"
+            )
+    common = dict(
+        key=key,
+        steps=o.steps,
+        budget_s=o.budget_s,
+        box=o.box,
+        checkpoint=checkpoint,
+        checkpoint_every=o.checkpoint_every,
+        resume=resume,
+        settings=problem.settings,
+        progress=progress,
+        write_checkpoint=write_checkpoint,
+    )
+    if o.method == "cmaes":
+        res = CM.tune_cmaes(setup, popsize=o.popsize, sigma0=o.sigma0, exact=o.cmaes_path == "exact", seed=o.seed, **common)
+    else:
+        res = T.tune(setup, lr=o.lr, schedule=o.schedule, select_every=o.select_every, select_batch=o.batch, **common)
+    exact = problem.exact
+    val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
+    before = T.validate(setup, gains, key=val_key, n=o.validate, config=exact)
+    after = T.validate(setup, res["gains"], key=val_key, n=o.validate, config=exact)
+    from pamjax.reference import paper_sine, paper_step
+
+    paper = {}
+    for rname, ref in () if o.no_paper_check else (("step", paper_step()), ("sine", paper_sine())):
+        s2 = dataclasses.replace(setup, reference=ref, duration=30.0)
+        paper[rname] = {
+            "before": _strip(T.validate(s2, gains, key=val_key, n=1, config=exact, nominal=True)),
+            "after": _strip(T.validate(s2, res["gains"], key=val_key, n=1, config=exact, nominal=True)),
+        }
+    w_tv = setup.objective.w_tv
+    n_rollouts = res.get("n_rollouts")
+    if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
+        scored = len([h for h in res["history"] if math.isfinite(h[-1])]) + 2
+        n_rollouts = len(res["history"]) * o.batch + scored * o.batch * bool(o.select_every)
+    report = {
+        "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
+        "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
+        "improvement": 1 - after["cost_mean"] / before["cost_mean"] if before["cost_mean"] > 0 else None,
+        # why the objective moved: its tracking part and its chattering part (default objective)
+        "breakdown": {
+            when: {
+                "tracking_and_pressure": v["cost_mean"] - w_tv * v["u_tv_per_s_mean"],
+                "chattering_penalty": w_tv * v["u_tv_per_s_mean"],
+            }
+            for when, v in (("before", before), ("after", after))
+        },
+        "n_rollouts": n_rollouts,
+        "method": o.method,
+        "optimisation_s": res["times"][-1] if res["times"] else 0.0,  # this run's steps, compilation excluded
+        "compile_s": res["compile_s"],
+        "steps_done": res["steps_done"],
+        "validation": {"n": o.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
+        "paper_trajectories": paper,
+        "selected_step": res["selected_step"],
+        "selected": res["selected"],
+        "tuned": list(names),
+        "mode": o.mode,
+        "gradient_window_s": o.window,
+        "aggregate": o.aggregate,
+        "box_factor": o.box,
+    }
+    flat_names = tuple(
+        f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n
+        for n in names
+        for i in range(np.asarray(getattr(gains, n)).size)
+    )
+    return TuneReport(res["gains"], report, res["history"], flat_names, before["costs"], after["costs"], rows)
