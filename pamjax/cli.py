@@ -178,7 +178,7 @@ def cmd_fit(args, inv: Invocation):
     over = inv.overrides
     over.only_rig(f"fit {args.kind}")
     base = I.rig(args.rig, over.rig)
-    common = dict(columns=args.columns)
+    common = dict(columns=args.columns, progress=_progress(args))
     if args.kind == "force":
         report = jobs.force_fit(
             args.log, base, model=args.model, diameter=args.nominal_diameter, nominal_length=args.nominal_length,
@@ -192,38 +192,30 @@ def cmd_fit(args, inv: Invocation):
     else:
         report = jobs.rig_fit(
             args.log, base, free=args.free, window=args.window, validate=args.validate, valve_mode=args.valve_mode,
-            loss=args.loss, seed=args.seed, progress=_progress(args), **common,
+            loss=args.loss, seed=args.seed, **common,
         )  # fmt: skip
     with staged(out, inv) as tmp:
         names = report.write(tmp, inv.provenance())
     print(*report.lines, sep="\n")
     print(f"wrote {out}/{', '.join(names)}" + (f" ({report.result['seconds']:.0f} s)" if "seconds" in report.result else ""))
-    problems = report.problems()
-    if not problems:
-        return 0
-    _say(
-        f"pamjax: warning: fit not trustworthy: {'; '.join(problems)}. Check the log's units and columns"
-        + ("" if args.allow_unconverged else "; outputs written, exit code 3 (--allow-unconverged accepts them)")
-    )
-    return 0 if args.allow_unconverged else 3
+    code, warning = report.verdict(args.allow_unconverged)
+    if warning:
+        _say(warning)
+    return code
 
 
 def cmd_tune(args, inv: Invocation):
+    from tuning import session
+
     from . import distributed as D
 
     cluster = args.cluster
-    from tuning import session
-
     options = session.TuneOptions.from_namespace(args)
     name = options.checkpoint_name
     missing = lambda _, marker: f"--resume: no checkpoint at {marker}"  # noqa: E731
     out = D.start_together(cluster, lambda: _out(args, name, missing))
     if not D.writes(cluster) and args.resume:  # every process resumes from the same state: it must see the file
-        out = _out(
-            args,
-            name,
-            lambda _, m: f"--resume: no checkpoint at {m} on this host; with several processes the folder must be shared",
-        )
+        out = _out(args, name, lambda _, m: f"--resume: no checkpoint at {m} on this host (the folder must be shared)")
     out = out or Path(args.out or ".")
     _jax()
     problem = session.prepare(options, I.rig(args.rig, inv.overrides.rig), inv.overrides)

@@ -231,5 +231,6 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="small batches and horizons: the same protocol as a smoke test (about 4 min, mostly compilation)",
     )
+    b.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     b.set_defaults(handler="bench")
     return parser

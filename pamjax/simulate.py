@@ -113,12 +113,11 @@ def n_periods(duration: float, config: SimConfig) -> int:
     return max(1, int(round(duration / config.control_period)))
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config", "steps"))
-def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: Rig, reference, key, p_init):
-    period = config.control_period
+def _start(controller, config: SimConfig, gains, rig: Rig, model: Rig, reference, key, p_init) -> _Carry:
+    """The loop's state before period 0: rest at equilibrium, the first samples, the controller's init."""
     dtype = jnp.asarray(p_init).dtype
     x0 = initial_state(rig, p_init, reference.posture(jnp.zeros((), dtype)), config)
-    key_init, key_run = jax.random.split(key)
+    key_init, _ = jax.random.split(key)
     k_a, k_p = jax.random.split(key_init)
     t0 = jnp.zeros((), dtype)
     theta0 = sensor_model.measure_angles(_sensed(x0.theta, rig, config), t0, k_a, rig.sensors)
@@ -131,6 +130,17 @@ def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: 
         diverged_time=jnp.full((), jnp.inf, dtype),
         cause=jnp.zeros((), jnp.int32),
     )
+    return carry
+
+
+def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, model: Rig, reference, key):
+    """Periods ``ks`` (consecutive indices) from ``carry``: the new carry and their trace rows.
+
+    Running all periods at once or in consecutive pieces gives the same numbers: each period's
+    noise comes from ``fold_in(key, k)`` and its time from k."""
+    period = config.control_period
+    dtype = carry.diverged_time.dtype
+    _, key_run = jax.random.split(key)
 
     def one_period(c: _Carry, k):
         if config.gradient_window:
@@ -173,8 +183,8 @@ def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: 
     def chunk(c, ks):
         return jax.lax.scan(jax.checkpoint(one_period), c, ks)
 
+    steps = ks.shape[0]
     n_chunks, rest = divmod(steps, config.chunk)
-    ks = jnp.arange(steps)
     pieces = []
     if n_chunks:
         carry, out = jax.lax.scan(chunk, carry, ks[: n_chunks * config.chunk].reshape(n_chunks, config.chunk))
@@ -183,7 +193,18 @@ def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: 
         carry, out = chunk(carry, ks[n_chunks * config.chunk :])
         pieces.append(out)
     out = jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *pieces) if len(pieces) > 1 else pieces[0]
-    return Trace(**out, diverged=carry.diverged, diverged_time=carry.diverged_time, diverged_cause=carry.cause)
+    return carry, out
+
+
+def _trace(carry: _Carry, rows) -> Trace:
+    return Trace(**rows, diverged=carry.diverged, diverged_time=carry.diverged_time, diverged_cause=carry.cause)
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config", "steps"))
+def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: Rig, reference, key, p_init):
+    carry = _start(controller, config, gains, rig, model, reference, key, p_init)
+    carry, rows = _advance(controller, config, carry, jnp.arange(steps), gains, rig, model, reference, key)
+    return _trace(carry, rows)
 
 
 def simulate(
@@ -244,6 +265,28 @@ class Scenario:
         from .params import nominal_rig
 
         return nominal_rig() if self.base is None else self.base
+
+    def _parts(self, rig: Rig, gains):
+        config = unmodelled.config_for(rig, self.config)
+        p_init = jnp.full(3, 3e5, jnp.result_type(float))
+        return _configure(self.controller, config), config, self.gains if gains is None else gains, self.model_for(rig), p_init
+
+    def start(self, rig: Rig, key, gains=None):
+        """The closed loop's state before period 0 (for a rollout run in pieces: :meth:`advance`)."""
+        ctrl, config, gains, model, p_init = self._parts(rig, gains)
+        return _start(ctrl, config, gains, rig, model, self.reference, key, p_init)
+
+    def advance(self, carry, ks, rig: Rig, key, gains=None):
+        """Periods ``ks`` (consecutive indices) from ``carry``: (new carry, trace rows). Pieces run
+        one after another give the numbers of one :meth:`rollout` (tested); :meth:`finish` joins them."""
+        ctrl, config, gains, model, _ = self._parts(rig, gains)
+        return _advance(ctrl, config, carry, ks, gains, rig, model, self.reference, key)
+
+    @staticmethod
+    def finish(carry, pieces) -> Trace:
+        """The :class:`Trace` of the pieces' rows (in order) and the final carry."""
+        rows = jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *pieces) if len(pieces) > 1 else pieces[0]
+        return _trace(carry, rows)
 
     def rollout(self, rig: Rig, key, gains=None) -> Trace:
         """The closed loop on plant ``rig`` with sensor-noise ``key`` (and ``gains`` instead of the scenario's)."""

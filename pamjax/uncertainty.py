@@ -179,6 +179,7 @@ def sweep(
     base: Rig | None = None,
     progress: bool | None = None,
     checkpoint_dir=None,
+    segments: int | None = None,
 ) -> dict:
     """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample.
 
@@ -190,6 +191,11 @@ def sweep(
     there are loaded instead of recomputed, so an interrupted sweep resumes to the same numbers
     (every sample's draws and noise depend only on the key and its index). The caller makes sure
     the folder belongs to the same sweep (:func:`checkpoint_signature`).
+
+    ``segments``: each chunk's rollouts run in this many consecutive pieces of the horizon (the
+    largest divisor of the period count not above it), so the progress bar moves per rollout-
+    fraction even when one chunk holds every sample; the numbers are the same (tested). Default:
+    10 when the bar is drawn, else 1 (one compiled call per chunk, the least compilation).
     """
     if n < 1:
         raise ValueError(f"n = {n} must be at least 1")
@@ -206,13 +212,29 @@ def sweep(
 
     scenario = Scenario(controller, gains, reference, duration, config, base, uset.mismatch)
 
-    def one(rig, idx):
-        tr = scenario.rollout(rig, jax.random.fold_in(key_noise, idx))
+    def measure(tr, rig):
         return {**metrics_mod.metrics(tr, rig, period), "cost_deg2": tracking_cost(tr)}
+
+    def one(rig, idx):
+        return measure(scenario.rollout(rig, jax.random.fold_in(key_noise, idx)), rig)
 
     out: list[dict] = []
     computed = 0
     progress = progress_mod.wanted() if progress is None else progress
+    steps = n_periods(duration, config)
+    wanted = (10 if progress else 1) if segments is None else max(1, int(segments))
+    pieces = next(d for d in range(min(wanted, steps), 0, -1) if steps % d == 0)
+    length = steps // pieces
+
+    def begin(rig, idx):
+        return scenario.start(rig, jax.random.fold_in(key_noise, idx))
+
+    def cont(carry, rig, idx, k0):
+        return scenario.advance(carry, k0 + jnp.arange(length), rig, jax.random.fold_in(key_noise, idx))
+
+    def finish(carry, rows, rig):
+        return measure(Scenario.finish(carry, rows), rig)
+
     starts = range(0, n, chunk)
     path = lambda start: None if checkpoint_dir is None else Path(checkpoint_dir) / f"chunk-{start:08d}.npz"
     # with several processes, process 0's checkpoint decides which chunks are skipped everywhere
@@ -231,9 +253,21 @@ def sweep(
     if todo:
         if progress:
             print("sweep: compiling the batched rollout ...", file=sys.stderr, flush=True)
-        run = jax.jit(jax.vmap(one)).lower(*inputs(todo[0])).compile()
+        if pieces == 1:
+            run = jax.jit(jax.vmap(one)).lower(*inputs(todo[0])).compile()
+        else:  # the horizon in pieces: start, advance (compiled once for every piece), measure
+            # every input and output is batch-sharded (the piece's first period too), so the
+            # compiled pieces accept each other's outputs
+            rigs0, idx0 = inputs(todo[0])
+            sharded = dict(in_shardings=sharding, out_shardings=sharding)
+            run_begin = jax.jit(jax.vmap(begin), **sharded).lower(rigs0, idx0).compile()
+            carry0 = run_begin(rigs0, idx0)
+            run_cont = jax.jit(jax.vmap(cont), **sharded).lower(carry0, rigs0, idx0, idx0).compile()
+            rows0 = run_cont(carry0, rigs0, idx0, idx0)[1]
+            run_finish = jax.jit(jax.vmap(finish), **sharded).lower(carry0, [rows0] * pieces, rigs0).compile()
+            del carry0, rows0
     compile_s = time.perf_counter() - t0
-    # one compiled call per chunk: the bar moves per chunk (a smaller --chunk moves it more often)
+    # the bar moves per chunk, or per piece of the horizon within a chunk when the rollouts run in pieces
     bar = progress_mod.bar(n, "sweep", "rollouts", enabled=progress)
     t0 = time.perf_counter()
     for start, skipped in zip(starts, skip):
@@ -247,7 +281,20 @@ def sweep(
                 out.append(None)
             bar.update(stop - start)
             continue
-        res = run(*inputs(start))
+        if pieces == 1:
+            res = run(*inputs(start))
+            bar.update(stop - start)
+        else:
+            rigs_c, idx_c = inputs(start)
+            carry, rows, shown = run_begin(rigs_c, idx_c), [], 0
+            for j in range(pieces):
+                carry, r = run_cont(carry, rigs_c, idx_c, jax.device_put(np.full(chunk, j * length), sharding))
+                rows.append(r)
+                jax.block_until_ready(carry.diverged)  # the bar shows finished work, not dispatched work
+                done = round((j + 1) * (stop - start) / pieces)
+                bar.update(done - shown)
+                shown = done
+            res = run_finish(carry, rows, rigs_c)
         res = jax.tree.map(lambda x: x[: stop - start], distributed.gather(res))
         out.append(res)
         computed += stop - start
@@ -255,7 +302,6 @@ def sweep(
             tmp = saved.with_name(saved.stem + ".tmp.npz")
             np.savez(tmp, **res)
             os.replace(tmp, saved)
-        bar.update(stop - start)
     bar.close()
     seconds = time.perf_counter() - t0
     merged = None if any(o is None for o in out) else {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}
@@ -265,7 +311,7 @@ def sweep(
         "seconds": seconds,
         "compile_s": compile_s,
         "rollouts_per_s": computed / seconds if computed else float("nan"),
-        "steps": n_periods(duration, config),
+        "steps": steps,
         "computed": computed,
     }
 

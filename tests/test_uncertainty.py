@@ -212,3 +212,17 @@ def test_interrupted_sweep_resumes_to_the_same_numbers(key, tmp_path):
     assert resumed["computed"] == 3
     for name in ("cost_deg2", "L2_deg", "diverged"):
         np.testing.assert_array_equal(resumed["metrics"][name], full["metrics"][name])
+
+
+def test_a_sweep_run_in_pieces_of_the_horizon_gives_the_same_numbers(key):
+    """The progress bar's pieces (start, advance × k, measure) change nothing: same metrics as one call."""
+    whole = _small_sweep(key, n=5, chunk=4, duration=0.3)
+    kw = dict(n=5, key=key, duration=0.3, chunk=4, progress=False)
+    uset = _set(
+        {"path": "body.mass", "dist": "uniform_rel", "rel": 0.3}, {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2}
+    )
+    pieces = unc.sweep(PID, pj.default_pid_gains(), uset, STEP, segments=4, **kw)
+    for k in ("cost_deg2", "L2_deg", "eM_deg", "u_tv_per_s", "diverged", "diverged_time_s"):
+        np.testing.assert_allclose(
+            np.asarray(pieces["metrics"][k], float), np.asarray(whole["metrics"][k], float), rtol=1e-12, err_msg=k
+        )

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
+from pamjax import progress as progress_mod
 from pamjax.errors import InputError
 
 
@@ -79,17 +80,27 @@ def at_bounds(names, x, lower, upper, rtol: float = 1e-6) -> list[str]:
 LSQ_TOL = 1e-10  # ftol, xtol and gtol of least_squares: far below the data's noise, reached in ~10 iterations
 
 
-def solve_least_squares(residual, jacobian, x0, lower, upper, *, huber: float | None = None, max_nfev: int | None = None):
+def solve_least_squares(
+    residual, jacobian, x0, lower, upper, *, huber: float | None = None, max_nfev: int | None = None, on_jacobian=None
+):
     """``scipy.optimize.least_squares`` (trf, bounds) on JAX callables; returns (x, J at x, converged).
 
     ``residual``, ``jacobian``: jitted functions of x (JAX arrays in, JAX arrays out); J is the
     Jacobian of the plain residual (the standard errors weight it themselves). ``converged`` is
     scipy's success by one of its tolerances, not by running out of evaluations.
+    ``on_jacobian``: called with no argument after each Jacobian (one per solver iteration), for progress.
     """
+
+    def jac(x):
+        out = np.asarray(jacobian(jnp.asarray(x)))
+        if on_jacobian is not None:
+            on_jacobian()
+        return out
+
     sol = least_squares(
         lambda x: np.asarray(residual(jnp.asarray(x))),
         np.clip(np.asarray(x0, float), lower, upper),
-        jac=lambda x: np.asarray(jacobian(jnp.asarray(x))),
+        jac=jac,
         bounds=(np.asarray(lower, float), np.asarray(upper, float)),
         method="trf",
         x_scale="jac",
@@ -118,9 +129,20 @@ def _force_functions(model: str):
 
 
 def fit_force(
-    eps, p, force, *, model: str = "tondu", diameter: float = 0.04, huber: float | None = None, folds: int = 5, seed: int = 0
+    eps,
+    p,
+    force,
+    *,
+    model: str = "tondu",
+    diameter: float = 0.04,
+    huber: float | None = None,
+    folds: int = 5,
+    seed: int = 0,
+    progress: bool = False,
 ) -> dict:
-    """Fit ``model`` to the data; returns the ``fit.json`` dictionary plus arrays for plots."""
+    """Fit ``model`` to the data; returns the ``fit.json`` dictionary plus arrays for plots.
+    ``progress``: a bar over the fits (the whole data, then each fold of the held-out score)."""
+
     m = MODELS[model]
     eps, p, force = (jnp.asarray(np.asarray(a, float)) for a in (eps, p, force))
     n, k = int(eps.size), len(m.names)
@@ -143,7 +165,10 @@ def fit_force(
         return x, jm, w, ok
 
     idx_all = np.arange(n)
+    n_folds = max(2, min(folds, n))
+    bar = progress_mod.bar(1 + n_folds, "fit force", "fits", enabled=progress)
     x, jm, w, ok = solve(idx_all)
+    bar.update(1)
     r = np.asarray(m.predict(x, eps, p, diameter) - force)
     wv = np.ones(n) if w is None else np.asarray(w)
     jw = np.asarray(jm) * wv[:, None]
@@ -160,15 +185,17 @@ def fit_force(
 
     # k-fold held-out RMS with a seeded split
     rng = np.random.default_rng(seed)
-    fold_of = rng.permutation(n) % max(2, min(folds, n))
+    fold_of = rng.permutation(n) % n_folds
     held = np.empty(n)
     for fidx in range(int(fold_of.max()) + 1):
         test, train = idx_all[fold_of == fidx], idx_all[fold_of != fidx]
         if train.size <= k:
             raise FitError(f"{folds}-fold cross-validation leaves {train.size} training points for {k} parameters")
         xf, *_ = solve(train)
+        bar.update(1)
         held[test] = np.asarray(m.predict(xf, eps[test], p[test], diameter) - force[test])
 
+    bar.close()
     return {
         "model": model,
         "params": dict(zip(m.names, map(float, x))),
@@ -329,7 +356,14 @@ def _windows(log, segment: int):
 
 
 def fit_volume(
-    log: dict, base, *, free=VOLUME_DEFAULT, segment: int = 20, valve_mode: str = "pwm", holdout_every: int = 5
+    log: dict,
+    base,
+    *,
+    free=VOLUME_DEFAULT,
+    segment: int = 20,
+    valve_mode: str = "pwm",
+    holdout_every: int = 5,
+    progress: bool = False,
 ) -> dict:
     """Fit the volume curve (and optionally conductance, λa) by multiple shooting of Eq. (5).
 
@@ -390,7 +424,15 @@ def fit_volume(
     z0 = np.concatenate([np.array([float(get_path(base, f)) for f in free]) / scale, np.asarray(pt[:, 0]) / 1e3])
     # the Jacobian is exact and built blockwise above (scipy's jac_sparsity only serves its finite
     # differences); a few hundred columns at most, so trf's dense solver is the right one
-    z, jm, ok = solve_least_squares(jax.jit(residual), jax.jit(jacobian), z0, lo, hi, max_nfev=50)
+    # a bar over the solver's iterations (at most 50; it stops early when it converges)
+    bar = progress_mod.bar(50, "fit volume (the first iteration compiles)", "iterations", enabled=progress)
+
+    def tick():
+        bar.set_description("fit volume", refresh=False)
+        bar.update(1)
+
+    z, jm, ok = solve_least_squares(jax.jit(residual), jax.jit(jacobian), z0, lo, hi, max_nfev=50, on_jacobian=tick)
+    bar.close()
     r = np.asarray(residual(z))
     n = r.size
     sigma2 = float(np.sum(r**2) / (n - k - n_win))

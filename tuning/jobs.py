@@ -54,6 +54,17 @@ class FitReport:
             names.append(name)
         return names
 
+    def verdict(self, allow: bool) -> tuple[int, str | None]:
+        """The exit code of a finished fit and the warning to print: 0, or 3 when it did not converge
+        or a parameter sits on a bound, unless ``allow`` (``--allow-unconverged``)."""
+        problems = self.problems()
+        if not problems:
+            return 0, None
+        return 0 if allow else 3, (
+            f"pamjax: warning: fit not trustworthy: {'; '.join(problems)}. Check the log's units and columns"
+            + ("" if allow else "; outputs written, exit code 3 (--allow-unconverged accepts them)")
+        )
+
     def problems(self) -> list[str]:
         """Why the fit should not be trusted: no convergence, a parameter on a bound (empty: none)."""
         out = []
@@ -83,6 +94,7 @@ def force_fit(
     folds: int = 5,
     contraction_range: str | None = None,
     seed: int = 0,
+    progress: bool = False,
 ) -> FitReport:
     """The muscle force model fitted to a static bench log (contraction or length, pressure, force).
 
@@ -103,7 +115,9 @@ def force_fit(
         keep = (eps >= lo) & (eps <= hi)
         eps, p, force = eps[keep], p[keep], force[keep]
     diameter = float(base.muscle.diameter) if diameter is None else diameter
-    result = fitting.fit_force(eps, p, force, model=model, diameter=diameter, huber=huber, folds=folds, seed=seed)
+    result = fitting.fit_force(
+        eps, p, force, model=model, diameter=diameter, huber=huber, folds=folds, seed=seed, progress=progress
+    )
     overrides = fitting.rig_overrides(result)
     comment = (
         f"muscle force fit ({result['model']}) of {log}\n"
@@ -132,6 +146,7 @@ def volume_fit(
     segment: int = 20,
     valve_mode: str = "pwm",
     columns: str | None = None,
+    progress: bool = False,
 ) -> FitReport:
     """The volume curve (default free parameters :data:`tuning.fit.VOLUME_DEFAULT`) fitted to
     pressure transients by multiple shooting over windows of ``segment`` control periods;
@@ -140,7 +155,7 @@ def volume_fit(
     if segment < 2:
         raise UsageError(f"--segment {segment}: must be at least 2 control periods")
     data = read_timeseries_log(log, columns)
-    result = fitting.fit_volume(data, base, free=names, segment=segment, valve_mode=valve_mode)
+    result = fitting.fit_volume(data, base, free=names, segment=segment, valve_mode=valve_mode, progress=progress)
     start = {k: float(v) for k, v in (rig_overrides or {}).items()}
     comment = f"volume fit of {log}\nRMS {result['rms_kpa']:.3f} kPa, held-out RMS {result['heldout_rms_kpa']:.3f} kPa, n = {result['n']}"
     lines = (
