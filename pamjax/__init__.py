@@ -8,6 +8,8 @@ simulate, metrics, uncertainty, logs). Tuning and fitting live in the ``tuning``
 from . import (  # noqa: E402  (they build on the names above)
     controllers,
     dynamics,
+    errors,
+    inputs,
     kinematics,
     logs,
     metrics,
@@ -17,6 +19,7 @@ from . import (  # noqa: E402  (they build on the names above)
     pneumatics,
     reference,
     sensors,
+    studies,
     uncertainty,
     unmodelled,
 )
@@ -35,6 +38,7 @@ from .controllers import (
     default_poarc_gains,
     default_smc_gains,
 )
+from .errors import InputError
 from .metrics import metrics as compute_metrics
 from .params import EFFECTS, ParameterError, Rig, nominal_rig, realistic_rig, with_overrides
 from .plant import PlantState, SimConfig
@@ -54,6 +58,7 @@ __all__ = [
     "OpenLoop",
     "OpenLoopGains",
     "PIDGains",
+    "InputError",
     "ParameterError",
     "PlantState",
     "Rig",
@@ -74,6 +79,8 @@ __all__ = [
     "with_overrides",
     "controllers",
     "dynamics",
+    "errors",
+    "inputs",
     "kinematics",
     "metrics",
     "muscle",
@@ -82,6 +89,7 @@ __all__ = [
     "pneumatics",
     "reference",
     "sensors",
+    "studies",
     "logs",
     "uncertainty",
     "unmodelled",
