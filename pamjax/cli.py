@@ -56,6 +56,13 @@ def _out(args, resume_marker: str | None = None, missing=None) -> Path:
     return outdir.check_out(args.out, args.force)
 
 
+def _write(out: Path, inv: Invocation, result, *lines, keep=(), **kw) -> None:
+    """``result.write`` into the staged ``out`` (with run.json), then its summary lines and the files."""
+    with staged(out, inv, keep=keep) as tmp:
+        names = result.write(tmp, inv.provenance(), **kw)
+    print(*lines, f"wrote {out}/{', '.join(names)}", sep="\n")
+
+
 def cmd_params(args, inv: Invocation):
     from .params import parameter_markdown, parameter_toml
 
@@ -91,10 +98,7 @@ def cmd_simulate(args, inv: Invocation):
     result = simulation(
         ctrl, gains, rig, reference, duration=args.duration, config=config, key=jax.random.PRNGKey(args.seed), title=title
     )
-    with staged(out, inv) as tmp:
-        result.write(tmp, inv.provenance(), comment=f"pamjax simulate --controller {args.controller} --seed {args.seed}")
-    print(result.line())
-    print(f"wrote {out}/trace.csv, metrics.json, trace.png")
+    _write(out, inv, result, result.line(), comment=f"pamjax simulate --controller {args.controller} --seed {args.seed}")
 
 
 def cmd_reproduce(args, inv: Invocation):
@@ -162,12 +166,8 @@ def cmd_sweep(args, inv: Invocation):
         worst_starts=args.worst_starts, worst_steps=args.worst_steps, checkpoint_dir=partial if writer else None,
         progress=_progress(args) and writer, writer=writer,
     )  # fmt: skip
-    if D.not_the_writer(cluster, args.out):
-        return 0
-    with staged(out, inv) as tmp:  # replaces the old outputs and drops the checkpoint
-        names = result.write(tmp, inv.provenance())
-    print(result.line())
-    print(f"wrote {out}/{', '.join(names)}")
+    if not D.not_the_writer(cluster, args.out):
+        _write(out, inv, result, result.line())  # replaces the old outputs and drops the checkpoint
 
 
 def cmd_fit(args, inv: Invocation):
@@ -194,10 +194,7 @@ def cmd_fit(args, inv: Invocation):
             args.log, base, free=args.free, window=args.window, validate=args.validate, valve_mode=args.valve_mode,
             loss=args.loss, seed=args.seed, **common,
         )  # fmt: skip
-    with staged(out, inv) as tmp:
-        names = report.write(tmp, inv.provenance())
-    print(*report.lines, sep="\n")
-    print(f"wrote {out}/{', '.join(names)}" + (f" ({report.result['seconds']:.0f} s)" if "seconds" in report.result else ""))
+    _write(out, inv, report, *report.lines)
     code, warning = report.verdict(args.allow_unconverged)
     if warning:
         _say(warning)
@@ -225,12 +222,8 @@ def cmd_tune(args, inv: Invocation):
     report = session.run(
         problem, checkpoint=out / name, resume=args.resume, progress=_progress(args) and writer, write_checkpoint=writer
     )
-    if D.not_the_writer(cluster, args.out):
-        return 0
-    with staged(out, inv, keep=(name,)) as tmp:  # the checkpoint stays: --resume can extend the run
-        names = report.write(tmp, inv.provenance())
-    print(report.line())
-    print(f"wrote {out}/{', '.join(names)}")
+    if not D.not_the_writer(cluster, args.out):
+        _write(out, inv, report, report.line(), keep=(name,))  # the checkpoint stays: --resume can extend the run
 
 
 def cmd_bench(args, inv: Invocation):

@@ -128,9 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
     t.add_argument(
         "--method",
-        choices=["gradient", "cmaes"],
-        default="gradient",
-        help="gradient (adam on smooth-path gradients) or cmaes (CMA-ES, no gradients; pip install cma)",
+        choices=["auto", "gradient", "cmaes"],
+        default="auto",
+        help="gradient (adam on smooth-path gradients), cmaes (CMA-ES on the exact path, no gradients) or auto "
+        "(default): cmaes with --budget-s (at equal wall time it ends lower, README), gradient otherwise",
     )
     t.add_argument(
         "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"

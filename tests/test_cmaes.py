@@ -87,3 +87,14 @@ def test_tune_command_with_cmaes(tmp_path, capsys):
     assert rep["selected"] == "final (CMA-ES mean)" and np.isfinite(rep["after"]["cost"])
     assert (out / "checkpoint.pkl").exists() and not (out / "checkpoint.npz").exists()
     assert rep["run"]["settings"]["method"] == "cmaes"
+
+
+def test_auto_method_takes_cmaes_for_a_time_budget_unless_a_gradient_option_is_given():
+    from tuning.session import TuneOptions
+
+    assert TuneOptions(budget_s=60).method == "cmaes"
+    assert TuneOptions(budget_s=60).checkpoint_name == "checkpoint.pkl"
+    assert TuneOptions().method == "gradient" and TuneOptions(steps=5).method == "gradient"
+    for gradient_only in (dict(check_grad=True), dict(select_every=3), dict(window=1.0)):
+        assert TuneOptions(budget_s=60, **gradient_only).method == "gradient", gradient_only
+    assert TuneOptions(budget_s=60, method="gradient").method == "gradient"

@@ -69,8 +69,10 @@ def test_fit_rig_command_feeds_simulate_sweep_and_tune(tmp_path, capsys):
                 "--validate",
                 "1",
                 "--no-paper-check",
-                "--select-every",
-                "0",
+                "--method",  # CMA-ES: the fitted rig feeds the tuner all the same, without the
+                "cmaes",  # minute-long compile of a reverse pass this test does not need
+                "--popsize",
+                "2",
                 "--tune",
                 "k",
                 "--config",

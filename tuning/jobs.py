@@ -207,6 +207,7 @@ def rig_fit(
         + (f"; held-out {held['theta_deg']:.4g}° (start {held['start_theta_deg']:.4g}°)" if held else ""),
         f"determined: {', '.join(result['identifiability']['determined']) or 'none'}"
         + (f"; not determined by this log: {', '.join(und)}" if und else ""),
+        f"identified in {result['seconds']:.0f} s",
     )
     record = {"log": str(log), "validate": validate, "window_s": window, "seed": seed, "loss": loss, "free": list(names)}
     return FitReport(

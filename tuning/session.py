@@ -36,7 +36,7 @@ DEFAULT_STEPS = 50  # when neither a step count nor a time budget is given
 class TuneOptions:
     """Every setting of a tuning job (the ``pamjax tune`` flags of the same names)."""
 
-    method: str = "gradient"  # gradient | cmaes
+    method: str = "auto"  # gradient | cmaes | auto (cmaes with budget_s, gradient otherwise: see __post_init__)
     tune: str = "k,kc,k2,k3,gamma2,gamma3"  # gains, comma-separated
     controller: str = "poarc"
     steps: int | None = None  # gradient steps or CMA-ES generations (default 50, or unlimited with budget_s)
@@ -70,6 +70,13 @@ class TuneOptions:
 
     def __post_init__(self):
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: defaults filled once)
+        if self.method not in ("auto", "gradient", "cmaes"):
+            raise UsageError(f"--method {self.method!r}: allowed: auto, gradient, cmaes")
+        if self.method == "auto":
+            # measured (README, "Against CMA-ES"): at equal wall time CMA-ES ends lower than the
+            # gradient tuner, so a time budget gets CMA-ES, unless a gradient-only option asks otherwise
+            wants_gradient = self.check_grad or self.select_every is not None or self.window is not None
+            put("method", "cmaes" if self.budget_s is not None and not wants_gradient else "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
             put("steps", DEFAULT_STEPS)
