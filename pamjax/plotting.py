@@ -100,17 +100,29 @@ def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None
     plt.close(fig)
 
 
-def plot_tuning(out_dir, history, before_costs, after_costs) -> None:
-    """Cost and gradient norm vs step; held-out cost distribution before and after."""
+def plot_tuning(out_dir, history, before_costs, after_costs, names=()) -> None:
+    """Cost vs step; the gradient norm vs step (or, without gradients — CMA-ES — each gain
+    relative to its first iterate); held-out cost distribution before and after.
+
+    history rows: step, cost, gradient norm (NaN without gradients), log-gains…, selection cost."""
     from pathlib import Path
 
     h = np.asarray(history, float)
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    gradients = h.size and np.isfinite(h[:, 2]).any()
     if h.size:
         ax[0].plot(h[:, 0] + 1, h[:, 1])
+    if gradients:
         ax[1].semilogy(h[:, 0] + 1, np.maximum(h[:, 2], 1e-300))
+        ax[1].set_ylabel("|gradient|")
+    elif h.size:  # the search's mean, gain by gain
+        rel = np.exp(h[:, 3:-1] - h[:1, 3:-1])
+        for j in range(rel.shape[1]):
+            ax[1].semilogy(h[:, 0] + 1, rel[:, j], label=names[j] if j < len(names) else f"gain {j}")
+        ax[1].set_ylabel("gain / first iterate")
+        ax[1].legend(fontsize=7, ncol=2)
     ax[0].set_xlabel("step"), ax[0].set_ylabel("minibatch objective")
-    ax[1].set_xlabel("step"), ax[1].set_ylabel("|gradient|")
+    ax[1].set_xlabel("step")
     bins = np.linspace(0, max(np.nanmax(before_costs), np.nanmax(after_costs)), 30)
     ax[2].hist(before_costs, bins=bins, alpha=0.6, label="before")
     ax[2].hist(after_costs, bins=bins, alpha=0.6, label="after")

@@ -249,7 +249,7 @@ class TuneReport:
                         repr(float(h[-1])),
                     ]
                 )
-        plot_tuning(folder, self.history, self.before_costs, self.after_costs)
+        plot_tuning(folder, self.history, self.before_costs, self.after_costs, self.flat_names)
         return ["gains.json", "history.csv", "report.json", "tuning.png"]
 
     def line(self) -> str:
