@@ -8,6 +8,12 @@ sinusoid, the controller on the nominal model. Once with the nominal rig as the 
 default set, once with ``realistic_rig()`` (whose unmodelled effects the set then also varies).
 
     python -m experiments.tuned_on_realistic --n 32 --out docs/tuned_on_realistic.json
+
+``--gains FILE`` scores another tuning result instead (a ``gains.json`` that ``pamjax tune`` wrote),
+e.g. the README's CMA-ES budget run:
+
+    python -m experiments.tuned_on_realistic --gains docs/tune_budget180_gains.json \
+        --out docs/tuned_cmaes_on_realistic.json
 """
 
 from __future__ import annotations
@@ -43,7 +49,14 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=32, help="held-out rigs per base rig")
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--out", default="docs/tuned_on_realistic.json")
+    ap.add_argument("--gains", help="a gains.json of pamjax tune (default: the README's gradient-tuned gains)")
     a = ap.parse_args(argv)
+    if a.gains:
+        from pamjax.inputs import apply_gain_overrides
+
+        tuned = apply_gain_overrides(c.default_poarc_gains(), json.loads(Path(a.gains).read_text())["gains"])
+    else:
+        tuned = tuned_gains()
     key = jax.random.fold_in(jax.random.PRNGKey(0), 999_983)  # pamjax tune's held-out key at seed 0
     results = {}
     for name, base in (("nominal", pj.nominal_rig()), ("realistic", pj.realistic_rig())):
@@ -52,7 +65,7 @@ def main(argv=None):
             c.POARC(), c.default_poarc_gains(), tuple(README_TUNED), uset, pj.paper_sine(), a.duration, base_rig=base
         )
         results[name] = {}
-        for label, gains in (("default", c.default_poarc_gains()), ("tuned", tuned_gains())):
+        for label, gains in (("default", c.default_poarc_gains()), ("tuned", tuned)):
             t0 = time.perf_counter()
             v = T.validate(setup, gains, key=key, n=a.n)
             v.pop("costs")
@@ -65,7 +78,12 @@ def main(argv=None):
         d, t = results[name]["default"]["cost_mean"], results[name]["tuned"]["cost_mean"]
         results[name]["change_percent"] = round(100 * (t - d) / d, 2)
         print(f"{name}: tuned vs default objective {results[name]['change_percent']:+.1f} %")
-    results["settings"] = {"n": a.n, "duration_s": a.duration, "gains": README_TUNED, "date": time.strftime("%Y-%m-%d")}
+    results["settings"] = {
+        "n": a.n,
+        "duration_s": a.duration,
+        "gains": a.gains or README_TUNED,
+        "date": time.strftime("%Y-%m-%d"),
+    }
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(results, indent=2))
 
