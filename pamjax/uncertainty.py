@@ -224,6 +224,9 @@ def sweep(
     steps = n_periods(duration, config)
     wanted = (10 if progress else 1) if segments is None else max(1, int(segments))
     pieces = next(d for d in range(min(wanted, steps), 0, -1) if steps % d == 0)
+    # only process 0 draws a bar: its choice holds everywhere, or the processes would run different
+    # programs over the same global mesh and wait on each other's collectives for ever
+    pieces = int(distributed.agree(np.array([pieces]))[0])
     length = steps // pieces
 
     def begin(rig, idx):
