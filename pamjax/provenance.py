@@ -75,7 +75,8 @@ class Invocation:
         options = {
             k: v
             for k, v in vars(args).items()
-            if k not in ("func", "handler", "set", "config") and (_plain(v) or (isinstance(v, (list, tuple)) and all(map(_plain, v))))
+            if k not in ("func", "handler", "set", "config")
+            and (_plain(v) or (isinstance(v, (list, tuple)) and all(map(_plain, v))))
         }
         files = tuple(getattr(args, "config", None) or ())
         over = Overrides.collect(files, getattr(args, "set", None) or ()) if hasattr(args, "set") else Overrides({}, {}, {}, {})
