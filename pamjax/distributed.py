@@ -200,7 +200,7 @@ def start_together(cluster: Cluster | None, check):
     """Run ``check()`` (the output-folder and resume checks) on the writer and tell every process
     whether it passed, so that a refusal by process 0 stops the others with a message instead of
     a hang. Returns what ``check()`` returned on the writer, None on the other processes."""
-    from .errors import InputError, UsageError
+    from .errors import UsageError
 
     error, result = None, None
     if writes(cluster):

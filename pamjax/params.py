@@ -456,7 +456,7 @@ def parameter_toml(obj: Any = None) -> str:
     for group, rows in groups.items():
         out.append(f"[{group}]")
         for name, r in rows:
-            out.append(f"{name} = {float(r['value'])!r}  # {r['unit']}, [{r['lo']:g}, {r['hi']:g}], {r['origin']}: {r['doc']}")
+            out.append(f"{name} = {r['value']!r}  # {r['unit']}, [{r['lo']:g}, {r['hi']:g}], {r['origin']}: {r['doc']}")
         out.append("")
     return "\n".join(out) + "\n"
 

@@ -192,8 +192,21 @@ def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, 
     if rest:
         carry, out = chunk(carry, ks[n_chunks * config.chunk :])
         pieces.append(out)
-    out = jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *pieces) if len(pieces) > 1 else pieces[0]
-    return carry, out
+    return carry, _concat(pieces)
+
+
+def _concat(pieces):
+    """Trace rows of consecutive pieces joined along time."""
+    return jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *pieces) if len(pieces) > 1 else pieces[0]
+
+
+def _prepare(controller, rig: Rig, config: SimConfig, p_init=None):
+    """What every rollout of ``rig`` starts from: the config with the unmodelled switch set for it,
+    the controller configured by it, the initial gauge pressures (default 300 kPa each)."""
+    config = unmodelled.config_for(rig, config)
+    dtype = jnp.result_type(float)
+    p_init = jnp.full(3, 3e5, dtype) if p_init is None else jnp.asarray(p_init, dtype)
+    return _configure(controller, config), config, p_init
 
 
 def _trace(carry: _Carry, rows) -> Trace:
@@ -230,13 +243,10 @@ def simulate(
     A rig with an unmodelled effect on (:func:`pamjax.realistic_rig`) switches
     ``config.unmodelled`` on; under ``jax.vmap`` the rig is traced, so pass it set.
     """
-    config = unmodelled.config_for(rig, config)
-    steps = n_periods(duration, config)
-    dtype = jnp.result_type(float)
-    p_init = jnp.full(3, 3e5, dtype) if p_init is None else jnp.asarray(p_init, dtype)
+    ctrl, config, p_init = _prepare(controller, rig, config, p_init)
     key = jax.random.PRNGKey(0) if key is None else key
     model = rig if model is None else model
-    return _rollout(_configure(controller, config), config, steps, gains, rig, model, reference, key, p_init)
+    return _rollout(ctrl, config, n_periods(duration, config), gains, rig, model, reference, key, p_init)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,9 +277,8 @@ class Scenario:
         return nominal_rig() if self.base is None else self.base
 
     def _parts(self, rig: Rig, gains):
-        config = unmodelled.config_for(rig, self.config)
-        p_init = jnp.full(3, 3e5, jnp.result_type(float))
-        return _configure(self.controller, config), config, self.gains if gains is None else gains, self.model_for(rig), p_init
+        ctrl, config, p_init = _prepare(self.controller, rig, self.config)
+        return ctrl, config, self.gains if gains is None else gains, self.model_for(rig), p_init
 
     def start(self, rig: Rig, key, gains=None):
         """The closed loop's state before period 0 (for a rollout run in pieces: :meth:`advance`)."""
@@ -285,8 +294,7 @@ class Scenario:
     @staticmethod
     def finish(carry, pieces) -> Trace:
         """The :class:`Trace` of the pieces' rows (in order) and the final carry."""
-        rows = jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *pieces) if len(pieces) > 1 else pieces[0]
-        return _trace(carry, rows)
+        return _trace(carry, _concat(pieces))
 
     def rollout(self, rig: Rig, key, gains=None) -> Trace:
         """The closed loop on plant ``rig`` with sensor-noise ``key`` (and ``gains`` instead of the scenario's)."""

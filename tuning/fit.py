@@ -424,14 +424,15 @@ def fit_volume(
     z0 = np.concatenate([np.array([float(get_path(base, f)) for f in free]) / scale, np.asarray(pt[:, 0]) / 1e3])
     # the Jacobian is exact and built blockwise above (scipy's jac_sparsity only serves its finite
     # differences); a few hundred columns at most, so trf's dense solver is the right one
-    # a bar over the solver's iterations (at most 50; it stops early when it converges)
-    bar = progress_mod.bar(50, "fit volume (the first iteration compiles)", "iterations", enabled=progress)
+    # a bar over the solver's iterations (at most max_nfev; it stops early when it converges)
+    max_nfev = 50
+    bar = progress_mod.bar(max_nfev, "fit volume (the first iteration compiles)", "iterations", enabled=progress)
 
     def tick():
         bar.set_description("fit volume", refresh=False)
         bar.update(1)
 
-    z, jm, ok = solve_least_squares(jax.jit(residual), jax.jit(jacobian), z0, lo, hi, max_nfev=50, on_jacobian=tick)
+    z, jm, ok = solve_least_squares(jax.jit(residual), jax.jit(jacobian), z0, lo, hi, max_nfev=max_nfev, on_jacobian=tick)
     bar.close()
     r = np.asarray(residual(z))
     n = r.size
