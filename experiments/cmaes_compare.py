@@ -4,8 +4,8 @@ Both optimisers solve the same problem — the six POARC gains of the README in 
 same box (×/÷10), objective, default uncertainty set, paper sinusoid, and the same minibatch
 sequence (step or generation g uses the rigs and noise of ``fold_in(seed, g)``):
 
-* **gradient**: :func:`tuning.tune.tune` (reverse mode on the smooth path, adam, clip 1);
-* **CMA-ES, exact path**: :func:`tuning.cmaes.tune_cmaes`, population 8, each generation one
+* **gradient**: :func:`pamjax.tuning.tune.tune` (reverse mode on the smooth path, adam, clip 1);
+* **CMA-ES, exact path**: :func:`pamjax.tuning.cmaes.tune_cmaes`, population 8, each generation one
   vmapped batch of 8 candidates × the minibatch, on the ``pwm`` path (it needs no gradients);
 * **CMA-ES, smooth path**: the same on the gradient's smooth path, for reference.
 
@@ -34,8 +34,8 @@ import numpy as np  # noqa: E402
 import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
-from tuning import cmaes as CM  # noqa: E402
-from tuning import tune as T  # noqa: E402
+from pamjax.tuning import cmaes as CM  # noqa: E402
+from pamjax.tuning import tune as T  # noqa: E402
 
 NAMES = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
 METHODS = ("gradient", "cmaes_exact", "cmaes_smooth")

@@ -22,7 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
-from tuning import tune as T  # noqa: E402
+from pamjax.tuning import tune as T  # noqa: E402
 
 
 def my_objective(trace) -> jax.Array:

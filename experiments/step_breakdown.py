@@ -21,8 +21,8 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-from experiments.bench import _setup  # noqa: E402
 from pamjax import controllers, plant, sensors  # noqa: E402
+from pamjax.bench import _setup  # noqa: E402
 from pamjax.controllers.common import Measurement  # noqa: E402
 from pamjax.plant import SimConfig  # noqa: E402
 from pamjax.reference import paper_sine  # noqa: E402

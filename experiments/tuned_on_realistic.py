@@ -33,7 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
-from tuning import tune as T  # noqa: E402
+from pamjax.tuning import tune as T  # noqa: E402
 
 # the final iterate of the README's tuning run (2026-12-13; its report.json)
 README_TUNED = dict(k=103.6, kc=63.5, k2=62.0, k3=44.5, gamma2=[20.3, 2.87e6], gamma3=1186.0)

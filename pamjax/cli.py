@@ -4,7 +4,7 @@ Every subcommand takes ``--out DIR`` (refuses a non-empty DIR unless ``--force``
 ``--config FILE.toml`` and repeatable ``--set path=value`` (:mod:`pamjax.inputs`). A handler
 turns the flags into library arguments, calls one library function that returns a typed result
 (:class:`pamjax.studies.SimulationResult`, :class:`pamjax.studies.SweepResult`,
-:class:`tuning.session.TuneReport`, :class:`tuning.jobs.FitReport`) and writes it. Outputs are
+:class:`pamjax.tuning.session.TuneReport`, :class:`pamjax.tuning.jobs.FitReport`) and writes it. Outputs are
 built in a hidden sibling folder and moved into place only when complete, with a ``run.json``
 (:mod:`pamjax.provenance`). Bad input anywhere raises :class:`pamjax.errors.InputError`, caught
 once in :func:`main`: one line on stderr naming the field, exit code 2, nothing written.
@@ -104,7 +104,7 @@ def cmd_simulate(args, inv: Invocation):
 def cmd_reproduce(args, inv: Invocation):
     out = outdir.check_out(str(args.out or Path("results") / time.strftime("reproduce-%Y%m%d-%H%M%S")), args.force)
     _jax()
-    from experiments import reproduce
+    from pamjax import reproduce
 
     over = inv.overrides
     with staged(out, inv) as tmp:
@@ -173,7 +173,7 @@ def cmd_sweep(args, inv: Invocation):
 def cmd_fit(args, inv: Invocation):
     out = _out(args)
     _jax()
-    from tuning import jobs
+    from pamjax.tuning import jobs
 
     over = inv.overrides
     over.only_rig(f"fit {args.kind}")
@@ -202,7 +202,7 @@ def cmd_fit(args, inv: Invocation):
 
 
 def cmd_tune(args, inv: Invocation):
-    from tuning import session
+    from pamjax.tuning import session
 
     from . import distributed as D
 
@@ -229,7 +229,7 @@ def cmd_tune(args, inv: Invocation):
 def cmd_bench(args, inv: Invocation):
     out = _out(args)
     _jax()
-    from experiments import bench
+    from pamjax import bench
 
     with staged(out, inv) as tmp:
         result = bench.run(tmp, quick=args.quick, log=_say, progress=_progress(args))

@@ -39,7 +39,7 @@ def test_numpy_closed_loop_equals_jax_rollout(rig):
 
 def test_numba_peer_equals_numpy_peer_draw_for_draw(rig):
     """Same closed loop, same scheme, same noise draws (noise and quantization on)."""
-    nbp = pytest.importorskip("experiments.numba_peer")
+    nbp = pytest.importorskip("pamjax.numba_peer")
     ref, gains = pj.paper_sine(), default_poarc_gains()
     theta0 = np.tile(_start(rig, ref), (3, 1))
     p0 = np.full((3, 3), 3e5)
@@ -54,7 +54,7 @@ def test_numba_peer_equals_numpy_peer_draw_for_draw(rig):
 
 def test_numba_peer_equals_jax_on_rigs_of_the_default_set(rig):
     """One rig per sample (the benchmark's setting), against pamjax.simulate of each rig."""
-    nbp = pytest.importorskip("experiments.numba_peer")
+    nbp = pytest.importorskip("pamjax.numba_peer")
     uset = pj.uncertainty.load_set("default")
     rigs, _ = pj.uncertainty.sample(uset, jax.random.PRNGKey(3), 2)
     rigs = set_path(rigs, "sensors.angle_noise", jnp.zeros(2))

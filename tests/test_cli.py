@@ -116,7 +116,7 @@ def test_reference_file_is_read(tmp_path, capsys):
 
 
 def test_reproduce_quick_end_to_end_and_deterministic(tmp_path, capsys):
-    from experiments import reproduce
+    from pamjax import reproduce
 
     out = tmp_path / "r"
     assert main(["reproduce", "--quick", "--out", str(out), "--seed", "1"]) == 0

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pamjax.cli import main
-from tuning import cmaes as CM
-from tuning import tune as T
+from pamjax.tuning import cmaes as CM
+from pamjax.tuning import tune as T
 
 pytest.importorskip("cma")
 from test_tune import _setup  # noqa: E402
@@ -90,7 +90,7 @@ def test_tune_command_with_cmaes(tmp_path, capsys):
 
 
 def test_auto_method_takes_cmaes_for_a_time_budget_unless_a_gradient_option_is_given():
-    from tuning.session import TuneOptions
+    from pamjax.tuning.session import TuneOptions
 
     assert TuneOptions(budget_s=60).method == "cmaes"
     assert TuneOptions(budget_s=60).checkpoint_name == "checkpoint.pkl"

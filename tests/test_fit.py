@@ -9,7 +9,7 @@ import pytest
 import pamjax as pj
 from pamjax.cli import main
 from pamjax.logs import LogError, read_force_log, read_timeseries_log
-from tuning import fit as F
+from pamjax.tuning import fit as F
 
 DATASHEET = str(resources.files("pamjax") / "data" / "festo-dmsp20-datasheet.csv")  # shipped with the package
 TRUE = {"alpha0": 0.4386, "k": 1.035, "c1": -5729.0, "c2": 16686.0}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import pamjax as pj
-from tuning import identify as I
+from pamjax.tuning import identify as I
 
 # the eight default free parameters, each moved by 15–30 % from the nominal rig
 MOVES = {

@@ -9,7 +9,7 @@ from test_identify import Z_MAX
 
 import pamjax as pj
 from pamjax.cli import main
-from tuning import identify as I
+from pamjax.tuning import identify as I
 
 
 @pytest.mark.slow

@@ -54,21 +54,21 @@ def test_every_input_error_is_one_class():
     from pamjax.distributed import ClusterError
     from pamjax.logs import LogError
     from pamjax.outdir import OutDirError
-    from tuning.fit import FitError
-    from tuning.identify import IdentifyError
+    from pamjax.tuning.fit import FitError
+    from pamjax.tuning.identify import IdentifyError
 
     for cls in (pj.ParameterError, LogError, OutDirError, unc.CheckpointError, ClusterError, FitError, IdentifyError):
         assert issubclass(cls, errors.InputError), cls
     with pytest.raises(errors.InputError, match=r"gains.k = .*outside the allowed range"):
         inputs.apply_gain_overrides(pj.default_poarc_gains(), {"k": -1.0})
     with pytest.raises(errors.InputError, match="--lr -1"):
-        from tuning.session import TuneOptions
+        from pamjax.tuning.session import TuneOptions
 
         TuneOptions(lr=-1.0)
 
 
 def test_fit_verdict_exit_codes():
-    from tuning.jobs import FitReport
+    from pamjax.tuning.jobs import FitReport
 
     ok = FitReport("force", {"converged": True, "at_bounds": []}, (), None, lambda p: None)
     bad = FitReport("force", {"converged": False, "at_bounds": ["muscle.alpha0"]}, (), None, lambda p: None)

@@ -12,7 +12,7 @@ import pamjax as pj
 from pamjax import plotting
 from pamjax import uncertainty as unc
 from pamjax.cli import main
-from tuning import tune as T
+from pamjax.tuning import tune as T
 
 STEP = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.2)
 USET = unc.parse_set(
@@ -190,7 +190,7 @@ def test_poarc_tuning_gradient_forward_mode_matches_finite_differences(quiet_rig
 def test_skip_outliers_zeroes_non_finite_and_exploding_updates():
     import jax.numpy as jnp
 
-    from tuning.tune import skip_outliers
+    from pamjax.tuning.tune import skip_outliers
 
     t = skip_outliers(100.0, window=8)
     state = t.init(jnp.zeros(2))

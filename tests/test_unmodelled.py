@@ -264,7 +264,7 @@ def test_gradients_through_every_effect_equal_central_differences(quiet_rig):
 
 def test_a_realistic_tuning_setup_compiles_its_validator_once():
     from pamjax import uncertainty as unc
-    from tuning import tune as T
+    from pamjax.tuning import tune as T
 
     base = realistic_rig()
     uset, fixed = unc.load_set("default").free_on(base)
@@ -279,7 +279,7 @@ def test_a_realistic_tuning_setup_compiles_its_validator_once():
 
 
 def test_attribution_table_shares_of_the_gap():
-    from experiments.reproduce import PAPER, attribution_table
+    from pamjax.reproduce import PAPER, attribution_table
 
     def result(step_ef_x):
         exp = {k: [0.01, 0.01] for k in ("eF_deg", "eM_deg", "L2_deg")}

@@ -1,6 +1,6 @@
 """CMA-ES tuning of controller gains on the same simulator: the gradient-free alternative.
 
-The same problem as :func:`tuning.tune.tune` — the same log-gains, box, objective, uncertainty
+The same problem as :func:`pamjax.tuning.tune.tune` — the same log-gains, box, objective, uncertainty
 set and minibatch sequence (generation g draws the rigs and noise of gradient step g) — solved by
 the covariance matrix adaptation evolution strategy of the ``cma`` package (Hansen). What makes
 it competitive on wall time: it needs no gradient, so it runs on the **exact** path (``pwm``
@@ -76,7 +76,7 @@ def tune_cmaes(
 
     ``sigma0``: initial step size in log-gain units (0.3: about ±35 %). ``exact``: evaluate on the
     exact ``pwm`` path (default) or on the tuner's smooth path. Returns the same fields as
-    :func:`tuning.tune.tune` (history rows: generation, best objective of the generation, NaN for
+    :func:`pamjax.tuning.tune.tune` (history rows: generation, best objective of the generation, NaN for
     the gradient norm, the mean's log-gains, NaN) plus ``times``, ``compile_s``, ``n_rollouts``.
     """
     try:

@@ -485,7 +485,7 @@ def identify(
             "warmup_periods": warm,
         }
     rig = prob.rig_of(jnp.asarray(x))
-    from tuning.fit import at_bounds
+    from .fit import at_bounds
 
     return {
         "params": params,

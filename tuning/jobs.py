@@ -1,9 +1,9 @@
 """The three fits of ``pamjax fit`` as library calls with one typed result, :class:`FitReport`.
 
-* :func:`force_fit`: the static force curve A(l)p + F_r(l) from a bench log (:func:`tuning.fit.fit_force`);
+* :func:`force_fit`: the static force curve A(l)p + F_r(l) from a bench log (:func:`pamjax.tuning.fit.fit_force`);
 * :func:`volume_fit`: the volume curve (and optionally valve and gas constants) from pressure
-  transients (:func:`tuning.fit.fit_volume`);
-* :func:`rig_fit`: the rig's parameters from its own running log (:func:`tuning.identify.identify`).
+  transients (:func:`pamjax.tuning.fit.fit_volume`);
+* :func:`rig_fit`: the rig's parameters from its own running log (:func:`pamjax.tuning.identify.identify`).
 
 Each reads its log, checks the request (raising :class:`pamjax.errors.InputError` subclasses),
 fits, and returns a :class:`FitReport` that holds the numbers and writes the files of ``--out``.
@@ -148,7 +148,7 @@ def volume_fit(
     columns: str | None = None,
     progress: bool = False,
 ) -> FitReport:
-    """The volume curve (default free parameters :data:`tuning.fit.VOLUME_DEFAULT`) fitted to
+    """The volume curve (default free parameters :data:`pamjax.tuning.fit.VOLUME_DEFAULT`) fitted to
     pressure transients by multiple shooting over windows of ``segment`` control periods;
     ``rig.toml`` keeps the ``rig_overrides`` the fit started from, so it describes the whole rig."""
     names = inputs.free_names(free, fitting.VOLUME_DEFAULT)
@@ -180,7 +180,7 @@ def rig_fit(
     seed: int = 0,
     progress: bool = False,
 ) -> FitReport:
-    """The rig's parameters (default :data:`tuning.identify.RIG_DEFAULT_FREE`) from its own log,
+    """The rig's parameters (default :data:`pamjax.tuning.identify.RIG_DEFAULT_FREE`) from its own log,
     with identifiability and a held-out score on ``validate`` (a second log; default every fifth window)."""
     from pamjax.params import to_table
 

@@ -2,7 +2,7 @@
 
 :class:`TuneOptions` holds every setting of a job and checks each on construction (the message
 names the flag and the allowed range); :func:`prepare` builds the problem (the controller, the
-uncertainty set around the base rig, :class:`tuning.tune.TuneSetup`, the settings a resumed run
+uncertainty set around the base rig, :class:`pamjax.tuning.tune.TuneSetup`, the settings a resumed run
 must match); :func:`run` optimises (gradient or CMA-ES), validates the start and the result on
 held-out rigs on the exact path, scores both on the paper's two trajectories and returns a
 :class:`TuneReport`, which :meth:`TuneReport.write` turns into the files of ``--out``.

@@ -187,13 +187,12 @@ def jax_throughput(batch: int, dtype: str, plan: Plan, log) -> float:
 def _float32_throughput(batch: int, quick: bool, log) -> float:
     code = (
         "import jax, json, sys; jax.config.update('jax_enable_x64', False); "
-        "from experiments import bench; "
+        "from pamjax import bench; "
         f"plan = bench.QUICK if {quick} else bench.Plan(); "
         f"print(json.dumps(bench.jax_throughput({batch}, 'float32', plan, "
         "lambda m: print(m, file=sys.stderr, flush=True))))"
     )
-    root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"float32 benchmark failed:\n{proc.stderr[-2000:]}")
     log(proc.stderr.strip().splitlines()[-1])
@@ -211,11 +210,11 @@ def numpy_peer(batch: int, steps: int, seed: int = 0) -> float:
 
 
 def numba_peer(batch: int, plan: Plan, log) -> float | None:
-    """Control steps per second of the Numba closed loop (``experiments/numba_peer.py``) on the
+    """Control steps per second of the Numba closed loop (:mod:`pamjax.numba_peer`) on the
     rigs the JAX rollout gets, parallel over the cores; None without numba. The first call
     compiles (timed and logged separately); then the best of ``repeats``."""
     try:
-        from experiments import numba_peer as nbp
+        from pamjax import numba_peer as nbp
     except ImportError:
         return None
     steps = int(round(plan.rate_seconds / 5e-3))
@@ -491,6 +490,6 @@ def format_table(r: dict) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # python -m experiments.bench [--quick] OUT
+if __name__ == "__main__":  # python -m pamjax.bench [--quick] OUT
     args = [a for a in sys.argv[1:] if a != "--quick"]
     run(Path(args[0] if args else "bench-out"), quick="--quick" in sys.argv)
