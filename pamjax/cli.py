@@ -13,6 +13,7 @@ The flags themselves are declared in :mod:`pamjax.cli_parser`.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -93,11 +94,12 @@ def cmd_simulate(args, inv: Invocation):
     steps = n_periods(args.duration, config)
     I.check_memory(steps, 1)
     ctrl, gains = I.controller_and_gains(args.controller, steps, config.control_period, args.commands, over.gains)
-    print(f"simulating {args.controller}, {args.duration:g} s, {config.valve_mode} valves ...")
-    title = f"{args.controller}, {config.valve_mode} valves"
-    result = simulation(
-        ctrl, gains, rig, reference, duration=args.duration, config=config, key=jax.random.PRNGKey(args.seed), title=title
-    )
+    cm = I.controller_model(args.model)
+    inv = dataclasses.replace(inv, model=cm.record())
+    print(f"simulating {args.controller}, {args.duration:g} s, {config.valve_mode} valves, model {cm.label} ...")
+    title = f"{args.controller}, {config.valve_mode} valves, model {cm.label}"
+    key = jax.random.PRNGKey(args.seed)
+    result = simulation(ctrl, gains, rig, reference, duration=args.duration, config=config, key=key, title=title, model=cm.model)
     _write(out, inv, result, result.line(), comment=f"pamjax simulate --controller {args.controller} --seed {args.seed}")
 
 
@@ -107,6 +109,8 @@ def cmd_reproduce(args, inv: Invocation):
     from pamjax import reproduce
 
     over = inv.overrides
+    cm = I.controller_model(args.model)
+    inv = dataclasses.replace(inv, model=cm.record())
     with staged(out, inv) as tmp:
         table = reproduce.run(
             tmp,
@@ -117,6 +121,7 @@ def cmd_reproduce(args, inv: Invocation):
             sim_config=lambda c: I.sim_config(c, over.sim),
             progress=_progress(args),
             run=inv.provenance(),
+            model=cm.model,
         )
     print(table)
     print(f"wrote {out}/ (metrics.json, report.md, fig2..fig8 PNGs)")
@@ -141,6 +146,8 @@ def cmd_sweep(args, inv: Invocation):
     over = inv.overrides
     base = I.rig(args.rig, over.rig)
     uset = uset.free_on(base)[0]
+    cm = I.controller_model(args.model, uset.mismatch)
+    inv = dataclasses.replace(inv, model=cm.record())
     config = I.sim_config(SimConfig(valve_mode=args.valve_mode), over.sim)
     steps = n_periods(args.duration, config)
     ctrl, gains = I.controller_and_gains(args.controller, steps, config.control_period, None, over.gains)
@@ -151,6 +158,7 @@ def cmd_sweep(args, inv: Invocation):
         valve_mode=config.valve_mode,
         uncertainty=repr(uset),
         overrides=repr(sorted(over.all.items())),
+        model=repr(cm.record()),
         devices=len(jax.devices()),
     )
     partial = out / ".partial"
@@ -164,7 +172,7 @@ def cmd_sweep(args, inv: Invocation):
         ctrl, gains, uset, I.reference(args.reference), n=args.n, key=jax.random.PRNGKey(args.seed), duration=args.duration,
         config=config, chunk=args.chunk, base=base, specs=specs, sensitivity=args.sensitivity, worst_case=args.worst_case,
         worst_starts=args.worst_starts, worst_steps=args.worst_steps, checkpoint_dir=partial if writer else None,
-        progress=_progress(args) and writer, writer=writer,
+        progress=_progress(args) and writer, writer=writer, model=cm.model,
     )  # fmt: skip
     if not D.not_the_writer(cluster, args.out):
         _write(out, inv, result, result.line())  # replaces the old outputs and drops the checkpoint
@@ -215,7 +223,8 @@ def cmd_tune(args, inv: Invocation):
         out = _out(args, name, lambda _, m: f"--resume: no checkpoint at {m} on this host (the folder must be shared)")
     out = out or Path(args.out or ".")
     _jax()
-    problem = session.prepare(options, I.rig(args.rig, inv.overrides.rig), inv.overrides)
+    problem = session.prepare(options, I.rig(args.rig, inv.overrides.rig), inv.overrides, args.model)
+    inv = dataclasses.replace(inv, model=problem.model.record())
     D.start_together(cluster, lambda: session.prepare_checkpoint(problem, out / name, args.resume))
     _say(problem.header())
     writer = D.writes(cluster)

@@ -66,6 +66,16 @@ def _rig_flag(p):
     )
 
 
+def _model_flag(p):
+    p.add_argument(
+        "--model",
+        metavar="nominal|matched|FILE",
+        help="the controller's model of the rig: nominal (default; matched where the uncertainty set says "
+        "mismatch = false), matched (each plant is its own model; the unmodelled effects stay unknown), or a rig "
+        "config FILE (TOML/JSON, e.g. fit rig's rig.toml, applied to the nominal rig); recorded in run.json",
+    )
+
+
 def _cluster_flags(p):
     g = p.add_argument_group("several processes (docs/distributed.md)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address (or JAX_COORDINATOR_ADDRESS)")
@@ -85,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     s = sub.add_parser("simulate", help="one closed-loop run: trace.csv, metrics.json, trace.png")
     _common(s)
+    _model_flag(s)
     s.add_argument("--controller", choices=["poarc", "arc", "smc", "pid", "open-loop"], default="poarc")
     s.add_argument("--reference", default="sine", help="step | sine | FILE.csv (t_s, theta_x_deg, theta_y_deg)")
     s.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
@@ -93,11 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(handler="simulate")
     r = sub.add_parser("reproduce", help="the paper's experiments on the nominal rig (main job)")
     _common(r)
+    _model_flag(r)
     r.add_argument("--quick", action="store_true", help="short runs, same files (under a minute)")
     r.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     r.set_defaults(handler="reproduce")
     w = sub.add_parser("sweep", help="Monte Carlo over an uncertainty set: samples.csv, summary.json, plots")
     _common(w)
+    _model_flag(w)
     w.add_argument("--n", type=int, default=256, help="number of sampled rigs (default 256)")
     w.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     _cluster_flags(w)
@@ -116,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(handler="sweep")
     t = sub.add_parser("tune", help="gradient tuning of controller gains over an uncertainty set")
     _common(t)
+    _model_flag(t)
     t.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     _cluster_flags(t)
     t.add_argument(

@@ -18,7 +18,7 @@ import math
 import os
 from pathlib import Path
 
-from .errors import UsageError
+from .errors import InputError, UsageError
 
 
 def _exact_int(value):
@@ -62,7 +62,7 @@ def seed_arg(text: str) -> int:
     return value
 
 
-def load_table(path: str) -> dict:
+def load_table(path: str, flag: str = "--config") -> dict:
     """A --config file: TOML, or the JSON that ``pamjax tune`` writes (``gains.json``)."""
     try:
         import tomllib
@@ -70,19 +70,19 @@ def load_table(path: str) -> dict:
         import tomli as tomllib
     from .params import read_text_file
 
-    text = read_text_file(path, "--config", "a TOML or JSON file")
+    text = read_text_file(path, flag, "a TOML or JSON file")
     if path.endswith(".json"):
         try:
             table = json.loads(text)
         except json.JSONDecodeError as e:
-            raise UsageError(f"--config {path}: invalid JSON: {e}") from None
+            raise UsageError(f"{flag} {path}: invalid JSON: {e}") from None
         if not isinstance(table, dict):
-            raise UsageError(f"--config {path}: expected an object of tables")
+            raise UsageError(f"{flag} {path}: expected an object of tables")
         return table
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise UsageError(f"--config {path}: invalid TOML: {e}") from None
+        raise UsageError(f"{flag} {path}: invalid TOML: {e}") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,6 +187,49 @@ def rig(preset: str | None, overrides: dict):
     from .params import preset_rig, with_overrides
 
     return with_overrides(preset_rig(preset or "nominal"), overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerModel:
+    """What ``--model`` chose: ``model`` is ``"nominal"``, ``"matched"`` or a rig (from a FILE);
+    ``label`` is how ``run.json`` and the reports name it (the two words, or the file's path)."""
+
+    model: object
+    label: str
+
+    def record(self) -> dict:
+        """The ``model`` entry of a report: the label, and for a file every rig value it set."""
+        if isinstance(self.model, str):
+            return {"model": self.label}
+        from .params import nominal_rig, to_table
+
+        nominal = to_table(nominal_rig())
+        return {"model": self.label, "model_values": {k: v for k, v in to_table(self.model).items() if v != nominal[k]}}
+
+
+def controller_model(text: str | None, mismatch: bool = True) -> ControllerModel:
+    """``--model``: ``nominal``, ``matched`` or a rig config FILE (its rig paths applied to the
+    nominal rig; ``[gains]`` and ``[sim]`` tables in it are ignored, so a ``rig.toml`` from
+    ``pamjax fit rig`` or a ``--config`` file both work). Without the flag: ``nominal``, or
+    ``matched`` where the uncertainty set says ``mismatch = false`` (``mismatch``)."""
+    from .params import flatten_table, nominal_rig, with_overrides
+
+    if text is None:
+        word = "nominal" if mismatch else "matched"
+        return ControllerModel(word, word)
+    if text in ("nominal", "matched"):
+        return ControllerModel(text, text)
+    if not os.path.exists(text):
+        raise UsageError(f"--model {text!r}: not nominal, matched or an existing rig config file")
+    table = flatten_table(load_table(text, "--model"))
+    paths = {k: v for k, v in table.items() if not k.startswith(("gains.", "sim."))}
+    if not paths:
+        raise UsageError(f"--model {text}: holds no rig parameter (only gains or sim settings)")
+    try:
+        rig = with_overrides(nominal_rig(), paths)
+    except InputError as e:
+        raise UsageError(f"--model {text}: {e}") from None
+    return ControllerModel(rig, text)
 
 
 def check_duration(duration: float, flag: str = "--duration") -> None:

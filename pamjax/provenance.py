@@ -68,6 +68,7 @@ class Invocation:
     config_files: tuple = ()
     sets: tuple = ()
     started: str = dataclasses.field(default_factory=now)
+    model: dict | None = None  # the controller's model as resolved (inputs.ControllerModel.record)
 
     @classmethod
     def from_args(cls, args, argv) -> Invocation:
@@ -85,7 +86,12 @@ class Invocation:
 
     def provenance(self) -> dict:
         """What a result file records of its making: seed, every option, every override."""
-        return {"seed": self.options.get("seed"), "settings": dict(self.options), "overrides": self.overrides.for_record()}
+        return {
+            "seed": self.options.get("seed"),
+            "settings": dict(self.options),
+            "overrides": self.overrides.for_record(),
+            **(self.model or {}),
+        }
 
     def record(self) -> dict:
         """The contents of ``run.json``."""
@@ -101,6 +107,7 @@ class Invocation:
             "command": self.command,
             "seed": self.options.get("seed"),
             "rig": self.options.get("rig"),
+            **(self.model or {}),
             "set": list(self.sets),
             "config_files": configs,
             "overrides": self.overrides.for_record(),

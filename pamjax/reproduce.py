@@ -33,7 +33,7 @@ from pamjax import progress as progress_mod  # noqa: E402
 from pamjax.params import active_effects, nominal_rig, without_effects  # noqa: E402
 from pamjax.plant import SimConfig  # noqa: E402
 from pamjax.reference import paper_sine, paper_step  # noqa: E402
-from pamjax.simulate import simulate  # noqa: E402
+from pamjax.simulate import controller_model, simulate  # noqa: E402
 
 PAPER = {
     "step": {"poarc": {"eF_deg": [0.03852, 0.03317], "eM_deg": [0.93118, 0.73650]}},
@@ -74,8 +74,9 @@ def recovery(trace, start: float, length: float) -> dict:
     }
 
 
-def _run(ctrl, gains, rig, ref, duration, config, seed):
-    tr = simulate(ctrl, gains, rig, ref, duration=duration, model=nominal_rig(), config=config, key=jax.random.PRNGKey(seed))
+def _run(ctrl, gains, rig, ref, duration, config, seed, model="nominal"):
+    model = controller_model(model, rig)
+    tr = simulate(ctrl, gains, rig, ref, duration=duration, model=model, config=config, key=jax.random.PRNGKey(seed))
     tr.t.block_until_ready()
     return tr
 
@@ -278,11 +279,13 @@ def run(
     log=print,
     progress: bool = False,
     run: dict | None = None,
+    model="nominal",
 ) -> str:
     """Run the four experiments, write metrics.json, report.md and the figures into ``out``.
 
     ``progress``: a bar over the runs (with rate and ETA) instead of the line per run; ``run``:
-    how the command was made (:meth:`pamjax.provenance.Invocation.provenance`), kept in metrics.json."""
+    how the command was made (:meth:`pamjax.provenance.Invocation.provenance`), kept in metrics.json;
+    ``model``: the controllers' model (:func:`pamjax.simulate.controller_model`, default nominal)."""
     rig = nominal_rig() if rig is None else rig
     duration = 6.0 if quick else 30.0
     dither_start = 3.0 if quick else 12.0
@@ -323,7 +326,7 @@ def run(
     for n, (key, label, ctrl, gains, plant_rig, ref) in enumerate(jobs, start=1):
 
         def job(ctrl=ctrl, gains=gains, plant_rig=plant_rig, ref=ref):
-            tr = _run(ctrl, gains, plant_rig, ref, duration, config, seed)
+            tr = _run(ctrl, gains, plant_rig, ref, duration, config, seed, model)
             m = metrics_mod.to_json(metrics_mod.metrics(tr, plant_rig, config.control_period))
             return (tr, m), f"  (L2[e] {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°)"
 
@@ -339,7 +342,9 @@ def run(
                 return {
                     exp: metrics_mod.to_json(
                         metrics_mod.metrics(
-                            _run(c.POARC(), poarc_gains, variant, ref, duration, config, seed), variant, config.control_period
+                            _run(c.POARC(), poarc_gains, variant, ref, duration, config, seed, model),
+                            variant,
+                            config.control_period,
                         )
                     )
                     for exp, ref in (("step", paper_step()), ("sine", paper_sine()))

@@ -249,15 +249,49 @@ def simulate(
     return _rollout(ctrl, config, n_periods(duration, config), gains, rig, model, reference, key, p_init)
 
 
+MODEL_CHOICES = ("nominal", "matched")
+
+
+def controller_model(model, rig: Rig) -> Rig:
+    """The rig the controller's equations use when the plant is ``rig``.
+
+    ``model``: ``"nominal"`` → :func:`pamjax.nominal_rig`; ``"matched"`` → ``rig`` itself; a
+    :class:`Rig` → that rig (a fitted rig, say). Only the parameters the controller's equations
+    contain matter (geometry, body, muscle curves, valves, gas); the unmodelled effects of a
+    model rig are never seen by the controller.
+    """
+    if isinstance(model, Rig):
+        return model
+    if model == "matched":
+        return rig
+    if model == "nominal":
+        from .params import nominal_rig
+
+        return nominal_rig()
+    raise ValueError(f"controller model {model!r}: allowed: a Rig, {', '.join(map(repr, MODEL_CHOICES))}")
+
+
+def model_name(model, mismatch: bool = True) -> str:
+    """How a report names the controller's model: ``"nominal"``, ``"matched"``, ``"base"`` (the
+    study's base rig, the uncertainty sets' ``mismatch = true`` without ``model``) or ``"rig"``
+    (a rig given as an object; the command line records its file instead)."""
+    if model is None:
+        return "base" if mismatch else "matched"
+    return model if isinstance(model, str) else "rig"
+
+
 @dataclasses.dataclass(frozen=True)
 class Scenario:
     """One closed-loop experiment short of its plant: what every batched study varies rigs under.
 
     controller, gains (its gains pytree), reference, duration (s), config; ``base``: the rig the
-    study is built around (default the nominal one); ``mismatch``: the controller keeps ``base``
-    as its model while the plant varies (True, the uncertainty sets' default) or gets each plant
-    as its model (False). :meth:`rollout` is the one place where a sweep, the sensitivities, the
-    tuner and its validation turn a rig into a :class:`Trace`.
+    study is built around (default the nominal one); ``model``: the controller's model
+    (:data:`MODEL_CHOICES`): ``"nominal"`` (:func:`pamjax.nominal_rig`), ``"matched"`` (each plant
+    is its own model: the controller knows every parameter its equations use, never the
+    unmodelled effects), or a :class:`Rig` (e.g. a fitted one). Without ``model``, ``mismatch``
+    decides as the uncertainty sets' ``mismatch`` key does: True keeps ``base`` as the model while
+    the plant varies, False is ``"matched"``. :meth:`rollout` is the one place where a sweep, the
+    sensitivities, the tuner and its validation turn a rig into a :class:`Trace`.
     """
 
     controller: Any
@@ -267,14 +301,14 @@ class Scenario:
     config: SimConfig = SimConfig()
     base: Rig | None = None
     mismatch: bool = True
+    model: Rig | str | None = None
 
     def model_for(self, rig: Rig) -> Rig:
         """The controller's model when the plant is ``rig``."""
-        if not self.mismatch:
-            return rig
-        from .params import nominal_rig
-
-        return nominal_rig() if self.base is None else self.base
+        if self.model is None:
+            default = self.base if self.base is not None else "nominal"
+            return controller_model(default if self.mismatch else "matched", rig)
+        return controller_model(self.model, rig)
 
     def _parts(self, rig: Rig, gains):
         ctrl, config, p_init = _prepare(self.controller, rig, self.config)

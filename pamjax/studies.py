@@ -23,7 +23,7 @@ from . import uncertainty as unc
 from .outdir import write_json
 from .params import Rig, nominal_rig, set_path
 from .plant import SimConfig
-from .simulate import Scenario, Trace, simulate
+from .simulate import Scenario, Trace, controller_model, model_name, simulate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,10 +54,16 @@ class SimulationResult:
         )
 
 
-def simulation(controller, gains, rig: Rig, reference, *, duration: float, config: SimConfig, key, title: str = ""):
-    """Run ``controller`` on ``rig`` (its model: the nominal rig) and measure it: a :class:`SimulationResult`."""
+def simulation(
+    controller, gains, rig: Rig, reference, *, duration: float, config: SimConfig, key, title: str = "", model="nominal"
+):
+    """Run ``controller`` on ``rig`` and measure it: a :class:`SimulationResult`.
+
+    ``model``: the controller's model (:func:`pamjax.simulate.controller_model`: ``"nominal"``,
+    the default of every command, ``"matched"`` or a rig)."""
     t0 = time.perf_counter()
-    trace = simulate(controller, gains, rig, reference, duration=duration, model=nominal_rig(), config=config, key=key)
+    model = controller_model(model, rig)
+    trace = simulate(controller, gains, rig, reference, duration=duration, model=model, config=config, key=key)
     trace.t.block_until_ready()
     seconds = time.perf_counter() - t0
     return SimulationResult(trace, metrics_mod.to_json(metrics_mod.metrics(trace, rig, config.control_period)), seconds, title)
@@ -139,6 +145,7 @@ def sweep_study(
     checkpoint_dir=None,
     progress: bool | None = None,
     writer: bool = True,
+    model=None,
 ) -> SweepResult | None:
     """:func:`pamjax.uncertainty.sweep`, then the statistics, the yield against ``specs``
     (:func:`pamjax.uncertainty.parse_spec` triples), rank correlations with p-values, and, when
@@ -146,7 +153,8 @@ def sweep_study(
     worst case inside the box (``worst_case``, scored again on the exact path).
 
     With several processes every process runs the sweep; ``writer=False`` (the others) returns None
-    after it.
+    after it. ``model``: the controller's model (:func:`pamjax.simulate.controller_model`;
+    default: the set's ``mismatch`` decides).
     """
     base = nominal_rig() if base is None else base
     res = unc.sweep(
@@ -162,6 +170,7 @@ def sweep_study(
         base=base,
         checkpoint_dir=checkpoint_dir,
         progress=progress,
+        model=model,
     )
     if not writer:
         return None
@@ -187,10 +196,11 @@ def sweep_study(
         # two-sided p-value of each ρ (scipy.stats.spearmanr); with 22 parameters, ~1 below 0.05 by chance
         "rank_correlation_p_value": {k: finite(pv) for k, (_, pv) in rank_p.items()},
         "mismatch": uset.mismatch,
+        "model": model_name(model, uset.mismatch),
     }
     if worst_case or sensitivity:
         cfg_g = dataclasses.replace(config, valve_mode="average", smooth=True)
-        sens = unc.sensitivity(controller, gains, uset, reference, duration, cfg_g, base)
+        sens = unc.sensitivity(controller, gains, uset, reference, duration, cfg_g, base, model=model)
         summary["sensitivity"] = {
             "cost_nominal_deg2": sens["cost"],
             "path": "average valves, smooth",
@@ -210,11 +220,12 @@ def sweep_study(
             steps=worst_steps,
             base=base,
             progress=progress,
+            model=model,
         )
         worst_rig = base
         for j, p in enumerate(uset.paths):
             worst_rig = set_path(worst_rig, p, float(wc["values"][j]))
-        tr = Scenario(controller, gains, reference, duration, config, base, uset.mismatch).rollout(worst_rig, key)
+        tr = Scenario(controller, gains, reference, duration, config, base, uset.mismatch, model).rollout(worst_rig, key)
         summary["worst_case"] = {
             "cost_deg2": wc["cost"],
             "values": dict(zip(uset.paths, map(float, wc["values"]))),

@@ -180,6 +180,7 @@ def sweep(
     progress: bool | None = None,
     checkpoint_dir=None,
     segments: int | None = None,
+    model=None,
 ) -> dict:
     """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample.
 
@@ -196,6 +197,9 @@ def sweep(
     largest divisor of the period count not above it), so the progress bar moves per rollout-
     fraction even when one chunk holds every sample; the numbers are the same (tested). Default:
     10 when the bar is drawn, else 1 (one compiled call per chunk, the least compilation).
+
+    ``model``: the controller's model (:func:`pamjax.simulate.controller_model`); default: the
+    set's ``mismatch`` decides (``base`` while the plant varies, or each plant its own model).
     """
     if n < 1:
         raise ValueError(f"n = {n} must be at least 1")
@@ -210,7 +214,7 @@ def sweep(
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
     period = config.control_period
 
-    scenario = Scenario(controller, gains, reference, duration, config, base, uset.mismatch)
+    scenario = Scenario(controller, gains, reference, duration, config, base, uset.mismatch, model)
 
     def measure(tr, rig):
         return {**metrics_mod.metrics(tr, rig, period), "cost_deg2": tracking_cost(tr)}
@@ -478,14 +482,14 @@ def rank_correlation(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 
 
 def cost_of_values(
-    controller, gains, uset: UncertaintySet, reference, duration, config, base: Rig | None = None, key=None
+    controller, gains, uset: UncertaintySet, reference, duration, config, base: Rig | None = None, key=None, model=None
 ) -> Callable:
     """values (P,) → tracking cost of the rig with those parameter values (differentiable)."""
     base = nominal_rig() if base is None else base
     key = jax.random.PRNGKey(0) if key is None else key
     config = config_for_set(config, uset, base)
 
-    scenario = Scenario(controller, gains, reference, duration, config, base, uset.mismatch)
+    scenario = Scenario(controller, gains, reference, duration, config, base, uset.mismatch, model)
 
     def f(values):
         rig = base
@@ -496,11 +500,11 @@ def cost_of_values(
     return f
 
 
-def sensitivity(controller, gains, uset, reference, duration, config, base=None) -> dict:
+def sensitivity(controller, gains, uset, reference, duration, config, base=None, model=None) -> dict:
     """∂cost/∂p_j at the nominal point, and the same scaled by each parameter's box half-width."""
     base = nominal_rig() if base is None else base
     nominal = jnp.asarray([float(get_path(base, p)) for p in uset.paths])
-    f = cost_of_values(controller, gains, uset, reference, duration, config, base)
+    f = cost_of_values(controller, gains, uset, reference, duration, config, base, model=model)
     cost, grad = jax.value_and_grad(f)(nominal)
     lo, hi = box(uset, base)
     return {"cost": float(cost), "grad": np.asarray(grad), "scaled": np.asarray(grad) * (hi - lo) / 2}
@@ -520,6 +524,7 @@ def worst_case(
     lr: float = 0.1,
     base=None,
     progress: bool | None = None,
+    model=None,
 ) -> dict:
     """Projected gradient ascent of the tracking cost inside the uncertainty box, from several starts.
 
@@ -529,7 +534,7 @@ def worst_case(
     """
     base = nominal_rig() if base is None else base
     lo, hi = box(uset, base)
-    f = cost_of_values(controller, gains, uset, reference, duration, config, base)
+    f = cost_of_values(controller, gains, uset, reference, duration, config, base, model=model)
     g = jax.jit(jax.value_and_grad(lambda u: f(jnp.asarray(lo) + u * jnp.asarray(hi - lo))))
     u0 = np.array(jax.random.uniform(key, (starts, lo.size)))
     nominal = np.array([float(get_path(base, p)) for p in uset.paths])

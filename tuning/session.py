@@ -133,18 +133,26 @@ class TuneProblem:
     names: tuple
     exact: SimConfig
     settings: dict
+    model: inputs.ControllerModel = inputs.ControllerModel("nominal", "nominal")
 
     def header(self) -> str:
         o = self.options
         length = " and ".join(([f"{o.steps} steps"] if o.steps else []) + ([f"{o.budget_s:g} s"] if o.budget_s else []))
         how = f"CMA-ES, population {o.popsize}, {o.cmaes_path} path" if o.method == "cmaes" else f"gradient, {o.mode} mode"
-        return f"tuning {', '.join(self.names)} of {o.controller}: {length} × {o.batch} rigs × {o.duration:g} s ({how})"
+        return (
+            f"tuning {', '.join(self.names)} of {o.controller}: {length} × {o.batch} rigs × {o.duration:g} s ({how}), "
+            f"model {self.model.label}"
+        )
 
 
-def prepare(options: TuneOptions, base, overrides: inputs.Overrides) -> TuneProblem:
-    """The tuning problem around ``base`` (a rig) with ``overrides`` (gains and sim settings used here)."""
+def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str | None = None) -> TuneProblem:
+    """The tuning problem around ``base`` (a rig) with ``overrides`` (gains and sim settings used here).
+
+    ``model``: the ``--model`` text (:func:`pamjax.inputs.controller_model`: nominal, matched or a
+    rig config file; default nominal, matched where the set says ``mismatch = false``)."""
     o = options
     uset = unc.load_set(o.uncertainty).free_on(base)[0]
+    cm = inputs.controller_model(model, uset.mismatch)
     objective = T.Objective(aggregate=o.aggregate, alpha=o.alpha, w_tv=o.w_tv)
     exact = inputs.sim_config(SimConfig(valve_mode="pwm"), overrides.sim)
     ctrl, gains = inputs.controller_and_gains(
@@ -164,6 +172,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides) -> TuneProb
         objective=objective,
         mode=o.mode,
         base_rig=base,
+        model=cm.model,
         grad_config=dataclasses.replace(exact, valve_mode="average", smooth=True, gradient_window=window),
     )
     settings = {
@@ -186,9 +195,10 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides) -> TuneProb
         "uncertainty": repr(uset),
         "reference": o.reference,
         "overrides": repr(sorted(overrides.all.items())),
+        "model": repr(cm.record()),
         **({"steps": o.steps} if o.schedule == "cosine" else {}),  # the cosine schedule depends on it
     }
-    return TuneProblem(o, setup, gains, names, exact, settings)
+    return TuneProblem(o, setup, gains, names, exact, settings, cm)
 
 
 def prepare_checkpoint(problem: TuneProblem, checkpoint: Path, resume: bool) -> None:

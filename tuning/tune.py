@@ -112,6 +112,8 @@ class TuneSetup:
     grad_config: SimConfig = SimConfig(valve_mode="average", smooth=True)
     mode: str = "reverse"  # reverse | forward
     base_rig: object = None
+    # the controller's model (pamjax.simulate.controller_model); None: the set's mismatch decides
+    model: object = None
 
 
 def flat_gains(gains, names) -> np.ndarray:
@@ -144,9 +146,16 @@ def check_tunable(gains, names):
 
 
 def scenario_of(setup: TuneSetup, config: SimConfig) -> Scenario:
-    """The setup's closed loop (its base rig, mismatch and horizon) under ``config``."""
+    """The setup's closed loop (its base rig, controller model and horizon) under ``config``."""
     return Scenario(
-        setup.controller, setup.base_gains, setup.reference, setup.duration, config, setup.base_rig, setup.uset.mismatch
+        setup.controller,
+        setup.base_gains,
+        setup.reference,
+        setup.duration,
+        config,
+        setup.base_rig,
+        setup.uset.mismatch,
+        setup.model,
     )
 
 
