@@ -156,6 +156,12 @@ class ValveDynamics:
     spread_out_1: float = _f(0.0, "1", -0.5, 0.5, "est", "relative conductance error of exhaust valve 1")
     spread_out_2: float = _f(0.0, "1", -0.5, 0.5, "est", "relative conductance error of exhaust valve 2")
     spread_out_3: float = _f(0.0, "1", -0.5, 0.5, "est", "relative conductance error of exhaust valve 3")
+    timing_in_1: float = _f(0.0, "1", -0.5, 0.5, "est", "relative error of inlet valve 1's switching times t_on, t_off")
+    timing_in_2: float = _f(0.0, "1", -0.5, 0.5, "est", "relative error of inlet valve 2's switching times")
+    timing_in_3: float = _f(0.0, "1", -0.5, 0.5, "est", "relative error of inlet valve 3's switching times")
+    timing_out_1: float = _f(0.0, "1", -0.5, 0.5, "est", "relative error of exhaust valve 1's switching times")
+    timing_out_2: float = _f(0.0, "1", -0.5, 0.5, "est", "relative error of exhaust valve 2's switching times")
+    timing_out_3: float = _f(0.0, "1", -0.5, 0.5, "est", "relative error of exhaust valve 3's switching times")
 
 
 @pytree_dataclass
@@ -164,6 +170,17 @@ class Hysteresis:
 
     fraction: float = _f(0.0, "1", 0.0, 0.2, "est", "η: hysteresis force at saturation, fraction of A(l)p")
     width: float = _f(1e-3, "m", 1e-5, 0.05, "est", "δ: contraction over which the hysteresis force reverses (1 − 1/e)")
+
+
+@pytree_dataclass
+class ForceMap:
+    """The truth plant's static force, which is not the controller's Tondu–Lopez curve (§9.7):
+    F = (1 + g_i)(A(l)p + F_r(l)) + e·S(ε, p), S a smooth unit-RMS surface from a Festo datasheet."""
+
+    rms: float = _f(0.0, "N", 0.0, 500.0, "est", "e: RMS size of the model-form error surface S (0 = off)")
+    gain_1: float = _f(0.0, "1", -0.2, 0.2, "est", "g_1: relative static-force error of muscle 1")
+    gain_2: float = _f(0.0, "1", -0.2, 0.2, "est", "g_2: relative static-force error of muscle 2")
+    gain_3: float = _f(0.0, "1", -0.2, 0.2, "est", "g_3: relative static-force error of muscle 3")
 
 
 @pytree_dataclass
@@ -207,6 +224,7 @@ class Rig:
     line: Line = dataclasses.field(default_factory=Line)
     valve_dynamics: ValveDynamics = dataclasses.field(default_factory=ValveDynamics)
     hysteresis: Hysteresis = dataclasses.field(default_factory=Hysteresis)
+    force_map: ForceMap = dataclasses.field(default_factory=ForceMap)
     stiction: Stiction = dataclasses.field(default_factory=Stiction)
     sensor_error: SensorError = dataclasses.field(default_factory=SensorError)
     supply_ripple: SupplyRipple = dataclasses.field(default_factory=SupplyRipple)
@@ -229,19 +247,32 @@ def nominal_rig() -> Rig:
 
 # The unmodelled effects: name -> (the parameter that switches it on, its value in realistic_rig()),
 # every other parameter of the group at its realistic value too. Sizes and their sources are in
-# docs/model.md §9; none was tuned to the paper's results.
+# docs/model.md §9; none was tuned to the paper's results. ``valve.t_on``/``valve.t_off`` are
+# parameters of the controllers' model too: the realistic valves switch at the datasheet's times,
+# the nominal model keeps its own (an effect dropped by without_effects() resets them).
 EFFECTS: dict[str, dict[str, float]] = {
     "line": {"line.length": 1.5, "line.diameter": 4e-3},
     "valve_dynamics": {
-        "valve_dynamics.spool_lag": 0.5e-3,
+        # Festo MHE2 datasheet: 1.9 ms on / 1.7 ms off, spool travel included (so no extra lag)
+        "valve.t_on": 1.9e-3,
+        "valve.t_off": 1.7e-3,
+        "valve_dynamics.spool_lag": 0.0,
         "valve_dynamics.spread_in_1": 0.06,
         "valve_dynamics.spread_in_2": -0.04,
         "valve_dynamics.spread_in_3": 0.02,
         "valve_dynamics.spread_out_1": -0.05,
         "valve_dynamics.spread_out_2": 0.07,
         "valve_dynamics.spread_out_3": -0.03,
+        # each valve within the datasheet's −30/+10 % (1.9× these, the default set's widest draw, too)
+        "valve_dynamics.timing_in_1": -0.12,
+        "valve_dynamics.timing_in_2": 0.04,
+        "valve_dynamics.timing_in_3": -0.06,
+        "valve_dynamics.timing_out_1": 0.02,
+        "valve_dynamics.timing_out_2": -0.14,
+        "valve_dynamics.timing_out_3": -0.08,
     },
-    "hysteresis": {"hysteresis.fraction": 0.03, "hysteresis.width": 1e-3},
+    "hysteresis": {"hysteresis.fraction": 0.10, "hysteresis.width": 1e-3},
+    "force_map": {"force_map.rms": 45.0, "force_map.gain_1": 0.025, "force_map.gain_2": -0.03, "force_map.gain_3": 0.01},
     "stiction": {"stiction.ratio": 0.5, "stiction.velocity": 0.01},
     "sensor_error": {
         "sensor_error.bias_x": math.radians(0.05),
@@ -255,8 +286,9 @@ EFFECTS: dict[str, dict[str, float]] = {
 # where an effect is off: every one of these is zero (the plant is then exactly the nominal one)
 _SWITCHES = {
     "line": ("line.length",),
-    "valve_dynamics": tuple(EFFECTS["valve_dynamics"]),
+    "valve_dynamics": tuple(p for p in EFFECTS["valve_dynamics"] if p.startswith("valve_dynamics.")),
     "hysteresis": ("hysteresis.fraction",),
+    "force_map": tuple(EFFECTS["force_map"]),
     "stiction": ("stiction.ratio",),
     "sensor_error": tuple(EFFECTS["sensor_error"]),
     "supply_ripple": ("supply_ripple.amplitude",),
@@ -268,9 +300,12 @@ def realistic_rig(effects=None, base: Rig | None = None) -> Rig:
 
     ``effects``: names from :data:`EFFECTS` (default: all) — one name gives the rig with that
     effect alone, for attributing a difference to it. Sizes (docs/model.md §9): a 1.5 m line of
-    4 mm bore (4.4 ms transport delay), a 0.5 ms spool lag and valve conductances within ±7 %,
-    a Dahl braid hysteresis of 3 % of A(l)p over 1 mm, breakaway friction 1.5 × Coulomb, sensor
-    offsets of 0.05° / −0.03° and gain errors of 0.5 % / −0.3 %, a 2 % supply ripple at 0.5 Hz.
+    4 mm bore (4.4 ms transport delay); valves switching at the datasheet's 1.9 / 1.7 ms, each
+    valve's times within −14…+4 % of them and its conductance within ±7 %; a Dahl braid
+    hysteresis of 10 % of A(l)p over 1 mm; a static force off the controller's Tondu–Lopez curve
+    by 45 N RMS (a datasheet's model-form error) and by +2.5 / −3 / +1 % per muscle; breakaway
+    friction 1.5 × Coulomb; sensor offsets of 0.05° / −0.03° and gain errors of 0.5 % / −0.3 %;
+    a 2 % supply ripple at 0.5 Hz.
     """
     names = list(EFFECTS) if effects is None else list(effects)
     unknown = [n for n in names if n not in EFFECTS]
@@ -289,8 +324,16 @@ def active_effects(rig: Rig) -> list[str]:
 
 
 def without_effects(rig: Rig, keep=()) -> Rig:
-    """``rig`` with every unmodelled effect group except those in ``keep`` back at its default (off)."""
-    return dataclasses.replace(rig, **{name: type(getattr(rig, name))() for name in EFFECTS if name not in keep})
+    """``rig`` with every unmodelled effect group except those in ``keep`` back at its default (off),
+    and the model parameters such an effect sets (the valves' switching times) at their nominal values."""
+    dropped = [name for name in EFFECTS if name not in keep]
+    rig = dataclasses.replace(rig, **{name: type(getattr(rig, name))() for name in dropped})
+    nominal = Rig()
+    for name in dropped:
+        for path in EFFECTS[name]:
+            if path.split(".")[0] not in EFFECTS:
+                rig = _replace_path(rig, path.split("."), get_path(nominal, path))
+    return rig
 
 
 RIG_PRESETS = ("nominal", "realistic")

@@ -103,11 +103,15 @@ class SimConfig:
 def muscle_forces(rig: Rig, l, l_dot, p, friction_on: bool = True, z=None):
     """Net tensile force of each muscle on the platform (N), (3,).
 
-    With the hysteresis state ``z`` (the unmodelled plant) the Stribeck rise of the Coulomb level
-    and the braid's hysteresis force are included (docs/model.md §9.3–9.4).
+    With the hysteresis state ``z`` (the unmodelled plant) the truth static force (its map off
+    the Tondu–Lopez curve), the Stribeck rise of the Coulomb level and the braid's hysteresis
+    force are included (docs/model.md §9.3, 9.4, 9.7).
     """
     m = rig.muscle
-    force = muscle_model.static_force(l, p, m) + muscle_model.end_stop_force(l, m)
+    static = muscle_model.static_force(l, p, m)
+    if z is not None:
+        static = unmodelled.truth_static_force(static, l, p, rig)
+    force = static + muscle_model.end_stop_force(l, m)
     if z is not None:
         force = force - unmodelled.hysteresis_force(muscle_model.area(l, m), p, z, rig)
     if friction_on:
@@ -317,32 +321,43 @@ def delayed_segments(u_prev, u, shift, rig: Rig, config: SimConfig):
     instants join the grid (K = substeps + 8); the two intervals of a valve never overlap. With
     shift = 0 the spill is empty and the steps are :func:`segments`' plus four of zero length.
     ``average``: the duties of the two commands weighted by the time each one covers.
+    Each valve switches at its own times (``valve_dynamics.timing_*``): the opening instants are
+    one per muscle (K = substeps + 12; equal ones give zero-length steps, which change nothing).
     """
     period = config.control_period
     n = config.substeps
-    close, inlet = pneumatics.valve_timing(u, period, rig.valve, config.smooth)
-    close_p, inlet_p = pneumatics.valve_timing(u_prev, period, rig.valve, config.smooth)
+    valve, valve_p = _timed_valve(u, rig, config), _timed_valve(u_prev, rig, config)
+    close, inlet = pneumatics.valve_timing(u, period, valve, config.smooth)
+    close_p, inlet_p = pneumatics.valve_timing(u_prev, period, valve_p, config.smooth)
     if config.valve_mode == "average":
         w = shift / period
-        duty = (close - rig.valve.t_on) / period
-        duty_p = (close_p - rig.valve.t_on) / period
+        duty = (close - valve.t_on) / period
+        duty_p = (close_p - valve_p.t_on) / period
         ones = jnp.ones((n, 1), close.dtype)
         open_in = (1.0 - w) * duty * inlet + w * duty_p * inlet_p
         open_out = (1.0 - w) * duty * (1.0 - inlet) + w * duty_p * (1.0 - inlet_p)
         return jnp.full((n,), period / n, close.dtype), ones * open_in, ones * open_out
-    t_on = jnp.asarray(rig.valve.t_on, close.dtype)
-    a = jnp.clip(t_on + shift, 0.0, period)
+    a = jnp.clip(valve.t_on + shift, 0.0, period)
     b = jnp.clip(close + shift, a, period)
-    a_p = jnp.clip(t_on + shift - period, 0.0, period)
+    a_p = jnp.clip(valve_p.t_on + shift - period, 0.0, period)
     b_p = jnp.clip(close_p + shift - period, a_p, period)
     grid = jnp.arange(n + 1, dtype=close.dtype) * (period / n)
-    bounds = jnp.sort(jnp.concatenate([b, a[None], b_p, a_p[None], grid]), stable=True)  # closings first: see segments
+    bounds = jnp.sort(jnp.concatenate([b, a, b_p, a_p, grid]), stable=True)  # closings first: see segments
     lengths_ = bounds[1:] - bounds[:-1]
     mid = jax.lax.stop_gradient(0.5 * (bounds[1:] + bounds[:-1]))[:, None]
     sg = jax.lax.stop_gradient
-    now = ((mid > sg(a)) & (mid < sg(b)[None, :])).astype(close.dtype)
-    spill = ((mid > sg(a_p)) & (mid < sg(b_p)[None, :])).astype(close.dtype)
+    now = ((mid > sg(a)[None, :]) & (mid < sg(b)[None, :])).astype(close.dtype)
+    spill = ((mid > sg(a_p)[None, :]) & (mid < sg(b_p)[None, :])).astype(close.dtype)
     return lengths_, now * inlet + spill * inlet_p, now * (1.0 - inlet) + spill * (1.0 - inlet_p)
+
+
+def _timed_valve(u, rig: Rig, config: SimConfig):
+    """``rig.valve`` with the switching times of the valve each muscle's command ``u`` (3,) opens:
+    t_on, t_off (3,) scaled by the inlet's or the exhaust's timing factor (docs/model.md §9.2)."""
+    _, inlet = pneumatics.valve_timing(u, config.control_period, rig.valve, config.smooth)
+    f_in, f_out = unmodelled.valve_timing_factors(rig)
+    f = inlet * f_in + (1.0 - inlet) * f_out
+    return dataclasses.replace(rig.valve, t_on=rig.valve.t_on * f, t_off=rig.valve.t_off * f)
 
 
 def _integrate_steps(rig: Rig, x: PlantState, steps, config: SimConfig, friction_on: bool, spool=None):
@@ -398,17 +413,19 @@ def step_period(rig: Rig, x: PlantState, u, config: SimConfig, friction_on: bool
 # ---- equilibrium ----------------------------------------------------------------------------
 
 
-def static_residual(theta, rig: Rig, p):
-    """Jᵀ F_m − G − d_t at rest (N·m), (2,): zero at a static equilibrium."""
+def static_residual(theta, rig: Rig, p, truth: bool = False):
+    """Jᵀ F_m − G − d_t at rest (N·m), (2,): zero at a static equilibrium. ``truth``: with the
+    unmodelled plant's static force (its force map; a braid at rest, z = 0, adds no hysteresis)."""
     g, m = rig.geometry, rig.muscle
     l = kinematics.lengths(theta, g, m)
-    force = muscle_forces(rig, l, jnp.zeros_like(l), p, friction_on=False)
+    z = jnp.zeros_like(l) if truth else None
+    force = muscle_forces(rig, l, jnp.zeros_like(l), p, friction_on=False, z=z)
     jac = kinematics.jacobian(theta, g, m)
     d_t = jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])
     return vecmat(force, jac) - dynamics.gravity(theta, rig.body) - d_t
 
 
-def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30):
+def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30, truth: bool = False):
     """Posture θ (2,) at which the platform rests under pressures p (3,): :func:`static_residual` = 0.
 
     Newton's method, stopped once a step is below √eps rad (quadratic convergence: the root is
@@ -437,7 +454,7 @@ def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30):
     def tangent_solve(g, y):  # g is the (linear) Jacobian–vector product of the residual
         return solve2(jax.jacfwd(g)(y), y)
 
-    return jax.lax.custom_root(lambda th: static_residual(th, rig, p), theta, newton, tangent_solve)
+    return jax.lax.custom_root(lambda th: static_residual(th, rig, p, truth), theta, newton, tangent_solve)
 
 
 def energy(rig: Rig, x: PlantState):

@@ -86,10 +86,11 @@ def divergence_cause(x: PlantState, rig: Rig):
 def initial_state(rig: Rig, p_init, theta_guess=None, config: SimConfig | None = None) -> PlantState:
     """Rest at the static equilibrium J(θ)ᵀF = G(θ) + d_t for the initial pressures (3,).
 
-    With ``config.unmodelled`` the state of the unmodelled plant: hysteresis z = 0 (a braid that
-    has not moved yet, so the rest is the same), valves shut, no command yet.
+    With ``config.unmodelled`` the state of the unmodelled plant, at rest under its own (truth)
+    static force: hysteresis z = 0 (a braid that has not moved yet), valves shut, no command yet.
     """
-    theta0 = plant.equilibrium(rig, p_init, theta_guess)
+    truth = config is not None and config.unmodelled
+    theta0 = plant.equilibrium(rig, p_init, theta_guess, truth=truth)
     x = PlantState(theta0, jnp.zeros_like(theta0), jnp.asarray(p_init, theta0.dtype))
     if config is None or not config.unmodelled:
         return x
@@ -227,7 +228,7 @@ def simulate(
     reference,
     *,
     duration: float,
-    model: Rig | None = None,
+    model: Rig | str | None = None,
     config: SimConfig = SimConfig(),
     key: jax.Array | None = None,
     p_init=None,
@@ -236,8 +237,8 @@ def simulate(
 
     controller: a controller object (``init``/``step``), e.g. ``pamjax.POARC()``.
     gains: its gains pytree. rig: the true plant. model: the controller's copy (default: ``rig``,
-    i.e. a matched model; pass ``nominal_rig()`` to keep the controller nominal while the plant
-    varies). reference: a posture reference. key: PRNG key for sensor noise (default key 0).
+    i.e. a matched model; ``"nominal"``, ``"matched"`` or a rig: :func:`controller_model`; the
+    ``pamjax`` commands default to ``"nominal"``). reference: a posture reference. key: PRNG key for sensor noise (default key 0).
     p_init: initial gauge pressures (3,) Pa (default 300 kPa each); the platform starts at rest at
     the static equilibrium for them. Jitted; batch with ``jax.vmap`` over rig, model or gains.
     A rig with an unmodelled effect on (:func:`pamjax.realistic_rig`) switches
@@ -245,7 +246,7 @@ def simulate(
     """
     ctrl, config, p_init = _prepare(controller, rig, config, p_init)
     key = jax.random.PRNGKey(0) if key is None else key
-    model = rig if model is None else model
+    model = rig if model is None else controller_model(model, rig)
     return _rollout(ctrl, config, n_periods(duration, config), gains, rig, model, reference, key, p_init)
 
 

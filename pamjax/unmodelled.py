@@ -26,6 +26,10 @@ whatever the chamber's polytropic exponents), l̇ the contraction velocity of a 
   F_c(l̇) = (f_c0 + f_c1 p⁺)(1 + r e^(−(l̇/v_st)²)), the Stribeck curve with f_s = (1 + r) f_c.
 * Sensor error (§9.5): the posture sensors read (1 + s) θ + b before noise and quantization.
 * Supply ripple (§9.6): p_s(t) = p_s (1 + a sin 2πft), held over each control period (f ≪ 1/T).
+* Static-force map (§9.7): the truth muscle force is (1 + g_i)(A p + F_r) + e S(ε, p), where S is
+  the model-form error of the Tondu–Lopez curve on a Festo datasheet (:data:`FORCE_MAP_SHAPE`),
+  scaled to unit RMS, and e its size in N; g_i a per-muscle force error.
+* Valve timing (§9.2): each of the six valves switches at its own t_on (1 + τ_i), t_off (1 + τ_i).
 """
 
 from __future__ import annotations
@@ -146,6 +150,55 @@ def stiction_factor(l_dot, rig: Rig):
     """Coulomb level multiplier 1 + r e^(−(l̇/v_st)²) of the Stribeck curve, (3,)."""
     s = rig.stiction
     return 1.0 + s.ratio * jnp.exp(-((l_dot / s.velocity) ** 2))
+
+
+# Model-form error of the Tondu–Lopez + quadratic-F_r curve on a real Festo muscle: the
+# residual of its least-squares fit to the shipped DMSP-20 datasheet points (0 ≤ ε ≤ 0.25,
+# 0–600 kPa; 28 N RMS there), smoothed as a Chebyshev series of degree 4 in ε and 2 in p on
+# x = 2ε/0.25 − 1, y = 2p/600 kPa − 1, and divided by its RMS over those points (unit RMS). The
+# series keeps 27.7 of the 28.3 N RMS. tests/test_unmodelled.py regenerates it from the data.
+FORCE_MAP_SHAPE = (
+    (-0.221411, 0.577982, -0.215917),
+    (0.408505, -0.703703, -0.187386),
+    (-0.304391, -0.471995, 0.115852),
+    (-0.777536, 0.105031, 0.106316),
+    (0.527109, -0.299224, 0.051456),
+)
+FORCE_MAP_EPS_MAX = 0.25  # ε range of the surface; outside it (and outside 0–600 kPa) it is held at its edge
+FORCE_MAP_P_MAX = 6e5
+
+
+def _chebyshev(x, degree: int):
+    """T_0(x) … T_degree(x), stacked on a new last axis."""
+    out = [jnp.ones_like(x), x]
+    for _ in range(degree - 1):
+        out.append(2.0 * x * out[-1] - out[-2])
+    return jnp.stack(out[: degree + 1], axis=-1)
+
+
+def force_map_shape(eps, p):
+    """S(ε, p): the unit-RMS model-form error surface (dimensionless; times ``force_map.rms`` in N)."""
+    x = 2.0 * jnp.clip(eps, 0.0, FORCE_MAP_EPS_MAX) / FORCE_MAP_EPS_MAX - 1.0
+    y = 2.0 * jnp.clip(p, 0.0, FORCE_MAP_P_MAX) / FORCE_MAP_P_MAX - 1.0
+    c = jnp.asarray(FORCE_MAP_SHAPE, dtype=jnp.result_type(x, y))
+    tx, ty = _chebyshev(x, c.shape[0] - 1), _chebyshev(y, c.shape[1] - 1)
+    return jnp.einsum("...i,ij,...j->...", tx, c, ty)
+
+
+def truth_static_force(static, l, p, rig: Rig):
+    """The truth plant's static muscle force (N), (3,), from the model's ``static`` = A(l)p + F_r(l)."""
+    f = rig.force_map
+    gain = jnp.stack([f.gain_1, f.gain_2, f.gain_3])
+    return (1.0 + gain) * static + f.rms * force_map_shape(l / rig.muscle.rest_length, p)
+
+
+def valve_timing_factors(rig: Rig):
+    """(inlet (3,), exhaust (3,)) factors 1 + τ_i on each valve's switching times t_on, t_off."""
+    d = rig.valve_dynamics
+    return (
+        1.0 + jnp.stack([d.timing_in_1, d.timing_in_2, d.timing_in_3]),
+        1.0 + jnp.stack([d.timing_out_1, d.timing_out_2, d.timing_out_3]),
+    )
 
 
 def supply_at(t, rig: Rig):

@@ -171,6 +171,102 @@ def test_valve_spread_scales_each_valves_flow(rig):
     np.testing.assert_allclose(c_out, [c, c, 0.8 * c], rtol=1e-15)
 
 
+def test_each_valve_switches_at_its_own_times(rig):
+    """With no line, valve i of a command is open on [t_on (1 + τ_i), |u| T + t_off (1 + τ_i)]:
+    the steps the schedule marks open add up to exactly that, per valve and direction."""
+    config = pj.SimConfig()
+    tau = {"valve_dynamics.timing_in_1": -0.2, "valve_dynamics.timing_out_2": 0.1, "valve_dynamics.timing_in_3": 0.05}
+    r = with_overrides(realistic_rig(["valve_dynamics"], base=rig), tau)
+    u = jnp.array([0.5, -0.6, 0.7])  # each pulse longer than its valve's t_on (a shorter one never opens)
+    lengths, open_in, open_out = plant.delayed_segments(jnp.zeros(3), u, 0.0, r, config)
+    factor = np.array([0.8, 1.1, 1.05])
+    t_on, t_off, period = 1.9e-3 * factor, 1.7e-3 * factor, config.control_period
+    expected = np.minimum(np.abs(np.asarray(u)) * period + t_off, period) - t_on
+    opened = np.asarray(lengths @ (open_in + open_out))
+    np.testing.assert_allclose(opened, expected, rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(jnp.sum(open_in, 0) > 0), [True, False, True])
+
+
+def test_realistic_valves_switch_at_the_datasheet_times_without_an_extra_lag():
+    r = realistic_rig()
+    assert (float(r.valve.t_on), float(r.valve.t_off)) == (1.9e-3, 1.7e-3)  # Festo MHE2: 1.9 / 1.7 ms
+    assert float(r.valve_dynamics.spool_lag) == 0.0  # the spool's travel is inside those times
+    f_in, f_out = unmodelled.valve_timing_factors(r)
+    assert np.all((np.concatenate([f_in, f_out]) >= 0.7) & (np.concatenate([f_in, f_out]) <= 1.1))
+    nominal = without_effects(r)
+    assert (float(nominal.valve.t_on), float(nominal.valve.t_off)) == (1.0e-3, 1.5e-3)  # the model's own
+
+
+def test_default_set_ranges_around_the_realistic_sizes():
+    """Hysteresis 8–12 % of A(l)p; every valve's switching-time factor within 0.7–1.1."""
+    from pamjax import uncertainty as unc
+
+    base = realistic_rig()
+    uset = unc.load_set("default").free_on(base)[0]
+    lo, hi = unc.box(uset, base)
+    span = dict(zip(uset.paths, zip(lo, hi)))
+    np.testing.assert_allclose(span["hysteresis.fraction"], (0.08, 0.12), rtol=1e-12)
+    for d in ("in", "out"):
+        for i in (1, 2, 3):
+            a, b = span[f"valve_dynamics.timing_{d}_{i}"]
+            assert -0.3 <= min(a, b) and max(a, b) <= 0.1
+
+
+# ---- static force map -------------------------------------------------------------------------
+
+
+def test_force_map_shape_is_the_tondu_lopez_residual_on_the_datasheet():
+    """Regenerated from the shipped DMSP-20 points: fit the model's form, smooth its residual as the
+    degree-(4, 2) Chebyshev series and scale it to unit RMS; the coefficients in the code are those."""
+    from importlib import resources
+
+    from numpy.polynomial import chebyshev as C
+
+    from pamjax.logs import read_force_log
+    from pamjax.tuning import fit as F
+
+    eps, p, f = (
+        np.asarray(a, float) for a in read_force_log(str(resources.files("pamjax") / "data" / "festo-dmsp20-datasheet.csv"))[:3]
+    )
+    keep = (eps >= 0) & (eps <= 0.25)
+    eps, p, f = eps[keep], p[keep], f[keep]
+    fit = F.fit_force(eps, p, f, model="tondu", diameter=0.02)
+    theta = jnp.array([fit["params"][k] for k in ("alpha0", "k", "c1", "c2")])
+    residual = f - np.asarray(F.MODELS["tondu"].predict(theta, jnp.asarray(eps), jnp.asarray(p), 0.02))
+    basis = C.chebvander2d(2 * eps / 0.25 - 1, 2 * p / 6e5 - 1, [4, 2])
+    c = np.linalg.lstsq(basis, residual, rcond=None)[0]
+    c = c / np.sqrt(np.mean((basis @ c) ** 2))
+    np.testing.assert_allclose(np.asarray(unmodelled.FORCE_MAP_SHAPE).ravel(), c, atol=2e-6)
+    shape = np.asarray(unmodelled.force_map_shape(jnp.asarray(eps), jnp.asarray(p)))
+    np.testing.assert_allclose(shape, C.chebval2d(2 * eps / 0.25 - 1, 2 * p / 6e5 - 1, c.reshape(5, 3)), atol=1e-5)
+    assert np.sqrt(np.mean(shape**2)) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_truth_static_force_is_off_the_model_by_the_map_and_the_muscle_gains(rig):
+    r = with_overrides(rig, {"force_map.rms": 45.0, "force_map.gain_1": 0.03, "force_map.gain_3": -0.02})
+    l = jnp.array([0.03, 0.06, 0.12])
+    p = jnp.array([2e5, 4e5, 5.5e5])
+    model = pj.muscle.static_force(l, p, r.muscle)
+    truth = plant.muscle_forces(r, l, jnp.zeros(3), p, friction_on=False, z=jnp.zeros(3)) - pj.muscle.end_stop_force(l, r.muscle)
+    shape = unmodelled.force_map_shape(l / r.muscle.rest_length, p)
+    np.testing.assert_allclose(truth, np.array([1.03, 1.0, 0.98]) * model + 45.0 * shape, rtol=1e-13)
+    # the model's error over the working range is the map's size: RMS over a grid of (ε, p) ≈ 45 N
+    e, q = np.meshgrid(np.linspace(0, 0.25, 26), np.linspace(0, 6e5, 13))
+    err = 45.0 * np.asarray(unmodelled.force_map_shape(jnp.asarray(e), jnp.asarray(q)))
+    assert 30.0 < np.sqrt(np.mean(err**2)) < 60.0
+
+
+def test_the_realistic_rig_starts_at_rest_under_its_own_static_force():
+    """J(θ)ᵀF_truth = G(θ) at the start: θ̈ = 0 with the valves shut, though the model's curve is off."""
+    r = realistic_rig()
+    config = unmodelled.config_for(r, pj.SimConfig())
+    x0 = initial_state(r, jnp.full(3, 3e5), None, config)
+    dx = plant.derivative(r, x0, jnp.zeros(3), jnp.zeros(3))
+    np.testing.assert_allclose(dx.theta_dot, 0.0, atol=1e-9)
+    np.testing.assert_allclose(plant.static_residual(x0.theta, r, x0.p, truth=True), 0.0, atol=1e-9)
+    assert float(jnp.max(jnp.abs(plant.static_residual(x0.theta, r, x0.p)))) > 1.0  # the model's curve is not at rest there
+
+
 # ---- hysteresis, stiction ---------------------------------------------------------------------
 
 
@@ -240,7 +336,17 @@ def test_gradients_through_every_effect_equal_central_differences(quiet_rig):
     """The smooth path, 0.3 s of POARC on the realistic rig: d cost / d (each effect's size)."""
     rig = realistic_rig(base=quiet_rig)
     config = pj.SimConfig(smooth=True, unmodelled=True)
-    paths = ["line.length", "valve_dynamics.spool_lag", "hysteresis.fraction", "stiction.ratio", "sensor_error.bias_x"]
+    rig = with_overrides(rig, {"valve_dynamics.spool_lag": 0.5e-3})  # the preset's is 0 (in the datasheet times)
+    paths = [
+        "line.length",
+        "valve_dynamics.spool_lag",
+        "valve_dynamics.timing_out_2",
+        "hysteresis.fraction",
+        "force_map.rms",
+        "force_map.gain_1",
+        "stiction.ratio",
+        "sensor_error.bias_x",
+    ]
 
     def cost(values):
         r = rig
@@ -253,7 +359,7 @@ def test_gradients_through_every_effect_equal_central_differences(quiet_rig):
 
     x = jnp.array([float(pj.params.get_path(rig, p)) for p in paths])
     f = jax.jit(cost)
-    grad = np.asarray(jax.jit(jax.jacfwd(cost))(x))  # forward mode: one compile, five tangents
+    grad = np.asarray(jax.jit(jax.jacfwd(cost))(x))  # forward mode: one compile, one tangent per path
     assert np.all(np.isfinite(grad))
     for i in range(len(paths)):
         h = 1e-4 * abs(float(x[i]))
