@@ -80,6 +80,43 @@ def metrics(trace, rig: Rig, period: float) -> dict:
     }
 
 
+def measured_frame(trace, period: float, delay: int = 1) -> dict:
+    """The errors as the posture sensors report them (the frame of the paper's figures): each
+    sample (with the sensors' calibration error, noise and quantization) against the reference
+    at the time it was taken. ``trace.theta_meas`` row k holds the sample of row k − ``delay``
+    (what the controller saw), so the last ``delay`` samples are not in the trace.
+
+    Returns L2_meas_deg, eM_meas_deg, eF_meas_deg (2,) as :func:`metrics` defines them."""
+    meas = trace.theta_meas[delay:] if delay else trace.theta_meas
+    ref = trace.theta_ref[: trace.theta_ref.shape[0] - delay]
+    e = jnp.rad2deg(meas - ref)
+    final = max(1, min(e.shape[0], int(round(FINAL_WINDOW_S / period))))
+    return {
+        "L2_meas_deg": jnp.sqrt(jnp.mean(e**2, axis=0)),
+        "eM_meas_deg": jnp.max(jnp.abs(e), axis=0),
+        "eF_meas_deg": jnp.max(jnp.abs(e[-final:]), axis=0),
+    }
+
+
+def sinusoid_lag(l2_deg, amplitude_deg, period_s: float) -> dict:
+    """What a sinusoid's L2 errors say as a tracking lag.
+
+    A pure lag τ on A sin(ωt) leaves an error of RMS A ω τ / √2, so each axis j gives
+    τ_j = √2 L2_j / (ω A_j) ("lag_s"), and the errors' growth with the amplitude over the axes,
+    the least-squares line L2 = a A + b ("slope", "intercept_deg"), gives τ = √2 a / ω
+    ("slope_lag_s"): a lag grows the error with the amplitude, an offset or a ripple does not.
+    """
+    l2, amp = np.asarray(l2_deg, float), np.asarray(amplitude_deg, float)
+    omega = 2.0 * np.pi / period_s
+    a, b = np.polyfit(amp, l2, 1)
+    return {
+        "lag_s": (np.sqrt(2.0) * l2 / (omega * amp)).tolist(),
+        "slope": float(a),
+        "intercept_deg": float(b),
+        "slope_lag_s": float(np.sqrt(2.0) * a / omega),
+    }
+
+
 def to_json(m: dict) -> dict:
     """Plain-Python form for ``metrics.json``: lists for axes, ``None`` for NaN/inf/not applicable."""
 

@@ -81,6 +81,47 @@ def _run(ctrl, gains, rig, ref, duration, config, seed, model="nominal"):
     return tr
 
 
+def _scored(tr, rig, config: SimConfig) -> dict:
+    """The trace's metrics in both frames: of the true posture, and as its sensors report it."""
+    m = metrics_mod.metrics(tr, rig, config.control_period)
+    m.update(metrics_mod.measured_frame(tr, config.control_period, config.measurement_delay))
+    return metrics_mod.to_json(m)
+
+
+SINE_AMPLITUDE_DEG = (2.0, 5.0)  # paper_sine(): θx, θy
+SINE_PERIOD_S = 15.0
+FAST_PERIOD_S = 0.01  # the 100 Hz PWM variant: the paper does not give its period
+
+
+def _lag(l2) -> dict:
+    return metrics_mod.sinusoid_lag(l2, SINE_AMPLITUDE_DEG, SINE_PERIOD_S)
+
+
+def frames_table(attr: dict) -> str:
+    """Both frames side by side, per column of the attribution: the sinusoid's L2 of the true and of
+    the measured posture, the lag each axis's measured L2 amounts to, the lag of its growth with
+    the amplitude (:func:`pamjax.metrics.sinusoid_lag`), and the step's measured e_M."""
+    cols = list(attr)
+    rows = ["| quantity | " + " | ".join(c.replace("_", " ") for c in cols) + " | paper |", "|" + "---|" * (len(cols) + 2)]
+    paper_lag = _lag(PAPER["sine"]["poarc"]["L2_deg"])
+
+    def row(label, get, paper, fmt):
+        rows.append(f"| {label} | " + " | ".join(fmt(get(attr[c])) for c in cols) + f" | {fmt(paper)} |")
+
+    deg = lambda v: f"{v:.4f}°"  # noqa: E731
+    sec = lambda v: f"{v:.3f} s"  # noqa: E731
+    for j, ax in enumerate("xy"):
+        row(f"sine L2 {ax}, true posture", lambda a, j=j: a["sine"]["L2_deg"][j], math.nan, lambda v: "–" if v != v else deg(v))
+    for j, ax in enumerate("xy"):
+        row(f"sine L2 {ax}, measured", lambda a, j=j: a["sine"]["L2_meas_deg"][j], PAPER["sine"]["poarc"]["L2_deg"][j], deg)
+    for j, ax in enumerate("xy"):
+        row(f"lag {ax} (measured L2)", lambda a, j=j: _lag(a["sine"]["L2_meas_deg"])["lag_s"][j], paper_lag["lag_s"][j], sec)
+    row("lag of the amplitude slope", lambda a: _lag(a["sine"]["L2_meas_deg"])["slope_lag_s"], paper_lag["slope_lag_s"], sec)
+    for j, ax in enumerate("xy"):
+        row(f"step e_M {ax}, measured", lambda a, j=j: a["step"]["eM_meas_deg"][j], PAPER["step"]["poarc"]["eM_deg"][j], deg)
+    return "\n".join(rows)
+
+
 def _figures(out: Path, traces: dict, dither_window) -> None:
     step, sine_p, sine_a, sine_s, dith = (traces[k] for k in ("step", "sine_poarc", "sine_arc", "sine_smc", "dither"))
     deg = np.rad2deg
@@ -183,7 +224,7 @@ QUANTITIES = (
 def attribution_table(attr: dict) -> str:
     """Nominal, each effect alone, all effects and the paper, per quantity; each effect's share of the
     gap paper − nominal in brackets (100 % = that effect alone would close it; negative = it widens it)."""
-    names = [n for n in attr if n not in ("nominal", "all")]
+    names = [n for n in attr if n not in ("nominal", "all", "all_100Hz")]
     head = "| quantity | nominal | " + " | ".join(f"{n} alone" for n in names) + " | all effects | paper |"
     rows = [head, "|" + "---|" * (len(names) + 4)]
     for label, exp, key in QUANTITIES:
@@ -247,7 +288,7 @@ def report(metrics: dict) -> str:
 
 def attribution_figure(path: Path, attr: dict) -> None:
     """One panel per quantity: nominal, each effect alone, all effects (bars) and the paper (line)."""
-    names = [n for n in attr if n not in ("nominal", "all")]
+    names = [n for n in attr if n not in ("nominal", "all", "all_100Hz")]
     cols = ["nominal", *names, "all"]
     fig, axes = plt.subplots(2, 4, figsize=(15, 6.5))
     for col, (label, exp, key) in enumerate(QUANTITIES):
@@ -307,7 +348,9 @@ def run(
     traces, results = {}, {}
     t_all = time.perf_counter()
     effects = active_effects(rig)
-    bar = progress_mod.bar(len(jobs) + (len(effects) + 1 if effects else 0), "reproduce", "runs", enabled=progress)
+    fast = dataclasses.replace(config, control_period=FAST_PERIOD_S) if config.control_period != FAST_PERIOD_S else None
+    extra = len(effects) + 1 + (fast is not None) if effects else 0
+    bar = progress_mod.bar(len(jobs) + extra, "reproduce", "runs", enabled=progress)
 
     def stage(text, run):  # one line per stage: printed as it goes, or above the bar when there is one
         t0 = time.perf_counter()
@@ -327,7 +370,7 @@ def run(
 
         def job(ctrl=ctrl, gains=gains, plant_rig=plant_rig, ref=ref):
             tr = _run(ctrl, gains, plant_rig, ref, duration, config, seed, model)
-            m = metrics_mod.to_json(metrics_mod.metrics(tr, plant_rig, config.control_period))
+            m = _scored(tr, plant_rig, config)
             return (tr, m), f"  (L2[e] {m['L2_deg'][0]:.4f}°, {m['L2_deg'][1]:.4f}°)"
 
         traces[key], results[key] = stage(f"[{n}/{len(jobs)}] {label}, {duration:g} s", job)
@@ -335,23 +378,21 @@ def run(
     attribution = None
     if effects:
         attribution = {"all": {"step": results["step"], "sine": results["sine_poarc"]}}
-        variants = [("nominal", without_effects(rig))] + [(n, without_effects(rig, keep=(n,))) for n in effects]
-        for n, (name, variant) in enumerate(variants, start=1):
+        variants = [("nominal", without_effects(rig), config)]
+        variants += [(n, without_effects(rig, keep=(n,)), config) for n in effects]
+        if fast is not None:
+            variants.append(("all_100Hz", rig, fast))
+        for n, (name, variant, cfg) in enumerate(variants, start=1):
 
-            def pair(variant=variant):
+            def pair(variant=variant, cfg=cfg):
                 return {
-                    exp: metrics_mod.to_json(
-                        metrics_mod.metrics(
-                            _run(c.POARC(), poarc_gains, variant, ref, duration, config, seed, model),
-                            variant,
-                            config.control_period,
-                        )
-                    )
+                    exp: _scored(_run(c.POARC(), poarc_gains, variant, ref, duration, cfg, seed, model), variant, cfg)
                     for exp, ref in (("step", paper_step()), ("sine", paper_sine()))
                 }, ""
 
             attribution[name] = stage(f"[attribution {n}/{len(variants)}] step and sinusoid · POARC, {name}", pair)
-        attribution = {k: attribution[k] for k in ["nominal", *effects, "all"]}
+        order = ["nominal", *effects, "all"] + (["all_100Hz"] if fast is not None else [])
+        attribution = {k: attribution[k] for k in order}
     bar.close()
     metrics = {
         "experiments": {
@@ -362,6 +403,10 @@ def run(
         "paper": PAPER,
         "effects": effects,
         "attribution": attribution,
+        "lag": {k: _lag(v["sine"]["L2_meas_deg"]) for k, v in attribution.items()}
+        | {"paper": _lag(PAPER["sine"]["poarc"]["L2_deg"])}
+        if attribution
+        else None,
         "settings": {
             "duration_s": duration,
             "quick": quick,
@@ -396,7 +441,16 @@ def run(
                 "own posture sensors, which cannot see their own offset (`sensor_error`).\n\n"
             )
             fh.write(attribution_table(attribution) + "\n\n![attribution](attribution.png)\n")
+            fh.write(
+                "\n## Both frames: the true posture and what the sensors report\n\n"
+                "The paper's errors are what its own posture sensors read, so a calibration offset is invisible in "
+                "them; the measured rows are that frame (each sample against the reference at the time it was taken). "
+                "A tracking lag τ leaves an L2 of A ω τ/√2 on a sinusoid of amplitude A: the lag rows turn each axis's "
+                "measured L2 into that τ, and the amplitude-slope row the growth of the L2 from the 2° axis to the 5° "
+                f"axis. `all 100Hz` is every effect with a {FAST_PERIOD_S * 1e3:g} ms control and PWM period.\n\n"
+            )
+            fh.write(frames_table(attribution) + "\n")
             attribution_figure(out / "attribution.png", attribution)
     if attribution:
-        table += "\n\n" + attribution_table(attribution)
+        table += "\n\n" + attribution_table(attribution) + "\n\n" + frames_table(attribution)
     return table

@@ -227,7 +227,7 @@ def test_rig_realistic_on_the_command_line(tmp_path, capsys):
     nominal rig's sweep leaves them out), a bad preset is one line and exit 2."""
     assert main(["params", "--rig", "realistic", "--format", "toml"]) == 0
     text = capsys.readouterr().out
-    assert "[line]\nlength = 1.5" in text and "[hysteresis]\nfraction = 0.03" in text
+    assert "[line]\nlength = 1.5" in text and "[hysteresis]\nfraction = 0.1" in text and "[force_map]\nrms = 45.0" in text
     _fails(capsys, ["simulate", "--out", str(tmp_path / "o"), "--rig", "real"], "invalid choice: 'real'")
     out = tmp_path / "s"
     argv = ["sweep", "--n", "2", "--chunk", "2", "--duration", "0.2", "--worst-starts", "1", "--worst-steps", "1"]

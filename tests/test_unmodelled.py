@@ -374,7 +374,7 @@ def test_a_realistic_tuning_setup_compiles_its_validator_once():
 
     base = realistic_rig()
     uset, fixed = unc.load_set("default").free_on(base)
-    assert fixed == [] and "line.length" in uset.paths
+    assert fixed == ["valve_dynamics.spool_lag"] and "line.length" in uset.paths  # no extra lag: see §9.2
     nominal_set, dropped = unc.load_set("default").free_on(pj.nominal_rig())
     assert "line.length" in dropped and "line.length" not in nominal_set.paths and "body.mass" in nominal_set.paths
     setup = T.TuneSetup(pj.POARC(), pj.default_poarc_gains(), ("k",), uset, pj.paper_sine(), 1.0, base_rig=base)

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pamjax import plant
+from pamjax import plant, unmodelled
 from pamjax.errors import InputError
 from pamjax.params import field_specs, get_path, set_path
 from pamjax.plant import PlantState, SimConfig
@@ -584,7 +584,7 @@ def synthetic_rig_log(
     The POARC (on ``model``, default the nominal rig) tracks a slow two-axis sinusoid
     (θx 2°, θy 3°, periods 7 s and 5 s) while a PRBS of ±``dither`` is added to every valve
     command, so the log excites the muscles across pressure and velocity. The log holds what the
-    sensors report: posture with the rig's angle noise and quantization, the commands, and (if
+    sensors report: posture with the rig's calibration error, angle noise and quantization, the commands, and (if
     ``with_pressures``) the pressures with the pressure sensors' noise and quantization.
     Design your own run the same way: slow posture motion for the static force balance, a dither
     rich in frequencies for the dynamics and the friction, and a range of mean pressures.
@@ -612,7 +612,9 @@ def synthetic_rig_log(
         raise IdentifyError("the identification run diverged; lower the dither")
     ka, kp = jax.random.split(jax.random.fold_in(key, 3))
     s = true_rig.sensors
-    th = np.asarray(tr.theta) + float(s.angle_noise) * np.asarray(jax.random.normal(ka, tr.theta.shape))
+    # what the posture sensors read: with their calibration error where the rig has one (§9.5)
+    sensed = jax.vmap(lambda th: unmodelled.sensed_posture(th, true_rig.sensor_error))(tr.theta)
+    th = np.asarray(sensed) + float(s.angle_noise) * np.asarray(jax.random.normal(ka, tr.theta.shape))
     th = np.asarray(sensor_model.quantize(jnp.asarray(th), s.angle_quantum))
     p = None
     if with_pressures:
