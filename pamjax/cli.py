@@ -185,6 +185,8 @@ def cmd_fit(args, inv: Invocation):
 
     over = inv.overrides
     over.only_rig(f"fit {args.kind}")
+    if args.kind != "rig" and (args.force_model or args.per_muscle):
+        raise UsageError(f"fit {args.kind}: --force-model and --per-muscle are options of fit rig")
     base = I.rig(args.rig, over.rig)
     common = dict(columns=args.columns, progress=_progress(args))
     if args.kind == "force":
@@ -200,9 +202,12 @@ def cmd_fit(args, inv: Invocation):
     else:
         report = jobs.rig_fit(
             args.log, base, free=args.free, window=args.window, validate=args.validate, valve_mode=args.valve_mode,
-            loss=args.loss, seed=args.seed, **common,
+            loss=args.loss, seed=args.seed, force_model=args.force_model or "tondu", per_muscle=args.per_muscle, **common,
         )  # fmt: skip
     _write(out, inv, report, *report.lines)
+    adequacy = report.result.get("adequacy")
+    if adequacy is not None and not adequacy["adequate"]:
+        _say(f"warning: {adequacy['verdict']}")
     code, warning = report.verdict(args.allow_unconverged)
     if warning:
         _say(warning)

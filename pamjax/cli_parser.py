@@ -223,6 +223,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--validate", metavar="LOG2", help="rig: a second log to score the fit on (default: every 5th window of LOG)")
     f.add_argument("--window", type=float, help="rig: shooting window in s (default 1; at least 5 control periods)")
     f.add_argument("--loss", choices=["linear", "soft_l1", "huber"], default="linear", help="rig: least-squares loss")
+    f.add_argument(
+        "--force-model",
+        choices=["tondu", "tondu4"],
+        help="rig: the muscle force curve to fit: tondu (the paper's Eq. (2), default) or tondu4 (the same with ε³, ε⁴ "
+        "terms in A(l) and F_r(l): muscle.area_c3, area_c4, c3, c4 freed; still affine in p, so the controllers can use it)",
+    )
+    f.add_argument(
+        "--per-muscle",
+        action="store_true",
+        help="rig: one static-force gain per muscle (muscle.force_gain_1..3 freed): real muscles differ by a few percent",
+    )
     f.add_argument("--quiet", action="store_true", help="no progress on stderr (also off when stderr is not a terminal)")
     f.add_argument(
         "--allow-unconverged",

@@ -2,10 +2,13 @@
 
 Notation (docs/model.md §3): contraction ε = l / L0, gauge pressure p (Pa), tensile force positive (N).
 
-* Tondu–Lopez area  A(ε) = (π D0²/4) [a (1 − k ε)² − b],  a = 3/tan²α0,  b = 1/sin²α0  (m²)
-* elastic force     F_r(ε) = c1 ε + c2 ε²                                                (N)
+* Tondu–Lopez area  A(ε) = (π D0²/4) [a (1 − k ε)² − b + a3 ε³ + a4 ε⁴],  a = 3/tan²α0,  b = 1/sin²α0  (m²)
+* elastic force     F_r(ε) = c1 ε + c2 ε² + c3 ε³ + c4 ε⁴                                (N)
 * static force      F_m = A p + F_r, Eq. (2); outside 0 ≤ ε ≤ ε_max a stiff end stop is added
-  (the plant must not silently extrapolate the fitted curve).
+  (the plant must not silently extrapolate the fitted curve). a3, a4, c3, c4 are zero in the
+  nominal rig (the paper's curve); ``pamjax fit rig --force-model tondu4`` frees them, so the
+  model can follow a real muscle's curve and stay affine in p, as the controllers need.
+* per-muscle gain   muscle i's static force is (1 + g_i) F_m (:func:`force_gains`; g_i = 0 nominal).
 * volume (Chou–Hannaford) V(ε) = s (π D0² L0/4)(1 − ε)[1 − cos²α0 (1 − ε)²]/sin²α0 · (1 + κ ε²) + V_dead
   with the fitted scale s = ``volume_scale`` and curvature κ = ``volume_curvature``   (m³)
 * friction          F_f = (f_c0 + f_c1 p) tanh(l̇ / v_s) + f_v l̇, opposing contraction velocity (N)
@@ -24,13 +27,19 @@ def area(l: jax.Array, muscle: Muscle) -> jax.Array:
     eps = l / muscle.rest_length
     a = 3.0 / jnp.tan(muscle.alpha0) ** 2
     b = 1.0 / jnp.sin(muscle.alpha0) ** 2
-    return jnp.pi * muscle.diameter**2 / 4.0 * (a * (1.0 - muscle.k * eps) ** 2 - b)
+    extension = eps**3 * (muscle.area_c3 + muscle.area_c4 * eps)
+    return jnp.pi * muscle.diameter**2 / 4.0 * (a * (1.0 - muscle.k * eps) ** 2 - b + extension)
 
 
 def elastic_force(l: jax.Array, muscle: Muscle) -> jax.Array:
     """Rubber elastic force F_r(l) (N)."""
     eps = l / muscle.rest_length
-    return muscle.c1 * eps + muscle.c2 * eps**2
+    return muscle.c1 * eps + muscle.c2 * eps**2 + eps**3 * (muscle.c3 + muscle.c4 * eps)
+
+
+def force_gains(muscle: Muscle) -> jax.Array:
+    """1 + g_i (3,): each muscle's static force relative to the shared curve."""
+    return 1.0 + jnp.stack([muscle.force_gain_1, muscle.force_gain_2, muscle.force_gain_3])
 
 
 def static_force(l: jax.Array, p: jax.Array, muscle: Muscle) -> jax.Array:

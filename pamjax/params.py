@@ -75,6 +75,17 @@ class Muscle:
     k: float = _f(1.035, "1", 0.5, 2.0, "fit", "Tondu–Lopez contraction correction k")
     c1: float = _f(-5729.0, "N", -1e6, 1e6, "fit", "elastic force F_r = c1 ε + c2 ε², linear coefficient")
     c2: float = _f(16686.0, "N", -1e7, 1e7, "fit", "elastic force, quadratic coefficient")
+    area_c3: float = _f(
+        0.0, "1", -1e4, 1e4, "est", "a3: ε³ term inside the Tondu–Lopez area bracket (fit rig --force-model tondu4)"
+    )
+    area_c4: float = _f(0.0, "1", -1e5, 1e5, "est", "a4: ε⁴ term inside the area bracket (fit rig --force-model tondu4)")
+    c3: float = _f(0.0, "N", -1e8, 1e8, "est", "elastic force, cubic coefficient (fit rig --force-model tondu4)")
+    c4: float = _f(0.0, "N", -1e9, 1e9, "est", "elastic force, quartic coefficient (fit rig --force-model tondu4)")
+    force_gain_1: float = _f(
+        0.0, "1", -0.3, 0.3, "est", "g1: static force of muscle 1 is (1 + g1)(A p + F_r) (fit rig --per-muscle)"
+    )
+    force_gain_2: float = _f(0.0, "1", -0.3, 0.3, "est", "g2: the same for muscle 2")
+    force_gain_3: float = _f(0.0, "1", -0.3, 0.3, "est", "g3: the same for muscle 3")
     volume_scale: float = _f(1.0, "1", 0.1, 10.0, "est", "scale of the Chou–Hannaford volume (fitted from logs)")
     volume_curvature: float = _f(0.0, "1", -100.0, 100.0, "est", "volume factor (1 + curvature·ε²) (fitted from logs)")
     dead_volume: float = _f(5e-5, "m^3", 0.0, 1e-2, "est", "tubing dead volume")
@@ -209,10 +220,18 @@ class SupplyRipple:
     frequency: float = _f(0.5, "Hz", 0.01, 20.0, "est", "f: ripple frequency (slow: held over each control period)")
 
 
-@pytree_dataclass
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class Rig:
     """The whole rig. Build the nominal one with :func:`nominal_rig`, the one with the effects the
-    controller's model leaves out with :func:`realistic_rig`."""
+    controller's model leaves out with :func:`realistic_rig`.
+
+    ``unmodelled`` is *structure*, not data (a static pytree field, like MJX's integer fields):
+    whether the truth plant integrates the unmodelled effects of docs/model.md §9. It survives
+    ``jit`` and ``vmap``, so a batch of realistic rigs integrates the realistic plant even where its
+    values are traced. :func:`realistic_rig` and :func:`with_overrides` set it from the values
+    (:func:`mark_effects`); :func:`set_path` keeps it.
+    """
 
     geometry: Geometry = dataclasses.field(default_factory=Geometry)
     body: Body = dataclasses.field(default_factory=Body)
@@ -228,6 +247,7 @@ class Rig:
     stiction: Stiction = dataclasses.field(default_factory=Stiction)
     sensor_error: SensorError = dataclasses.field(default_factory=SensorError)
     supply_ripple: SupplyRipple = dataclasses.field(default_factory=SupplyRipple)
+    unmodelled: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
 
 def nominal_rig() -> Rig:
@@ -315,7 +335,13 @@ def realistic_rig(effects=None, base: Rig | None = None) -> Rig:
     for name in names:
         for path, value in EFFECTS[name].items():
             rig = _replace_path(rig, path.split("."), value)
-    return rig
+    return mark_effects(rig)
+
+
+def mark_effects(rig: Rig, on: bool | None = None) -> Rig:
+    """``rig`` with its static ``unmodelled`` marker set: to ``on``, or (default) from its concrete
+    values, True where any effect of :data:`EFFECTS` is on (a batched rig: in any member)."""
+    return dataclasses.replace(rig, unmodelled=bool(active_effects(rig)) if on is None else bool(on))
 
 
 def active_effects(rig: Rig) -> list[str]:
@@ -333,7 +359,7 @@ def without_effects(rig: Rig, keep=()) -> Rig:
         for path in EFFECTS[name]:
             if path.split(".")[0] not in EFFECTS:
                 rig = _replace_path(rig, path.split("."), get_path(nominal, path))
-    return rig
+    return mark_effects(rig)
 
 
 RIG_PRESETS = ("nominal", "realistic")
@@ -362,6 +388,8 @@ def field_specs(obj: Any = None, prefix: str = "") -> dict[str, dataclasses.Fiel
     obj = Rig() if obj is None else obj
     out: dict[str, dataclasses.Field] = {}
     for f in dataclasses.fields(obj):
+        if f.metadata.get("static"):  # structure (Rig.unmodelled), not a parameter
+            continue
         value = getattr(obj, f.name)
         path = f"{prefix}{f.name}"
         if dataclasses.is_dataclass(value):
@@ -419,7 +447,7 @@ def with_overrides(obj: Any, overrides: Mapping[str, Any]) -> Any:
         x = check_value(path, value, specs[path])
         obj = _replace_path(obj, path.split("."), x)
     validate(obj)
-    return obj
+    return mark_effects(obj) if isinstance(obj, Rig) else obj
 
 
 def validate(rig: Rig) -> None:

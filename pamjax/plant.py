@@ -108,7 +108,7 @@ def muscle_forces(rig: Rig, l, l_dot, p, friction_on: bool = True, z=None):
     force are included (docs/model.md §9.3, 9.4, 9.7).
     """
     m = rig.muscle
-    static = muscle_model.static_force(l, p, m)
+    static = muscle_model.force_gains(m) * muscle_model.static_force(l, p, m)
     if z is not None:
         static = unmodelled.truth_static_force(static, l, p, rig)
     force = static + muscle_model.end_stop_force(l, m)

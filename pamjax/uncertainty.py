@@ -39,7 +39,17 @@ from . import progress as progress_mod
 from .distributions import RELATIVE, ParamSpec, draw, parse_entry, support
 from .errors import InputError
 from .metrics import tracking_cost
-from .params import ParameterError, Rig, check_path, field_specs, get_path, nominal_rig, read_text_file, set_path
+from .params import (
+    ParameterError,
+    Rig,
+    check_path,
+    field_specs,
+    get_path,
+    mark_effects,
+    nominal_rig,
+    read_text_file,
+    set_path,
+)
 from .plant import SimConfig
 from .simulate import Scenario, n_periods
 
@@ -119,7 +129,10 @@ def load_set(path: str | None) -> UncertaintySet:
 
 
 def sample(uset: UncertaintySet, key, n: int, base: Rig | None = None) -> tuple[Rig, np.ndarray]:
-    """``n`` rigs (a batched pytree, leading axis n) and the drawn values (n, P) in set order."""
+    """``n`` rigs (a batched pytree, leading axis n) and the drawn values (n, P) in set order.
+
+    The rigs' static ``unmodelled`` marker is on where the base rig, or any rig the set can draw,
+    has an unmodelled effect (:func:`config_for_set`), so a ``vmap`` over them integrates that plant."""
     base = nominal_rig() if base is None else base
     specs = field_specs(base)
     dtype = jnp.result_type(float)
@@ -131,6 +144,7 @@ def sample(uset: UncertaintySet, key, n: int, base: Rig | None = None) -> tuple[
     rigs = jax.tree.map(lambda leaf: jnp.broadcast_to(jnp.asarray(leaf, dtype), (n,)), base)
     for spec, col in zip(uset.params, cols):
         rigs = set_path(rigs, spec.path, col)
+    rigs = mark_effects(rigs, on=config_for_set(SimConfig(), uset, base).unmodelled)
     return rigs, np.column_stack([np.asarray(c) for c in cols])
 
 

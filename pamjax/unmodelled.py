@@ -215,12 +215,16 @@ def sensed_posture(theta, sensors: SensorError):
 
 
 def config_for(rig: Rig, config):
-    """``config`` with ``unmodelled`` set if the concrete ``rig`` (batched or not) has an effect on.
+    """``config`` with ``unmodelled`` set where ``rig`` (batched or not) has an effect on.
 
-    A rig of tracers cannot be inspected: inside ``jit``/``vmap`` pass ``SimConfig(unmodelled=True)``.
+    The rig's static marker (``Rig.unmodelled``) decides, so a traced rig inside ``jit``/``vmap``
+    gets the right plant; a concrete rig whose values were changed by hand (``dataclasses.replace``
+    of a group) is also inspected.
     """
     if config.unmodelled:
         return config
+    if getattr(rig, "unmodelled", False):
+        return dataclasses.replace(config, unmodelled=True)
     leaves = jax.tree.leaves(rig)
     if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
         return config

@@ -64,6 +64,31 @@ def test_presets_and_their_errors():
     assert pj.simulate.__doc__ and unmodelled.config_for(realistic_rig(), pj.SimConfig()).unmodelled
 
 
+def test_vmap_over_realistic_rigs_integrates_the_realistic_plant(key):
+    """The rig's static marker survives vmap: a batch of 4 drawn realistic rigs equals 4 calls (it
+    used to integrate the nominal plant once the rig was traced), and differs from the nominal plant."""
+    from pamjax import uncertainty as unc
+
+    base = realistic_rig()
+    rigs, _ = unc.sample(unc.load_set("default").free_on(base)[0], key, 4, base)
+    assert rigs.unmodelled and base.unmodelled and not pj.nominal_rig().unmodelled
+    run = lambda r: pj.simulate(pj.POARC(), pj.default_poarc_gains(), r, pj.paper_sine(), duration=0.3, model="nominal", key=key)
+    batch = jax.jit(jax.vmap(run))(rigs)
+    for i in range(4):
+        one = run(jax.tree.map(lambda a: a[i], rigs))
+        np.testing.assert_allclose(batch.theta[i], one.theta, rtol=1e-12, atol=1e-15)
+    plain = jax.vmap(run)(pj.params.mark_effects(rigs, on=False))  # the same values on the nominal plant
+    assert float(jnp.max(jnp.abs(plain.theta - batch.theta))) > 1e-4
+
+
+def test_the_static_marker_follows_the_values():
+    assert with_overrides(pj.nominal_rig(), {"hysteresis.fraction": 0.05}).unmodelled
+    assert not without_effects(realistic_rig()).unmodelled
+    assert "unmodelled" not in to_table(realistic_rig())  # structure, not a parameter
+    traced = jax.jit(lambda r: pj.params.set_path(r, "body.mass", 9.0))(realistic_rig())
+    assert traced.unmodelled
+
+
 # ---- line -------------------------------------------------------------------------------------
 
 

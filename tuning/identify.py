@@ -53,6 +53,15 @@ RIG_DEFAULT_FREE = (
     "muscle.friction_coulomb_per_pa",
     "muscle.friction_viscous",
 )
+# what --force-model and --per-muscle add to the free parameters: a curve that can follow a real
+# muscle's (still affine in p, as the controllers' model needs), and one force gain per muscle
+FORCE_MODELS = {"tondu": (), "tondu4": ("muscle.area_c3", "muscle.area_c4", "muscle.c3", "muscle.c4")}
+PER_MUSCLE = ("muscle.force_gain_1", "muscle.force_gain_2", "muscle.force_gain_3")
+# model adequacy: a model that explains the log leaves residuals of about one sensor sigma that are
+# nearly white; above either limit, "the model does not explain this log"
+ADEQUATE_RMS_SIGMA = 2.0
+ADEQUATE_AUTOCORRELATION = 0.5
+RATE_FIT_SAMPLES = 5  # open-loop prediction: θ̇0 from a straight line through the first samples
 MIN_WINDOW_PERIODS = 5
 WARMUP_FRACTION = 0.2  # held-out windows: nuisance fitted on this first part, error on the rest
 DETERMINED_REL_STDERR = 0.1  # a parameter is "determined" when its relative standard error is below this
@@ -289,6 +298,71 @@ def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
     return th, (float(np.sqrt(np.mean(np.asarray(mp))) / 1e3) if prob.with_p else None)
 
 
+def _errors(prob, x, nuis, theta, u, p):
+    """Predicted minus logged, per window and sample: posture (N, W, 2) rad, pressures (N, W, 3) Pa or None."""
+    rig = prob.rig_of(x)
+
+    def one(nu, th_w, u_w, p_w):
+        th, pp = _predict(rig, *prob.initial_state(nu, th_w), u_w, prob.config)
+        return th - th_w[1:], pp - p_w[1:]
+
+    p_arg = p if prob.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
+    e_th, e_p = jax.jit(jax.vmap(one))(jnp.asarray(nuis), theta, u, p_arg)
+    return np.asarray(e_th), (np.asarray(e_p) if prob.with_p else None)
+
+
+def _lag1(e) -> float:
+    """Lag-1 autocorrelation of residuals (N, W) pooled over windows, each window's mean removed."""
+    d = e - e.mean(axis=1, keepdims=True)
+    den = float(np.sum(d * d))
+    return float(np.sum(d[:, 1:] * d[:, :-1]) / den) if den > 0 else 0.0
+
+
+def adequacy(e_th, e_p, sig_theta: float, sig_p: float) -> dict:
+    """Does the model explain the log? Per channel (θx, θy, p1…p3): the residual RMS in sensor
+    sigmas and the residuals' lag-1 autocorrelation. Sensor noise alone gives about 1σ and ≈ 0; a
+    model that cannot follow the plant leaves larger, slowly varying (correlated) residuals."""
+    channels = {"theta_x": e_th[..., 0] / sig_theta, "theta_y": e_th[..., 1] / sig_theta}
+    if e_p is not None:
+        channels |= {f"p{i + 1}": e_p[..., i] / sig_p for i in range(3)}
+    rows = {k: {"rms_sigma": float(np.sqrt(np.mean(v**2))), "autocorrelation": _lag1(v)} for k, v in channels.items()}
+    bad = [k for k, r in rows.items() if r["rms_sigma"] > ADEQUATE_RMS_SIGMA or r["autocorrelation"] > ADEQUATE_AUTOCORRELATION]
+    if bad:
+        worst = max(bad, key=lambda k: rows[k]["rms_sigma"])
+        r = rows[worst]
+        text = (
+            f"the model does not explain this log: the {worst} residual is {r['rms_sigma']:.1f} sensor sigmas "
+            f"(autocorrelation {r['autocorrelation']:.2f}; also {', '.join(b for b in bad if b != worst) or 'no other channel'}); "
+            "free more of the model (--force-model tondu4, --per-muscle, valve or friction parameters)"
+        )
+    else:
+        text = "the model explains this log: every channel's residual is within the sensors' noise"
+    return {
+        "adequate": not bad,
+        "verdict": text,
+        "channels": rows,
+        "rule": f"adequate: every channel's residual RMS ≤ {ADEQUATE_RMS_SIGMA} sensor sigmas and lag-1 "
+        f"autocorrelation ≤ {ADEQUATE_AUTOCORRELATION}",
+    }
+
+
+def _open_loop_rms(prob, x, theta, u, p, period) -> float:
+    """RMS posture error (deg) of predicting each window open loop from its *logged* state: θ0 and
+    p0 as logged, θ̇0 the slope of a line through the first samples; no nuisance is fitted."""
+    rig = prob.rig_of(x)
+    k = min(RATE_FIT_SAMPLES, theta.shape[1])
+    tk = (np.arange(k) - (k - 1) / 2) * period
+    weights = jnp.asarray(tk / np.sum(tk**2))
+
+    def one(th_w, u_w, p_w):
+        rate0 = jnp.einsum("k,kj->j", weights, th_w[:k])
+        th, _ = _predict(rig, th_w[0], rate0, p_w[0], u_w, prob.config)
+        return jnp.mean((th - th_w[1:]) ** 2)
+
+    m = jax.jit(jax.vmap(one))(theta, u, p)
+    return float(np.rad2deg(np.sqrt(np.mean(np.asarray(m)))))
+
+
 def check_request(log: RigLog, window_s: float, validate: RigLog | None = None) -> None:
     """Everything about the logs and the window that can be checked before any compilation."""
     period = log.period
@@ -483,8 +557,18 @@ def identify(
             "n_windows": int(th_h.shape[0]),
             "source": validate.source if validate is not None else "held-out windows of the log",
             "warmup_periods": warm,
+            # open loop from the logged state over the whole window (needs the logged pressures)
+            "open_loop": None
+            if p_h is None
+            else {
+                "theta_deg": _open_loop_rms(prob, x, th_h, u_h, p_h, period),
+                "start_theta_deg": _open_loop_rms(prob, x0, th_h, u_h, p_h, period),
+                "horizon_s": w * period,
+            },
         }
     rig = prob.rig_of(jnp.asarray(x))
+    e_th, e_p = _errors(prob, x, nu, th_t, u_t, p_t)
+    fit_adequacy = adequacy(e_th, e_p, sig_theta, sig_p)
     from .fit import at_bounds
 
     return {
@@ -505,6 +589,7 @@ def identify(
         "rms": {"theta_deg": rms_fit[0], "p_kpa": rms_fit[1]},
         "nominal": {"theta_deg": rms_nom[0], "p_kpa": rms_nom[1]},
         "heldout": heldout,
+        "adequacy": fit_adequacy,
         "n_windows": int(nw),
         "window_periods": int(w),
         "pressures_logged": bool(with_p),
@@ -743,11 +828,14 @@ def plot_rig_fit(path, result: dict, base) -> None:
     ax[1, 0].set_xlabel("contraction ε"), ax[1, 0].set_ylabel("static force (N)")
     ax[1, 0].set_title("force curve: start (dashed), fitted (solid, ±2σ band)")
     ax[1, 0].legend(fontsize=8)
-    rel = [result["relative_stderr"][n] for n in names]
-    moved = [result["params"][n] / result["start"][n] - 1 if result["start"][n] else 0.0 for n in names]
-    ax[1, 1].barh(names, moved, xerr=[2 * r * (1 + m) for r, m in zip(rel, moved)], color="C0", alpha=0.7)
+    # relative to the start; a parameter that starts at 0 (an extension of the model) in its own unit
+    start = [result["start"][n] for n in names]
+    moved = [result["params"][n] / s0 - 1 if s0 else result["params"][n] for n, s0 in zip(names, start)]
+    err = [2 * result["stderr"][n] / (abs(s0) if s0 else 1.0) for n, s0 in zip(names, start)]
+    err = [e if math.isfinite(e) else 0.0 for e in err]
+    ax[1, 1].barh(names, moved, xerr=err, color="C0", alpha=0.7)
     ax[1, 1].axvline(0, color="k", lw=0.5)
-    ax[1, 1].set_xlabel("fitted / start − 1 (bars: ±2 standard errors)")
+    ax[1, 1].set_xlabel("fitted / start − 1, or the value where the start is 0 (bars: ±2 standard errors)")
     ax[1, 1].set_title("what moved")
     sv = result["identifiability"]["singular_values_relative"]
     ax[1, 2].semilogy(np.arange(1, len(sv) + 1), sv, "o-")

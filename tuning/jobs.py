@@ -179,15 +179,23 @@ def rig_fit(
     columns: str | None = None,
     seed: int = 0,
     progress: bool = False,
+    force_model: str = "tondu",
+    per_muscle: bool = False,
 ) -> FitReport:
     """The rig's parameters (default :data:`pamjax.tuning.identify.RIG_DEFAULT_FREE`) from its own log,
-    with identifiability and a held-out score on ``validate`` (a second log; default every fifth window)."""
+    with identifiability, a held-out score on ``validate`` (a second log; default every fifth window)
+    and the model's adequacy. ``force_model`` ``"tondu4"`` also frees the curve's ε³, ε⁴ terms
+    (:data:`pamjax.tuning.identify.FORCE_MODELS`), ``per_muscle`` one force gain per muscle."""
     from pamjax.params import to_table
 
     window = 1.0 if window is None else window
     if not (window > 0 and math.isfinite(window)):
         raise UsageError(f"--window {window}: must be a positive number of seconds")
-    names = ident.check_free(inputs.free_names(free, ident.RIG_DEFAULT_FREE), base)
+    if force_model not in ident.FORCE_MODELS:
+        raise UsageError(f"--force-model {force_model!r}: allowed: {', '.join(ident.FORCE_MODELS)}")
+    listed = inputs.free_names(free, ident.RIG_DEFAULT_FREE)
+    extra = ident.FORCE_MODELS[force_model] + (ident.PER_MUSCLE if per_muscle else ())
+    names = ident.check_free(tuple(listed) + tuple(n for n in extra if n not in listed), base)
     data = ident.read_rig_log(log, columns)
     val = ident.read_rig_log(validate, columns) if validate else None
     ident.check_request(data, window, val)
@@ -207,9 +215,27 @@ def rig_fit(
         + (f"; held-out {held['theta_deg']:.4g}° (start {held['start_theta_deg']:.4g}°)" if held else ""),
         f"determined: {', '.join(result['identifiability']['determined']) or 'none'}"
         + (f"; not determined by this log: {', '.join(und)}" if und else ""),
+        *(
+            [
+                f"open loop from the logged state, {ol['horizon_s']:g} s ahead: posture RMS {ol['theta_deg']:.4g}° "
+                f"(start {ol['start_theta_deg']:.4g}°)"
+            ]
+            if (ol := held.get("open_loop"))
+            else []
+        ),
+        f"model adequacy: {result['adequacy']['verdict']}",
         f"identified in {result['seconds']:.0f} s",
     )
-    record = {"log": str(log), "validate": validate, "window_s": window, "seed": seed, "loss": loss, "free": list(names)}
+    record = {
+        "log": str(log),
+        "validate": validate,
+        "window_s": window,
+        "seed": seed,
+        "loss": loss,
+        "free": list(names),
+        "force_model": force_model,
+        "per_muscle": per_muscle,
+    }
     return FitReport(
         "rig",
         result,

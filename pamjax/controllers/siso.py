@@ -56,8 +56,9 @@ def siso_terms(model: Rig, theta, theta_dot, chi) -> SisoTerms:
     _, jdot_qdot = jax.jvp(lambda th: jax.jvp(lengths, (th,), (theta_dot,))[1], (theta,), (theta_dot,))
     m_inv = inverse2(dynamics.mass_matrix(theta, body))
     h_a = matmul(matmul(jac, m_inv), jac.T)
-    area = muscle_model.area(l, m)
-    f_r = muscle_model.elastic_force(l, m)
+    gains = muscle_model.force_gains(m)  # each muscle's own static force (1 + g_i)(A p + F_r)
+    area = gains * muscle_model.area(l, m)
+    f_r = gains * muscle_model.elastic_force(l, m)
     friction = m.friction_viscous * x2
     bias = dynamics.coriolis(theta, theta_dot, body) + dynamics.gravity(theta, body) + vecmat(friction, jac)
     f_b = matvec(h_a, f_r) + jdot_qdot - matvec(jac, matvec(m_inv, bias))
