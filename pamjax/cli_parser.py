@@ -196,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories"
     )
+    t.add_argument(
+        "--per-muscle",
+        action="store_true",
+        help="one value of every tuned gain per muscle (the POARC is three SISO loops): k,kc,k2,k3,gamma3 are 15 "
+        "numbers, gamma2 6; gains.json then holds lists that every command's --config loads",
+    )
     t.set_defaults(handler="tune")
     f = sub.add_parser("fit", help="fit the muscle force curve (or volume curve) to a rig log")
     f.add_argument(

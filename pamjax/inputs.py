@@ -47,6 +47,7 @@ SIM_FIELDS = {
     "integrator": str,
 }
 MAX_SEED = 2**63 - 1
+MUSCLES = 3
 MAX_DURATION_S = 3600.0
 TRACE_BYTES_PER_STEP = 8 * 64  # a Trace row with the controller's diagnostics, float64, rounded up
 
@@ -145,9 +146,15 @@ def apply_gain_overrides(gains, overrides: dict):
             arr = np.asarray([_real(v) for v in items])
         except (TypeError, ValueError):
             raise UsageError(f"gains.{name}: value {value!r} is not a number (or comma-separated numbers)") from None
-        if arr.size != current.size:
-            raise UsageError(f"gains.{name}: expected {current.size} value(s), shape {current.shape}")
-        arr = arr.reshape(current.shape)
+        if arr.size == current.size:
+            arr = arr.reshape(current.shape)
+        elif arr.size == MUSCLES * current.size:  # one value (or vector) per muscle: a --per-muscle tune
+            arr = arr.reshape((MUSCLES,) + current.shape)
+        else:
+            raise UsageError(
+                f"gains.{name}: expected {current.size} value(s), shape {current.shape}, "
+                f"or {MUSCLES * current.size} (one set per muscle)"
+            )
         if not np.all(np.isfinite(arr)):
             raise UsageError(f"gains.{name}: value {value!r} is not finite")
         md = names[f"gains.{name}"].metadata
@@ -286,6 +293,26 @@ def default_open_loop_commands(steps: int, period: float):
     t = np.arange(steps) * period
     rates = np.array([0.5, 0.7, 0.9])  # Hz
     return 0.6 * np.sign(np.sin(2 * np.pi * rates[None, :] * t[:, None] + np.array([0.0, 1.0, 2.0])))
+
+
+PER_MUSCLE_CONTROLLERS = ("poarc", "arc")  # their equations are three SISO loops, elementwise in the gains
+
+
+def per_muscle_gains(gains, names, defaults, controller: str = "poarc"):
+    """``gains`` with each gain in ``names`` given one value per muscle: where it has its default's
+    shape (a scalar, or a vector (n,)), it becomes (3,) or (3, n) with the same value in every muscle,
+    so the loop is unchanged; a gain already per muscle (from a per-muscle gains.json) is kept."""
+    import jax.numpy as jnp
+
+    if controller not in PER_MUSCLE_CONTROLLERS:
+        allowed = ", ".join(PER_MUSCLE_CONTROLLERS)
+        raise UsageError(f"--per-muscle: the {controller} controller has no per-muscle gains (allowed: {allowed})")
+    out = {}
+    for n in names:
+        v, shape = jnp.asarray(getattr(gains, n)), jnp.shape(getattr(defaults, n))
+        if v.shape == shape:
+            out[n] = jnp.broadcast_to(v, (MUSCLES,) + shape)
+    return dataclasses.replace(gains, **out)
 
 
 def controller_and_gains(name: str, steps: int, period: float, commands_file: str | None = None, overrides=None):

@@ -61,6 +61,7 @@ class TuneOptions:
     select_every: int | None = None  # default 5 (gradient), 0 (CMA-ES)
     check_grad: bool = False
     no_paper_check: bool = False
+    per_muscle: bool = False  # every tuned gain gets one value per muscle (three SISO loops)
     seed: int = 0
 
     @classmethod
@@ -139,6 +140,8 @@ class TuneProblem:
         o = self.options
         length = " and ".join(([f"{o.steps} steps"] if o.steps else []) + ([f"{o.budget_s:g} s"] if o.budget_s else []))
         how = f"CMA-ES, population {o.popsize}, {o.cmaes_path} path" if o.method == "cmaes" else f"gradient, {o.mode} mode"
+        if o.per_muscle:
+            how += f", per muscle: {T.flat_gains(self.gains, self.names).size} numbers"
         return (
             f"tuning {', '.join(self.names)} of {o.controller}: {length} × {o.batch} rigs × {o.duration:g} s ({how}), "
             f"model {self.model.label}"
@@ -159,6 +162,9 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         o.controller, n_periods(o.duration, exact), exact.control_period, None, overrides.gains
     )
     names = o.names
+    if o.per_muscle:
+        defaults = inputs.controller_and_gains(o.controller, n_periods(o.duration, exact), exact.control_period)[1]
+        gains = inputs.per_muscle_gains(gains, names, defaults, o.controller)
     T.check_tunable(gains, names)
     window = 0 if o.window is None else n_periods(o.window, exact)
     setup = T.TuneSetup(
@@ -192,6 +198,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         "alpha": o.alpha,
         "w_tv": o.w_tv,
         "select_every": o.select_every,
+        "per_muscle": o.per_muscle,
         "uncertainty": repr(uset),
         "reference": o.reference,
         "overrides": repr(sorted(overrides.all.items())),
