@@ -57,7 +57,8 @@ class SimConfig:
       interval taken out as an exact integrating factor (:func:`lawson_rk4_step`), stable at
       any step; ``"rk4"``: classical RK4, unstable once h|λ| > 2.79 (kept for comparison).
     valve_mode: ``"pwm"`` (exact switching) or ``"average"`` (duty-scaled flow).
-    smooth: use the smooth forms of the non-smooth parts (valve minimum pulse, saturations).
+    smooth: use the smooth forms of the non-smooth parts (valve minimum pulse, saturations), and
+      the sensors' quantizers as their equivalent additive uniform noise (:mod:`pamjax.sensors`).
     measurement_delay: control periods between sampling θ and the controller seeing it.
     chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
     gradient_window: control periods per truncated-gradient window (0: none). Values are

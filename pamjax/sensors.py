@@ -4,6 +4,12 @@ The one-sample delay of the angle sensors is a buffer in the rollout (see :mod:`
 this module only turns a true value into a sample. Quantization is ``q·round(x/q)`` in value, but
 its gradient is passed straight through (d/dx = 1): the exact staircase has a zero derivative
 almost everywhere, which would cut every gradient through the feedback loop.
+
+On the smooth path (``SimConfig.smooth``, what the gradient tuner differentiates) the quantizer is
+replaced by its equivalent additive noise, uniform on [−q/2, q/2] (Widrow's model of a fine
+quantizer: the same error variance q²/12, independent of the signal): the straight-through
+staircase made the smooth path's cost a staircase in the gains at small scales, where finite
+differences and autodiff disagree and line searches stall. The exact path keeps the staircase.
 """
 
 from __future__ import annotations
@@ -27,13 +33,20 @@ def dither(t, sensors: Sensors):
     return jnp.where(on, sensors.dither_amplitude, 0.0)
 
 
-def measure_angles(theta: jax.Array, t, key: jax.Array, sensors: Sensors) -> jax.Array:
-    """One sample of the posture sensors (rad), (2,)."""
+def _quantized(x, quantum, key, smooth: bool):
+    """``x`` through the quantizer (exact), or plus its equivalent uniform noise (smooth)."""
+    if not smooth:
+        return quantize(x, quantum)
+    return x + quantum * jax.random.uniform(jax.random.fold_in(key, 1), x.shape, x.dtype, -0.5, 0.5)
+
+
+def measure_angles(theta: jax.Array, t, key: jax.Array, sensors: Sensors, smooth: bool = False) -> jax.Array:
+    """One sample of the posture sensors (rad), (2,); ``smooth``: the quantizer as additive noise."""
     noise = sensors.angle_noise * jax.random.normal(key, theta.shape, theta.dtype)
-    return quantize(theta + noise + dither(t, sensors), sensors.angle_quantum)
+    return _quantized(theta + noise + dither(t, sensors), sensors.angle_quantum, key, smooth)
 
 
-def measure_pressures(p: jax.Array, key: jax.Array, sensors: Sensors) -> jax.Array:
-    """One sample of the pressure sensors (Pa gauge), (3,)."""
+def measure_pressures(p: jax.Array, key: jax.Array, sensors: Sensors, smooth: bool = False) -> jax.Array:
+    """One sample of the pressure sensors (Pa gauge), (3,); ``smooth``: the quantizer as additive noise."""
     noise = sensors.pressure_noise * jax.random.normal(key, p.shape, p.dtype)
-    return quantize(p + noise, sensors.pressure_quantum)
+    return _quantized(p + noise, sensors.pressure_quantum, key, smooth)

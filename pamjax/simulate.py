@@ -121,8 +121,8 @@ def _start(controller, config: SimConfig, gains, rig: Rig, model: Rig, reference
     key_init, _ = jax.random.split(key)
     k_a, k_p = jax.random.split(key_init)
     t0 = jnp.zeros((), dtype)
-    theta0 = sensor_model.measure_angles(_sensed(x0.theta, rig, config), t0, k_a, rig.sensors)
-    meas0 = Measurement(t0, theta0, sensor_model.measure_pressures(x0.p, k_p, rig.sensors))
+    theta0 = sensor_model.measure_angles(_sensed(x0.theta, rig, config), t0, k_a, rig.sensors, config.smooth)
+    meas0 = Measurement(t0, theta0, sensor_model.measure_pressures(x0.p, k_p, rig.sensors, config.smooth))
     carry = _Carry(
         x=x0,
         ctrl=controller.init(gains, model, meas0),
@@ -149,9 +149,9 @@ def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, 
             c = _where(cut, jax.lax.stop_gradient(c), c)
         t = k.astype(dtype) * period
         ka, kp = jax.random.split(jax.random.fold_in(key_run, k))
-        sample = sensor_model.measure_angles(_sensed(c.x.theta, rig, config), t, ka, rig.sensors)
+        sample = sensor_model.measure_angles(_sensed(c.x.theta, rig, config), t, ka, rig.sensors, config.smooth)
         buffer = jnp.concatenate([c.buffer[1:], sample[None]], axis=0)
-        meas = Measurement(t, buffer[0], sensor_model.measure_pressures(c.x.p, kp, rig.sensors))
+        meas = Measurement(t, buffer[0], sensor_model.measure_pressures(c.x.p, kp, rig.sensors, config.smooth))
         u, ctrl, diag = controller.step(gains, model, c.ctrl, meas, reference)
         u = jnp.where(c.diverged, 0.0, u)
         x_new = plant.step_period(rig, c.x, u, config, t=t)
