@@ -147,12 +147,15 @@ def check_free(free, base) -> tuple[str, ...]:
     return tuple(out)
 
 
-def windows(log: RigLog, periods: int, start: int = 0):
-    """Cut a log into windows of ``periods`` control periods: θ (N, W+1, 2), u (N, W, 3), p (N, W+1, 3) or None."""
+def windows(log: RigLog, periods: int, start: int = 0, history: int = 0):
+    """Cut a log into windows of ``periods`` control periods: θ (N, W+1, 2), u (N, H+W, 3),
+    p (N, W+1, 3) or None. u starts with the ``history`` = H commands before each window (the line's
+    delay and the valves replay them; zero before the log's first row)."""
     n = (log.t.size - 1 - start) // periods
     idx = start + np.arange(n)[:, None] * periods + np.arange(periods + 1)[None, :]
     theta = log.theta[idx]
-    u = log.u[idx[:, :-1]]
+    u_idx = start + np.arange(n)[:, None] * periods + np.arange(-history, periods)[None, :]
+    u = np.where((u_idx >= 0)[..., None], log.u[np.maximum(u_idx, 0)], 0.0)
     p = None if log.p is None else log.p[idx]
     return theta, u, p
 
@@ -164,15 +167,33 @@ def _sigmas(rig):
     return sig_theta, sig_p
 
 
-def _predict(rig, theta0, rate0, p0, u, config):
-    """Open-loop prediction of one window: θ (W, 2) and p (W, 3) after each period."""
+def _predict(rig, theta0, rate0, p0, u, config, z0=None, history: int = 0):
+    """Open-loop prediction of one window: θ (W, 2) and p (W, 3) after each period.
+
+    With ``z0`` (3,) (the hysteresis state at the window start) the plant is the one with the
+    unmodelled effects: the first ``history`` rows of ``u`` are the commands before the window
+    (the line's delay replays them), the posture returned is what the sensors read (with their
+    calibration error), and the supply ripple is held at its mean (its phase is not in the log)."""
+    if z0 is None:
+        x0, steps = PlantState(theta0, rate0, p0), u
+    else:
+        commands = u[:history][::-1]  # newest first
+        x0 = PlantState(theta0, rate0, p0, z0, unmodelled.ValveHistory(jnp.zeros((2, 3), u.dtype), commands))
+        steps = u[history:]
 
     def step(x, uk):
         x = plant.step_period(rig, x, uk, config)
-        return x, (x.theta, x.p)
+        th = x.theta if z0 is None else unmodelled.sensed_posture(x.theta, rig.sensor_error)
+        return x, (th, x.p)
 
-    _, (th, p) = jax.lax.scan(step, PlantState(theta0, rate0, p0), u)
+    _, (th, p) = jax.lax.scan(step, x0, steps)
     return th, p
+
+
+def _unsensed(theta_read, rig):
+    """The true posture behind a reading of miscalibrated sensors: (reading − b)/(1 + s)."""
+    e = rig.sensor_error
+    return (theta_read - jnp.stack([e.bias_x, e.bias_y])) / (1.0 + jnp.stack([e.scale_x, e.scale_y]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,6 +203,10 @@ class _Problem:
     base: object
     config: SimConfig
     with_p: bool  # pressures are logged: they enter the residuals (and a prior on each window's p0)
+    # the plant with the unmodelled effects (an effect parameter is free, or the base rig has one):
+    # each window also has its braid's hysteresis state as nuisance, and replays `history` commands
+    extended: bool = False
+    history: int = 0
 
     def rig_of(self, x):
         r = self.base
@@ -190,11 +215,25 @@ class _Problem:
         return r
 
     def n_nuisance(self):
-        return NUISANCE
+        return NUISANCE + (HYSTERESIS_NUISANCE if self.extended else 0)
 
     def initial_state(self, nu, th_w):
-        """Window start (θ0, θ̇0, p0) from the nuisance (N_u,): θ0 = logged + offset, θ̇0, p0."""
+        """Window start (θ0 as the sensors read it, θ̇0, p0) from the nuisance (N_u,): logged θ0 + offset, θ̇0, p0."""
         return th_w[0] + nu[:2] * THETA_UNIT, nu[2:4], nu[4:7] * P_UNIT
+
+    def run(self, rig, nu, th_w, u_w):
+        """A window's prediction from its nuisance: (θ read (W, 2), p (W, 3), θ0 read (2,), p0 (3,))."""
+        theta0, rate0, p0 = self.initial_state(nu, th_w)
+        th, pp = self.run_from(rig, theta0, rate0, p0, u_w, nu[7:10] if self.extended else None)
+        return th, pp, theta0, p0
+
+    def run_from(self, rig, theta0_read, rate0, p0, u_w, z0=None):
+        """Open loop from a start given as the sensors read it (z0: hysteresis state, default 0)."""
+        if not self.extended:
+            return _predict(rig, theta0_read, rate0, p0, u_w, self.config)
+        z0 = jnp.zeros(3, u_w.dtype) if z0 is None else z0
+        theta0 = _unsensed(theta0_read, rig)
+        return _predict(rig, theta0, rate0, p0, u_w, self.config, z0, self.history)
 
     def residuals(self, x, nuis, theta, u, p, sig_theta, sig_p, skip: int = 0):
         """(N, R) residuals of N windows; nuis (N, 7): θ0 offset (mrad), θ̇0 (rad/s), p0 (100 kPa).
@@ -206,8 +245,7 @@ class _Problem:
         rig = self.rig_of(x)
 
         def one(nu, th_w, u_w, p_w):
-            theta0, rate0, p0 = self.initial_state(nu, th_w)
-            th, pp = _predict(rig, theta0, rate0, p0, u_w, self.config)
+            th, pp, theta0, p0 = self.run(rig, nu, th_w, u_w)
             r = [((th - th_w[1:]) / sig_theta)[skip:].reshape(-1)]
             if skip == 0:
                 r.append((theta0 - th_w[0]) / sig_theta)
@@ -222,21 +260,23 @@ class _Problem:
 
 
 NUISANCE = 7  # per window: θ0 offset (2), θ̇0 (2), p0 (3)
+HYSTERESIS_NUISANCE = 3  # and on the extended plant each braid's hysteresis state z0 ∈ [−1, 1]
 THETA_UNIT = 1e-3  # rad: the θ0 offset's unit
 P_UNIT = 1e5  # Pa: p0's unit
 
 
-def _initial_nuisance(theta, p_log, period, p_guess=3e5):
-    """No θ0 offset; θ̇0 from a difference of the logged posture; p0 logged, or a guess."""
+def _initial_nuisance(theta, p_log, period, p_guess=3e5, extended: bool = False):
+    """No θ0 offset; θ̇0 from a difference of the logged posture; p0 logged, or a guess; z0 = 0."""
     k = min(4, theta.shape[1] - 1)
     rate = (theta[:, k] - theta[:, 0]) / (k * period)
     p0 = np.full((theta.shape[0], 3), p_guess) if p_log is None else np.asarray(p_log)[:, 0]
-    return np.concatenate([np.zeros_like(rate), rate, p0 / P_UNIT], axis=1)
+    z0 = np.zeros((theta.shape[0], HYSTERESIS_NUISANCE if extended else 0))
+    return np.concatenate([np.zeros_like(rate), rate, p0 / P_UNIT, z0], axis=1)
 
 
-def _nuisance_bounds(n):
-    lo = [-50.0, -50.0, -5.0, -5.0, -1.0, -1.0, -1.0]
-    hi = [50.0, 50.0, 5.0, 5.0, 10.0, 10.0, 10.0]
+def _nuisance_bounds(n, extended: bool = False):
+    lo = [-50.0, -50.0, -5.0, -5.0, -1.0, -1.0, -1.0] + [-1.0] * (HYSTERESIS_NUISANCE if extended else 0)
+    hi = [50.0, 50.0, 5.0, 5.0, 10.0, 10.0, 10.0] + [1.0] * (HYSTERESIS_NUISANCE if extended else 0)
     return np.tile(lo, n), np.tile(hi, n)
 
 
@@ -246,7 +286,7 @@ def _fit_nuisance_only(prob, x, theta, u, p, sig_theta, sig_p, period, warm):
 
     nn = prob.n_nuisance()
     n = theta.shape[0]
-    th_w, u_w = theta[:, : warm + 1], u[:, :warm]
+    th_w, u_w = theta[:, : warm + 1], u[:, : prob.history + warm]
     p_w = None if p is None else p[:, : warm + 1]
     res_fn = jax.jit(lambda nu: prob.residuals(x, nu.reshape(n, nn), th_w, u_w, p_w, sig_theta, sig_p).reshape(-1))
 
@@ -268,8 +308,8 @@ def _fit_nuisance_only(prob, x, theta, u, p, sig_theta, sig_p, period, warm):
             out[w * r_per : (w + 1) * r_per, w * nn : (w + 1) * nn] = blocks[w]
         return out
 
-    nu0 = _initial_nuisance(np.asarray(theta), p, period).reshape(-1)
-    lo, hi = _nuisance_bounds(n)
+    nu0 = _initial_nuisance(np.asarray(theta), p, period, extended=prob.extended).reshape(-1)
+    lo, hi = _nuisance_bounds(n, prob.extended)
     sol = least_squares(
         lambda v: np.asarray(res_fn(jnp.asarray(v))),
         np.clip(nu0, lo, hi),
@@ -287,7 +327,7 @@ def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
     rig = prob.rig_of(x)
 
     def one(nu, th_w, u_w, p_w):
-        th, pp = _predict(rig, *prob.initial_state(nu, th_w), u_w, prob.config)
+        th, pp = prob.run(rig, nu, th_w, u_w)[:2]
         e_th = (th - th_w[1:])[skip:]
         e_p = (pp - p_w[1:])[skip:] if prob.with_p else jnp.zeros((1, 3))
         return jnp.mean(e_th**2), jnp.mean(e_p**2)
@@ -298,12 +338,26 @@ def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
     return th, (float(np.sqrt(np.mean(np.asarray(mp))) / 1e3) if prob.with_p else None)
 
 
+SVD_RCOND = 1e-10  # singular values of J below this fraction of the largest: directions the log does not see
+
+
+def _covariance(jac, sigma2: float, k: int):
+    """σ² (JᵀJ)⁻¹ restricted to the first ``k`` unknowns, from J = U S Vᵀ, and a mask of those
+    that load on a direction with a singular value below :data:`SVD_RCOND` of the largest."""
+    _, s, vt = np.linalg.svd(jac, full_matrices=False)
+    keep = s > SVD_RCOND * s[0]
+    v = vt[keep].T[:k]  # (k, r)
+    cov = sigma2 * (v / s[keep] ** 2) @ v.T
+    unseen = np.sum(vt[~keep].T[:k] ** 2, axis=1) > 1e-6
+    return cov, unseen
+
+
 def _errors(prob, x, nuis, theta, u, p):
     """Predicted minus logged, per window and sample: posture (N, W, 2) rad, pressures (N, W, 3) Pa or None."""
     rig = prob.rig_of(x)
 
     def one(nu, th_w, u_w, p_w):
-        th, pp = _predict(rig, *prob.initial_state(nu, th_w), u_w, prob.config)
+        th, pp = prob.run(rig, nu, th_w, u_w)[:2]
         return th - th_w[1:], pp - p_w[1:]
 
     p_arg = p if prob.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
@@ -356,7 +410,7 @@ def _open_loop_rms(prob, x, theta, u, p, period) -> float:
 
     def one(th_w, u_w, p_w):
         rate0 = jnp.einsum("k,kj->j", weights, th_w[:k])
-        th, _ = _predict(rig, th_w[0], rate0, p_w[0], u_w, prob.config)
+        th, _ = prob.run_from(rig, th_w[0], rate0, p_w[0], u_w)
         return jnp.mean((th - th_w[1:]) ** 2)
 
     m = jax.jit(jax.vmap(one))(theta, u, p)
@@ -409,15 +463,23 @@ def identify(
     """
     from scipy.optimize import least_squares
 
+    from pamjax.params import EFFECTS, mark_effects
+
     t_start = time.perf_counter()
     free = check_free(free, base)
     period = log.period
     check_request(log, window_s, validate)
     w = int(round(window_s / period))
-    config = SimConfig(control_period=period, valve_mode=valve_mode, **({} if substeps is None else {"substeps": substeps}))
+    # the plant with the unmodelled effects where one of them is free or the base rig has one
+    extended = bool(base.unmodelled) or any(f.split(".")[0] in EFFECTS for f in free)
+    base = mark_effects(base, True) if extended else base
+    history = unmodelled.history_length(period) if extended else 0
+    config = SimConfig(
+        control_period=period, valve_mode=valve_mode, unmodelled=extended, **({} if substeps is None else {"substeps": substeps})
+    )
     with_p = log.p is not None
     sig_theta, sig_p = _sigmas(base)
-    theta_all, u_all, p_all = windows(log, w)
+    theta_all, u_all, p_all = windows(log, w, history=history)
     n_all = theta_all.shape[0]
     if validate is None:
         held = np.arange(n_all) % holdout_every == holdout_every - 1
@@ -435,7 +497,7 @@ def identify(
     lo_p = np.array([specs[f].metadata["lo"] for f in free]) / scale
     hi_p = np.array([specs[f].metadata["hi"] for f in free]) / scale
     x0 = np.array([float(get_path(base, f)) for f in free]) / scale
-    prob = _Problem(free, scale, base, config, with_p)
+    prob = _Problem(free, scale, base, config, with_p, extended, history)
     nn = prob.n_nuisance()
     k = len(free)
     th_t, u_t = jnp.asarray(theta_all[train]), jnp.asarray(u_all[train])
@@ -466,8 +528,8 @@ def identify(
             out[i * r : (i + 1) * r, k + i * nn : k + (i + 1) * nn] = jn[i]
         return out
 
-    nu0 = _initial_nuisance(theta_all[train], None if p_all is None else p_all[train], period).reshape(-1)
-    lo_n, hi_n = _nuisance_bounds(nw)
+    nu0 = _initial_nuisance(theta_all[train], None if p_all is None else p_all[train], period, extended=extended).reshape(-1)
+    lo_n, hi_n = _nuisance_bounds(nw, extended)
     z0 = np.concatenate([x0, np.clip(nu0, lo_n, hi_n)])
     lo, hi = np.concatenate([lo_p, lo_n]), np.concatenate([hi_p, hi_n])
     evals = {"n": 0, "t0": time.perf_counter()}
@@ -506,10 +568,13 @@ def identify(
     r = np.asarray(sol.fun)
     dof = max(r.size - z.size, 1)
     sigma2 = float(r @ r) / dof
-    # standard errors of the rig parameters (nuisance marginalised through the full information)
-    info = jm.T @ jm
-    cov = sigma2 * np.linalg.pinv(info, rcond=1e-15)[:k, :k]
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    # standard errors of the rig parameters (nuisance marginalised through the full information),
+    # from the SVD of J rather than a pseudo-inverse of JᵀJ: JᵀJ squares J's condition number, and
+    # a pseudo-inverse that drops a direction gives it zero variance, so a parameter the log
+    # cannot see would look exactly determined. Here a dropped direction gives its parameters
+    # infinite standard errors instead.
+    cov, unseen = _covariance(jm, sigma2, k)
+    se = np.where(unseen, np.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     # identifiability: parameter columns with the nuisance directions projected out, relative scale
@@ -537,7 +602,7 @@ def identify(
     rms_nom = _rms(prob, x0, nominal_nu, th_t, u_t, p_t, sig_theta, sig_p, 0)
     # held-out windows
     if validate is not None:
-        th_h, u_h, p_h = windows(validate, w)
+        th_h, u_h, p_h = windows(validate, w, history=history)
     else:
         th_h, u_h, p_h = theta_all[held], u_all[held], (None if p_all is None else p_all[held])
     heldout, heldout_nu = None, {}
@@ -594,6 +659,7 @@ def identify(
         "window_periods": int(w),
         "pressures_logged": bool(with_p),
         "valve_mode": valve_mode,
+        "plant": "with the unmodelled effects (docs/model.md §9)" if extended else "the controllers' model structure",
         "sensor_sigma": {"theta_rad": sig_theta, "p_pa": sig_p},
         "converged": bool(sol.success),
         "solver_status": sol.message,
@@ -777,7 +843,7 @@ def plot_rig_fit(path, result: dict, base) -> None:
         nu = np.asarray(wins["nuisance"][label])[:n_show]  # the initial states identify() fitted for the score
         rig = prob.rig_of(jnp.asarray(xx))
         for i in range(n_show):
-            pred, pp = _predict(rig, *prob.initial_state(jnp.asarray(nu[i]), th[i]), u[i], prob.config)
+            pred, pp = prob.run(rig, jnp.asarray(nu[i]), th[i], u[i])[:2]
             for a in (0, 1):
                 ax[0, a].plot(
                     t[1:] + i * t[-1],

@@ -271,7 +271,10 @@ class TuneReport:
 
     def line(self) -> str:
         b, a = self.report["before"]["cost"], self.report["after"]["cost"]
-        return f"held-out exact-path mean cost {b:.5g} → {a:.5g} ({100 * (self.improvement or 0):+.1f} % lower)"
+        change = self.improvement or 0.0
+        return (
+            f"held-out exact-path mean cost {b:.5g} → {a:.5g} ({100 * abs(change):.1f} % {'lower' if change >= 0 else 'higher'})"
+        )
 
 
 def run(
