@@ -458,6 +458,47 @@ def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30, truth: bool
     return jax.lax.custom_root(lambda th: static_residual(th, rig, p, truth), theta, newton, tangent_solve)
 
 
+REST_PRESSURE = 3e5  # Pa gauge: the mean pressure of the muscles at the start of a rollout
+
+
+def rest_pressures(rig: Rig, theta, p_mean=REST_PRESSURE, truth: bool = False, iterations: int = 20):
+    """Pressures (3,) Pa that hold the platform at rest at posture θ (2,) with mean ``p_mean``.
+
+    Three pressures, two balance equations: the common mode is fixed at ``p_mean`` and the two
+    differential modes solve :func:`static_residual` = 0 by Newton's method (one step where the
+    force is affine in p; a few with the truth plant's force map). Derivatives by the implicit
+    function theorem, as for :func:`equilibrium`; NaN if Newton has not converged."""
+    theta = jnp.asarray(theta)
+    dtype = theta.dtype
+    # an orthonormal basis of the differential modes (⟂ [1, 1, 1])
+    basis = jnp.array([[1.0, 1.0], [-1.0, 1.0], [0.0, -2.0]], dtype) / jnp.array([jnp.sqrt(2.0), jnp.sqrt(6.0)], dtype)
+    tol = 1e-9 * jnp.asarray(p_mean, dtype)
+
+    def pressures(q):
+        return p_mean + matvec(basis, q)
+
+    def newton(f, q0):
+        def body(carry):
+            i, q, _ = carry
+            step = solve2(jax.jacfwd(f)(q), f(q))
+            return i + 1, q - step, jnp.max(jnp.abs(step))
+
+        def not_done(carry):
+            i, _, size = carry
+            return (i < iterations) & ~(size <= tol)
+
+        _, q, size = jax.lax.while_loop(not_done, body, (0, q0, jnp.asarray(jnp.inf, dtype)))
+        return jnp.where(size <= tol, q, jnp.nan)
+
+    def tangent_solve(g, y):
+        return solve2(jax.jacfwd(g)(y), y)
+
+    q = jax.lax.custom_root(
+        lambda q: static_residual(theta, rig, pressures(q), truth), jnp.zeros(2, dtype), newton, tangent_solve
+    )
+    return pressures(q)
+
+
 def energy(rig: Rig, x: PlantState):
     """Mechanical energy T + U (J) of the platform (the muscles' work is accounted by the caller)."""
     return dynamics.kinetic_energy(x.theta, x.theta_dot, rig.body) + dynamics.potential_energy(x.theta, rig.body)

@@ -114,10 +114,27 @@ def n_periods(duration: float, config: SimConfig) -> int:
     return max(1, int(round(duration / config.control_period)))
 
 
+def rest_state(rig: Rig, theta, config: SimConfig | None = None, p_mean=plant.REST_PRESSURE) -> PlantState:
+    """Rest at posture θ (2,): the pressures of mean ``p_mean`` that hold it there
+    (:func:`pamjax.plant.rest_pressures`, with the truth plant's own static force on the
+    unmodelled plant), as an operator brings a rig to its start posture before a run."""
+    truth = config is not None and config.unmodelled
+    theta = jnp.asarray(theta)
+    p0 = plant.rest_pressures(rig, theta, p_mean, truth)
+    x = PlantState(theta, jnp.zeros_like(theta), p0)
+    if not truth:
+        return x
+    return dataclasses.replace(
+        x, z=jnp.zeros(3, theta.dtype), valves=unmodelled.initial_history(config.control_period, theta.dtype)
+    )
+
+
 def _start(controller, config: SimConfig, gains, rig: Rig, model: Rig, reference, key, p_init) -> _Carry:
-    """The loop's state before period 0: rest at equilibrium, the first samples, the controller's init."""
-    dtype = jnp.asarray(p_init).dtype
-    x0 = initial_state(rig, p_init, reference.posture(jnp.zeros((), dtype)), config)
+    """The loop's state before period 0: at rest (at the reference's start posture, or where the
+    given pressures hold it), the first samples, the controller's init."""
+    dtype = jnp.result_type(float) if p_init is None else jnp.asarray(p_init).dtype
+    theta_ref0 = reference.posture(jnp.zeros((), dtype))
+    x0 = rest_state(rig, theta_ref0, config) if p_init is None else initial_state(rig, p_init, theta_ref0, config)
     key_init, _ = jax.random.split(key)
     k_a, k_p = jax.random.split(key_init)
     t0 = jnp.zeros((), dtype)
@@ -203,10 +220,10 @@ def _concat(pieces):
 
 def _prepare(controller, rig: Rig, config: SimConfig, p_init=None):
     """What every rollout of ``rig`` starts from: the config with the unmodelled switch set for it,
-    the controller configured by it, the initial gauge pressures (default 300 kPa each)."""
+    the controller configured by it, the initial gauge pressures (None: rest at the reference's
+    start posture with a mean pressure of 300 kPa, :func:`rest_state`)."""
     config = unmodelled.config_for(rig, config)
-    dtype = jnp.result_type(float)
-    p_init = jnp.full(3, 3e5, dtype) if p_init is None else jnp.asarray(p_init, dtype)
+    p_init = None if p_init is None else jnp.asarray(p_init, jnp.result_type(float))
     return _configure(controller, config), config, p_init
 
 
@@ -239,8 +256,9 @@ def simulate(
     gains: its gains pytree. rig: the true plant. model: the controller's copy (default: ``rig``,
     i.e. a matched model; ``"nominal"``, ``"matched"`` or a rig: :func:`controller_model`; the
     ``pamjax`` commands default to ``"nominal"``). reference: a posture reference. key: PRNG key for sensor noise (default key 0).
-    p_init: initial gauge pressures (3,) Pa (default 300 kPa each); the platform starts at rest at
-    the static equilibrium for them. Jitted; batch with ``jax.vmap`` over rig, model or gains.
+    p_init: initial gauge pressures (3,) Pa; the platform starts at rest at the static equilibrium
+    for them. Default: at rest at the reference's start posture, held there by pressures of mean
+    300 kPa (:func:`rest_state`; on the symmetric nominal rig 300 kPa each). Jitted; batch with ``jax.vmap`` over rig, model or gains.
     A rig with an unmodelled effect on (:func:`pamjax.realistic_rig`) switches
     ``config.unmodelled`` on; under ``jax.vmap`` the rig is traced, so pass it set.
     """

@@ -1,0 +1,26 @@
+"""fit rig frees an unmodelled effect and shoots the extended plant (a file of its own for the slow
+suite's balance over the two workers)."""
+
+import jax
+import pytest
+
+import pamjax as pj
+from pamjax.tuning import identify as I
+
+Z_MAX = 3.0  # the fitted value within this many standard errors of the truth
+
+
+@pytest.mark.slow
+def test_fit_rig_finds_the_braid_hysteresis_it_is_given_to_free():
+    """A nominal rig with 10 % hysteresis: freeing hysteresis.fraction makes the fit shoot the plant
+    with the effect (the braid state of each window a nuisance) and recover it; the adequacy
+    verdict then says the model explains the log, where a fit without it did not."""
+    true = pj.realistic_rig(["hysteresis"])
+    log = I.synthetic_rig_log(true, duration=3.0, key=jax.random.PRNGKey(2))
+    res = I.identify(log, pj.nominal_rig(), free=("hysteresis.fraction",), window_s=0.5, progress=False)
+    assert res["plant"].startswith("with the unmodelled effects")
+    eta, se = res["params"]["hysteresis.fraction"], res["stderr"]["hysteresis.fraction"]
+    assert abs(eta - 0.10) <= Z_MAX * se and se < 0.01, (eta, se)
+    assert res["adequacy"]["adequate"], res["adequacy"]
+    blind = I.identify(log, pj.nominal_rig(), free=("muscle.friction_viscous",), window_s=0.5, progress=False)
+    assert not blind["adequacy"]["adequate"] and res["rms"]["theta_deg"] < 0.2 * blind["rms"]["theta_deg"]
