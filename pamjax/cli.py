@@ -178,6 +178,29 @@ def cmd_sweep(args, inv: Invocation):
         _write(out, inv, result, result.line())  # replaces the old outputs and drops the checkpoint
 
 
+# the options of each fit kind (every other one is refused: it would be silently ignored)
+FIT_OPTIONS = {
+    "force": ("model", "nominal_diameter", "nominal_length", "huber", "contraction_range", "folds"),
+    "volume": ("free", "segment", "valve_mode"),
+    "rig": ("free", "validate", "window", "loss", "valve_mode", "force_model", "per_muscle"),
+}
+FIT_DEFAULTS = {"model": "tondu", "folds": 5, "segment": 20, "valve_mode": "pwm", "loss": "linear", "force_model": "tondu"}
+
+
+def _only_options_of(args) -> None:
+    """Refuse an option of another fit kind, then fill this kind's defaults into ``args``."""
+    mine = FIT_OPTIONS[args.kind]
+    for kind, names in FIT_OPTIONS.items():
+        for name in names:
+            value = getattr(args, name)
+            if name not in mine and value not in (None, False):
+                owners = " and ".join(f"fit {k}" for k, n in FIT_OPTIONS.items() if name in n)
+                raise UsageError(f"fit {args.kind}: --{name.replace('_', '-')} is an option of {owners}")
+    for name, default in FIT_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
+
+
 def cmd_fit(args, inv: Invocation):
     out = _out(args)
     _jax()
@@ -185,8 +208,7 @@ def cmd_fit(args, inv: Invocation):
 
     over = inv.overrides
     over.only_rig(f"fit {args.kind}")
-    if args.kind != "rig" and (args.force_model or args.per_muscle):
-        raise UsageError(f"fit {args.kind}: --force-model and --per-muscle are options of fit rig")
+    _only_options_of(args)
     base = I.rig(args.rig, over.rig)
     common = dict(columns=args.columns, progress=_progress(args))
     if args.kind == "force":
@@ -202,7 +224,7 @@ def cmd_fit(args, inv: Invocation):
     else:
         report = jobs.rig_fit(
             args.log, base, free=args.free, window=args.window, validate=args.validate, valve_mode=args.valve_mode,
-            loss=args.loss, seed=args.seed, force_model=args.force_model or "tondu", per_muscle=args.per_muscle, **common,
+            loss=args.loss, seed=args.seed, force_model=args.force_model, per_muscle=args.per_muscle, **common,
         )  # fmt: skip
     _write(out, inv, report, *report.lines)
     adequacy = report.result.get("adequacy")

@@ -169,10 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--uncertainty", default="default")
     t.add_argument("--reference", default="sine")
     t.add_argument("--duration", type=float, default=10.0, help="rollout length in s (default 10)")
-    t.add_argument("--lr", type=float, default=0.05, help="Adam step in log-gain units")
-    t.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
+    t.add_argument("--lr", type=float, help="gradient: Adam step in log-gain units (default 0.05)")
+    t.add_argument("--schedule", choices=["constant", "cosine"], help="gradient: step schedule (default constant)")
     t.add_argument("--box", type=float, default=10.0, help="gains stay within [g0/box, g0·box]")
-    t.add_argument("--mode", choices=["reverse", "forward"], default="reverse", help="reverse (checkpointed) or forward (jacfwd)")
+    t.add_argument("--mode", choices=["reverse", "forward"], help="gradient: reverse (checkpointed, default) or forward (jacfwd)")
     t.add_argument(
         "--window",
         type=float,
@@ -212,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument("log", help="rig log: CSV (units in column names, # comments) or NPZ")
     _common(f)
-    f.add_argument("--model", choices=["tondu", "poly"], default="tondu", help="force model (default: the paper's Eq. (2))")
+    f.add_argument("--model", choices=["tondu", "poly"], help="force: force model (default tondu, the paper's Eq. (2))")
     f.add_argument("--nominal-diameter", type=float, help="muscle inner diameter D0 in m (default 0.04)")
     f.add_argument("--nominal-length", type=float, help="rest length L0 in m, for logs with length_m")
     f.add_argument("--columns", help="column names of a headerless CSV, comma-separated, e.g. contraction,pressure_kpa,force_n")
@@ -223,12 +223,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="volume: parameters to fit, comma-separated (default "
         "muscle.volume_scale,muscle.volume_curvature,muscle.dead_volume; also valve.conductance, gas.lambda_a)",
     )
-    f.add_argument("--segment", type=int, default=20, help="volume: control periods per shooting window (default 20)")
-    f.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm", help="volume: valve model of the fit")
-    f.add_argument("--folds", type=int, default=5, help="k of the k-fold held-out RMS (default 5)")
+    f.add_argument("--segment", type=int, help="volume: control periods per shooting window (default 20)")
+    f.add_argument("--valve-mode", choices=["pwm", "average"], help="volume, rig: valve model of the fit (default pwm)")
+    f.add_argument("--folds", type=int, help="force: k of the k-fold held-out RMS (default 5)")
     f.add_argument("--validate", metavar="LOG2", help="rig: a second log to score the fit on (default: every 5th window of LOG)")
     f.add_argument("--window", type=float, help="rig: shooting window in s (default 1; at least 5 control periods)")
-    f.add_argument("--loss", choices=["linear", "soft_l1", "huber"], default="linear", help="rig: least-squares loss")
+    f.add_argument("--loss", choices=["linear", "soft_l1", "huber"], help="rig: least-squares loss (default linear)")
     f.add_argument(
         "--force-model",
         choices=["tondu", "tondu4"],

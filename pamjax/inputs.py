@@ -281,9 +281,18 @@ def reference(spec: str):
     if not Path(spec).is_file():
         raise UsageError(f"--reference: file not found: {spec} (or use 'step' / 'sine')")
     try:
-        return ref.load_samples(spec)
+        samples = ref.load_samples(spec)
     except ValueError as e:  # LogError is a ValueError too
         raise UsageError(f"--reference {e}") from None
+    import numpy as np
+
+    from .params import Geometry
+
+    limit = math.degrees(Geometry().posture_limit)
+    peak = float(np.rad2deg(np.max(np.abs(np.asarray(samples.theta)))))
+    if peak > limit:
+        raise UsageError(f"--reference {spec}: |θ| reaches {peak:g}°, beyond the posture limit of {limit:g}°")
+    return samples
 
 
 def default_open_loop_commands(steps: int, period: float):

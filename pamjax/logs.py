@@ -102,7 +102,8 @@ def _read_table(path, columns: list[str] | None) -> tuple[dict[str, np.ndarray],
         n = next(iter(sizes)) if sizes else 0
         return data, {k: list(range(n)) for k in data}
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        # utf-8-sig: a byte-order mark (what spreadsheet programs write for "CSV UTF-8") is not data
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             lines = fh.read().splitlines()
     except UnicodeDecodeError as e:
         raise LogError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason}); expected a CSV") from None

@@ -543,7 +543,7 @@ def read_text_file(path: str, flag: str, kind: str) -> str:
     if os.path.isdir(path):
         raise ParameterError(f"{flag} {path}: is a directory, not {kind}")
     try:
-        with open(path, encoding="utf-8") as fh:
+        with open(path, encoding="utf-8-sig") as fh:  # a byte-order mark is not TOML
             return fh.read()
     except FileNotFoundError:
         raise ParameterError(f"{flag}: file not found: {path}") from None

@@ -109,9 +109,15 @@ def _configure(controller, config: SimConfig):
 
 
 def n_periods(duration: float, config: SimConfig) -> int:
+    """Control periods in ``duration`` s (rounded); at least one: a shorter duration is refused."""
+    from .errors import UsageError
+
     if not duration > 0:
-        raise ValueError(f"duration = {duration} s must be positive")
-    return max(1, int(round(duration / config.control_period)))
+        raise UsageError(f"duration = {duration} s must be positive")
+    steps = int(round(duration / config.control_period))
+    if steps < 1:
+        raise UsageError(f"--duration {duration:g}: shorter than one control period ({config.control_period:g} s)")
+    return steps
 
 
 def rest_state(rig: Rig, theta, config: SimConfig | None = None, p_mean=plant.REST_PRESSURE) -> PlantState:

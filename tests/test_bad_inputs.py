@@ -24,6 +24,9 @@ def _make_inputs(root):
     (d / "frac.toml").write_text("[sim]\nsubsteps = 10.7\n")
     (d / "wrongtype.toml").write_text("param = [1, 2]\n")
     (d / "one_row.csv").write_text("u1,u2,u3\n0.5,0.5,0.5\n")
+    (d / "far_ref.csv").write_text("t_s,theta_x_deg,theta_y_deg\n0,0,0\n1,1e6,0\n")
+    (d / "model.toml").write_text("[muscle]\nalpha0 = 7.0\n")
+    (d / "gains_only.toml").write_text("[gains]\nk = 3.0\n")
     (d / "big_u.csv").write_text("u1,u2,u3\n" + "2,0,0\n" * 200)
     (d / "dup.csv").write_text("contraction,pressure_kpa,force_n,force_n\n0.1,300,100,100\n")
     (d / "noforce.csv").write_text("contraction,pressure_kpa\n0.1,300\n")
@@ -105,6 +108,10 @@ CASES = [
     ("set-unknown-path", S + ["--set", "muscle.alpa0=0.4"], "did you mean muscle.alpha0"),
     ("set-nan", S + ["--set", "body.mass=nan"], "body.mass = nan is outside"),
     # simulate's own inputs
+    ("duration-below-a-period", S[:1] + ["--duration", "1e-9"], "--duration 1e-09: shorter than one control period"),
+    ("reference-too-far", S + ["--reference", "{in}/far_ref.csv"], "beyond the posture limit of 15°"),
+    ("model-unknown", S + ["--model", "optimistic"], "--model 'optimistic': not nominal, matched"),
+    ("model-gains-only", S + ["--model", "{in}/gains_only.toml"], "holds no rig parameter"),
     ("commands-latin1", S + ["--controller", "open-loop", "--commands", "{in}/latin1.csv"], "latin1.csv: not a UTF-8"),
     ("commands-with-feedback", S + ["--commands", "{in}/one_row.csv"], "only the open-loop controller plays commands"),
     ("commands-one-row", S + ["--controller", "open-loop", "--commands", "{in}/one_row.csv"], "1 row(s), but the run has 20"),
@@ -169,6 +176,11 @@ CASES = [
     ("tune-popsize", T + ["--method", "cmaes", "--popsize", "1"], "--popsize 1: must be at least 2"),
     ("tune-sigma0", T + ["--method", "cmaes", "--sigma0", "-1"], "--sigma0 -1.0"),
     ("tune-cmaes-grad", T + ["--method", "cmaes", "--check-grad"], "--check-grad: a gradient option"),
+    ("tune-cmaes-lr", T + ["--method", "cmaes", "--lr", "0.1"], "--lr: a gradient option"),
+    ("tune-cmaes-mode", T + ["--method", "cmaes", "--mode", "forward"], "--mode: a gradient option"),
+    ("tune-cmaes-schedule", T + ["--method", "cmaes", "--schedule", "cosine"], "--schedule: a gradient option"),
+    ("tune-per-muscle-smc", T + ["--controller", "smc", "--per-muscle", "--tune", "k"], "--per-muscle: the smc controller"),
+    ("tune-model-bad", T + ["--model", "{in}/model.toml"], "model.toml: muscle.alpha0 = 7.0 is outside"),
     (
         "tune-cosine-budget",
         ["tune", "--budget-s", "5", "--schedule", "cosine", "--duration", "0.1"],
@@ -213,6 +225,11 @@ CASES = [
     ("fit-rig-window-nan", ["fit", "rig", "{in}/rig.csv", "--window", "nan"], "--window nan"),
     ("fit-rig-validate-missing", ["fit", "rig", "{in}/rig.csv", "--validate", "{in}/nope.csv"], "nope.csv: file not found"),
     ("fit-rig-gains", ["fit", "rig", "{in}/rig.csv", "--set", "gains.k=1"], "do not enter a fit"),
+    ("fit-force-window", F + ["{in}/dup.csv", "--window", "2"], "fit force: --window is an option of fit rig"),
+    ("fit-force-free", F + ["{in}/dup.csv", "--free", "body.mass"], "--free is an option of fit volume and fit rig"),
+    ("fit-rig-segment", ["fit", "rig", "{in}/rig.csv", "--segment", "3"], "fit rig: --segment is an option of fit volume"),
+    ("fit-volume-per-muscle", ["fit", "volume", "{in}/ts.csv", "--per-muscle"], "--per-muscle is an option of fit rig"),
+    ("fit-rig-force-model", ["fit", "rig", "{in}/rig.csv", "--force-model", "spline"], "invalid choice"),
     # params and bench
     ("params-set", ["params", "--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
     ("params-config-dir", ["params", "--config", "{in}/adir"], "is a directory"),
@@ -251,3 +268,26 @@ def test_bad_input(tmp_path, monkeypatch, capsys, argv, pattern):
 def test_the_table_covers_every_subcommand_with_at_least_60_inputs():
     assert len(CASES) >= 60
     assert {c[1][0] for c in CASES} >= {"simulate", "reproduce", "sweep", "tune", "fit", "params", "bench"}
+
+
+def test_a_byte_order_mark_is_not_data(tmp_path):
+    """What spreadsheet programs write for "CSV UTF-8": every reader takes it, and a bad line is still
+    reported at its own number."""
+    from pamjax.logs import LogError, read_force_log
+    from pamjax.reference import load_samples
+
+    bom = "\ufeff"
+    force = tmp_path / "force.csv"
+    force.write_text(bom + "contraction,pressure_kpa,force_n\n0.1,300,100\n0.2,300,50\n", encoding="utf-8")
+    eps, p, f = read_force_log(str(force))[:3]
+    assert list(eps) == [0.1, 0.2] and list(p) == [3e5, 3e5] and list(f) == [100.0, 50.0]
+    ref = tmp_path / "ref.csv"
+    ref.write_text(bom + "t_s,theta_x_deg,theta_y_deg\r\n0,0,0\r\n1,1,-1\r\n", encoding="utf-8")
+    assert float(load_samples(str(ref)).t[-1]) == 1.0
+    bad = tmp_path / "bad.csv"
+    bad.write_text(bom + "contraction,pressure_kpa,force_n\n0.1,300,100\n0.2,x,50\n", encoding="utf-8")
+    with pytest.raises(LogError, match="line 3: column pressure_kpa: non-numeric value 'x'"):
+        read_force_log(str(bad))
+    toml = tmp_path / "cfg.toml"
+    toml.write_text(bom + "[body]\nmass = 9.0\n", encoding="utf-8")
+    assert main(["params", "--config", str(toml)]) == 0

@@ -6,6 +6,7 @@ import jax
 import numpy as np
 import pytest
 
+import pamjax as pj
 from pamjax.cli import main
 from pamjax.tuning import cmaes as CM
 from pamjax.tuning import tune as T
@@ -95,6 +96,11 @@ def test_auto_method_takes_cmaes_for_a_time_budget_unless_a_gradient_option_is_g
     assert TuneOptions(budget_s=60).method == "cmaes"
     assert TuneOptions(budget_s=60).checkpoint_name == "checkpoint.pkl"
     assert TuneOptions().method == "gradient" and TuneOptions(steps=5).method == "gradient"
-    for gradient_only in (dict(check_grad=True), dict(select_every=3), dict(window=1.0)):
+    gradient_options = (dict(check_grad=True), dict(select_every=3), dict(window=1.0), dict(lr=0.1), dict(mode="forward"))
+    for gradient_only in gradient_options + (dict(schedule="constant"),):
         assert TuneOptions(budget_s=60, **gradient_only).method == "gradient", gradient_only
     assert TuneOptions(budget_s=60, method="gradient").method == "gradient"
+    assert TuneOptions().lr == 0.05 and TuneOptions().mode == "reverse" and TuneOptions().schedule == "constant"
+    for flag, option in (("--lr", dict(lr=0.1)), ("--mode", dict(mode="forward")), ("--schedule", dict(schedule="cosine"))):
+        with pytest.raises(pj.InputError, match=f"{flag}: a gradient option; --method cmaes does not use gradients"):
+            TuneOptions(method="cmaes", budget_s=60, **option)

@@ -48,10 +48,10 @@ class TuneOptions:
     uncertainty: str = "default"
     reference: str = "sine"
     duration: float = 10.0
-    lr: float = 0.05
-    schedule: str = "constant"
+    lr: float | None = None  # gradient only (default 0.05)
+    schedule: str | None = None  # gradient only (default constant)
     box: float = 10.0
-    mode: str = "reverse"
+    mode: str | None = None  # gradient only (default reverse)
     window: float | None = None
     aggregate: str = "mean"
     alpha: float = 0.2
@@ -73,10 +73,15 @@ class TuneOptions:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: defaults filled once)
         if self.method not in ("auto", "gradient", "cmaes"):
             raise UsageError(f"--method {self.method!r}: allowed: auto, gradient, cmaes")
+        gradient_only = {"--lr": self.lr, "--schedule": self.schedule, "--mode": self.mode}
+        given = [flag for flag, v in gradient_only.items() if v is not None]
+        for name, default in (("lr", 0.05), ("schedule", "constant"), ("mode", "reverse")):
+            if getattr(self, name) is None:
+                put(name, default)
         if self.method == "auto":
-            # measured (README, "Against CMA-ES"): at equal wall time CMA-ES ends lower than the
+            # measured (docs/results.md, "Tuning"): at equal wall time CMA-ES ends lower than the
             # gradient tuner, so a time budget gets CMA-ES, unless a gradient-only option asks otherwise
-            wants_gradient = self.check_grad or self.select_every is not None or self.window is not None
+            wants_gradient = self.check_grad or self.select_every is not None or self.window is not None or bool(given)
             put("method", "cmaes" if self.budget_s is not None and not wants_gradient else "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
@@ -89,12 +94,13 @@ class TuneOptions:
         inputs.at_least("--popsize", self.popsize, 2)
         inputs.positive("--sigma0", self.sigma0, "a positive step in log-gain units")
         if self.method == "cmaes":
-            for flag, given in (
+            for flag, asked in (
                 ("--check-grad", self.check_grad),
                 ("--select-every", given_select),
                 ("--window", self.window is not None),
+                *((f, True) for f in given),
             ):
-                if given:
+                if asked:
                     raise UsageError(f"{flag}: a gradient option; --method cmaes does not use gradients")
             try:
                 import cma  # noqa: F401
