@@ -190,12 +190,11 @@ FIT_DEFAULTS = {"model": "tondu", "folds": 5, "segment": 20, "valve_mode": "pwm"
 def _only_options_of(args) -> None:
     """Refuse an option of another fit kind, then fill this kind's defaults into ``args``."""
     mine = FIT_OPTIONS[args.kind]
-    for kind, names in FIT_OPTIONS.items():
-        for name in names:
-            value = getattr(args, name)
-            if name not in mine and value not in (None, False):
-                owners = " and ".join(f"fit {k}" for k, n in FIT_OPTIONS.items() if name in n)
-                raise UsageError(f"fit {args.kind}: --{name.replace('_', '-')} is an option of {owners}")
+    for name in sorted({n for names in FIT_OPTIONS.values() for n in names}):
+        value = getattr(args, name)
+        if name not in mine and value not in (None, False):
+            owners = " and ".join(f"fit {k}" for k, n in FIT_OPTIONS.items() if name in n)
+            raise UsageError(f"fit {args.kind}: --{name.replace('_', '-')} is an option of {owners}")
     for name, default in FIT_DEFAULTS.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
