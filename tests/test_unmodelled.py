@@ -427,6 +427,37 @@ def test_attribution_table_shares_of_the_gap():
     assert table.splitlines()[0].startswith("| quantity | nominal | line alone | all effects | paper |")
 
 
+def test_a_pure_lag_is_read_back_as_that_lag():
+    """sinusoid_lag on the L2 of a sinusoid and its copy delayed by τ: each axis and the amplitude
+    slope give τ back (to the small-angle error of 2 sin(ωτ/2) ≈ ωτ), the intercept is zero."""
+    from pamjax.metrics import sinusoid_lag
+
+    period, tau = 15.0, 0.1
+    t = np.linspace(0.0, 2 * period, 200_001)
+    amp = np.array([2.0, 5.0])
+    w = 2 * np.pi / period
+    l2 = np.sqrt(np.mean((amp[:, None] * (np.sin(w * t) - np.sin(w * (t - tau)))) ** 2, axis=1))
+    lag = sinusoid_lag(l2, amp, period)
+    assert lag["lag_s"] == pytest.approx([tau, tau], rel=1e-3) and lag["slope_lag_s"] == pytest.approx(tau, rel=1e-3)
+    assert abs(lag["intercept_deg"]) < 1e-9
+    offset = sinusoid_lag(l2 + 0.05, amp, period)  # a constant error adds to the intercept, not to the slope
+    assert offset["slope_lag_s"] == pytest.approx(tau, rel=1e-3) and offset["intercept_deg"] == pytest.approx(0.05)
+
+
+def test_the_measured_frame_is_what_the_sensors_reported_against_the_reference_then():
+    from types import SimpleNamespace
+
+    from pamjax.metrics import measured_frame
+
+    k = np.arange(400)
+    ref = np.deg2rad(np.stack([np.sin(k / 50), np.cos(k / 50)], axis=1))
+    bias = np.deg2rad([0.05, -0.02])
+    seen = np.concatenate([ref[:1], ref[:-1]]) + bias  # row k holds the sample of row k − 1
+    m = measured_frame(SimpleNamespace(theta_meas=jnp.asarray(seen), theta_ref=jnp.asarray(ref)), 5e-3, delay=1)
+    np.testing.assert_allclose(m["L2_meas_deg"], [0.05, 0.02], rtol=1e-12)
+    np.testing.assert_allclose(m["eM_meas_deg"], [0.05, 0.02], rtol=1e-12)
+
+
 @pytest.mark.slow
 def test_reproduce_on_the_realistic_rig_attributes_the_gap(tmp_path):
     """`reproduce --rig realistic --quick`: nominal, each effect alone, all, paper in report.md."""
@@ -438,10 +469,13 @@ def test_reproduce_on_the_realistic_rig_attributes_the_gap(tmp_path):
 
     m = json.loads((out / "metrics.json").read_text())
     assert m["effects"] == list(EFFECTS)
-    assert list(m["attribution"]) == ["nominal", *EFFECTS, "all"]
+    assert list(m["attribution"]) == ["nominal", *EFFECTS, "all", "all_100Hz"]
+    # the paper's own lags, from its L2 on the 2° and 5° axes of a 15 s sinusoid: √2 L2/(ω A)
+    assert m["lag"]["paper"]["lag_s"] == pytest.approx([0.1206, 0.1029], abs=5e-4)
     assert m["attribution"]["all"]["sine"] == m["experiments"]["sine"]["poarc"]
     report = (out / "report.md").read_text()
     assert "| quantity | nominal | line alone |" in report and "| all effects | paper |" in report
+    assert "| sine L2 x, measured |" in report and "| lag of the amplitude slope |" in report and "all 100Hz" in report
     assert (out / "attribution.png").stat().st_size > 10_000
     # the nominal column is the nominal rig's own run
     plain = tmp_path / "p"
