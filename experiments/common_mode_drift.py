@@ -30,7 +30,7 @@ def run(out: Path, duration: float = 60.0) -> dict:
     rig = pj.nominal_rig()
     result, traces = {}, {}
     for name, ctrl, gains in (("paper", c.POARC(), c.default_poarc_gains()),):
-        tr = pj.simulate(ctrl, gains, rig, pj.paper_sine(), duration=duration, model=rig)
+        tr = pj.simulate(ctrl, gains, rig, pj.paper_sine(), duration=duration, model=rig, key=jax.random.PRNGKey(0))
         m = pj.metrics.to_json(pj.compute_metrics(tr, rig, 5e-3))
         p_mean = np.asarray(tr.p).mean(axis=1) / 1e3
         m["mean_pressure_kpa_start"] = float(p_mean[0])

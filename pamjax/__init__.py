@@ -38,6 +38,7 @@ from .controllers import (
     default_poarc_gains,
     default_smc_gains,
 )
+from .divergence import Divergence
 from .errors import InputError
 from .metrics import metrics as compute_metrics
 from .params import EFFECTS, ParameterError, Rig, nominal_rig, realistic_rig, with_overrides
@@ -58,6 +59,7 @@ __all__ = [
     "OpenLoop",
     "OpenLoopGains",
     "PIDGains",
+    "Divergence",
     "InputError",
     "ParameterError",
     "PlantState",

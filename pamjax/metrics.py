@@ -23,12 +23,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers.common import pressure_estimate
+from .divergence import NAMES
 from .params import Rig
 
 REVERSAL_BAND = 0.02
-# the order of pamjax.simulate's DIVERGED_* codes: none, a non-finite state, a pressure below
-# vacuum or above 1.5 p_s, |θ| past the posture limit
-DIVERGENCE_CAUSES = ("none", "nan", "pressure", "posture")
+# the name of each divergence code, in code order (pamjax.divergence.Divergence says what each means)
+DIVERGENCE_CAUSES = NAMES
 FINAL_WINDOW_S = 2.0
 
 

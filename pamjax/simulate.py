@@ -28,10 +28,12 @@ import jax.numpy as jnp
 from . import kinematics, plant, unmodelled
 from . import sensors as sensor_model
 from .controllers.common import Measurement
+from .divergence import Divergence
 from .params import Rig, pytree_dataclass
 from .plant import PlantState, SimConfig
 
-DIVERGED_NONE, DIVERGED_NAN, DIVERGED_PRESSURE, DIVERGED_POSTURE = 0, 1, 2, 3
+# the codes as plain ints, for the traced arithmetic of the rollout
+DIVERGED_NONE, DIVERGED_NAN, DIVERGED_PRESSURE, DIVERGED_POSTURE = (int(c) for c in Divergence)
 
 
 @pytree_dataclass
@@ -42,7 +44,7 @@ class Trace:
     theta_dot (T, 2) rad/s; l, l_ref (T, 3) m; p (T, 3) Pa gauge; u (T, 3) duty in [−1, 1];
     diagnostics: the controller's diagnostics dataclass (e.g. :class:`pamjax.controllers.POARCDiagnostics`),
     every field (T, ...); diverged () bool; diverged_time () s
-    (inf if never); diverged_cause () int (0 none, 1 NaN/inf, 2 pressure, 3 posture).
+    (inf if never); diverged_cause () int, a :class:`pamjax.divergence.Divergence` code.
     """
 
     t: jax.Array
@@ -253,7 +255,7 @@ def simulate(
     duration: float,
     model: Rig | str | None = None,
     config: SimConfig = SimConfig(),
-    key: jax.Array | None = None,
+    key: jax.Array,
     p_init=None,
 ) -> Trace:
     """Run the closed loop for ``duration`` seconds and return its :class:`Trace`.
@@ -261,7 +263,8 @@ def simulate(
     controller: a controller object (``init``/``step``), e.g. ``pamjax.POARC()``.
     gains: its gains pytree. rig: the true plant. model: the controller's copy (default: ``rig``,
     i.e. a matched model; ``"nominal"``, ``"matched"`` or a rig: :func:`controller_model`; the
-    ``pamjax`` commands default to ``"nominal"``). reference: a posture reference. key: PRNG key for sensor noise (default key 0).
+    ``pamjax`` commands default to ``"nominal"``). reference: a posture reference. key: PRNG key for
+    the sensor noise (required: the same key gives the same numbers).
     p_init: initial gauge pressures (3,) Pa; the platform starts at rest at the static equilibrium
     for them. Default: at rest at the reference's start posture, held there by pressures of mean
     300 kPa (:func:`rest_state`; on the symmetric nominal rig 300 kPa each). Jitted; batch with ``jax.vmap`` over rig, model or gains.
@@ -269,7 +272,6 @@ def simulate(
     ``config.unmodelled`` on; under ``jax.vmap`` the rig is traced, so pass it set.
     """
     ctrl, config, p_init = _prepare(controller, rig, config, p_init)
-    key = jax.random.PRNGKey(0) if key is None else key
     model = rig if model is None else controller_model(model, rig)
     return _rollout(ctrl, config, n_periods(duration, config), gains, rig, model, reference, key, p_init)
 

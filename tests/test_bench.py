@@ -27,7 +27,7 @@ def test_numpy_closed_loop_equals_jax_rollout(rig):
     """Sample by sample, with angle quantization on (noise off: the two draw different numbers)."""
     rig = pj.with_overrides(rig, {"sensors.angle_noise": 0.0})
     ref, gains = pj.paper_sine(), default_poarc_gains()
-    trace = pj.simulate(POARC(), gains, rig, ref, duration=0.5)
+    trace = pj.simulate(POARC(), gains, rig, ref, duration=0.5, key=jax.random.PRNGKey(0))
     theta0 = np.tile(_start(rig, ref), (2, 1))
     theta, p, u = ncl.rollout(gains, rig, rig, ref, theta0, np.full((2, 3), 3e5), 100)
     for b in range(2):
@@ -60,7 +60,7 @@ def test_numba_peer_equals_jax_on_rigs_of_the_default_set(rig):
     rigs = set_path(rigs, "sensors.angle_noise", jnp.zeros(2))
     ref, gains = pj.paper_sine(), default_poarc_gains()
     leaf = lambda b: jax.tree.map(lambda a: a[b] if np.ndim(a) else a, rigs)
-    traces = [pj.simulate(POARC(), gains, leaf(b), ref, duration=0.5, model=rig) for b in range(2)]
+    traces = [pj.simulate(POARC(), gains, leaf(b), ref, duration=0.5, model=rig, key=jax.random.PRNGKey(0)) for b in range(2)]
     theta0 = np.stack([np.asarray(initial_state(leaf(b), jnp.full(3, 3e5), ref.posture(0.0)).theta) for b in range(2)])
     theta, p, u, _ = nbp.rollout(gains, jax.tree.map(np.asarray, rigs), rig, ref, theta0, np.full((2, 3), 3e5), 100)
     for b, tr in enumerate(traces):

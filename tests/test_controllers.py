@@ -202,6 +202,7 @@ def test_matched_model_poarc_tracks_sinusoid_below_0_05_deg(quiet_rig):
         duration=15.0,
         config=pj.SimConfig(valve_mode="average"),
         model=rig,
+        key=jax.random.PRNGKey(0),
     )
     m = pj.compute_metrics(tr, rig, 5e-3)
     assert not bool(m["diverged"])
@@ -249,7 +250,9 @@ def test_poarc_gradients_match_finite_differences(quiet_rig):
     base = c.default_poarc_gains()
 
     def cost(gains):
-        tr = pj.simulate(c.POARC(), gains, rig, pj.paper_sine(), duration=10.0, config=cfg, model=pj.nominal_rig())
+        tr = pj.simulate(
+            c.POARC(), gains, rig, pj.paper_sine(), duration=10.0, config=cfg, model=pj.nominal_rig(), key=jax.random.PRNGKey(0)
+        )
         return jnp.mean(jnp.sum(jnp.rad2deg(tr.theta - tr.theta_ref) ** 2, -1))
 
     grads = jax.grad(cost)(base)

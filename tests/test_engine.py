@@ -44,7 +44,7 @@ def test_vmap_over_rigs_equals_loop(rig, key):
 
 def _cost(c1, kp, rig):
     r = dataclasses.replace(rig, muscle=dataclasses.replace(rig.muscle, c1=c1))
-    tr = pj.simulate(pj.PID(), _pid(kp=kp), r, STEP, duration=0.5, config=SMOOTH, model=rig)
+    tr = pj.simulate(pj.PID(), _pid(kp=kp), r, STEP, duration=0.5, config=SMOOTH, model=rig, key=jax.random.PRNGKey(0))
     return jnp.mean((tr.theta - tr.theta_ref) ** 2) * 1e6
 
 
@@ -157,7 +157,9 @@ def test_gradient_window_cuts_derivatives_at_window_starts_only(quiet_rig):
     full, cut = SMOOTH, dataclasses.replace(SMOOTH, gradient_window=20)
 
     def theta_at(kp, config, k):
-        tr = pj.simulate(pj.PID(), _pid(kp=kp), quiet_rig, STEP, duration=0.5, config=config, model=quiet_rig)
+        tr = pj.simulate(
+            pj.PID(), _pid(kp=kp), quiet_rig, STEP, duration=0.5, config=config, model=quiet_rig, key=jax.random.PRNGKey(0)
+        )
         return jnp.sum(tr.theta[k]) * 1e3
 
     kp = jnp.asarray(400.0)

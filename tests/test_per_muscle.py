@@ -3,6 +3,7 @@
 import dataclasses
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,7 +20,9 @@ def test_equal_per_muscle_gains_are_the_shared_gains():
     g = pj.default_poarc_gains()
     per = inputs.per_muscle_gains(g, NAMES, g)
     assert per.k.shape == (3,) and per.gamma2.shape == (3, 2)
-    run = lambda gains: pj.simulate(pj.POARC(), gains, pj.nominal_rig(), pj.paper_sine(), duration=0.5, model="nominal")
+    run = lambda gains: pj.simulate(
+        pj.POARC(), gains, pj.nominal_rig(), pj.paper_sine(), duration=0.5, model="nominal", key=jax.random.PRNGKey(0)
+    )
     a, b = run(g), run(per)
     np.testing.assert_allclose(b.theta, a.theta, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(b.u, a.u, rtol=1e-9, atol=1e-12)

@@ -34,7 +34,16 @@ def test_the_smooth_paths_cost_has_no_staircase_in_the_gains(step):
 
     def cost(log_k2):
         gains = g0.__class__(**{**g0.__dict__, "k2": jnp.exp(log_k2)})
-        tr = pj.simulate(pj.POARC(), gains, pj.nominal_rig(), pj.paper_sine(), duration=1.0, config=config, model="nominal")
+        tr = pj.simulate(
+            pj.POARC(),
+            gains,
+            pj.nominal_rig(),
+            pj.paper_sine(),
+            duration=1.0,
+            config=config,
+            model="nominal",
+            key=jax.random.PRNGKey(0),
+        )
         return pj.metrics.tracking_cost(tr)
 
     x = jnp.log(g0.k2)

@@ -90,3 +90,11 @@ def test_run_json_records_the_invocation(tmp_path):
     assert run["overrides"] == {"gains.k": "30"} or run["overrides"] == {"gains.k": 30}
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["run"]["seed"] == 3 and m["run"]["settings"]["duration"] == 0.2
+
+
+def test_one_enumeration_names_and_explains_every_divergence_code():
+    from pamjax.divergence import MESSAGES, Divergence
+
+    assert DIVERGENCE_CAUSES == tuple(c.label for c in Divergence) == ("none", "nan", "pressure", "posture")
+    assert int(Divergence.POSTURE) == DIVERGED_POSTURE and set(MESSAGES) == set(Divergence)
+    assert "posture_limit" in Divergence.POSTURE.message and pj.Divergence is Divergence

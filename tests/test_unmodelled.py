@@ -46,8 +46,8 @@ def test_every_effect_at_zero_is_the_nominal_plant(rig, mode):
 
 def test_closed_loop_with_every_effect_at_zero_is_the_nominal_loop(rig):
     args = (pj.POARC(), pj.default_poarc_gains(), rig, pj.paper_sine())
-    a = pj.simulate(*args, duration=0.5)
-    b = pj.simulate(*args, duration=0.5, config=pj.SimConfig(unmodelled=True))
+    a = pj.simulate(*args, duration=0.5, key=jax.random.PRNGKey(0))
+    b = pj.simulate(*args, duration=0.5, config=pj.SimConfig(unmodelled=True), key=jax.random.PRNGKey(0))
     for name in ("theta", "p", "u", "theta_meas"):
         np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=EXACT_RTOL, atol=1e-15)
 
@@ -333,12 +333,20 @@ def test_the_controller_sees_the_miscalibrated_posture(quiet_rig):
     """Noise and quantization off: what the controller saw at t_k is (1 + s) θ(t_{k−1}) + b exactly."""
     bias, scale = math.radians(0.05), 0.01
     b_rig = with_overrides(quiet_rig, {"sensor_error.bias_x": bias, "sensor_error.scale_y": scale})
-    tr = pj.simulate(pj.POARC(), pj.default_poarc_gains(), b_rig, pj.paper_sine(), duration=0.5, model=pj.nominal_rig())
+    tr = pj.simulate(
+        pj.POARC(),
+        pj.default_poarc_gains(),
+        b_rig,
+        pj.paper_sine(),
+        duration=0.5,
+        model=pj.nominal_rig(),
+        key=jax.random.PRNGKey(0),
+    )
     theta = np.asarray(tr.theta)
     want = np.stack([theta[:-1, 0] + bias, (1 + scale) * theta[:-1, 1]], axis=1)
     np.testing.assert_allclose(np.asarray(tr.theta_meas)[1:], want, rtol=1e-14, atol=1e-18)
     # and the posture error it leaves differs from the calibrated rig's (the loop acts on what it sees)
-    plain = pj.simulate(pj.POARC(), pj.default_poarc_gains(), quiet_rig, pj.paper_sine(), duration=0.5)
+    plain = pj.simulate(pj.POARC(), pj.default_poarc_gains(), quiet_rig, pj.paper_sine(), duration=0.5, key=jax.random.PRNGKey(0))
     assert np.max(np.abs(np.asarray(tr.theta - plain.theta))) > 0.1 * bias
 
 
@@ -378,7 +386,14 @@ def test_gradients_through_every_effect_equal_central_differences(quiet_rig):
         for p, v in zip(paths, values):
             r = pj.params.set_path(r, p, v)
         tr = pj.simulate(
-            pj.POARC(), pj.default_poarc_gains(), r, pj.paper_sine(), duration=0.3, model=pj.nominal_rig(), config=config
+            pj.POARC(),
+            pj.default_poarc_gains(),
+            r,
+            pj.paper_sine(),
+            duration=0.3,
+            model=pj.nominal_rig(),
+            config=config,
+            key=jax.random.PRNGKey(0),
         )
         return pj.metrics.tracking_cost(tr)
 
