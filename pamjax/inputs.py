@@ -45,6 +45,7 @@ SIM_FIELDS = {
     "measurement_delay": _exact_int,
     "chunk": _exact_int,
     "integrator": str,
+    "remat": str,
 }
 MAX_SEED = 2**63 - 1
 MUSCLES = 3

@@ -61,6 +61,10 @@ class SimConfig:
       the sensors' quantizers as their equivalent additive uniform noise (:mod:`pamjax.sensors`).
     measurement_delay: control periods between sampling θ and the controller seeing it.
     chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
+    remat: what reverse mode stores: ``"periods"`` (each chunk checkpointed, and each period
+      inside it: memory flat in the horizon), ``"none"`` (no checkpoint: the whole tape, a few
+      MB per rig and second, compiles several times faster), ``"auto"`` (default): ``"none"`` up
+      to :data:`REMAT_AUTO_MAX_PERIODS` periods, ``"periods"`` beyond. Values are the same.
     gradient_window: control periods per truncated-gradient window (0: none). Values are
       unchanged; derivatives (reverse and forward mode) are cut at every window start, so a
       gradient sees only how a gain acts within a window, from the state the window starts in
@@ -80,8 +84,11 @@ class SimConfig:
     gradient_window: int = 0
     integrator: Literal["lawson", "rk4"] = "lawson"
     unmodelled: bool = False
+    remat: Literal["auto", "periods", "none"] = "auto"
 
     def __post_init__(self):
+        if self.remat not in ("auto", "periods", "none"):
+            raise ValueError(f"remat = {self.remat!r}; allowed: 'auto', 'periods', 'none'")
         if self.integrator not in ("lawson", "rk4"):
             raise ValueError(f"integrator = {self.integrator!r}; allowed: 'lawson', 'rk4'")
         if not 1e-3 <= self.control_period <= 10e-3:
@@ -96,6 +103,11 @@ class SimConfig:
             raise ValueError(f"chunk = {self.chunk} is outside the allowed range [1, 100000]")
         if not 0 <= self.gradient_window <= 10**7:
             raise ValueError(f"gradient_window = {self.gradient_window} is outside the allowed range [0, 10000000]")
+
+
+# reverse mode without checkpoints up to this many control periods (5 s at 5 ms): measured at the
+# tuner's sizes, the checkpointed tape compiled 6–9× slower for the same run time (BENCHMARKS.md)
+REMAT_AUTO_MAX_PERIODS = 1000
 
 
 # ---- stages ---------------------------------------------------------------------------------

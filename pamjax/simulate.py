@@ -8,8 +8,10 @@ Divergence — a non-finite state, a pressure below vacuum or above 1.5 p_s, or 
 ``geometry.posture_limit`` — is *flagged*, never raised: from that period on the state is frozen
 and the command is zero, so a batch member that diverges leaves the others untouched.
 
-For reverse-mode memory the scan runs over chunks of ``config.chunk`` periods, each wrapped in
-``jax.checkpoint``, and each period inside a chunk is checkpointed again: the tape holds one
+For reverse-mode memory over long horizons (``config.remat``: beyond
+:data:`pamjax.plant.REMAT_AUTO_MAX_PERIODS` periods by default; shorter rollouts keep the whole
+tape, which compiles several times faster) the scan runs over chunks of ``config.chunk`` periods,
+each wrapped in ``jax.checkpoint``, and each period inside a chunk is checkpointed again: the tape holds one
 state per chunk, the backward pass of a chunk one state per period plus one period's
 intermediates (measured at batch 16 × 5 s: XLA peak 158 MB → 2 MB, and 18 % faster, since the
 residuals of a whole chunk no longer stream through memory; BENCHMARKS.md). With
@@ -205,11 +207,16 @@ def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, 
         )
         return new, out
 
+    steps = ks.shape[0]
+    remat = config.remat if config.remat != "auto" else ("none" if steps <= plant.REMAT_AUTO_MAX_PERIODS else "periods")
+    if remat == "none":
+        carry, out = jax.lax.scan(one_period, carry, ks)
+        return carry, out
+
     @jax.checkpoint
     def chunk(c, ks):
         return jax.lax.scan(jax.checkpoint(one_period), c, ks)
 
-    steps = ks.shape[0]
     n_chunks, rest = divmod(steps, config.chunk)
     pieces = []
     if n_chunks:

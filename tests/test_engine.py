@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import pamjax as pj
 from pamjax import plant, pneumatics
@@ -184,3 +185,25 @@ def test_scenario_gives_the_controller_the_base_rig_under_mismatch(rig):
     assert to_table(pj.Scenario(pj.POARC(), None, None, 1.0).model_for(heavy)) == to_table(pj.nominal_rig())
     matched = pj.Scenario(pj.POARC(), None, None, 1.0, base=base, mismatch=False)
     assert matched.model_for(heavy) is heavy
+
+
+def test_checkpointing_changes_memory_not_numbers():
+    """remat none and periods: the same rollout and the same reverse-mode gradient."""
+    rig = pj.nominal_rig()
+    key = jax.random.PRNGKey(0)
+
+    def cost(log_k2, remat):
+        g = pj.default_poarc_gains()
+        g = g.__class__(**{**g.__dict__, "k2": jnp.exp(log_k2)})
+        config = pj.SimConfig(valve_mode="average", smooth=True, remat=remat, chunk=10)
+        tr = pj.simulate(pj.POARC(), g, rig, pj.paper_sine(), duration=0.15, model="nominal", config=config, key=key)
+        return pj.metrics.tracking_cost(tr)
+
+    x = jnp.log(60.0)
+    values = {r: jax.jit(jax.value_and_grad(lambda v, r=r: cost(v, r)))(x) for r in ("none", "periods")}
+    assert pj.SimConfig().remat == "auto" and pj.plant.REMAT_AUTO_MAX_PERIODS >= 30  # auto is "none" here
+    for r in ("periods",):
+        np.testing.assert_allclose(values[r][0], values["none"][0], rtol=1e-13)
+        np.testing.assert_allclose(values[r][1], values["none"][1], rtol=1e-10)
+    with pytest.raises(ValueError, match="remat = 'all'"):
+        pj.SimConfig(remat="all")

@@ -338,17 +338,19 @@ def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
     return th, (float(np.sqrt(np.mean(np.asarray(mp))) / 1e3) if prob.with_p else None)
 
 
-SVD_RCOND = 1e-10  # singular values of J below this fraction of the largest: directions the log does not see
+SVD_RCOND = 1e-12  # singular values of J below this fraction of the largest: numerically null directions
+UNSEEN_LOAD = 1e-2  # a parameter with this share of its direction in the null space is not seen at all
 
 
 def _covariance(jac, sigma2: float, k: int):
     """σ² (JᵀJ)⁻¹ restricted to the first ``k`` unknowns, from J = U S Vᵀ, and a mask of those
-    that load on a direction with a singular value below :data:`SVD_RCOND` of the largest."""
+    that lie (by at least :data:`UNSEEN_LOAD` of their squared direction) in J's numerical null
+    space (singular values below :data:`SVD_RCOND` of the largest): those the log cannot see."""
     _, s, vt = np.linalg.svd(jac, full_matrices=False)
     keep = s > SVD_RCOND * s[0]
     v = vt[keep].T[:k]  # (k, r)
     cov = sigma2 * (v / s[keep] ** 2) @ v.T
-    unseen = np.sum(vt[~keep].T[:k] ** 2, axis=1) > 1e-6
+    unseen = np.sum(vt[~keep].T[:k] ** 2, axis=1) > UNSEEN_LOAD
     return cov, unseen
 
 
