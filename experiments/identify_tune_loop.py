@@ -42,7 +42,6 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 import pamjax as pj  # noqa: E402
 from pamjax import inputs  # noqa: E402
@@ -102,15 +101,14 @@ def scorer(*, n: int, duration: float, key):
     run = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
 
     def score(gains, model) -> dict:
-        costs, m = run(gains, model, rigs, keys)
-        l2 = np.asarray(m["L2_deg"])
+        v = T.summarize(*run(gains, model, rigs, keys))
         return {
-            "objective_mean": float(np.nanmean(costs)),
-            "objective_p95": float(np.nanpercentile(costs, 95)),
-            "L2_mean_deg": np.nanmean(l2, axis=0).tolist(),
-            "L2_p95_deg": np.nanpercentile(l2, 95, axis=0).tolist(),
-            "u_tv_per_s_mean": float(np.nanmean(np.asarray(m["u_tv_per_s"]))),
-            "n_diverged": int(np.asarray(m["diverged"]).sum()),
+            "objective_mean": v["cost_mean"],
+            "objective_p95": v["cost_p95"],
+            "L2_mean_deg": v["L2_deg_mean"],
+            "L2_p95_deg": v["L2_deg_p95"],
+            "u_tv_per_s_mean": v["u_tv_per_s_mean"],
+            "n_diverged": v["n_diverged"],
         }
 
     return score

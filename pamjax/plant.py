@@ -438,36 +438,43 @@ def static_residual(theta, rig: Rig, p, truth: bool = False):
     return vecmat(force, jac) - dynamics.gravity(theta, rig.body) - d_t
 
 
-def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30, truth: bool = False):
-    """Posture θ (2,) at which the platform rests under pressures p (3,): :func:`static_residual` = 0.
+def _root2(residual, x0, tol, iterations: int):
+    """The root of a 2-vector ``residual`` near ``x0`` by Newton's method, stopped once a step is
+    below ``tol`` (quadratic convergence: the root is then exact to rounding) or after
+    ``iterations``; NaN where Newton has not converged. Derivatives of the root in whatever
+    ``residual`` closes over come from the implicit function theorem (``jax.lax.custom_root``:
+    dx = −(∂r/∂x)⁻¹ ∂r/∂(…)), not from differentiating the iterations."""
 
-    Newton's method, stopped once a step is below √eps rad (quadratic convergence: the root is
-    then exact to rounding) or after ``iterations``. Derivatives in ``rig`` and ``p`` come from
-    the implicit function theorem (``jax.lax.custom_root``: dθ = −(∂r/∂θ)⁻¹ ∂r/∂(rig, p)), not from
-    differentiating the iterations. If Newton has not converged, the posture is NaN, so a rollout
-    that starts there is flagged diverged at t = 0 instead of starting from a wrong rest.
-    """
-    p = jnp.asarray(p)
-    theta = jnp.zeros(2, p.dtype) if theta_guess is None else jnp.asarray(theta_guess, p.dtype)
-    tol = jnp.sqrt(jnp.finfo(p.dtype).eps)
-
-    def newton(f, th0):
+    def newton(f, start):
         def body(carry):
-            i, th, _ = carry
-            step = solve2(jax.jacfwd(f)(th), f(th))
-            return i + 1, th - step, jnp.max(jnp.abs(step))
+            i, x, _ = carry
+            step = solve2(jax.jacfwd(f)(x), f(x))
+            return i + 1, x - step, jnp.max(jnp.abs(step))
 
         def not_done(carry):
             i, _, size = carry
             return (i < iterations) & ~(size <= tol)  # NaN steps stop at the iteration limit
 
-        _, th, size = jax.lax.while_loop(not_done, body, (0, th0, jnp.asarray(jnp.inf, p.dtype)))
-        return jnp.where(size <= tol, th, jnp.nan)
+        _, x, size = jax.lax.while_loop(not_done, body, (0, start, jnp.asarray(jnp.inf, start.dtype)))
+        return jnp.where(size <= tol, x, jnp.nan)
 
     def tangent_solve(g, y):  # g is the (linear) Jacobian–vector product of the residual
         return solve2(jax.jacfwd(g)(y), y)
 
-    return jax.lax.custom_root(lambda th: static_residual(th, rig, p, truth), theta, newton, tangent_solve)
+    return jax.lax.custom_root(residual, x0, newton, tangent_solve)
+
+
+def equilibrium(rig: Rig, p, theta_guess=None, iterations: int = 30, truth: bool = False):
+    """Posture θ (2,) at which the platform rests under pressures p (3,): :func:`static_residual` = 0.
+
+    Newton's method (:func:`_root2`) to √eps rad, derivatives in ``rig`` and ``p`` by the implicit
+    function theorem. If Newton has not converged, the posture is NaN, so a rollout that starts
+    there is flagged diverged at t = 0 instead of starting from a wrong rest.
+    """
+    p = jnp.asarray(p)
+    theta = jnp.zeros(2, p.dtype) if theta_guess is None else jnp.asarray(theta_guess, p.dtype)
+    tol = jnp.sqrt(jnp.finfo(p.dtype).eps)
+    return _root2(lambda th: static_residual(th, rig, p, truth), theta, tol, iterations)
 
 
 REST_PRESSURE = 3e5  # Pa gauge: the mean pressure of the muscles at the start of a rollout
@@ -477,9 +484,9 @@ def rest_pressures(rig: Rig, theta, p_mean=REST_PRESSURE, truth: bool = False, i
     """Pressures (3,) Pa that hold the platform at rest at posture θ (2,) with mean ``p_mean``.
 
     Three pressures, two balance equations: the common mode is fixed at ``p_mean`` and the two
-    differential modes solve :func:`static_residual` = 0 by Newton's method (one step where the
-    force is affine in p; a few with the truth plant's force map). Derivatives by the implicit
-    function theorem, as for :func:`equilibrium`; NaN if Newton has not converged."""
+    differential modes solve :func:`static_residual` = 0 by Newton's method (:func:`_root2`; one
+    step where the force is affine in p, a few with the truth plant's force map), derivatives by
+    the implicit function theorem; NaN if Newton has not converged."""
     theta = jnp.asarray(theta)
     dtype = theta.dtype
     # an orthonormal basis of the differential modes (⟂ [1, 1, 1])
@@ -489,25 +496,7 @@ def rest_pressures(rig: Rig, theta, p_mean=REST_PRESSURE, truth: bool = False, i
     def pressures(q):
         return p_mean + matvec(basis, q)
 
-    def newton(f, q0):
-        def body(carry):
-            i, q, _ = carry
-            step = solve2(jax.jacfwd(f)(q), f(q))
-            return i + 1, q - step, jnp.max(jnp.abs(step))
-
-        def not_done(carry):
-            i, _, size = carry
-            return (i < iterations) & ~(size <= tol)
-
-        _, q, size = jax.lax.while_loop(not_done, body, (0, q0, jnp.asarray(jnp.inf, dtype)))
-        return jnp.where(size <= tol, q, jnp.nan)
-
-    def tangent_solve(g, y):
-        return solve2(jax.jacfwd(g)(y), y)
-
-    q = jax.lax.custom_root(
-        lambda q: static_residual(theta, rig, pressures(q), truth), jnp.zeros(2, dtype), newton, tangent_solve
-    )
+    q = _root2(lambda q: static_residual(theta, rig, pressures(q), truth), jnp.zeros(2, dtype), tol, iterations)
     return pressures(q)
 
 

@@ -463,7 +463,12 @@ def validate(
     rigs, keys = unc.shard_batch((rigs, keys))
     # sharded over every device (of every process, in a multi-process run): gather the results
     costs, m = distributed.gather(_validator(setup, config)(gains, rigs, keys))
-    l2 = m["L2_deg"]
+    return summarize(costs, m)
+
+
+def summarize(costs, m) -> dict:
+    """What a held-out score reports of per-rollout ``costs`` (n,) and metrics ``m`` (each (n, ...))."""
+    l2 = np.asarray(m["L2_deg"])
     return {
         "cost_mean": float(np.nanmean(costs)),
         "cost_p95": float(np.nanpercentile(costs, 95)),
