@@ -45,16 +45,17 @@ def _say(*lines) -> None:
         print(line, file=sys.stderr, flush=True)
 
 
-def _out(args, resume_marker: str | None = None, missing=None) -> Path:
-    """The checked ``--out`` folder; with ``--resume``, ``resume_marker`` inside it must exist."""
+def _out(args, resume_marker: str | None = None, missing=None, lock: bool = True) -> Path:
+    """The checked ``--out`` folder, locked for this process (``lock``); with ``--resume``,
+    ``resume_marker`` inside it must exist."""
     if not args.out:
         raise UsageError("--out DIR is required")
     out = Path(args.out)
     if resume_marker is not None and args.resume:
         if not (out / resume_marker).exists():
             raise UsageError(missing(out, out / resume_marker))
-        return outdir.check_out(args.out, True)
-    return outdir.check_out(args.out, args.force)
+        return outdir.check_out(args.out, True, lock)
+    return outdir.check_out(args.out, args.force, lock)
 
 
 def _write(out: Path, inv: Invocation, result, *lines, keep=(), **kw) -> None:
@@ -104,7 +105,7 @@ def cmd_simulate(args, inv: Invocation):
 
 
 def cmd_reproduce(args, inv: Invocation):
-    out = outdir.check_out(str(args.out or Path("results") / time.strftime("reproduce-%Y%m%d-%H%M%S")), args.force)
+    out = outdir.check_out(str(args.out or Path("results") / time.strftime("reproduce-%Y%m%d-%H%M%S")), args.force)  # locks it
     _jax()
     from pamjax import reproduce
 
@@ -246,7 +247,7 @@ def cmd_tune(args, inv: Invocation):
     missing = lambda _, marker: f"--resume: no checkpoint at {marker}"  # noqa: E731
     out = D.start_together(cluster, lambda: _out(args, name, missing))
     if not D.writes(cluster) and args.resume:  # every process resumes from the same state: it must see the file
-        out = _out(args, name, lambda _, m: f"--resume: no checkpoint at {m} on this host (the folder must be shared)")
+        out = _out(args, name, lambda _, m: f"--resume: no checkpoint at {m} on this host (the folder must be shared)", False)
     out = out or Path(args.out or ".")
     _jax()
     problem = session.prepare(options, I.rig(args.rig, inv.overrides.rig), inv.overrides, args.model)
@@ -316,6 +317,8 @@ def main(argv=None) -> int:
     except JoinError as e:
         print(f"pamjax: error: {e}", file=sys.stderr)
         return 1
+    finally:
+        outdir.release()  # the --out folder is free for the next run
 
 
 if __name__ == "__main__":

@@ -4,9 +4,16 @@ Every ``--out`` folder pamjax completes holds a manifest, :data:`MANIFEST`, list
 pamjax wrote there. The rules that follow from it:
 
 - ``--out`` must be new or empty; ``--force`` replaces a non-empty one only when every entry in
-  it is pamjax's own (listed in its manifest, or the resumable state of an interrupted run). A
-  folder holding anything else is refused, naming what is in the way, so ``--force`` can never
-  delete a file pamjax did not write.
+  it is pamjax's own: listed in its manifest, or in its run-state record (:data:`RUN_STATE_RECORD`:
+  the checkpoints and staging folders pamjax creates there, recorded *before* it creates them, so
+  an interrupted run's state is pamjax's even without a manifest). A name pamjax could have
+  written is not enough: a user's own ``checkpoint.npz`` is refused like any other file. A folder
+  holding anything else is refused, naming what is in the way, so ``--force`` can never delete a
+  file pamjax did not write. Records are data read from disk: only plain names inside the folder
+  count (no ``..``, no path separators, no absolute paths), and a run-state folder counts only
+  while it holds nothing but what pamjax writes there.
+- One process at a time: a folder another live pamjax process is writing is refused (a lock file
+  beside it with the owner's pid, :func:`lock`; a lock whose process is gone is taken over).
 - The working directory, ``$HOME``, the filesystem root and any folder that contains the working
   directory are refused as ``--out`` outright, whatever they hold.
 - Every check happens before any work starts (:func:`check_out`): a path below an existing
@@ -31,8 +38,11 @@ from pathlib import Path
 from .errors import InputError
 
 MANIFEST = ".pamjax-outputs.json"
-# Resumable state of an interrupted run: pamjax's own even before a manifest exists.
-RUN_STATE = (".partial", "checkpoint.npz", ".checkpoint.npz.tmp.npz")
+# The resumable state pamjax created in a folder (checkpoints, a sweep's .partial/), recorded
+# before each is created: pamjax's own even before a manifest exists.
+RUN_STATE_RECORD = ".pamjax-run-state.json"
+# what pamjax writes inside a run-state folder (anything else in it belongs to someone else)
+RUN_STATE_FOLDERS = {".partial": ("signature.json", "chunk-*.npz")}
 
 
 class OutDirError(InputError):
@@ -61,16 +71,59 @@ def _protected(path: Path) -> str | None:
     return None
 
 
-def owned_entries(path: Path) -> set[str]:
-    """Names in ``path`` that pamjax wrote (its manifest, the entries listed there, run state)."""
-    names = {MANIFEST, *RUN_STATE}
+def _plain_name(name) -> bool:
+    """A name that stays inside its folder: no separator, not ``.``/``..``, not absolute, no NUL."""
+    return (
+        isinstance(name, str)
+        and name not in ("", ".", "..")
+        and "/" not in name
+        and "\\" not in name
+        and "\0" not in name
+        and not os.path.isabs(name)
+    )
+
+
+def _recorded(path: Path) -> set[str]:
+    """The plain names a pamjax record (a JSON list) at ``path`` lists; nothing if unreadable."""
     try:
-        listed = json.loads((path / MANIFEST).read_text(encoding="utf-8"))
-        if isinstance(listed, list):
-            names.update(str(n) for n in listed)
+        listed = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
-        pass
-    return names
+        return set()
+    return {n for n in listed if _plain_name(n)} if isinstance(listed, list) else set()
+
+
+def run_state(path: Path) -> set[str]:
+    """Names of the resumable state pamjax recorded creating in ``path``."""
+    return _recorded(path / RUN_STATE_RECORD)
+
+
+def record_run_state(path: Path, *names: str) -> None:
+    """Record, before creating them, that pamjax's run state ``names`` lives in ``path``."""
+    make_dirs(path)
+    have = run_state(path)
+    if set(names) <= have:
+        return
+    tmp = path / (RUN_STATE_RECORD + ".tmp")
+    tmp.write_text(json.dumps(sorted(have | set(names))) + "\n", encoding="utf-8")
+    os.replace(tmp, path / RUN_STATE_RECORD)
+
+
+def owned_entries(path: Path) -> set[str]:
+    """Names in ``path`` that pamjax wrote: its records, the entries its manifest lists, its run state."""
+    names = {MANIFEST, RUN_STATE_RECORD} | _recorded(path / MANIFEST) | run_state(path)
+    return {n for n in names if not (path / n).is_symlink() or n in (MANIFEST, RUN_STATE_RECORD)}
+
+
+def _foreign_inside(path: Path, owned: set[str]) -> list[str]:
+    """Files a user put inside pamjax's run-state folders (``.partial/draft.txt``)."""
+    import fnmatch
+
+    out = []
+    for name, patterns in RUN_STATE_FOLDERS.items():
+        folder = path / name
+        if name in owned and folder.is_dir() and not folder.is_symlink():
+            out += [f"{name}/{p.name}" for p in folder.iterdir() if not any(fnmatch.fnmatch(p.name, pat) for pat in patterns)]
+    return out
 
 
 def _writable_ancestor(path: Path) -> Path:
@@ -84,8 +137,8 @@ def _writable_ancestor(path: Path) -> Path:
     return Path(probe.anchor)
 
 
-def check_out(out: str, force: bool) -> Path:
-    """The validated output folder; touches nothing on disk."""
+def check_out(out: str, force: bool, lock_it: bool = True) -> Path:
+    """The validated output folder, locked for this process (``lock_it``); writes nothing else."""
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise OutDirError(f"--out {out}: exists and is not a directory")
@@ -97,17 +150,79 @@ def check_out(out: str, force: bool) -> Path:
         raise OutDirError(f"--out {out}: cannot write in {base} (permission denied)")
     if path.is_dir():
         entries = sorted(p.name for p in path.iterdir())
+        owned = owned_entries(path)
         if entries and not force:
-            if set(entries) <= set(RUN_STATE):
+            if set(entries) <= run_state(path) | {RUN_STATE_RECORD}:
                 raise OutDirError(f"--out {out}: holds an interrupted run (--resume continues it, --force starts over)")
             raise OutDirError(f"--out {out}: directory is not empty (use --force to replace pamjax's outputs there)")
-        foreign = [n for n in entries if n not in owned_entries(path)]
+        foreign = [n for n in entries if n not in owned] + _foreign_inside(path, owned)
         if foreign:
             shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
             raise OutDirError(f"--out {out}: --force refused, the folder holds files pamjax did not write ({shown})")
         if not os.access(path, os.W_OK | os.X_OK):
             raise OutDirError(f"--out {out}: cannot write in it (permission denied)")
+    if lock_it:
+        lock(path)
     return path
+
+
+_HELD: dict[Path, Path] = {}  # output folder -> its lock file, held by this process
+
+
+def _lock_file(path: Path) -> Path:
+    resolved = path.resolve()
+    return resolved.parent / f".{resolved.name}.pamjax-lock"
+
+
+def lock(path: Path) -> None:
+    """Take ``path``'s lock for this process until :func:`release` (or the process ends): a lock
+    file beside it holding the owner's pid. Held by another live process: refused; by a process
+    that is gone: taken over."""
+    import atexit
+
+    resolved = path.resolve()
+    if resolved in _HELD:
+        return
+    lf = _lock_file(path)
+    make_dirs(lf.parent)
+    for _ in range(2):
+        try:
+            fd = os.open(lf, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lf.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _pid_alive(pid):
+                raise OutDirError(
+                    f"--out {path}: another pamjax process (pid {pid}) is writing it; wait for it or choose another folder"
+                ) from None
+            with contextlib.suppress(OSError):
+                lf.unlink()  # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"{os.getpid()}\n")
+        _HELD[resolved] = lf
+        if len(_HELD) == 1:
+            atexit.register(release)
+        return
+    raise OutDirError(f"--out {path}: cannot take its lock file {lf}")
+
+
+def release() -> None:
+    """Drop every lock this process holds."""
+    while _HELD:
+        _, lf = _HELD.popitem()
+        with contextlib.suppress(OSError):
+            if lf.read_text().strip() == str(os.getpid()):
+                lf.unlink()
+
+
+def record_run_state_exact(path: Path, names) -> None:
+    """Replace ``path``'s run-state record by exactly ``names``."""
+    tmp = path / (RUN_STATE_RECORD + ".tmp")
+    tmp.write_text(json.dumps(sorted(names)) + "\n", encoding="utf-8")
+    os.replace(tmp, path / RUN_STATE_RECORD)
 
 
 def make_dirs(path: Path) -> None:
@@ -167,7 +282,7 @@ def staged_output(path: Path, keep=()):
         if not path.exists():
             os.replace(tmp, path)
             return
-        for name in owned_entries(path) - set(keep):
+        for name in owned_entries(path) - set(keep) - {RUN_STATE_RECORD}:
             old = path / name
             if old.is_dir() and not old.is_symlink():
                 shutil.rmtree(old)
@@ -175,6 +290,12 @@ def staged_output(path: Path, keep=()):
                 old.unlink()
         for name in [*names, MANIFEST]:
             os.replace(tmp / name, path / name)
+        kept_state = run_state(path) & set(keep) & {p.name for p in path.iterdir()}
+        if kept_state:  # what a --resume can extend stays recorded as pamjax's
+            record_run_state_exact(path, kept_state)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                (path / RUN_STATE_RECORD).unlink()
         tmp.rmdir()
     finally:
         if tmp.exists():

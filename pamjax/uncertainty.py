@@ -371,10 +371,11 @@ def prepare_checkpoint(partial: Path, signature: str, resume: bool, out=None) ->
                 f"--resume: {out or partial.parent} holds a different sweep (other --n, --chunk, --seed, set or settings)"
             )
         return
+    from .outdir import make_dirs, record_run_state
+
+    record_run_state(partial.parent, partial.name)  # pamjax's own before it exists (outdir)
     if partial.exists():
         shutil.rmtree(partial)
-    from .outdir import make_dirs
-
     make_dirs(partial)
     (partial / "signature.json").write_text(signature)
 

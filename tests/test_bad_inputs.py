@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pamjax.cli import main
-from pamjax.outdir import MANIFEST
+from pamjax.outdir import MANIFEST, RUN_STATE_RECORD
 
 LATIN1 = "# Gerät\nt_s,u1,u2,u3\n0,0,0,0\n".encode("latin-1")
 
@@ -55,16 +55,19 @@ def _make_inputs(root):
     foreign = root / "foreign"
     foreign.mkdir()
     (foreign / "thesis.tex").write_text("mine")
-    # interrupted runs with unreadable state
+    # interrupted runs with unreadable state (recorded as pamjax's run state, as pamjax records it)
     sw = root / "sweep_corrupt" / ".partial"
     sw.mkdir(parents=True)
+    (sw.parent / RUN_STATE_RECORD).write_text('[".partial"]\n')
     (sw / "signature.json").write_text("{}")
     (sw / "chunk-00000000.npz").write_bytes(b"truncated")
     tc = root / "tune_corrupt"
     tc.mkdir()
     (tc / "checkpoint.npz").write_bytes(b"PK\x03\x04 truncated")
+    (tc / RUN_STATE_RECORD).write_text('["checkpoint.npz"]\n')
     ts = root / "tune_seed"
     ts.mkdir()
+    (ts / RUN_STATE_RECORD).write_text('["checkpoint.npz"]\n')
     np.savez(
         ts / "checkpoint.npz",
         step=2,

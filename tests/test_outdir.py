@@ -99,3 +99,66 @@ def test_folders_honour_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "o").stat().st_mode & 0o777 == 0o755
+
+
+# ---- ownership that cannot be fooled, one writer at a time --------------------------------------
+
+SIM = ["simulate", "--duration", "0.05", "--force"]
+
+
+def _refused(capsys, argv, text):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and text in err[0], err
+
+
+def test_a_name_pamjax_could_have_written_is_not_enough(tmp_path, capsys):
+    """A user's own checkpoint.npz, or a .partial/ pamjax did not record, is theirs."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "checkpoint.npz").write_bytes(b"my data")
+    before = _snapshot(tmp_path)
+    _refused(capsys, [*SIM, "--out", str(mine)], "holds files pamjax did not write (checkpoint.npz)")
+    assert _snapshot(tmp_path) == before  # nothing deleted, nothing left (no lock, no staging)
+    (mine / "checkpoint.npz").unlink()
+    (mine / ".partial").mkdir()
+    (mine / ".partial" / "draft.txt").write_text("mine")
+    _refused(capsys, [*SIM, "--out", str(mine)], "(.partial)")
+    outdir.record_run_state(mine, ".partial")  # pamjax's .partial, with the user's file inside
+    _refused(capsys, [*SIM, "--out", str(mine)], "(.partial/draft.txt)")
+    assert (mine / ".partial" / "draft.txt").read_text() == "mine"
+
+
+def test_a_manifest_never_reaches_outside_its_folder(tmp_path):
+    out, victim = tmp_path / "o", tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    _staged(out, {"a.csv": "1"})
+    (out / outdir.MANIFEST).write_text(json.dumps(["a.csv", "../victim.txt", str(victim), "..", "sub/x"]))
+    assert outdir.owned_entries(out) == {outdir.MANIFEST, outdir.RUN_STATE_RECORD, "a.csv"}
+    outdir.check_out(str(out), force=True, lock_it=False)
+    _staged(out, {"b.csv": "2"})
+    assert victim.read_text() == "keep me" and (out / "b.csv").exists()
+
+
+def test_one_writer_per_folder_and_stale_locks_are_taken_over(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    out = tmp_path / "o"
+    lock = tmp_path / ".o.pamjax-lock"
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(f"{sleeper.pid}\n")
+        _refused(capsys, [*SIM, "--out", str(out)], f"another pamjax process (pid {sleeper.pid}) is writing it")
+        assert not out.exists() and lock.read_text().strip() == str(sleeper.pid)
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    # its process is gone: the lock is stale, the run goes ahead and leaves no lock behind
+    assert main([*SIM, "--out", str(out)]) == 0
+    assert (out / "trace.csv").exists() and not lock.exists()
+    # within one process a second lock of the same folder is the same lock
+    outdir.lock(out)
+    outdir.lock(out)
+    outdir.release()
+    assert not lock.exists()

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pamjax import progress as progress_mod
+from pamjax.outdir import record_run_state
 from pamjax.plant import SimConfig
 from pamjax.uncertainty import CheckpointError
 
@@ -133,6 +134,7 @@ def tune_cmaes(
         last = gen == steps or (budget_s is not None and times[-1] >= budget_s)
         if checkpoint is not None and write_checkpoint and (gen % checkpoint_every == 0 or last):
             tmp = checkpoint.with_name(checkpoint.name + ".tmp")
+            record_run_state(checkpoint.parent, checkpoint.name, tmp.name)  # pamjax's own (outdir)
             with open(tmp, "wb") as fh:
                 pickle.dump(
                     {

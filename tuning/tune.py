@@ -41,6 +41,7 @@ from pamjax.controllers import pressure_estimate
 from pamjax.errors import InputError
 from pamjax.metrics import metrics as rollout_metrics
 from pamjax.metrics import tracking_cost
+from pamjax.outdir import record_run_state
 from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
 from pamjax.simulate import Scenario
@@ -220,6 +221,7 @@ def _make_value_and_grad(setup: TuneSetup):
 def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}"):
     leaves = jax.tree_util.tree_leaves(opt_state)
     tmp = path.with_name(path.name + ".tmp.npz")
+    record_run_state(path.parent, path.name, tmp.name)  # pamjax's own before it exists (outdir)
     np.savez(
         tmp,
         step=step,
