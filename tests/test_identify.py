@@ -88,3 +88,25 @@ def test_adequacy_tells_sensor_noise_from_a_model_that_cannot_follow(key):
     )
     assert bad["verdict"].startswith("the model does not explain this log: the p")
     assert I.adequacy(e_th, None, sig_theta, sig_p)["adequate"]  # posture-only logs: two channels
+
+
+def test_standard_errors_are_the_schur_complement_and_unseen_directions_are_infinite():
+    """The covariance from the projected Jacobian equals the parameter block of (JᵀJ)⁻¹ of the full
+    problem (the Schur complement); a parameter the data cannot tell from another gets an infinite
+    standard error, never a zero one."""
+    rng = np.random.default_rng(0)
+    k, nn, m = 4, 12, 200
+    jac = rng.normal(size=(m, k + nn))
+
+    def projected(j):
+        q, _ = np.linalg.qr(j[:, k:])
+        jp = j[:, :k] - q @ (q.T @ j[:, :k])
+        return np.linalg.svd(jp, full_matrices=False)[1:]
+
+    cov, unseen = I._covariance(*projected(jac), 2.0)
+    np.testing.assert_allclose(cov, 2.0 * np.linalg.inv(jac.T @ jac)[:k, :k], rtol=1e-10)
+    assert not unseen.any()
+    twin = jac.copy()
+    twin[:, 1] = twin[:, 0]  # parameters 0 and 1 act the same way: only their sum is seen
+    _, unseen = I._covariance(*projected(twin), 2.0)
+    assert unseen.tolist() == [True, True, False, False]

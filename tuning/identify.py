@@ -338,19 +338,18 @@ def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
     return th, (float(np.sqrt(np.mean(np.asarray(mp))) / 1e3) if prob.with_p else None)
 
 
-SVD_RCOND = 1e-12  # singular values of J below this fraction of the largest: numerically null directions
-UNSEEN_LOAD = 1e-2  # a parameter with this share of its direction in the null space is not seen at all
+SVD_RCOND = 1e-10  # singular values of J⊥ below this fraction of the largest: directions the log does not see
+UNSEEN_LOAD = 1e-2  # a parameter with this share of its direction among those is not seen at all
 
 
-def _covariance(jac, sigma2: float, k: int):
-    """σ² (JᵀJ)⁻¹ restricted to the first ``k`` unknowns, from J = U S Vᵀ, and a mask of those
-    that lie (by at least :data:`UNSEEN_LOAD` of their squared direction) in J's numerical null
-    space (singular values below :data:`SVD_RCOND` of the largest): those the log cannot see."""
-    _, s, vt = np.linalg.svd(jac, full_matrices=False)
+def _covariance(s, vt, sigma2: float):
+    """σ² V S⁻² Vᵀ over the directions with s > :data:`SVD_RCOND`·s_max, and a mask of the
+    parameters that lie (by at least :data:`UNSEEN_LOAD` of their squared direction) in the
+    others: those the log cannot see. ``s``, ``vt``: the SVD of the projected Jacobian J⊥."""
     keep = s > SVD_RCOND * s[0]
-    v = vt[keep].T[:k]  # (k, r)
+    v = vt[keep].T  # (k, r)
     cov = sigma2 * (v / s[keep] ** 2) @ v.T
-    unseen = np.sum(vt[~keep].T[:k] ** 2, axis=1) > UNSEEN_LOAD
+    unseen = np.sum(vt[~keep].T ** 2, axis=1) > UNSEEN_LOAD
     return cov, unseen
 
 
@@ -570,20 +569,23 @@ def identify(
     r = np.asarray(sol.fun)
     dof = max(r.size - z.size, 1)
     sigma2 = float(r @ r) / dof
-    # standard errors of the rig parameters (nuisance marginalised through the full information),
-    # from the SVD of J rather than a pseudo-inverse of JᵀJ: JᵀJ squares J's condition number, and
-    # a pseudo-inverse that drops a direction gives it zero variance, so a parameter the log
-    # cannot see would look exactly determined. Here a dropped direction gives its parameters
-    # infinite standard errors instead.
-    cov, unseen = _covariance(jm, sigma2, k)
-    se = np.where(unseen, np.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(se, se)
     # identifiability: parameter columns with the nuisance directions projected out, relative scale
-    jp, jn = jm[:, :k] * np.where(x != 0, np.abs(x), 1.0)[None, :], jm[:, k:]
+    rel_unit = np.where(x != 0, np.abs(x), 1.0)
+    jp, jn = jm[:, :k] * rel_unit[None, :], jm[:, k:]
     q, _ = np.linalg.qr(jn)
     jp_perp = jp - q @ (q.T @ jp)
     sv, vt = np.linalg.svd(jp_perp, full_matrices=False)[1:]
+    # standard errors: the parameters' marginal covariance (nuisance marginalised) is the inverse
+    # of the projected information, σ² (J⊥ᵀ J⊥)⁻¹, taken from the SVD of J⊥ rather than a
+    # pseudo-inverse of the full JᵀJ (which squares the condition number and gives a dropped
+    # direction zero variance: a parameter the log cannot see would look exactly determined).
+    # A direction with a singular value below SVD_RCOND of the largest gives its parameters an
+    # infinite standard error.
+    cov, unseen = _covariance(sv, vt, sigma2)
+    cov = cov * np.outer(rel_unit, rel_unit)  # relative changes → the fitted units
+    se = np.where(unseen, np.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(se, se)
     poor = []
     for s_i, v in zip(sv, vt):
         if s_i < POOR_SINGULAR_RATIO * sv[0]:
