@@ -234,7 +234,7 @@ def run(out: Path, *, quick: bool, resume: bool, seed: int) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="output folder (created)")
-    ap.add_argument("--quick", action="store_true", help="60 s tuning budgets, batch 4 (about a quarter of an hour)")
+    ap.add_argument("--quick", action="store_true", help="60 s tuning budgets, batch 4 (about 8 minutes on 2 cores)")
     ap.add_argument("--resume", action="store_true", help="keep the stages already done in --out")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
