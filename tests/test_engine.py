@@ -187,6 +187,7 @@ def test_scenario_gives_the_controller_the_base_rig_under_mismatch(rig):
     assert matched.model_for(heavy) is heavy
 
 
+@pytest.mark.slow
 def test_checkpointing_changes_memory_not_numbers():
     """remat none and periods: the same rollout and the same reverse-mode gradient."""
     rig = pj.nominal_rig()

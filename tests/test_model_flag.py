@@ -1,5 +1,6 @@
 """--model: the controller's model is the one the flags say, the same for simulate, sweep and tune."""
 
+import importlib
 import json
 
 import jax
@@ -7,9 +8,9 @@ import pytest
 
 import pamjax as pj
 from pamjax import inputs
-from pamjax import simulate as sim_module
 from pamjax.cli import main
 
+sim_module = importlib.import_module("pamjax.simulate")  # the module (pamjax.simulate is also the function)
 FITTED_ALPHA0 = 0.45  # a "fitted" braid angle, far from the nominal 0.4386 rad
 
 

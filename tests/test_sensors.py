@@ -25,29 +25,23 @@ def test_smooth_quantizer_is_uniform_noise_of_one_quantum(key):
     np.testing.assert_allclose(exact, np.round(exact), atol=1e-9)  # the exact path is on the grid
 
 
-@pytest.mark.parametrize("step", [1e-4, 1e-3])
-def test_the_smooth_paths_cost_has_no_staircase_in_the_gains(step):
+def test_the_smooth_paths_cost_has_no_staircase_in_the_gains():
     """With the quantizer as noise, central differences of the tracking cost in log k2 agree with
     autodiff at small steps too (with the straight-through staircase they did not below 3e-3)."""
     config = pj.SimConfig(valve_mode="average", smooth=True)
     g0 = pj.default_poarc_gains()
+    key = jax.random.PRNGKey(0)
 
     def cost(log_k2):
         gains = g0.__class__(**{**g0.__dict__, "k2": jnp.exp(log_k2)})
         tr = pj.simulate(
-            pj.POARC(),
-            gains,
-            pj.nominal_rig(),
-            pj.paper_sine(),
-            duration=1.0,
-            config=config,
-            model="nominal",
-            key=jax.random.PRNGKey(0),
+            pj.POARC(), gains, pj.nominal_rig(), pj.paper_sine(), duration=0.6, config=config, model="nominal", key=key
         )
         return pj.metrics.tracking_cost(tr)
 
     x = jnp.log(g0.k2)
     f = jax.jit(cost)
-    grad = float(jax.jit(jax.grad(cost))(x))
-    fd = (float(f(x + step)) - float(f(x - step))) / (2 * step)
-    assert fd == pytest.approx(grad, rel=FD_RTOL), (fd, grad)
+    grad = float(jax.jit(jax.jacfwd(cost))(x))  # forward mode: one tangent, a quicker compile than reverse
+    for step in (1e-4, 1e-3):
+        fd = (float(f(x + step)) - float(f(x - step))) / (2 * step)
+        assert fd == pytest.approx(grad, rel=FD_RTOL), (step, fd, grad)

@@ -165,7 +165,8 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     with pytest.raises(RuntimeError, match="plotting failed"):
         main([*argv, "--force", "--seed", "5"])
     after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    assert set(after) == set(before) and all(after[n] == before[n] for n in before if n != "checkpoint.npz")
+    state = ("checkpoint.npz", ".pamjax-run-state.json")  # the rerun's resumable state moves on; its outputs do not
+    assert set(after) == set(before) and all(after[n] == before[n] for n in before if n not in state)
     assert [p.name for p in tmp_path.iterdir() if ".partial" in p.name] == []
 
 
