@@ -14,7 +14,8 @@ Z_MAX = 3.0  # the fitted value within this many standard errors of the truth
 def test_fit_rig_finds_the_braid_hysteresis_it_is_given_to_free():
     """A nominal rig with 10 % hysteresis: freeing hysteresis.fraction makes the fit shoot the plant
     with the effect (the braid state of each window a nuisance) and recover it; the adequacy
-    verdict then says the model explains the log, where a fit without it did not."""
+    verdict then says the model explains the log (a fit that cannot free η says it does not:
+    test_identify_wrong_form.py shows the verdict on a model of the wrong form)."""
     true = pj.realistic_rig(["hysteresis"])
     log = I.synthetic_rig_log(true, duration=3.0, key=jax.random.PRNGKey(2))
     res = I.identify(log, pj.nominal_rig(), free=("hysteresis.fraction",), window_s=0.5, progress=False)
@@ -22,5 +23,4 @@ def test_fit_rig_finds_the_braid_hysteresis_it_is_given_to_free():
     eta, se = res["params"]["hysteresis.fraction"], res["stderr"]["hysteresis.fraction"]
     assert abs(eta - 0.10) <= Z_MAX * se and se < 0.01, (eta, se)
     assert res["adequacy"]["adequate"], res["adequacy"]
-    blind = I.identify(log, pj.nominal_rig(), free=("muscle.friction_viscous",), window_s=0.5, progress=False)
-    assert not blind["adequacy"]["adequate"] and res["rms"]["theta_deg"] < 0.2 * blind["rms"]["theta_deg"]
+    assert res["rms"]["theta_deg"] < 0.2 * res["nominal"]["theta_deg"]  # the starting rig (η = 0) is far off
