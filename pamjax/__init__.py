@@ -2,7 +2,7 @@
 
 The public surface is re-exported here; implementation lives in modules named after the paper's
 concepts (kinematics, dynamics, muscle, pneumatics, plant, sensors, controllers, reference,
-simulate, metrics, uncertainty, logs). Tuning and fitting live in the ``tuning`` package.
+simulate, metrics, uncertainty, logs). Tuning and fitting live in ``pamjax.tuning`` (the folder tuning/).
 """
 
 from . import (  # noqa: E402  (they build on the names above)
