@@ -93,12 +93,21 @@ def initial_state(rig: Rig, p_init, theta_guess=None, config: SimConfig | None =
     With ``config.unmodelled`` the state of the unmodelled plant, at rest under its own (truth)
     static force: hysteresis z = 0 (a braid that has not moved yet), valves shut, no command yet.
     """
-    truth = config is not None and config.unmodelled
-    theta0 = plant.equilibrium(rig, p_init, theta_guess, truth=truth)
-    x = PlantState(theta0, jnp.zeros_like(theta0), jnp.asarray(p_init, theta0.dtype))
-    if config is None or not config.unmodelled:
+    theta0 = plant.equilibrium(rig, p_init, theta_guess, truth=_truth(config))
+    return _at_rest(PlantState(theta0, jnp.zeros_like(theta0), jnp.asarray(p_init, theta0.dtype)), config)
+
+
+def _truth(config: SimConfig | None) -> bool:
+    """Whether the rest is under the unmodelled plant's own static force."""
+    return config is not None and config.unmodelled
+
+
+def _at_rest(x: PlantState, config: SimConfig | None) -> PlantState:
+    """``x`` with the unmodelled plant's state where ``config`` asks for it: a braid that has not
+    moved yet (hysteresis z = 0), valves shut, no command yet."""
+    if not _truth(config):
         return x
-    dtype = theta0.dtype
+    dtype = x.theta.dtype
     return dataclasses.replace(x, z=jnp.zeros(3, dtype), valves=unmodelled.initial_history(config.control_period, dtype))
 
 
@@ -128,15 +137,9 @@ def rest_state(rig: Rig, theta, config: SimConfig | None = None, p_mean=plant.RE
     """Rest at posture θ (2,): the pressures of mean ``p_mean`` that hold it there
     (:func:`pamjax.plant.rest_pressures`, with the truth plant's own static force on the
     unmodelled plant), as an operator brings a rig to its start posture before a run."""
-    truth = config is not None and config.unmodelled
     theta = jnp.asarray(theta)
-    p0 = plant.rest_pressures(rig, theta, p_mean, truth)
-    x = PlantState(theta, jnp.zeros_like(theta), p0)
-    if not truth:
-        return x
-    return dataclasses.replace(
-        x, z=jnp.zeros(3, theta.dtype), valves=unmodelled.initial_history(config.control_period, theta.dtype)
-    )
+    p0 = plant.rest_pressures(rig, theta, p_mean, _truth(config))
+    return _at_rest(PlantState(theta, jnp.zeros_like(theta), p0), config)
 
 
 def _start(controller, config: SimConfig, gains, rig: Rig, model: Rig, reference, key, p_init) -> _Carry:
