@@ -57,6 +57,8 @@ class Plan:
     single_seconds: float = 30.0  # the "one 30 s rollout" figure
     grad_batch: int = 64
     grad_seconds: float = 30.0
+    tuner_batch: int = 8  # the gradient tuner's own function at its default size (pamjax tune)
+    tuner_seconds: float = 10.0
     repeats: int = 3
 
 
@@ -70,6 +72,8 @@ QUICK = Plan(
     single_seconds=2.0,
     grad_batch=4,
     grad_seconds=0.5,
+    tuner_batch=2,
+    tuner_seconds=0.5,
     repeats=1,
 )
 
@@ -314,8 +318,32 @@ def gradient_cost(plan: Plan, log) -> dict:
         result[f"{name}_compile_s"] = tc
         result[f"{name}_peak_mb"] = _peak_mb(compiled)
         log(f"  {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s, XLA peak {result[f'{name}_peak_mb']:.1f} MB)")
-    result["reverse_over_forward"] = times["reverse"] / times["objective"]
-    result["forward_over_forward"] = times["forward"] / times["objective"]
+    result["reverse_over_objective"] = times["reverse"] / times["objective"]
+    result["forward_over_objective"] = times["forward"] / times["objective"]
+    return result
+
+
+def tuner_gradient_cost(plan: Plan, log) -> dict:
+    """The gradient tuner's own compiled (cost, gradient) — ``pamjax tune --method gradient`` with
+    its defaults at ``plan.tuner_batch`` rigs × ``plan.tuner_seconds`` — against its cost alone,
+    each timed after compilation, compile times apart."""
+    from .inputs import Overrides
+    from .params import nominal_rig
+    from .tuning import session
+    from .tuning import tune as T
+
+    opts = session.TuneOptions(method="gradient", batch=plan.tuner_batch, duration=plan.tuner_seconds, steps=1)
+    setup = session.prepare(opts, nominal_rig(), Overrides.collect()).setup
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
+    result = {"batch": plan.tuner_batch, "horizon_s": plan.tuner_seconds, "n_params": int(x.size), "substeps": setup.grad_config.substeps}
+    times = {}
+    for name, fn in (("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))), ("reverse", T.value_and_grad_fn(setup))):
+        compiled, tc = _compile(fn, (x, rigs, keys))
+        times[name] = _best_time(compiled, (x, rigs, keys), max(1, plan.repeats - 1))
+        result[f"{name}_s"], result[f"{name}_compile_s"] = times[name], tc
+        log(f"  tuner {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s)")
+    result["reverse_over_objective"] = times["reverse"] / times["objective"]
     return result
 
 
@@ -421,6 +449,8 @@ def run(out: Path, quick: bool = False, log=print, progress: bool = False) -> di
     bar.update(1)
     log(f"gradient cost (batch {plan.grad_batch}, {plan.grad_seconds:g} s, smooth path):")
     grad = gradient_cost(plan, log)
+    log(f"the tuner's gradient (batch {plan.tuner_batch}, {plan.tuner_seconds:g} s, its smooth path):")
+    tuner_grad = tuner_gradient_cost(plan, log)
     bar.update(1)
     bar.close()
     flops = flops_per_step()
@@ -442,6 +472,7 @@ def run(out: Path, quick: bool = False, log=print, progress: bool = False) -> di
         "compile_s": compiles[-1]["compile_s"],
         "compile_vs_horizon": compiles,
         "grad": grad,
+        "tuner_grad": tuner_grad,
         "flops_per_step": flops["total"],
         "flops_breakdown": flops,
         "peak_fraction": flops["total"] * ref_rate / peak if peak else None,
@@ -482,8 +513,11 @@ def format_table(r: dict) -> str:
         + (f" ({s['speedup_vs_scipy']:,.0f}× SciPy)" if s["speedup_vs_scipy"] else ""),
         "- compile: " + ", ".join(f"{c['compile_s']:.1f} s at {c['horizon_s']:g} s" for c in r["compile_vs_horizon"]),
         f"- gradient, batch {g['batch']} × {g['horizon_s']:g} s, {g['n_params']} gains: objective {g['objective_s']:.2f} s, "
-        f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_forward']:.1f}×, {g['reverse_peak_mb']:.0f} MB), "
-        f"forward {g['forward_s']:.2f} s ({g['forward_over_forward']:.1f}×, {g['forward_peak_mb']:.0f} MB)",
+        f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_objective']:.1f}×, {g['reverse_peak_mb']:.0f} MB), "
+        f"forward {g['forward_s']:.2f} s ({g['forward_over_objective']:.1f}×, {g['forward_peak_mb']:.0f} MB)",
+        f"- the tuner's gradient, batch {r['tuner_grad']['batch']} × {r['tuner_grad']['horizon_s']:g} s: cost "
+        f"{r['tuner_grad']['objective_s']:.2f} s, cost and gradient {r['tuner_grad']['reverse_s']:.2f} s "
+        f"({r['tuner_grad']['reverse_over_objective']:.1f}×; compile {r['tuner_grad']['reverse_compile_s']:.0f} s)",
         f"- FLOPs per control step: {r['flops_per_step']:,.0f}; fraction of float64 peak at batch 1024: "
         + (f"{100 * r['peak_fraction']:.2f} %" if r["peak_fraction"] is not None else "unknown"),
     ]

@@ -73,6 +73,21 @@ def cmd_params(args, inv: Invocation):
 
         return print(default_set_text(), end="")
     rig = I.rig(args.rig, inv.overrides.rig)
+    # the gains and sim settings are checked too, though the table shows the rig: a config that
+    # `params` accepts must be one every other command accepts
+    from .plant import SimConfig
+
+    I.sim_config(SimConfig(), inv.overrides.sim)
+    if inv.overrides.gains:  # whose gains they are is not said here: those of some controller, each in its range
+        errors = []
+        for name in ("poarc", "arc", "smc", "pid"):
+            try:
+                I.controller_and_gains(name, 1, SimConfig().control_period, None, inv.overrides.gains)
+                break
+            except InputError as e:
+                errors.append(e)
+        else:
+            raise errors[0]
     print((parameter_markdown if args.format == "md" else parameter_toml)(rig), end="")
 
 

@@ -174,6 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--box", type=float, default=10.0, help="gains stay within [g0/box, g0·box]")
     t.add_argument("--mode", choices=["reverse", "forward"], help="gradient: reverse (checkpointed, default) or forward (jacfwd)")
     t.add_argument(
+        "--line-search",
+        metavar="C1,C2,...",
+        help="gradient: each step also scores x + c·Δ for these multipliers c of the update Δ (and c = 0) "
+        "on its own rigs, in one batched forward rollout, and takes the best ('off': plain steps)",
+    )
+    t.add_argument(
+        "--smoothing",
+        type=float,
+        help="gradient: each rollout runs at the log-gains plus σ·N(0, I), so the gradient is that of the cost "
+        "smoothed at scale σ (default 0)",
+    )
+    t.add_argument(
         "--window",
         type=float,
         help="truncated gradient windows of this many seconds (default: the whole "

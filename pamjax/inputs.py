@@ -47,6 +47,16 @@ SIM_FIELDS = {
     "integrator": str,
     "remat": str,
 }
+
+
+def _looks_numeric(text: str) -> bool:
+    try:
+        float(text.replace(",", " ").split()[0]) if text.strip() else None
+        return bool(text.strip())
+    except ValueError:
+        return False
+
+
 MAX_SEED = 2**63 - 1
 MUSCLES = 3
 MAX_DURATION_S = 3600.0
@@ -104,7 +114,13 @@ class Overrides:
 
         out: dict = {}
         for path in config_files or ():
-            out.update(flatten_table(load_table(path)))
+            table = flatten_table(load_table(path))
+            for key, value in table.items():
+                # a file has types: a quoted number ("8") is a typo there, not a number (--set is text by nature)
+                textual = key.startswith("sim.") and SIM_FIELDS.get(key[4:]) is str
+                if isinstance(value, str) and not textual and _looks_numeric(value):
+                    raise UsageError(f"{path}: {key} = {value!r} is a string; write the number without quotes ({key} = {value})")
+            out.update(table)
         for item in sets or ():
             path, value = parse_assignment(item)
             out[path] = value

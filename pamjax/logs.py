@@ -65,6 +65,8 @@ def read_csv_columns(path, required) -> dict[str, np.ndarray]:
 
 PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "bar": 1e5, "mpa": 1e6}
 CONTRACTION_RANGE = (-0.2, 0.45)  # stretched up to 20 %, contracted up to 45 %: beyond is not a muscle
+# a muscle's tension and its end-stop compression, N: beyond it a column holds another unit or garbage
+FORCE_RANGE = (-1e5, 1e5)
 PRESSURE_RANGE = (-101325.0, 2e6)  # gauge Pa: no vacuum below absolute zero, no shop air above 20 bar
 
 
@@ -179,6 +181,7 @@ def read_force_log(path, nominal_length: float | None = None, columns: str | Non
     pcol, p = _pressure_column(path, data)
     _check_range(path, "contraction", eps, eps_lines, *CONTRACTION_RANGE)
     _check_range(path, pcol, p, lines[pcol], *PRESSURE_RANGE, unit=" Pa")
+    _check_range(path, "force_n", data["force_n"], lines["force_n"], *FORCE_RANGE, unit=" N")
     return eps, p, data["force_n"]
 
 

@@ -169,14 +169,30 @@ def check_out(out: str, force: bool, lock_it: bool = True) -> Path:
 _HELD: dict[Path, Path] = {}  # output folder -> its lock file, held by this process
 
 
+def _lock_name(folder: Path, ancestor: Path) -> Path:
+    return ancestor / ("." + "%".join(folder.relative_to(ancestor).parts) + ".pamjax-lock")
+
+
 def _lock_file(path: Path) -> Path:
+    """Where ``path``'s lock goes: beside it in its parent, or, where the parent does not exist yet,
+    in the nearest folder above that does (so that a refused run creates no folder)."""
     resolved = path.resolve()
-    return resolved.parent / f".{resolved.name}.pamjax-lock"
+    return _lock_name(resolved, next(a for a in resolved.parents if a.is_dir()))
+
+
+def _lock_holder(lf: Path) -> int:
+    """The live process other than this one that holds lock file ``lf`` (0: none)."""
+    try:
+        pid = int(lf.read_text().strip() or "0")
+    except (OSError, ValueError):
+        return 0
+    return pid if pid and pid != os.getpid() and _pid_alive(pid) else 0
 
 
 def lock(path: Path) -> None:
     """Take ``path``'s lock for this process until :func:`release` (or the process ends): a lock
-    file beside it holding the owner's pid. Held by another live process: refused; by a process
+    file holding the owner's pid (:func:`_lock_file`). Held by another live process — where the
+    lock sits now or where another run put it before the folders existed — refused; by a process
     that is gone: taken over."""
     import atexit
 
@@ -184,16 +200,18 @@ def lock(path: Path) -> None:
     if resolved in _HELD:
         return
     lf = _lock_file(path)
-    make_dirs(lf.parent)
+    for other in (_lock_name(resolved, a) for a in resolved.parents if a.is_dir()):
+        pid = _lock_holder(other) if other != lf else 0
+        if pid:
+            raise OutDirError(
+                f"--out {path}: another pamjax process (pid {pid}) is writing it; wait for it or choose another folder"
+            )
     for _ in range(2):
         try:
             fd = os.open(lf, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            try:
-                pid = int(lf.read_text().strip() or "0")
-            except (OSError, ValueError):
-                pid = 0
-            if pid and pid != os.getpid() and _pid_alive(pid):
+            pid = _lock_holder(lf)
+            if pid:
                 raise OutDirError(
                     f"--out {path}: another pamjax process (pid {pid}) is writing it; wait for it or choose another folder"
                 ) from None

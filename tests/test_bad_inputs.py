@@ -22,6 +22,14 @@ def _make_inputs(root):
     (d / "bad.toml").write_text("[muscle\n")
     (d / "bool.toml").write_text("[body]\nmass = true\n")
     (d / "frac.toml").write_text("[sim]\nsubsteps = 10.7\n")
+    (d / "quoted.toml").write_text('[sim]\nsubsteps = "8"\n')
+    (d / "huge_force.csv").write_text("contraction,pressure_kpa,force_n\n0.1,300,1e300\n0.2,300,100\n0.15,400,200\n")
+    for name, dt in (("ts20ms.csv", 0.02), ("ts05ms.csv", 0.0005)):
+        (d / name).write_text(
+            "t_s,l1_m,l2_m,l3_m,p1_kpa,p2_kpa,p3_kpa,u1,u2,u3\n"
+            + "".join(f"{i * dt:.6f},0.05,0.05,0.05,300,300,300,0,0,0\n" for i in range(50))
+        )
+    (d / "quoted-gain.toml").write_text('[gains]\nk = "2"\n')
     (d / "wrongtype.toml").write_text("param = [1, 2]\n")
     (d / "one_row.csv").write_text("u1,u2,u3\n0.5,0.5,0.5\n")
     (d / "far_ref.csv").write_text("t_s,theta_x_deg,theta_y_deg\n0,0,0\n1,1e6,0\n")
@@ -182,6 +190,9 @@ CASES = [
     ("tune-cmaes-lr", T + ["--method", "cmaes", "--lr", "0.1"], "--lr: a gradient option"),
     ("tune-cmaes-mode", T + ["--method", "cmaes", "--mode", "forward"], "--mode: a gradient option"),
     ("tune-cmaes-schedule", T + ["--method", "cmaes", "--schedule", "cosine"], "--schedule: a gradient option"),
+    ("tune-cmaes-smoothing", T + ["--method", "cmaes", "--smoothing", "0.1"], "--smoothing: a gradient option"),
+    ("tune-smoothing-range", T + ["--smoothing", "2"], "--smoothing 2.0: must lie in [0, 1]"),
+    ("tune-smoothing-nan", T + ["--smoothing", "nan"], "--smoothing nan: must lie in [0, 1]"),
     ("tune-per-muscle-smc", T + ["--controller", "smc", "--per-muscle", "--tune", "k"], "--per-muscle: the smc controller"),
     ("tune-model-bad", T + ["--model", "{in}/model.toml"], "model.toml: muscle.alpha0 = 7.0 is outside"),
     (
@@ -209,6 +220,9 @@ CASES = [
         ["fit", "volume", "{in}/ts.csv", "--set", "sim.control_period=0.5"],
         "sim.control_period: controller gains",
     ),
+    ("fit-volume-20ms", ["fit", "volume", "{in}/ts20ms.csv"], "time step 0.02 s is not a control period"),
+    ("fit-volume-05ms", ["fit", "volume", "{in}/ts05ms.csv"], "time step 0.0005 s is not a control period"),
+    ("fit-force-huge", ["fit", "force", "{in}/huge_force.csv"], "force_n = 1e+300 N is outside the physical range"),
     ("fit-volume-free-empty", ["fit", "volume", "{in}/ts.csv", "--free", ""], "--free '': expected comma-separated"),
     ("fit-volume-free-unknown", ["fit", "volume", "{in}/ts.csv", "--free", "body.mass"], "cannot fit 'body.mass'"),
     ("fit-kind", ["fit", "stiffness", "{in}/ts.csv"], "invalid choice"),
@@ -235,6 +249,10 @@ CASES = [
     ("fit-rig-force-model", ["fit", "rig", "{in}/rig.csv", "--force-model", "spline"], "invalid choice"),
     # params and bench
     ("params-set", ["params", "--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
+    ("params-negative-gain", ["params", "--set", "gains.k=-3"], "gains.k = '-3' is outside the allowed range"),
+    ("params-substeps-zero", ["params", "--set", "sim.substeps=0"], "sim.substeps = 0 is outside the allowed range"),
+    ("params-quoted-number", ["params", "--config", "{in}/quoted.toml"], "sim.substeps = '8' is a string"),
+    ("params-quoted-gain", ["params", "--config", "{in}/quoted-gain.toml"], "gains.k = '2' is a string"),
     ("params-config-dir", ["params", "--config", "{in}/adir"], "is a directory"),
     ("bench-no-out", ["bench"], "--out DIR is required"),
     ("bench-out-file", ["bench", "--out", "{in}/file"], "exists and is not a directory"),

@@ -124,6 +124,8 @@ def test_bench_quick_writes_the_report(tmp_path):
         assert row["jax_steps_per_s"] > 0 and row["numpy_steps_per_s"] > 0
         assert row["speedup"] == pytest.approx(row["jax_steps_per_s"] / row["numpy_steps_per_s"])
     g = result["grad"]
-    assert g["reverse_over_forward"] == pytest.approx(g["reverse_s"] / g["objective_s"])
+    assert g["reverse_over_objective"] == pytest.approx(g["reverse_s"] / g["objective_s"])
+    t = result["tuner_grad"]
+    assert t["reverse_over_objective"] == pytest.approx(t["reverse_s"] / t["objective_s"])
     assert len(result["compile_vs_horizon"]) == 2
     assert "| batch |" in (out / "bench.md").read_text()

@@ -162,3 +162,25 @@ def test_one_writer_per_folder_and_stale_locks_are_taken_over(tmp_path, capsys):
     outdir.lock(out)
     outdir.release()
     assert not lock.exists()
+
+
+def test_a_refused_nested_out_creates_no_folder_and_its_early_lock_still_counts(tmp_path, capsys):
+    """--out a/b/c refused after its lock was taken leaves the tree as it was (the lock went to
+    the nearest existing folder and is gone); a run that locked a/b/c before a/b existed still
+    keeps a second run out once the folders exist."""
+    import subprocess
+    import sys
+
+    nested = tmp_path / "a" / "b" / "c"
+    before = _snapshot(tmp_path)
+    _refused(capsys, [*SIM[:1], "--duration", "-1", "--out", str(nested)], "--duration")
+    assert _snapshot(tmp_path) == before
+    early = tmp_path / ".a%b%c.pamjax-lock"  # where a run that started before a/b existed put its lock
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        early.write_text(f"{sleeper.pid}\n")
+        nested.parent.mkdir(parents=True)
+        _refused(capsys, [*SIM, "--out", str(nested)], f"another pamjax process (pid {sleeper.pid}) is writing it")
+    finally:
+        sleeper.kill()
+        sleeper.wait()

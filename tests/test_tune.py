@@ -50,6 +50,47 @@ def test_objective_gradient_matches_finite_differences(quiet_rig, mode):
         assert abs(r["finite_difference"]) > 0
 
 
+def test_smoothed_gradient_is_the_gradient_of_the_cost_at_the_perturbed_gains(quiet_rig):
+    """With smoothing σ, rollout i runs at x + σεᵢ (εᵢ from its own key): the batch cost equals
+    the mean of one-rig costs at those gains, evaluated separately, and the tuner's gradient is
+    the central difference of that perturbed cost."""
+    import dataclasses
+
+    sigma = 0.2
+    setup = dataclasses.replace(_setup(rig=quiet_rig, duration=0.2), smoothing=sigma)
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(5), 0)
+    perturbed = jax.jit(T.batch_cost_fn(setup, perturb=True))
+    plain = jax.jit(T.batch_cost_fn(setup))
+    one = lambda i, z: float(plain(z, jax.tree.map(lambda a: a[i : i + 1], rigs), keys[i : i + 1]))  # noqa: E731
+    eps = [jax.random.normal(jax.random.fold_in(keys[i], T.PERTURB_STREAM), x.shape, x.dtype) for i in range(setup.batch)]
+    expected = np.mean([one(i, x + sigma * eps[i]) for i in range(setup.batch)])
+    assert float(perturbed(x, rigs, keys)) == pytest.approx(expected, rel=1e-12)
+    assert float(plain(x, rigs, keys)) != pytest.approx(expected, rel=1e-6)  # the perturbation moved the cost
+    _, g = T.value_and_grad_fn(setup)(x, rigs, keys)
+    for j in range(x.size):
+        e = jnp.zeros_like(x).at[j].set(1e-4)
+        fd = (float(perturbed(x + e, rigs, keys)) - float(perturbed(x - e, rigs, keys))) / 2e-4
+        assert float(g[j]) == pytest.approx(fd, rel=1e-5)
+
+
+def test_line_search_never_raises_the_cost_of_its_own_minibatch(quiet_rig):
+    """With --line-search, every step moves to the best scored candidate of its own rigs and noise
+    (c = 0, staying put, among them): on that minibatch the cost after the step is never higher
+    than before it, and the step taken is one of the multipliers of the update."""
+    setup = _setup(rig=quiet_rig, duration=0.2)
+    key = jax.random.PRNGKey(11)
+    mult = (0.5, 1.0, 4.0, 16.0)
+    res = T.tune(setup, steps=4, key=key, lr=0.3, line_search=mult, progress=False)
+    f = jax.jit(T.batch_cost_fn(setup))
+    xs = [jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))] + [jnp.asarray(h[3:-1]) for h in res["history"]]
+    for step in range(4):
+        rigs, keys = T.minibatch(setup, key, step)
+        assert float(f(xs[step + 1], rigs, keys)) <= float(f(xs[step], rigs, keys)) + 1e-15
+    assert set(res["line_search_choices"]) <= {0.0, *mult} and len(res["line_search_choices"]) == 4
+    assert any(c > 0 for c in res["line_search_choices"])  # it moved
+
+
 def test_kill_and_resume_gives_the_same_gains(tmp_path):
     setup = _setup(duration=0.2)
     key = jax.random.PRNGKey(7)

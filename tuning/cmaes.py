@@ -23,7 +23,6 @@ import pickle
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -32,27 +31,18 @@ from pamjax.outdir import record_run_state
 from pamjax.plant import SimConfig
 from pamjax.uncertainty import CheckpointError
 
-from .tune import TuneSetup, batch_cost_fn, check_tunable, compile_cached, flat_gains, minibatch, unflatten
+from .tune import (  # noqa: F401  (population_cost_fn: this module's public name before it moved)
+    TuneSetup,
+    _shard_population,
+    check_tunable,
+    compiled_population_cost,
+    flat_gains,
+    minibatch,
+    population_cost_fn,
+    unflatten,
+)
 
 EXACT = SimConfig(valve_mode="pwm")
-
-
-def population_cost_fn(setup: TuneSetup, config: SimConfig):
-    """Jitted (log-gains (K, P), rigs, keys) → (K,) objectives: one batched rollout per generation."""
-    return jax.jit(jax.vmap(batch_cost_fn(setup, config), in_axes=(0, None, None)))
-
-
-def compiled_population_cost(setup: TuneSetup, config: SimConfig, xs, rigs, keys):
-    """(compiled :func:`population_cost_fn`, seconds it took; 0 when cached for this setup and shapes)."""
-    return compile_cached(setup, ("population", config), lambda: population_cost_fn(setup, config), xs, rigs, keys)
-
-
-def _shard_population(xs: np.ndarray):
-    devices = jax.devices()
-    if len(devices) < 2 or xs.shape[0] % len(devices):
-        return jnp.asarray(xs)
-    mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
-    return jax.device_put(xs, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pop")))
 
 
 def tune_cmaes(

@@ -280,29 +280,77 @@ def _nuisance_bounds(n, extended: bool = False):
     return np.tile(lo, n), np.tile(hi, n)
 
 
-def _fit_nuisance_only(prob, x, theta, u, p, sig_theta, sig_p, period, warm):
+class _Kernels:
+    """The compiled window predictions of one problem, each a function of the rig parameters x,
+    the windows' nuisance and the windows themselves (all traced).
+
+    Why one object: the fit, the starting rig's own nuisance fit, the training and held-out
+    scores, the adequacy residuals and the open-loop prediction all shoot the same windows;
+    closing over a concrete rig (x) made each of them compile its own copy (about fourteen
+    compiles of the window prediction per ``identify``, most of a fit's time on the extended
+    plant). Here each kernel compiles once per window shape.
+    """
+
+    def __init__(self, prob: _Problem, sig_theta: float, sig_p: float, period: float):
+        self.prob = prob
+        r = lambda x, nu, th, u, p: prob.residuals(x, nu, th, u, p, sig_theta, sig_p)  # (N, R)
+        self.residuals = jax.jit(r)
+        self.jac_x = jax.jit(lambda x, nu, th, u, p: jax.jacfwd(lambda xx: r(xx, nu, th, u, p))(x))  # (N, R, k)
+
+        def jac_nu(x, nu, th, u, p):  # (N, R, nn): each window's residuals depend on its own nuisance only
+            # column c: every window's nuisance c moved at once; the tangents batched (vmap), so the
+            # window prediction is traced once, not once per column
+            basis = jnp.eye(nu.shape[1], dtype=nu.dtype)[:, None, :] * jnp.ones_like(nu)[None]  # (nn, N, nn)
+            cols = jax.vmap(lambda t: jax.jvp(lambda v: r(x, v, th, u, p), (nu,), (t,))[1])(basis)  # (nn, N, R)
+            return jnp.moveaxis(cols, 0, -1)
+
+        self.jac_nu = jax.jit(jac_nu)
+
+        def errors(x, nuis, theta, u, p):
+            rig = prob.rig_of(x)
+
+            def one(nu, th_w, u_w, p_w):
+                th, pp = prob.run(rig, nu, th_w, u_w)[:2]
+                return th - th_w[1:], pp - p_w[1:]
+
+            p_arg = p if prob.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
+            return jax.vmap(one)(nuis, theta, u, p_arg)
+
+        self.errors = jax.jit(errors)
+
+        def open_loop(x, theta, u, p):
+            rig = prob.rig_of(x)
+            k = min(RATE_FIT_SAMPLES, theta.shape[1])
+            tk = (np.arange(k) - (k - 1) / 2) * period
+            weights = jnp.asarray(tk / np.sum(tk**2))
+
+            def one(th_w, u_w, p_w):
+                rate0 = jnp.einsum("k,kj->j", weights, th_w[:k])
+                th, _ = prob.run_from(rig, th_w[0], rate0, p_w[0], u_w)
+                return jnp.mean((th - th_w[1:]) ** 2)
+
+            return jax.vmap(one)(theta, u, p)
+
+        self.open_loop = jax.jit(open_loop)
+
+
+def _fit_nuisance_only(kern: _Kernels, x, theta, u, p, period, warm):
     """Fit each window's nuisance on its first ``warm`` periods with the rig fixed (held-out scoring)."""
     from scipy.optimize import least_squares
 
+    prob = kern.prob
     nn = prob.n_nuisance()
     n = theta.shape[0]
+    x = jnp.asarray(x)
     th_w, u_w = theta[:, : warm + 1], u[:, : prob.history + warm]
     p_w = None if p is None else p[:, : warm + 1]
-    res_fn = jax.jit(lambda nu: prob.residuals(x, nu.reshape(n, nn), th_w, u_w, p_w, sig_theta, sig_p).reshape(-1))
 
-    def jac_fn(nu):
-        nu = nu.reshape(n, nn)
-        cols = []
-        for c in range(nn):
-            t = jnp.zeros_like(nu).at[:, c].set(1.0)
-            cols.append(jax.jvp(lambda v: prob.residuals(x, v, th_w, u_w, p_w, sig_theta, sig_p), (nu,), (t,))[1])
-        return jnp.stack(cols, axis=-1)  # (N, R, nn)
-
-    jac_fn = jax.jit(jac_fn)
-    r_per = res_fn(jnp.zeros(n * nn)).size // n
+    def res_fn(nu):
+        return np.asarray(kern.residuals(x, jnp.asarray(nu).reshape(n, nn), th_w, u_w, p_w)).reshape(-1)
 
     def dense(nu):
-        blocks = np.asarray(jac_fn(jnp.asarray(nu)))
+        blocks = np.asarray(kern.jac_nu(x, jnp.asarray(nu).reshape(n, nn), th_w, u_w, p_w))
+        r_per = blocks.shape[1]
         out = np.zeros((n * r_per, n * nn))
         for w in range(n):
             out[w * r_per : (w + 1) * r_per, w * nn : (w + 1) * nn] = blocks[w]
@@ -310,32 +358,15 @@ def _fit_nuisance_only(prob, x, theta, u, p, sig_theta, sig_p, period, warm):
 
     nu0 = _initial_nuisance(np.asarray(theta), p, period, extended=prob.extended).reshape(-1)
     lo, hi = _nuisance_bounds(n, prob.extended)
-    sol = least_squares(
-        lambda v: np.asarray(res_fn(jnp.asarray(v))),
-        np.clip(nu0, lo, hi),
-        jac=dense,
-        bounds=(lo, hi),
-        method="trf",
-        x_scale="jac",
-        max_nfev=50,
-    )
+    sol = least_squares(res_fn, np.clip(nu0, lo, hi), jac=dense, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=50)
     return sol.x.reshape(n, nn)
 
 
-def _rms(prob, x, nuis, theta, u, p, sig_theta, sig_p, skip):
+def _rms(kern: _Kernels, x, nuis, theta, u, p, skip):
     """RMS posture error (deg) and pressure error (kPa, or None) of windows after ``skip`` periods."""
-    rig = prob.rig_of(x)
-
-    def one(nu, th_w, u_w, p_w):
-        th, pp = prob.run(rig, nu, th_w, u_w)[:2]
-        e_th = (th - th_w[1:])[skip:]
-        e_p = (pp - p_w[1:])[skip:] if prob.with_p else jnp.zeros((1, 3))
-        return jnp.mean(e_th**2), jnp.mean(e_p**2)
-
-    p_arg = p if prob.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
-    mth, mp = jax.jit(jax.vmap(one))(jnp.asarray(nuis), theta, u, p_arg)
-    th = float(np.rad2deg(np.sqrt(np.mean(np.asarray(mth)))))
-    return th, (float(np.sqrt(np.mean(np.asarray(mp))) / 1e3) if prob.with_p else None)
+    e_th, e_p = _errors(kern, x, nuis, theta, u, p)
+    th = float(np.rad2deg(np.sqrt(np.mean(e_th[:, skip:] ** 2))))
+    return th, (float(np.sqrt(np.mean(e_p[:, skip:] ** 2)) / 1e3) if e_p is not None else None)
 
 
 SVD_RCOND = 1e-10  # singular values of J⊥ below this fraction of the largest: directions the log does not see
@@ -353,17 +384,10 @@ def _covariance(s, vt, sigma2: float):
     return cov, unseen
 
 
-def _errors(prob, x, nuis, theta, u, p):
+def _errors(kern: _Kernels, x, nuis, theta, u, p):
     """Predicted minus logged, per window and sample: posture (N, W, 2) rad, pressures (N, W, 3) Pa or None."""
-    rig = prob.rig_of(x)
-
-    def one(nu, th_w, u_w, p_w):
-        th, pp = prob.run(rig, nu, th_w, u_w)[:2]
-        return th - th_w[1:], pp - p_w[1:]
-
-    p_arg = p if prob.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
-    e_th, e_p = jax.jit(jax.vmap(one))(jnp.asarray(nuis), theta, u, p_arg)
-    return np.asarray(e_th), (np.asarray(e_p) if prob.with_p else None)
+    e_th, e_p = kern.errors(jnp.asarray(x), jnp.asarray(nuis), theta, u, p)
+    return np.asarray(e_th), (np.asarray(e_p) if kern.prob.with_p else None)
 
 
 def _lag1(e) -> float:
@@ -401,20 +425,10 @@ def adequacy(e_th, e_p, sig_theta: float, sig_p: float) -> dict:
     }
 
 
-def _open_loop_rms(prob, x, theta, u, p, period) -> float:
+def _open_loop_rms(kern: _Kernels, x, theta, u, p) -> float:
     """RMS posture error (deg) of predicting each window open loop from its *logged* state: θ0 and
     p0 as logged, θ̇0 the slope of a line through the first samples; no nuisance is fitted."""
-    rig = prob.rig_of(x)
-    k = min(RATE_FIT_SAMPLES, theta.shape[1])
-    tk = (np.arange(k) - (k - 1) / 2) * period
-    weights = jnp.asarray(tk / np.sum(tk**2))
-
-    def one(th_w, u_w, p_w):
-        rate0 = jnp.einsum("k,kj->j", weights, th_w[:k])
-        th, _ = prob.run_from(rig, th_w[0], rate0, p_w[0], u_w)
-        return jnp.mean((th - th_w[1:]) ** 2)
-
-    m = jax.jit(jax.vmap(one))(theta, u, p)
+    m = kern.open_loop(jnp.asarray(x), theta, u, p)
     return float(np.rad2deg(np.sqrt(np.mean(np.asarray(m)))))
 
 
@@ -508,17 +522,15 @@ def identify(
     def split(z):
         return z[:k], z[k:].reshape(nw, nn)
 
-    res = jax.jit(lambda z: prob.residuals(*split(z), th_t, u_t, p_t, sig_theta, sig_p).reshape(-1))
+    kern = _Kernels(prob, sig_theta, sig_p, period)
 
-    @jax.jit
+    def res(z):
+        x, nu = split(jnp.asarray(z))
+        return kern.residuals(x, nu, th_t, u_t, p_t).reshape(-1)
+
     def jac_parts(z):
-        x, nu = split(z)
-        f = lambda xx, vv: prob.residuals(xx, vv, th_t, u_t, p_t, sig_theta, sig_p)
-        jp = jax.jacfwd(lambda xx: f(xx, nu))(x)  # (N, R, k)
-        jn = jnp.stack(
-            [jax.jvp(lambda vv: f(x, vv), (nu,), (jnp.zeros_like(nu).at[:, c].set(1.0),))[1] for c in range(nn)], axis=-1
-        )  # (N, R, nn)
-        return jp, jn
+        x, nu = split(jnp.asarray(z))
+        return kern.jac_x(x, nu, th_t, u_t, p_t), kern.jac_nu(x, nu, th_t, u_t, p_t)
 
     def dense_jac(z):
         jp, jn = (np.asarray(a) for a in jac_parts(jnp.asarray(z)))
@@ -555,7 +567,7 @@ def identify(
             flush=True,
         )
     # the starting rig's residuals, with its own best nuisance (a fair "before")
-    nominal_nu = _fit_nuisance_only(prob, x0, th_t, u_t, p_t, sig_theta, sig_p, period, w)
+    nominal_nu = _fit_nuisance_only(kern, x0, th_t, u_t, p_t, period, w)
     sol = least_squares(
         fun, z0, jac=dense_jac, bounds=(lo, hi), method="trf", x_scale="jac", loss=loss, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10
     )
@@ -602,8 +614,8 @@ def identify(
     determined = [f for f in free if rel[f] < DETERMINED_REL_STDERR]
 
     # training RMS: fitted rig with its nuisance; starting rig with its own fitted nuisance
-    rms_fit = _rms(prob, x, nu, th_t, u_t, p_t, sig_theta, sig_p, 0)
-    rms_nom = _rms(prob, x0, nominal_nu, th_t, u_t, p_t, sig_theta, sig_p, 0)
+    rms_fit = _rms(kern, x, nu, th_t, u_t, p_t, 0)
+    rms_nom = _rms(kern, x0, nominal_nu, th_t, u_t, p_t, 0)
     # held-out windows
     if validate is not None:
         th_h, u_h, p_h = windows(validate, w, history=history)
@@ -616,8 +628,8 @@ def identify(
         p_h = None if p_h is None else jnp.asarray(p_h)
         scores = {}
         for name, xx in (("fitted", x), ("start", x0)):
-            heldout_nu[name] = _fit_nuisance_only(prob, xx, th_h, u_h, p_h, sig_theta, sig_p, period, warm)
-            scores[name] = _rms(prob, xx, heldout_nu[name], th_h, u_h, p_h, sig_theta, sig_p, warm)
+            heldout_nu[name] = _fit_nuisance_only(kern, xx, th_h, u_h, p_h, period, warm)
+            scores[name] = _rms(kern, xx, heldout_nu[name], th_h, u_h, p_h, warm)
         heldout = {
             "theta_deg": scores["fitted"][0],
             "p_kpa": scores["fitted"][1],
@@ -630,13 +642,13 @@ def identify(
             "open_loop": None
             if p_h is None
             else {
-                "theta_deg": _open_loop_rms(prob, x, th_h, u_h, p_h, period),
-                "start_theta_deg": _open_loop_rms(prob, x0, th_h, u_h, p_h, period),
+                "theta_deg": _open_loop_rms(kern, x, th_h, u_h, p_h),
+                "start_theta_deg": _open_loop_rms(kern, x0, th_h, u_h, p_h),
                 "horizon_s": w * period,
             },
         }
     rig = prob.rig_of(jnp.asarray(x))
-    e_th, e_p = _errors(prob, x, nu, th_t, u_t, p_t)
+    e_th, e_p = _errors(kern, x, nu, th_t, u_t, p_t)
     fit_adequacy = adequacy(e_th, e_p, sig_theta, sig_p)
     from .fit import at_bounds
 

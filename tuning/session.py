@@ -30,6 +30,13 @@ from . import cmaes as CM
 from . import tune as T
 
 DEFAULT_STEPS = 50  # when neither a step count nor a time budget is given
+DEFAULT_SMOOTHING = 0.0  # σ of the gradient's log-gain perturbation
+# integration steps per control period on the smooth gradient path (unless sim.substeps is set):
+# measured at the defaults (8 rigs × 10 s), its gradient equals the 8-step one to 4 digits
+# (cosine 1.00000, cost 8e-5 apart) and takes 3.9 s instead of 5.2 s; 2 steps moved the
+# cost by 7 % (BENCHMARKS.md). The exact path, validation included, keeps sim.substeps (8).
+GRADIENT_SUBSTEPS = 4
+DEFAULT_LINE_SEARCH = "off"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +59,8 @@ class TuneOptions:
     schedule: str | None = None  # gradient only (default constant)
     box: float = 10.0
     mode: str | None = None  # gradient only (default reverse)
+    line_search: str | None = None  # gradient only: step multipliers scored each step ("off": none; default DEFAULT_LINE_SEARCH)
+    smoothing: float | None = None  # gradient only: σ of the per-rollout log-gain perturbation (default DEFAULT_SMOOTHING)
     window: float | None = None
     aggregate: str = "mean"
     alpha: float = 0.2
@@ -73,14 +82,27 @@ class TuneOptions:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: defaults filled once)
         if self.method not in ("auto", "gradient", "cmaes"):
             raise UsageError(f"--method {self.method!r}: allowed: auto, gradient, cmaes")
-        gradient_only = {"--lr": self.lr, "--schedule": self.schedule, "--mode": self.mode}
+        gradient_only = {
+            "--lr": self.lr,
+            "--schedule": self.schedule,
+            "--mode": self.mode,
+            "--smoothing": self.smoothing,
+            "--line-search": self.line_search,
+        }
         given = [flag for flag, v in gradient_only.items() if v is not None]
-        for name, default in (("lr", 0.05), ("schedule", "constant"), ("mode", "reverse")):
+        for name, default in (
+            ("lr", 0.05),
+            ("schedule", "constant"),
+            ("mode", "reverse"),
+            ("smoothing", DEFAULT_SMOOTHING),
+            ("line_search", DEFAULT_LINE_SEARCH),
+        ):
             if getattr(self, name) is None:
                 put(name, default)
         if self.method == "auto":
-            # measured (docs/results.md, "Tuning"): at equal wall time CMA-ES ends lower than the
-            # gradient tuner, so a time budget gets CMA-ES, unless a gradient-only option asks otherwise
+            # measured (docs/results.md, "The race"): at equal wall time CMA-ES ends lower than the
+            # gradient tuner at six shared gains and at fifteen per-muscle ones, so a time budget
+            # gets CMA-ES, unless a gradient-only option asks otherwise
             wants_gradient = self.check_grad or self.select_every is not None or self.window is not None or bool(given)
             put("method", "cmaes" if self.budget_s is not None and not wants_gradient else "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
@@ -109,6 +131,9 @@ class TuneOptions:
         if self.schedule == "cosine" and self.steps is None:
             raise UsageError("--schedule cosine needs --steps (its decay is spread over them)")
         inputs.positive("--lr", self.lr)
+        self.line_search_multipliers  # noqa: B018  (checked here, before any work)
+        if not (math.isfinite(self.smoothing) and 0 <= self.smoothing <= 1):
+            raise UsageError(f"--smoothing {self.smoothing}: must lie in [0, 1] (log-gain units; 0: off)")
         inputs.at_least("--checkpoint-every", self.checkpoint_every, 1, " step")
         if self.select_every < 0:
             raise UsageError(f"--select-every {self.select_every}: must be 0 (off) or a number of steps")
@@ -119,6 +144,22 @@ class TuneOptions:
         inputs.check_duration(self.duration)
         if self.window is not None and not (0 < self.window <= self.duration):
             raise UsageError(f"--window {self.window}: must lie in (0, --duration = {self.duration:g}] s")
+
+    @property
+    def line_search_multipliers(self) -> tuple[float, ...]:
+        """``--line-search`` as numbers (empty: off)."""
+        text = (self.line_search or "off").strip()
+        if text == "off":
+            return ()
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            values = ()
+        if not values or not all(math.isfinite(v) and 0 < v <= 100 for v in values) or len(values) > 32:
+            raise UsageError(
+                f"--line-search {self.line_search}: expected 'off' or up to 32 comma-separated multipliers in (0, 100]"
+            )
+        return values
 
     @property
     def checkpoint_name(self) -> str:
@@ -183,9 +224,16 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         batch=o.batch,
         objective=objective,
         mode=o.mode,
+        smoothing=o.smoothing if o.method == "gradient" else 0.0,
         base_rig=base,
         model=cm.model,
-        grad_config=dataclasses.replace(exact, valve_mode="average", smooth=True, gradient_window=window),
+        grad_config=dataclasses.replace(
+            exact,
+            valve_mode="average",
+            smooth=True,
+            gradient_window=window,
+            substeps=exact.substeps if "substeps" in overrides.sim else GRADIENT_SUBSTEPS,
+        ),
     )
     settings = {
         "method": o.method,
@@ -199,6 +247,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         "schedule": o.schedule,
         "box": o.box,
         "mode": o.mode,
+        **({"smoothing": o.smoothing, "line_search": list(o.line_search_multipliers)} if o.method == "gradient" else {}),
         "window": o.window,
         "aggregate": o.aggregate,
         "alpha": o.alpha,
@@ -322,7 +371,15 @@ def run(
     if o.method == "cmaes":
         res = CM.tune_cmaes(setup, popsize=o.popsize, sigma0=o.sigma0, exact=o.cmaes_path == "exact", seed=o.seed, **common)
     else:
-        res = T.tune(setup, lr=o.lr, schedule=o.schedule, select_every=o.select_every, select_batch=o.batch, **common)
+        res = T.tune(
+            setup,
+            lr=o.lr,
+            schedule=o.schedule,
+            select_every=o.select_every,
+            select_batch=o.batch,
+            line_search=o.line_search_multipliers,
+            **common,
+        )
     exact = problem.exact
     val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
     before = T.validate(setup, gains, key=val_key, n=o.validate, config=exact)
@@ -358,6 +415,7 @@ def run(
         "optimisation_s": res["times"][-1] if res["times"] else 0.0,  # this run's steps, compilation excluded
         "compile_s": res["compile_s"],
         "steps_done": res["steps_done"],
+        "step_times_s": [float(t) for t in res["times"]],  # optimisation seconds at the end of each step
         "validation": {"n": o.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
         "paper_trajectories": paper,
         "selected_step": res["selected_step"],

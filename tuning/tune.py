@@ -115,6 +115,9 @@ class TuneSetup:
     base_rig: object = None
     # the controller's model (pamjax.simulate.controller_model); None: the set's mismatch decides
     model: object = None
+    # σ of the Gaussian perturbation of the log-gains, one draw per rollout, in the gradient step
+    # (0: none): the gradient of the cost smoothed at that scale (see :func:`batch_cost_fn`)
+    smoothing: float = 0.0
 
 
 def flat_gains(gains, names) -> np.ndarray:
@@ -160,20 +163,34 @@ def scenario_of(setup: TuneSetup, config: SimConfig) -> Scenario:
     )
 
 
-def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None) -> Callable:
-    """(log-gains (P,), rigs batch, keys (B,)) → aggregated objective."""
+PERTURB_STREAM = 0x5E7  # fold_in tag of the gains' perturbation, apart from the sensor noise's stream
+
+
+def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bool = False) -> Callable:
+    """(log-gains (P,), rigs batch, keys (B,)) → aggregated objective.
+
+    ``perturb`` (the gradient step, with ``setup.smoothing`` = σ > 0): rollout i runs at the
+    log-gains x + σ εᵢ, εᵢ ~ N(0, I) drawn from its own key, so the batch's gradient is an
+    unbiased estimate of the gradient of the Gaussian-smoothed cost E[J(x + σε)] — the mean of
+    exact gradients at perturbed gains, at no extra cost (one rollout per rig as before). Steps
+    and cliffs narrower than σ are averaged out of the direction (Suh et al., ICML 2022).
+    """
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     config = unc.config_for_set(setup.grad_config if config is None else config, setup.uset, base)
+    sigma = setup.smoothing if perturb else 0.0
 
     scenario = scenario_of(setup, config)
 
-    def one(gains, rig, key):
+    def one(log_gains, rig, key):
+        if sigma > 0:
+            eps = jax.random.normal(jax.random.fold_in(key, PERTURB_STREAM), log_gains.shape, log_gains.dtype)
+            log_gains = log_gains + sigma * eps
+        gains = unflatten(setup.base_gains, setup.names, jnp.exp(log_gains))
         tr = scenario.rollout(rig, key, gains)
         return setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
 
     def f(log_gains, rigs, keys):
-        gains = unflatten(setup.base_gains, setup.names, jnp.exp(log_gains))
-        costs = jax.vmap(one, in_axes=(None, 0, 0))(gains, rigs, keys)
+        costs = jax.vmap(one, in_axes=(None, 0, 0))(log_gains, rigs, keys)
         return aggregate(costs, setup.objective)
 
     return f
@@ -206,7 +223,7 @@ def value_and_grad_fn(setup: TuneSetup):
 
 
 def _make_value_and_grad(setup: TuneSetup):
-    f = batch_cost_fn(setup)
+    f = batch_cost_fn(setup, perturb=True)
     if setup.mode == "reverse":
         return jax.jit(jax.value_and_grad(f))
     if setup.mode == "forward":
@@ -279,6 +296,24 @@ def compiled_value_and_grad(setup: TuneSetup, x, rigs, keys):
     return compile_cached(setup, "value_and_grad", lambda: value_and_grad_fn(setup), x, rigs, keys)
 
 
+def population_cost_fn(setup: TuneSetup, config: SimConfig):
+    """Jitted (log-gains (K, P), rigs, keys) → (K,) objectives: one batched rollout per generation."""
+    return jax.jit(jax.vmap(batch_cost_fn(setup, config), in_axes=(0, None, None)))
+
+
+def compiled_population_cost(setup: TuneSetup, config: SimConfig, xs, rigs, keys):
+    """(compiled :func:`population_cost_fn`, seconds it took; 0 when cached for this setup and shapes)."""
+    return compile_cached(setup, ("population", config), lambda: population_cost_fn(setup, config), xs, rigs, keys)
+
+
+def _shard_population(xs: np.ndarray):
+    devices = jax.devices()
+    if len(devices) < 2 or xs.shape[0] % len(devices):
+        return jnp.asarray(xs)
+    mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
+    return jax.device_put(xs, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pop")))
+
+
 class SkipOutliersState(NamedTuple):
     norms: jax.Array  # (window,) norms of the past finite gradients, NaN where none yet (a ring)
     count: jax.Array  # () int32, finite norms seen so far
@@ -331,6 +366,7 @@ def tune(
     settings: dict | None = None,
     write_checkpoint: bool = True,
     budget_s: float | None = None,
+    line_search: tuple[float, ...] = (),
 ) -> dict:
     """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box.
 
@@ -345,6 +381,13 @@ def tune(
     With ``select_every > 0`` the iterate is scored every that many steps on a fixed *selection*
     batch (its own key, smooth path; not the held-out validation set) and the best one is returned
     (early stopping); the selection rollouts are counted in ``n_rollouts``.
+
+    ``line_search`` (multipliers c, e.g. (0.5, 1, 2, 4, 8); empty: off): each step also scores
+    x + c·Δ for every c and c = 0 (Δ: the optimiser's update) on the step's own rigs and noise,
+    in one batched forward rollout on the smooth path, and moves to the best of them (staying
+    put when none beats x). Why: a forward rollout costs a fraction of a gradient, Adam's fixed
+    step is too short far from the optimum and too long beside the stability cliffs, and the
+    scored candidates see both. ``line_search_choices`` in the result: the c taken at each step.
     """
     check_tunable(setup.base_gains, setup.names)
     x0 = jnp.log(jnp.asarray(flat_gains(setup.base_gains, setup.names)))
@@ -365,6 +408,12 @@ def tune(
             raise unc.CheckpointError("--resume: the checkpoint was made with another --seed")
     t_compile = time.perf_counter()
     vg, _ = compiled_value_and_grad(setup, x, *minibatch(setup, key, start))
+    mult = np.concatenate([[0.0], np.asarray(line_search, float)]) if len(line_search) else None
+    if mult is not None:
+        pop, _ = compiled_population_cost(
+            setup, setup.grad_config, _shard_population(np.tile(np.asarray(x), (mult.size, 1))), *minibatch(setup, key, start)
+        )
+    choices = []
     sel = None
     if select_every:
         sel_rigs, sel_keys = minibatch(setup, jax.random.fold_in(key, 424_242), 0, select_batch)
@@ -384,7 +433,14 @@ def tune(
         # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
         grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
         updates, opt_state = opt.update(grad, opt_state, x)
-        x = optax.projections.projection_box(optax.apply_updates(x, updates), lo, hi)
+        if mult is None:
+            x = optax.projections.projection_box(optax.apply_updates(x, updates), lo, hi)
+        else:
+            cands = np.clip(np.asarray(x)[None] + mult[:, None] * np.asarray(updates)[None], np.asarray(lo), np.asarray(hi))
+            fs = np.asarray(pop(_shard_population(cands), rigs, keys), float)
+            j = int(np.argmin(np.where(np.isfinite(fs), fs, np.inf)))
+            choices.append(float(mult[j]))
+            x = jnp.asarray(cands[j])
         score = float("nan")
         # scored on a fixed schedule (not "and the last step"), so a run cut short and resumed
         # records exactly the same candidates as one that ran through
@@ -424,6 +480,7 @@ def tune(
         "times": times,
         "compile_s": compile_s,
         "steps_done": step,
+        "line_search_choices": choices,
     }
 
 
@@ -491,7 +548,7 @@ def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict
     """
     rel = np.broadcast_to(np.asarray(rel, float), np.shape(gains_flat_log))
     rigs, keys = minibatch(setup, key, 0)
-    f = jax.jit(batch_cost_fn(setup))
+    f = jax.jit(batch_cost_fn(setup, perturb=True))  # the function the tuner differentiates
     _, g = value_and_grad_fn(setup)(gains_flat_log, rigs, keys)
     rows = []
     for j in range(gains_flat_log.size):

@@ -1,0 +1,180 @@
+"""The race the tuner is judged by: ``pamjax tune --method gradient`` against ``--method cmaes``,
+each with its defaults and the same time budget, on the same held-out rigs.
+
+    python -m experiments.race --out results/race [--seeds 3,4,5] [--widths shared,per-muscle] [--resume]
+
+Two widths: the six shared POARC gains (``--budget-s 60``) and the fifteen per-muscle numbers of
+``--tune k,kc,k2,k3,gamma3 --per-muscle`` (``--budget-s 90``). Every run is exactly what the
+command line does (:func:`pamjax.tuning.session.run` with the options of those flags; the paper
+check is skipped, it does not change the result). Compilation is done before the clock starts
+and is reported apart. Afterwards the iterate each run held at five fractions of its budget is
+scored on the run's own held-out rigs on the exact path (16 rigs, the key ``tune`` validates
+with), so the curves are held-out cost against wall time.
+
+Writes ``race.json`` (one entry per run, written after each run: ``--resume`` skips the runs
+already there) and ``race.png`` (docs/race.png is the README's copy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pamjax import inputs  # noqa: E402
+from pamjax.outdir import write_json  # noqa: E402
+from pamjax.params import nominal_rig  # noqa: E402
+from pamjax.tuning import session as S  # noqa: E402
+from pamjax.tuning import tune as T  # noqa: E402
+
+WIDTHS = {
+    "shared": {"tune": "k,kc,k2,k3,gamma2,gamma3", "per_muscle": False, "budget_s": 60.0},
+    "per-muscle": {"tune": "k,kc,k2,k3,gamma3", "per_muscle": True, "budget_s": 90.0},
+}
+FRACTIONS = (0.1, 0.25, 0.5, 0.75, 1.0)
+
+
+def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
+    w = WIDTHS[width]
+    opts = S.TuneOptions(
+        method=method, tune=w["tune"], per_muscle=w["per_muscle"], budget_s=w["budget_s"], seed=seed, no_paper_check=True, **extra
+    )
+    problem = S.prepare(opts, nominal_rig(), inputs.Overrides.collect())
+    t0 = time.perf_counter()
+    rep = S.run(problem, checkpoint=None, progress=False, write_checkpoint=False)
+    wall = time.perf_counter() - t0
+    r = rep.report
+    # the iterate held at each fraction of the budget (history rows: step, cost, |g|, log-gains..., score)
+    hist = np.asarray(rep.history, float)
+    times = np.asarray(r["step_times_s"], float)
+    setup, key = problem.setup, jax.random.PRNGKey(seed)
+    val_key = jax.random.fold_in(key, 999_983)
+    points = []
+    n = T.flat_gains(problem.gains, problem.names).size
+    for frac in FRACTIONS:
+        if frac == 1.0:
+            points.append({"t_s": r["optimisation_s"], "cost": r["after"]["cost"]})
+            continue
+        if not times.size:
+            break
+        i = int(np.searchsorted(times, frac * w["budget_s"]))
+        i = min(i, hist.shape[0] - 1)
+        x = jnp.asarray(hist[i, 3 : 3 + n])
+        gains = T.unflatten(setup.base_gains, setup.names, jnp.exp(x))
+        v = T.validate(setup, gains, key=val_key, n=opts.validate, config=problem.exact)
+        points.append({"t_s": float(times[i]), "cost": v["cost_mean"]})
+    return {
+        "width": width,
+        "method": method,
+        "seed": seed,
+        "start_cost": r["before"]["cost"],
+        "after_cost": r["after"]["cost"],
+        "optimisation_s": r["optimisation_s"],
+        "compile_s": r["compile_s"],
+        "steps_done": r["steps_done"],
+        "n_rollouts": r["n_rollouts"],
+        "curve": [{"t_s": 0.0, "cost": r["before"]["cost"]}] + points,
+        "wall_s": wall,
+        "options": {k: v for k, v in extra.items()},
+    }
+
+
+def plot(runs: list, path: Path) -> None:
+    """Held-out cost of the iterate each run held against wall time: a colour per method and
+    variant (the defaults bold), a line style per seed."""
+    widths = [w for w in WIDTHS if any(r["width"] == w for r in runs)]
+    fig, axes = plt.subplots(1, len(widths), figsize=(7 * len(widths), 4.6), squeeze=False)
+    variants = sorted({(r["method"], r.get("tag", "")) for r in runs}, key=lambda v: (v[1] != "", v))
+    colours = dict(zip(variants, ["C0", "C3", "C2", "C1", "C4", "C5", "C6", "C7"]))
+    seeds = sorted({r["seed"] for r in runs})
+    styles = dict(zip(seeds, ["-", "--", ":", "-."]))
+    for ax, width in zip(axes[0], widths):
+        shown = set()
+        for r in (r for r in runs if r["width"] == width):
+            v = (r["method"], r.get("tag", ""))
+            label = None if v in shown else (f"{v[0]} {v[1]}" if v[1] else f"{v[0]} (defaults)")
+            shown.add(v)
+            ax.plot(
+                [p["t_s"] for p in r["curve"]],
+                [p["cost"] for p in r["curve"]],
+                marker="o",
+                ms=3,
+                ls=styles[r["seed"]],
+                lw=2.0 if not v[1] else 1.0,
+                color=colours[v],
+                label=label,
+            )
+        ax.set_xlabel("seconds of optimisation (compilation excluded)")
+        ax.set_ylabel("held-out cost of the iterate held (exact path)")
+        ax.set_title(
+            f"{width} gains, budget {WIDTHS[width]['budget_s']:g} s; seeds " + ", ".join(f"{s} {styles[s]!s}" for s in seeds)
+        )
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seeds", default="3,4,5")
+    ap.add_argument("--widths", default="shared,per-muscle")
+    ap.add_argument("--methods", default="cmaes,gradient")
+    ap.add_argument("--resume", action="store_true", help="skip the runs already in race.json")
+    ap.add_argument("--smoothing", type=float, help="the gradient's --smoothing (default: the tuner's)")
+    ap.add_argument("--lr", type=float, help="the gradient's --lr (default: the tuner's)")
+    ap.add_argument("--line-search", help="the gradient's --line-search (default: the tuner's)")
+    ap.add_argument("--tag", default="", help="a label stored with each run (variants of one method)")
+    ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    if a.plot_only:
+        plot(json.loads((out / "race.json").read_text())["runs"], out / "race.png")
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    store = out / "race.json"
+    runs = json.loads(store.read_text())["runs"] if a.resume and store.exists() else []
+    done = {(r["width"], r["method"], r["seed"], r.get("tag", "")) for r in runs}
+    for width in a.widths.split(","):
+        if width not in WIDTHS:
+            print(f"--widths: unknown {width!r}; allowed: {', '.join(WIDTHS)}", file=sys.stderr)
+            return 2
+        for seed in (int(s) for s in a.seeds.split(",")):
+            for method in a.methods.split(","):
+                if (width, method, seed, a.tag) in done:
+                    continue
+                extra = {
+                    k: v
+                    for k, v in (("smoothing", a.smoothing), ("lr", a.lr), ("line_search", a.line_search))
+                    if v is not None and method == "gradient"
+                }
+                r = one_run(width, method, seed, extra) | {"tag": a.tag}
+                runs.append(r)
+                print(
+                    f"{width:10s} {method:8s} seed {seed}: {r['start_cost']:.5f} → {r['after_cost']:.5f} "
+                    f"({r['steps_done']} steps, compile {r['compile_s']:.0f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                write_json(store, {"runs": runs, "date": time.strftime("%Y-%m-%d")})
+    plot(runs, out / "race.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
