@@ -336,7 +336,12 @@ def tuner_gradient_cost(plan: Plan, log) -> dict:
     setup = session.prepare(opts, nominal_rig(), Overrides.collect()).setup
     x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
     rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
-    result = {"batch": plan.tuner_batch, "horizon_s": plan.tuner_seconds, "n_params": int(x.size), "substeps": setup.grad_config.substeps}
+    result = {
+        "batch": plan.tuner_batch,
+        "horizon_s": plan.tuner_seconds,
+        "n_params": int(x.size),
+        "substeps": setup.grad_config.substeps,
+    }
     times = {}
     for name, fn in (("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))), ("reverse", T.value_and_grad_fn(setup))):
         compiled, tc = _compile(fn, (x, rigs, keys))

@@ -299,6 +299,19 @@ HANDLERS = {
 }
 
 
+def _kept(args, e: KeyboardInterrupt) -> str:
+    """What an interrupted run left to resume from, in words."""
+    from .interrupts import Interrupted
+
+    if isinstance(e, Interrupted) and e.kept:
+        return f"kept {e.kept}"
+    out = getattr(args, "out", None)
+    names = sorted(n for n in outdir.run_state(Path(out)) if (Path(out) / n).exists()) if out and Path(out).is_dir() else []
+    if names:
+        return f"{out} keeps {', '.join(names)} (--resume continues it)"
+    return "nothing was written"
+
+
 def main(argv=None) -> int:
     """Run one ``pamjax`` command; returns its exit code (2: bad input, 1: the processes of a
     multi-process run could not start together, 130: interrupted, 3: a fit not to be trusted)."""
@@ -306,6 +319,7 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    args = None
     try:
         args = parser.parse_args(argv)
         if not getattr(args, "command", None):
@@ -326,8 +340,8 @@ def main(argv=None) -> int:
     except InputError as e:
         print(f"pamjax: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("pamjax: interrupted; nothing was written", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        print(f"pamjax: interrupted; {_kept(args, e)}", file=sys.stderr)
         return 130
     except JoinError as e:
         print(f"pamjax: error: {e}", file=sys.stderr)

@@ -245,3 +245,29 @@ def test_skip_outliers_zeroes_non_finite_and_exploding_updates():
     assert seen[2] == [0.0, 0.0] and seen[3] == [0.0, 0.0]
     assert seen[4] == [30.0, 40.0] and seen[5] == [0.0, 0.0]
     assert int(state.count) == 5  # every finite norm counts, the skipped outliers' too
+
+
+def test_ctrl_c_mid_tune_exits_130_keeps_a_checkpoint_and_resume_gives_the_uninterrupted_gains(tmp_path):
+    """SIGINT while the gradient loop runs: the step finishes, the checkpoint is written, the
+    command exits 130 naming it, and --resume ends on exactly the gains of a run never stopped."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "300", "--duration", "0.1", "--batch", "2"]
+    args += ["--validate", "2", "--no-paper-check", "--checkpoint-every", "1", "--seed", "3", "--select-every", "0"]
+    cut = tmp_path / "cut"
+    code = "import sys; from pamjax.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", code, *args, "--out", str(cut)], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while not (cut / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=600)[1]
+    assert proc.returncode == 130, err
+    assert "interrupted; kept" in err and "--resume continues it" in err and "Traceback" not in err, err
+    assert T.checkpoint_settings(cut / "checkpoint.npz")["seed"] == 3
+    assert main([*args, "--out", str(cut), "--resume"]) == 0
+    assert main([*args, "--out", str(tmp_path / "whole")]) == 0
+    assert (cut / "gains.json").read_text() == (tmp_path / "whole" / "gains.json").read_text()

@@ -26,6 +26,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from pamjax import interrupts
 from pamjax import progress as progress_mod
 from pamjax.outdir import record_run_state
 from pamjax.plant import SimConfig
@@ -101,42 +102,53 @@ def tune_cmaes(
     bar = progress_mod.bar(
         steps, "tune (CMA-ES)", "generations", enabled=progress_mod.wanted() if progress is None else progress, initial=gen
     )
+
+    def save():
+        tmp = checkpoint.with_name(checkpoint.name + ".tmp")
+        record_run_state(checkpoint.parent, checkpoint.name, tmp.name)  # pamjax's own (outdir)
+        with open(tmp, "wb") as fh:
+            pickle.dump(
+                {
+                    "es": es,
+                    "gen": gen,
+                    "history": history,
+                    "key": np.asarray(key),
+                    "settings": json.dumps(settings or {}, sort_keys=True),
+                },
+                fh,
+            )
+        os.replace(tmp, checkpoint)  # atomic
+
     times, t0 = [], time.perf_counter()
-    while (steps is None or gen < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
-        rigs, keys = minibatch(setup, key, gen)
-        xs = np.asarray(es.ask())
-        fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)
-        # a diverged candidate (NaN/inf) ranks last instead of poisoning the update
-        es.tell(list(xs), np.where(np.isfinite(fs), fs, np.finfo(float).max).tolist())
-        history.append(
-            [
-                gen,
-                float(np.nanmin(fs)) if np.isfinite(fs).any() else float("nan"),
-                float("nan"),
-                *map(float, es.result.xfavorite),
-                float("nan"),
-            ]
-        )
-        times.append(time.perf_counter() - t0)
-        bar.set_postfix_str(f"best {history[-1][1]:.5g}, σ {es.sigma:.3g}")
-        bar.update(1)
-        gen += 1
-        last = gen == steps or (budget_s is not None and times[-1] >= budget_s)
-        if checkpoint is not None and write_checkpoint and (gen % checkpoint_every == 0 or last):
-            tmp = checkpoint.with_name(checkpoint.name + ".tmp")
-            record_run_state(checkpoint.parent, checkpoint.name, tmp.name)  # pamjax's own (outdir)
-            with open(tmp, "wb") as fh:
-                pickle.dump(
-                    {
-                        "es": es,
-                        "gen": gen,
-                        "history": history,
-                        "key": np.asarray(key),
-                        "settings": json.dumps(settings or {}, sort_keys=True),
-                    },
-                    fh,
-                )
-            os.replace(tmp, checkpoint)  # atomic
+    with interrupts.deferred() as stop:
+        while (steps is None or gen < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
+            rigs, keys = minibatch(setup, key, gen)
+            xs = np.asarray(es.ask())
+            fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)
+            # a diverged candidate (NaN/inf) ranks last instead of poisoning the update
+            es.tell(list(xs), np.where(np.isfinite(fs), fs, np.finfo(float).max).tolist())
+            history.append(
+                [
+                    gen,
+                    float(np.nanmin(fs)) if np.isfinite(fs).any() else float("nan"),
+                    float("nan"),
+                    *map(float, es.result.xfavorite),
+                    float("nan"),
+                ]
+            )
+            times.append(time.perf_counter() - t0)
+            bar.set_postfix_str(f"best {history[-1][1]:.5g}, σ {es.sigma:.3g}")
+            bar.update(1)
+            gen += 1
+            last = gen == steps or (budget_s is not None and times[-1] >= budget_s)
+            if checkpoint is not None and write_checkpoint and (gen % checkpoint_every == 0 or last):
+                save()
+            if stop.requested():
+                bar.close()
+                if checkpoint is not None and write_checkpoint:
+                    save()
+                    raise interrupts.Interrupted(f"{checkpoint} after generation {gen} (--resume continues it)")
+                raise interrupts.Interrupted()
     bar.close()
     x = np.clip(np.asarray(es.result.xfavorite), lo, hi)
     return {

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from pamjax import distributed
+from pamjax import distributed, interrupts
 from pamjax import progress as progress_mod
 from pamjax import uncertainty as unc
 from pamjax.controllers import pressure_estimate
@@ -425,37 +425,44 @@ def tune(
     # progress: default on where stderr is a terminal; the first step compiles the gradient
     bar = progress_mod.bar(steps, "tune", "steps", enabled=progress_mod.wanted() if progress is None else progress, initial=start)
     times, t0, step = [], time.perf_counter(), start
-    # the budget is checked after each step: at least one step is always made
-    while (steps is None or step < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
-        rigs, keys = minibatch(setup, key, step)
-        cost, grad = vg(x, rigs, keys)
-        gnorm = float(jnp.linalg.norm(grad))
-        # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
-        grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
-        updates, opt_state = opt.update(grad, opt_state, x)
-        if mult is None:
-            x = optax.projections.projection_box(optax.apply_updates(x, updates), lo, hi)
-        else:
-            cands = np.clip(np.asarray(x)[None] + mult[:, None] * np.asarray(updates)[None], np.asarray(lo), np.asarray(hi))
-            fs = np.asarray(pop(_shard_population(cands), rigs, keys), float)
-            j = int(np.argmin(np.where(np.isfinite(fs), fs, np.inf)))
-            choices.append(float(mult[j]))
-            x = jnp.asarray(cands[j])
-        score = float("nan")
-        # scored on a fixed schedule (not "and the last step"), so a run cut short and resumed
-        # records exactly the same candidates as one that ran through
-        if sel is not None and (step + 1) % select_every == 0:
-            score = sel(x)
-            if np.isfinite(score) and score < best[0]:
-                best = (score, len(history))
-        history.append([step, float(cost), gnorm, *map(float, x), score])
-        times.append(time.perf_counter() - t0)
-        bar.set_postfix_str(f"cost {float(cost):.5g}, |grad| {gnorm:.3g}")
-        bar.update(1)
-        step += 1
-        last = step == steps or (budget_s is not None and times[-1] >= budget_s)
-        if checkpoint is not None and write_checkpoint and (step % checkpoint_every == 0 or last):
-            _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+    with interrupts.deferred() as stop:
+        # the budget is checked after each step: at least one step is always made
+        while (steps is None or step < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
+            rigs, keys = minibatch(setup, key, step)
+            cost, grad = vg(x, rigs, keys)
+            gnorm = float(jnp.linalg.norm(grad))
+            # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
+            grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
+            updates, opt_state = opt.update(grad, opt_state, x)
+            if mult is None:
+                x = optax.projections.projection_box(optax.apply_updates(x, updates), lo, hi)
+            else:
+                cands = np.clip(np.asarray(x)[None] + mult[:, None] * np.asarray(updates)[None], np.asarray(lo), np.asarray(hi))
+                fs = np.asarray(pop(_shard_population(cands), rigs, keys), float)
+                j = int(np.argmin(np.where(np.isfinite(fs), fs, np.inf)))
+                choices.append(float(mult[j]))
+                x = jnp.asarray(cands[j])
+            score = float("nan")
+            # scored on a fixed schedule (not "and the last step"), so a run cut short and resumed
+            # records exactly the same candidates as one that ran through
+            if sel is not None and (step + 1) % select_every == 0:
+                score = sel(x)
+                if np.isfinite(score) and score < best[0]:
+                    best = (score, len(history))
+            history.append([step, float(cost), gnorm, *map(float, x), score])
+            times.append(time.perf_counter() - t0)
+            bar.set_postfix_str(f"cost {float(cost):.5g}, |grad| {gnorm:.3g}")
+            bar.update(1)
+            step += 1
+            last = step == steps or (budget_s is not None and times[-1] >= budget_s)
+            if checkpoint is not None and write_checkpoint and (step % checkpoint_every == 0 or last):
+                _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+            if stop.requested():
+                bar.close()
+                if checkpoint is not None and write_checkpoint:
+                    _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+                    raise interrupts.Interrupted(f"{checkpoint} after step {step} (--resume continues it)")
+                raise interrupts.Interrupted()
     bar.close()
     choice, selected_step = "last", None
     if sel is not None:

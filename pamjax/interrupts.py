@@ -1,0 +1,52 @@
+"""Ctrl-C that lands between steps: the long loops checkpoint, then stop.
+
+A ``KeyboardInterrupt`` raised at an arbitrary instruction can land inside a library's
+finalizer or callback, where Python reports "Exception ignored …" and carries on (the run then
+ends as if nothing happened), or between writing a checkpoint's parts. Inside
+:func:`deferred`, the first SIGINT only sets a flag; the loop asks :meth:`Deferred.requested`
+after each step, writes its checkpoint and raises :class:`Interrupted` (a ``KeyboardInterrupt``)
+itself. A second Ctrl-C raises at once, for a user who does not want to wait for the step.
+Outside the main thread (no signal handlers there) the block changes nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, honoured at a step boundary; ``kept`` says what the loop left to resume from."""
+
+    def __init__(self, kept: str = ""):
+        super().__init__(kept)
+        self.kept = kept
+
+
+class Deferred:
+    def __init__(self):
+        self.count = 0
+
+    def requested(self) -> bool:
+        return self.count > 0
+
+
+@contextlib.contextmanager
+def deferred():
+    """Within the block the first SIGINT is deferred to the loop (see the module docstring)."""
+    state = Deferred()
+    if threading.current_thread() is not threading.main_thread():
+        yield state
+        return
+
+    def handler(signum, frame):
+        state.count += 1
+        if state.count > 1:
+            raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield state
+    finally:
+        signal.signal(signal.SIGINT, previous)
