@@ -168,6 +168,7 @@ def cmd_sweep(args, inv: Invocation):
     steps = n_periods(args.duration, config)
     ctrl, gains = I.controller_and_gains(args.controller, steps, config.control_period, None, over.gains)
     I.check_memory(steps, min(args.chunk, args.n))
+    I.check_memory(1, args.n, I.SAMPLE_BYTES, "the samples' parameters and metrics", "lower --n")
     keys = ("n", "chunk", "seed", "duration", "controller", "reference")
     signature = unc.checkpoint_signature(
         **{k: getattr(args, k) for k in keys},

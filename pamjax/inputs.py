@@ -61,6 +61,10 @@ MAX_SEED = 2**63 - 1
 MUSCLES = 3
 MAX_DURATION_S = 3600.0
 TRACE_BYTES_PER_STEP = 8 * 64  # a Trace row with the controller's diagnostics, float64, rounded up
+# reverse mode's tape per rollout and control period: the whole tape (remat "none", about 3 MB per
+# rig-second at 5 ms) or, checkpointed, the carry per period and one chunk's recomputation
+TAPE_BYTES_PER_STEP = {"none": 16 * 1024, "periods": 2 * 1024}
+SAMPLE_BYTES = 8 * 64  # one sweep sample's drawn parameters and metrics, float64, rounded up
 
 
 def seed_arg(text: str) -> int:
@@ -263,17 +267,25 @@ def check_duration(duration: float, flag: str = "--duration") -> None:
         raise UsageError(f"{flag} {duration:g}: must be at most {MAX_DURATION_S:g} s")
 
 
-def check_memory(steps: int, rollouts_at_once: int) -> None:
-    """Refuse a run whose traces alone would not fit in half of this machine's memory."""
-    need = steps * rollouts_at_once * TRACE_BYTES_PER_STEP
+def check_memory(
+    steps: int,
+    rollouts_at_once: int,
+    bytes_per_step: int = TRACE_BYTES_PER_STEP,
+    what: str = "the traces",
+    fix: str = "shorten --duration or lower --chunk",
+    extra_bytes: int = 0,
+) -> None:
+    """Refuse a run whose arrays (``rollouts_at_once`` × ``steps`` × ``bytes_per_step``) would not
+    fit in half of this machine's memory, before any work starts."""
+    need = steps * rollouts_at_once * bytes_per_step
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
         return
     if need > total / 2:
         raise UsageError(
-            f"the traces would need {need / 2**30:.1f} GiB ({rollouts_at_once} rollout(s) × {steps} periods), "
-            f"more than half of this machine's {total / 2**30:.0f} GiB; shorten --duration or lower --chunk"
+            f"{what} would need {need / 2**30:.1f} GiB ({rollouts_at_once} rollout(s) × {steps} period(s)), "
+            f"more than half of this machine's {total / 2**30:.0f} GiB; {fix}"
         )
 
 

@@ -140,6 +140,8 @@ def _writable_ancestor(path: Path) -> Path:
 def check_out(out: str, force: bool, lock_it: bool = True) -> Path:
     """The validated output folder, locked for this process (``lock_it``); writes nothing else."""
     path = Path(out)
+    if path.is_symlink() and not path.exists():
+        raise OutDirError(f"--out {out}: a symbolic link to {os.readlink(path)}, which does not exist")
     if path.exists() and not path.is_dir():
         raise OutDirError(f"--out {out}: exists and is not a directory")
     why = _protected(path)
@@ -218,6 +220,8 @@ def lock(path: Path) -> None:
             with contextlib.suppress(OSError):
                 lf.unlink()  # stale: its process is gone
             continue
+        except OSError as e:  # a read-only or virtual file system, a permission
+            raise OutDirError(f"--out {path}: cannot create its lock file {lf} ({e.strerror})") from None
         with os.fdopen(fd, "w") as fh:
             fh.write(f"{os.getpid()}\n")
         _HELD[resolved] = lf

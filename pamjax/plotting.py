@@ -46,6 +46,12 @@ def plot_trace(trace, path, title: str = "") -> None:
     plt.close(fig)
 
 
+def _top(x) -> float:
+    """Where the diverged samples are drawn: at the largest finite value, or 1 where there is none."""
+    x = np.asarray(x, float)
+    return float(np.max(x[np.isfinite(x)])) if np.isfinite(x).any() else 1.0
+
+
 def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None:
     """Histograms of the metrics, metric vs each parameter, and the sensitivity ranking."""
     from pathlib import Path
@@ -54,8 +60,10 @@ def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None
     ok = ~np.asarray(diverged, bool)
     names = [n for n in cols if np.any(np.isfinite(cols[n][ok]))]
     ncol = 3
-    nrow = int(np.ceil(len(names) / ncol))
+    nrow = max(1, int(np.ceil(len(names) / ncol)))  # a run where every rollout diverged still gets its figure
     fig, ax = plt.subplots(nrow, ncol, figsize=(11, 2.6 * nrow), squeeze=False)
+    if not names:
+        ax[0, 1].text(0.5, 0.5, "every rollout diverged: no metric to show", ha="center", va="center")
     for a, n in zip(ax.flat, names):
         x = cols[n][ok]
         a.hist(x[np.isfinite(x)], bins=40, color="tab:blue", alpha=0.8)
@@ -70,14 +78,12 @@ def plot_sweep(cols: dict, values, paths, diverged, out_dir, rank: dict) -> None
 
     target = "cost_deg2"
     ncol = 4
-    nrow = int(np.ceil(len(paths) / ncol))
+    nrow = max(1, int(np.ceil(len(paths) / ncol)))
     fig, ax = plt.subplots(nrow, ncol, figsize=(12, 2.4 * nrow), squeeze=False)
     for j, (a, p) in enumerate(zip(ax.flat, paths)):
         a.scatter(values[ok, j], cols[target][ok], s=3, alpha=0.5)
         if (~ok).any():
-            a.scatter(
-                values[~ok, j], np.full((~ok).sum(), np.nanmax(cols[target][ok]) if ok.any() else 1.0), s=8, c="r", marker="x"
-            )
+            a.scatter(values[~ok, j], np.full((~ok).sum(), _top(cols[target][ok])), s=8, c="r", marker="x")
         a.set_title(f"{p} (ρ={rank.get(p, float('nan')):+.2f})", fontsize=8)
         a.tick_params(labelsize=7)
     for a in list(ax.flat)[len(paths) :]:

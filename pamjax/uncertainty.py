@@ -365,7 +365,11 @@ def prepare_checkpoint(partial: Path, signature: str, resume: bool, out=None) ->
     import shutil
 
     if resume:
-        check_chunks(partial)
+        try:
+            saved = json.loads(signature)
+        except ValueError:
+            saved = {}
+        check_chunks(partial, saved.get("n"), saved.get("chunk"))
         if (partial / "signature.json").read_text(errors="replace") != signature:
             raise CheckpointError(
                 f"--resume: {out or partial.parent} holds a different sweep (other --n, --chunk, --seed, set or settings)"
@@ -380,24 +384,44 @@ def prepare_checkpoint(partial: Path, signature: str, resume: bool, out=None) ->
     (partial / "signature.json").write_text(signature)
 
 
-def check_chunks(checkpoint_dir) -> int:
-    """Open every saved chunk of an interrupted sweep (before any compilation); returns how many."""
+def check_chunks(checkpoint_dir, n: int | None = None, chunk: int | None = None) -> int:
+    """Open every saved chunk of an interrupted sweep (before any compilation); returns how many.
+
+    With the sweep's ``n`` and ``chunk``: each file must be one of its chunks (its start a multiple
+    of ``chunk`` below ``n``) and hold one row per rollout of that chunk in every array, all
+    chunks the same arrays — a chunk written by another sweep or cut short is refused here rather
+    than after the rest has been recomputed."""
     import zipfile
 
-    n = 0
+    count, names = 0, None
     for f in sorted(Path(checkpoint_dir).glob("chunk-*.npz")):
         if f.name.endswith(".tmp.npz"):
             continue
+        bad = None
         try:
             with np.load(f, allow_pickle=False) as z:
-                for k in z.files:
-                    z[k]
+                arrays = {k: z[k] for k in z.files}
         except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
             raise CheckpointError(
                 f"--resume: saved chunk {f} is unreadable ({type(e).__name__}); delete it to recompute it"
             ) from None
-        n += 1
-    return n
+        if n is not None and chunk is not None:
+            try:
+                start = int(f.name[len("chunk-") : -len(".npz")])
+            except ValueError:
+                start = -1
+            rows = min(chunk, n - start)
+            if start < 0 or start % chunk or start >= n:
+                bad = f"not a chunk of this sweep (--n {n}, --chunk {chunk})"
+            elif not arrays or any(np.shape(v)[:1] != (rows,) for v in arrays.values()):
+                bad = f"does not hold {rows} rows (one per rollout of the chunk)"
+        if bad is None and names is not None and set(arrays) != names:
+            bad = "holds other arrays than the other chunks"
+        if bad:
+            raise CheckpointError(f"--resume: saved chunk {f} {bad}; delete it to recompute it")
+        names = set(arrays)
+        count += 1
+    return count
 
 
 def checkpoint_signature(**settings) -> str:

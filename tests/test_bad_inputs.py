@@ -23,6 +23,7 @@ def _make_inputs(root):
     (d / "bool.toml").write_text("[body]\nmass = true\n")
     (d / "frac.toml").write_text("[sim]\nsubsteps = 10.7\n")
     (d / "quoted.toml").write_text('[sim]\nsubsteps = "8"\n')
+    (d / "dangling").symlink_to(d / "missing" / "x")
     (d / "huge_force.csv").write_text("contraction,pressure_kpa,force_n\n0.1,300,1e300\n0.2,300,100\n0.15,400,200\n")
     for name, dt in (("ts20ms.csv", 0.02), ("ts05ms.csv", 0.0005)):
         (d / name).write_text(
@@ -73,6 +74,18 @@ def _make_inputs(root):
     tc.mkdir()
     (tc / "checkpoint.npz").write_bytes(b"PK\x03\x04 truncated")
     (tc / RUN_STATE_RECORD).write_text('["checkpoint.npz"]\n')
+    tm = root / "tune_missing"  # a checkpoint without one of the optimiser's arrays
+    tm.mkdir()
+    np.savez(
+        tm / "checkpoint.npz",
+        step=1,
+        x=np.zeros(7),
+        key=np.zeros(2),
+        history=np.zeros((1, 11)),
+        opt_0=np.zeros(1),
+        opt_2=np.zeros(1),
+    )
+    (tm / RUN_STATE_RECORD).write_text('["checkpoint.npz"]\n')
     ts = root / "tune_seed"
     ts.mkdir()
     (ts / RUN_STATE_RECORD).write_text('["checkpoint.npz"]\n')
@@ -82,6 +95,7 @@ def _make_inputs(root):
         x=np.zeros(6),
         key=np.zeros(2, np.uint32),
         history=np.zeros((2, 10)),
+        opt_0=np.zeros(1),
         settings=np.asarray('{"seed": 99}'),
     )
     return d
@@ -179,6 +193,7 @@ CASES = [
     ("tune-select-every", T + ["--select-every", "-1"], "--select-every -1"),
     ("tune-resume-nothing", T + ["--resume"], "no checkpoint"),
     ("tune-resume-corrupt", T + ["--resume", "--out", "{root}/tune_corrupt"], "checkpoint.npz is unreadable"),
+    ("tune-resume-missing-array", T + ["--resume", "--out", "{root}/tune_missing"], "checkpoint.npz is unreadable (KeyError)"),
     ("tune-resume-other-settings", T + ["--resume", "--out", "{root}/tune_seed"], "was made with other settings"),
     ("tune-force-bad-steps", T + ["--steps", "0", "--force", "--out", "{root}/own"], "--steps 0"),
     ("tune-gain", T + ["--set", "gains.k=-100"], "gains.k = '-100'"),
@@ -249,6 +264,15 @@ CASES = [
     ("fit-rig-force-model", ["fit", "rig", "{in}/rig.csv", "--force-model", "spline"], "invalid choice"),
     # params and bench
     ("params-set", ["params", "--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
+    ("tune-memory", ["tune", "--steps", "1", "--batch", "5000000", "--duration", "3600"], "the traces would need"),
+    (
+        "tune-tape-memory",
+        ["tune", "--steps", "1", "--batch", "2000", "--validate", "2", "--duration", "5"],
+        "the gradient's tape would need",
+    ),
+    ("sweep-memory", ["sweep", "--n", "1000000000", "--duration", "0.1"], "the samples' parameters and metrics would need"),
+    ("out-dangling-symlink", S + ["--out", "{in}/dangling"], "a symbolic link to {in}/missing/x, which does not exist"),
+    ("out-virtual-fs", S + ["--out", "/proc/pamjax-out"], "cannot create its lock file"),
     ("params-negative-gain", ["params", "--set", "gains.k=-3"], "gains.k = '-3' is outside the allowed range"),
     ("params-substeps-zero", ["params", "--set", "sim.substeps=0"], "sim.substeps = 0 is outside the allowed range"),
     ("params-quoted-number", ["params", "--config", "{in}/quoted.toml"], "sim.substeps = '8' is a string"),

@@ -34,3 +34,19 @@ def test_every_referenced_document_is_in_the_repository():
             if (doc.startswith("docs/") and doc not in tracked) or (not doc.startswith("docs/") and doc not in names):
                 missing.add(f"{rel}: {doc}")
     assert not missing, sorted(missing)
+
+
+def _python_blocks(path: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", path.read_text(encoding="utf-8"), flags=re.S)
+
+
+def test_the_readme_python_block_runs_on_its_own_as_written(tmp_path):
+    """Copied into a fresh interpreter in an empty folder, the front page's code runs, and the
+    batch line prints what its comment says."""
+    import sys
+
+    (block,) = _python_blocks(ROOT / "README.md")
+    run = subprocess.run([sys.executable, "-c", block], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    last = run.stdout.strip().splitlines()[-1]
+    assert last == "0 (8, 400, 2)", run.stdout

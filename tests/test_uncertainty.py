@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -226,3 +227,40 @@ def test_a_sweep_run_in_pieces_of_the_horizon_gives_the_same_numbers(key):
         np.testing.assert_allclose(
             np.asarray(pieces["metrics"][k], float), np.asarray(whole["metrics"][k], float), rtol=1e-12, err_msg=k
         )
+
+
+def test_a_sweep_where_every_rollout_diverged_is_a_result_with_its_figures(tmp_path):
+    """Every sample diverged: the statistics say there is nothing to summarise (None), and the
+    three figures are still written (the histogram figure says why it is empty)."""
+    from pamjax import plotting
+
+    cols = {"L2_deg_x": np.full(4, np.nan), "cost_deg2": np.full(4, np.nan)}
+    values = np.random.default_rng(0).normal(size=(4, 2))
+    rank = {"body.mass": float("nan"), "valve.t_on": float("nan")}
+    plotting.plot_sweep(cols, values, list(rank), np.ones(4, bool), tmp_path, rank)
+    for name in ("histograms.png", "metric_vs_params.png", "sensitivity_ranking.png"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+    assert unc.statistics(cols, np.zeros(4, bool))["cost_deg2"] == dict.fromkeys(("mean", "p50", "p95", "p99", "max"))
+
+
+def test_saved_chunks_of_another_shape_are_refused_before_any_work(tmp_path):
+    """--resume opens every chunk first: one cut short, one that is not a chunk of this sweep, or
+    one with other arrays is named, with what is wrong, before anything is recomputed."""
+    good = {"cost_deg2": np.zeros(4), "diverged": np.zeros(4, bool)}
+    np.savez(tmp_path / "chunk-00000000.npz", **good)
+    np.savez(tmp_path / "chunk-00000004.npz", **good)
+    assert unc.check_chunks(tmp_path, n=8, chunk=4) == 2
+    cases = {
+        "chunk-00000004.npz": ({"cost_deg2": np.zeros(3), "diverged": np.zeros(3, bool)}, "does not hold 4 rows"),
+        "chunk-00000002.npz": (good, "not a chunk of this sweep (--n 8, --chunk 4)"),
+        "chunk-00000008.npz": (good, "not a chunk of this sweep"),
+    }
+    for name, (arrays, text) in cases.items():
+        np.savez(tmp_path / name, **arrays)
+        with pytest.raises(unc.CheckpointError, match=re.escape(text)):
+            unc.check_chunks(tmp_path, n=8, chunk=4)
+        (tmp_path / name).unlink()
+        np.savez(tmp_path / "chunk-00000004.npz", **good)
+    np.savez(tmp_path / "chunk-00000004.npz", cost_deg2=np.zeros(4), L2=np.zeros(4))
+    with pytest.raises(unc.CheckpointError, match="other arrays"):
+        unc.check_chunks(tmp_path, n=8, chunk=4)

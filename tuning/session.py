@@ -170,6 +170,21 @@ class TuneOptions:
         return inputs.names(self.tune, "--tune", "gain", "gain names")
 
 
+def _check_memory(o: TuneOptions, steps: int) -> None:
+    """Refuse, before compiling, a tune whose rollouts at once (the gradient's tape, a CMA-ES
+    generation, the validation batch) would not fit in half of this machine's memory."""
+    from pamjax.plant import REMAT_AUTO_MAX_PERIODS
+
+    inputs.check_memory(
+        steps, max(o.validate, o.batch * (o.popsize if o.method == "cmaes" else 1)), fix="lower --batch, --validate or --duration"
+    )
+    if o.method == "gradient":
+        remat = "none" if steps <= REMAT_AUTO_MAX_PERIODS else "periods"
+        inputs.check_memory(
+            steps, o.batch, inputs.TAPE_BYTES_PER_STEP[remat], "the gradient's tape", "lower --batch or --duration"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneProblem:
     """What :func:`prepare` built: the setup, the starting gains, the exact-path config, and the
@@ -213,6 +228,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         defaults = inputs.controller_and_gains(o.controller, n_periods(o.duration, exact), exact.control_period)[1]
         gains = inputs.per_muscle_gains(gains, names, defaults, o.controller)
     T.check_tunable(gains, names)
+    _check_memory(o, n_periods(o.duration, exact))
     window = 0 if o.window is None else n_periods(o.window, exact)
     setup = T.TuneSetup(
         ctrl,

@@ -260,6 +260,14 @@ def checkpoint_settings(path: Path) -> dict:
         with np.load(path, allow_pickle=False) as z:
             for k in ("step", "x", "key", "history"):
                 z[k]
+            # the optimiser's arrays, read now rather than after the compile: opt_0 … opt_{n-1}, each readable
+            opt = sorted(int(k[4:]) for k in z.files if k.startswith("opt_") and k[4:].isdigit())
+            if not opt or opt != list(range(len(opt))):
+                raise KeyError("opt_*")
+            for i in opt:
+                z[f"opt_{i}"]
+            if z["history"].size and z["history"].shape[-1] != 4 + z["x"].size:
+                raise ValueError("history")
             return json.loads(str(z["settings"])) if "settings" in z.files else {}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
         raise unc.CheckpointError(
@@ -268,8 +276,13 @@ def checkpoint_settings(path: Path) -> dict:
 
 
 def _load_checkpoint(path: Path, opt_state_template):
+    n = len(jax.tree_util.tree_leaves(opt_state_template))
     with np.load(path) as z:
-        leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(len(jax.tree_util.tree_leaves(opt_state_template)))]
+        if sorted(k for k in z.files if k.startswith("opt_")) != sorted(f"opt_{i}" for i in range(n)):
+            raise unc.CheckpointError(
+                f"--resume: checkpoint {path} holds another optimiser's state; start again without --resume"
+            )
+        leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(n)]
         opt_state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(opt_state_template), leaves)
         return int(z["step"]), jnp.asarray(z["x"]), opt_state, [list(r) for r in z["history"]], jnp.asarray(z["key"])
 
