@@ -39,6 +39,10 @@ def test_cmaes_lowers_the_cost_and_resumes_to_the_same_gains(tmp_path):
     x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
     assert np.all(full["log_gains"] >= full["lo"]) and np.all(full["log_gains"] <= full["hi"])
     assert np.max(np.abs(full["log_gains"] - x0)) > 1e-3
+    # and the cost fell: the final mean against the start on 8 rigs the run never drew, exact path
+    rigs, keys = T.minibatch(setup, jax.random.fold_in(key, 999), 0, 8)
+    cost = jax.jit(T.batch_cost_fn(setup, CM.EXACT))
+    assert float(cost(full["log_gains"], rigs, keys)) < 0.9 * float(cost(x0, rigs, keys))
     with pytest.raises(ValueError, match="another --seed"):
         CM.tune_cmaes(setup, key=jax.random.PRNGKey(5), steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
 

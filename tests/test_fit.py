@@ -74,7 +74,15 @@ def test_real_datasheet_fits(tmp_path, capsys):
     assert (
         main(["simulate", "--controller", "pid", "--duration", "0.2", "--config", str(out2 / "rig.toml"), "--out", str(sim)]) == 0
     )
-    assert (sim / "trace.csv").exists()
+    # the simulation ran on the fitted muscle: its run record carries the fitted values, and its
+    # trajectory is not the nominal rig's
+    run = json.loads((sim / "run.json").read_text())
+    for name, value in r2["params"].items():
+        assert run["overrides"][f"muscle.{name}"] == pytest.approx(value, rel=1e-12), name
+    nominal = tmp_path / "nominal"
+    assert main(["simulate", "--controller", "pid", "--duration", "0.2", "--out", str(nominal)]) == 0
+    fitted_m, nominal_m = (json.loads((d / "metrics.json").read_text()) for d in (sim, nominal))
+    assert fitted_m["L2_deg"] != pytest.approx(nominal_m["L2_deg"], rel=1e-6)
 
 
 def _write(tmp_path, text, name="log.csv"):

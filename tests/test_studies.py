@@ -41,12 +41,18 @@ def test_sweep_study_reports_why_and_when_samples_diverged(key, tmp_path):
     np.testing.assert_allclose([float(r["diverged_time_s"]) for r in rows], res.diverged_time_s)
 
 
-def test_simulation_result_equals_simulate(key):
-    rig = pj.nominal_rig()
+def test_simulation_result_equals_simulate_and_gives_the_controller_the_nominal_model(key):
+    """On a rig that is not the nominal one, the study's default ``model="nominal"`` is simulate
+    with the nominal rig as the controller's model — not with the true rig (``matched``)."""
+    rig = pj.with_overrides(pj.nominal_rig(), {"body.mass": 9.5, "muscle.friction_viscous": 60.0})
     config = pj.SimConfig()
-    res = simulation(pj.POARC(), pj.default_poarc_gains(), rig, pj.paper_sine(), duration=0.5, config=config, key=key)
-    tr = pj.simulate(pj.POARC(), pj.default_poarc_gains(), rig, pj.paper_sine(), duration=0.5, model=rig, config=config, key=key)
-    np.testing.assert_allclose(res.metrics["L2_deg"], np.asarray(pj.compute_metrics(tr, rig, config.control_period)["L2_deg"]))
+    args = (pj.POARC(), pj.default_poarc_gains(), rig, pj.paper_sine())
+    res = simulation(*args, duration=0.5, config=config, key=key)
+    l2 = lambda model: np.asarray(  # noqa: E731
+        pj.compute_metrics(pj.simulate(*args, duration=0.5, model=model, config=config, key=key), rig, 5e-3)["L2_deg"]
+    )
+    np.testing.assert_allclose(res.metrics["L2_deg"], l2(pj.nominal_rig()), rtol=1e-12)
+    assert not np.allclose(res.metrics["L2_deg"], l2(rig), rtol=1e-6)  # the matched model differs
     assert res.metrics["diverged_cause"] == "none"
 
 
