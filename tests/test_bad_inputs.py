@@ -206,6 +206,8 @@ CASES = [
     ("tune-cmaes-mode", T + ["--method", "cmaes", "--mode", "forward"], "--mode: a gradient option"),
     ("tune-cmaes-schedule", T + ["--method", "cmaes", "--schedule", "cosine"], "--schedule: a gradient option"),
     ("tune-cmaes-smoothing", T + ["--method", "cmaes", "--smoothing", "0.1"], "--smoothing: a gradient option"),
+    ("tune-line-search", T + ["--line-search", "1,-2"], "--line-search 1,-2: expected 'off' or up to 32"),
+    ("tune-cmaes-line-search", T + ["--method", "cmaes", "--line-search", "1,2"], "--line-search: a gradient option"),
     ("tune-smoothing-range", T + ["--smoothing", "2"], "--smoothing 2.0: must lie in [0, 1]"),
     ("tune-smoothing-nan", T + ["--smoothing", "nan"], "--smoothing nan: must lie in [0, 1]"),
     ("tune-per-muscle-smc", T + ["--controller", "smc", "--per-muscle", "--tune", "k"], "--per-muscle: the smc controller"),

@@ -414,6 +414,8 @@ def run(
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
         scored = len([h for h in res["history"] if math.isfinite(h[-1])]) + 2
         n_rollouts = len(res["history"]) * o.batch + scored * o.batch * bool(o.select_every)
+        if o.line_search_multipliers:  # each step's candidates, staying put among them
+            n_rollouts += len(res["line_search_choices"]) * (len(o.line_search_multipliers) + 1) * o.batch
     report = {
         "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
         "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
