@@ -33,10 +33,12 @@ from pamjax.plant import SimConfig
 from pamjax.uncertainty import CheckpointError
 
 from .tune import (  # noqa: F401  (population_cost_fn: this module's public name before it moved)
+    StepEnd,
     TuneSetup,
     _shard_population,
     check_tunable,
     compiled_population_cost,
+    end_of_step,
     flat_gains,
     minibatch,
     population_cost_fn,
@@ -136,19 +138,13 @@ def tune_cmaes(
                     float("nan"),
                 ]
             )
-            times.append(time.perf_counter() - t0)
-            bar.set_postfix_str(f"best {history[-1][1]:.5g}, σ {es.sigma:.3g}")
-            bar.update(1)
             gen += 1
-            last = gen == steps or (budget_s is not None and times[-1] >= budget_s)
-            if checkpoint is not None and write_checkpoint and (gen % checkpoint_every == 0 or last):
-                save()
-            if stop.requested():
-                bar.close()
-                if checkpoint is not None and write_checkpoint:
-                    save()
-                    raise interrupts.Interrupted(f"{checkpoint} after generation {gen} (--resume continues it)")
-                raise interrupts.Interrupted()
+            end_of_step(
+                StepEnd(gen, steps, budget_s, times, t0, bar, "generation", checkpoint_every, checkpoint),
+                f"best {history[-1][1]:.5g}, σ {es.sigma:.3g}",
+                save if checkpoint is not None and write_checkpoint else None,
+                stop,
+            )
     bar.close()
     x = np.clip(np.asarray(es.result.xfavorite), lo, hi)
     return {

@@ -327,6 +327,39 @@ def _shard_population(xs: np.ndarray):
     return jax.device_put(xs, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pop")))
 
 
+class StepEnd(NamedTuple):
+    """Where an optimiser loop stands after a step or generation (see :func:`end_of_step`)."""
+
+    done: int  # steps or generations done so far
+    steps: int | None  # how many were asked for (None: until the budget is spent)
+    budget_s: float | None
+    times: list  # seconds of optimisation at the end of each step (appended to here)
+    t0: float  # perf_counter at the loop's start
+    bar: object  # the progress bar
+    unit: str  # "step" or "generation", for the interrupt's message
+    checkpoint_every: int
+    checkpoint: Path | None
+
+
+def end_of_step(at: StepEnd, postfix: str, save: Callable | None, stop) -> None:
+    """What both tuners do after each step or generation: record its time, move the bar, write
+    the checkpoint (``save``; None: none) on its cadence and after the last step, and honour a
+    deferred Ctrl-C (``stop``, :func:`pamjax.interrupts.deferred`) by writing it and raising
+    :class:`pamjax.interrupts.Interrupted`."""
+    at.times.append(time.perf_counter() - at.t0)
+    at.bar.set_postfix_str(postfix)
+    at.bar.update(1)
+    last = at.done == at.steps or (at.budget_s is not None and at.times[-1] >= at.budget_s)
+    if save is not None and (at.done % at.checkpoint_every == 0 or last):
+        save()
+    if stop.requested():
+        at.bar.close()
+        if save is None:
+            raise interrupts.Interrupted()
+        save()
+        raise interrupts.Interrupted(f"{at.checkpoint} after {at.unit} {at.done} (--resume continues it)")
+
+
 class SkipOutliersState(NamedTuple):
     norms: jax.Array  # (window,) norms of the past finite gradients, NaN where none yet (a ring)
     count: jax.Array  # () int32, finite norms seen so far
@@ -438,6 +471,10 @@ def tune(
     # progress: default on where stderr is a terminal; the first step compiles the gradient
     bar = progress_mod.bar(steps, "tune", "steps", enabled=progress_mod.wanted() if progress is None else progress, initial=start)
     times, t0, step = [], time.perf_counter(), start
+
+    def save():  # the current iterate, optimiser state and history (read when called)
+        _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+
     with interrupts.deferred() as stop:
         # the budget is checked after each step: at least one step is always made
         while (steps is None or step < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
@@ -463,19 +500,13 @@ def tune(
                 if np.isfinite(score) and score < best[0]:
                     best = (score, len(history))
             history.append([step, float(cost), gnorm, *map(float, x), score])
-            times.append(time.perf_counter() - t0)
-            bar.set_postfix_str(f"cost {float(cost):.5g}, |grad| {gnorm:.3g}")
-            bar.update(1)
             step += 1
-            last = step == steps or (budget_s is not None and times[-1] >= budget_s)
-            if checkpoint is not None and write_checkpoint and (step % checkpoint_every == 0 or last):
-                _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
-            if stop.requested():
-                bar.close()
-                if checkpoint is not None and write_checkpoint:
-                    _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
-                    raise interrupts.Interrupted(f"{checkpoint} after step {step} (--resume continues it)")
-                raise interrupts.Interrupted()
+            end_of_step(
+                StepEnd(step, steps, budget_s, times, t0, bar, "step", checkpoint_every, checkpoint),
+                f"cost {float(cost):.5g}, |grad| {gnorm:.3g}",
+                save if checkpoint is not None and write_checkpoint else None,
+                stop,
+            )
     bar.close()
     choice, selected_step = "last", None
     if sel is not None:
