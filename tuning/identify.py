@@ -285,10 +285,10 @@ class _Kernels:
     the windows' nuisance and the windows themselves (all traced).
 
     Why one object: the fit, the starting rig's own nuisance fit, the training and held-out
-    scores, the adequacy residuals and the open-loop prediction all shoot the same windows;
-    closing over a concrete rig (x) made each of them compile its own copy (about fourteen
-    compiles of the window prediction per ``identify``, most of a fit's time on the extended
-    plant). Here each kernel compiles once per window shape.
+    scores, the adequacy residuals and the open-loop prediction all shoot the same windows; with
+    the rig closed over as a constant each would compile its own copy of the window prediction
+    (about fourteen per ``identify``, most of a fit's time on the extended plant). With x traced
+    each kernel compiles once per window shape.
     """
 
     def __init__(self, prob: _Problem, sig_theta: float, sig_p: float, period: float):
