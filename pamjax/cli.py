@@ -80,7 +80,7 @@ def cmd_params(args, inv: Invocation):
     I.sim_config(SimConfig(), inv.overrides.sim)
     if inv.overrides.gains:  # whose gains they are is not said here: those of some controller, each in its range
         errors = []
-        for name in ("poarc", "arc", "smc", "pid"):
+        for name in I.FEEDBACK_CONTROLLERS:
             try:
                 I.controller_and_gains(name, 1, SimConfig().control_period, None, inv.overrides.gains)
                 break

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 
 from .errors import InputError, UsageError
-from .inputs import seed_arg
+from .inputs import FEEDBACK_CONTROLLERS, seed_arg
 
 DESCRIPTION = "The pamjax command: simulate, reproduce the paper, sweep, tune, fit, list parameters, benchmark."
 
@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="one closed-loop run: trace.csv, metrics.json, trace.png")
     _common(s)
     _model_flag(s)
-    s.add_argument("--controller", choices=["poarc", "arc", "smc", "pid", "open-loop"], default="poarc")
+    s.add_argument("--controller", choices=[*FEEDBACK_CONTROLLERS, "open-loop"], default="poarc")
     s.add_argument("--reference", default="sine", help="step | sine | FILE.csv (t_s, theta_x_deg, theta_y_deg)")
     s.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
     s.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm")
@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--quiet", action="store_true", help="no progress bar (also off when stderr is not a terminal)")
     _cluster_flags(w)
     w.add_argument("--uncertainty", default="default", help="uncertainty TOML file, or 'default'")
-    w.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
+    w.add_argument("--controller", choices=list(FEEDBACK_CONTROLLERS), default="poarc")
     w.add_argument("--reference", default="sine", help="step | sine | FILE.csv")
     w.add_argument("--duration", type=float, default=30.0)
     w.add_argument("--valve-mode", choices=["pwm", "average"], default="pwm")
@@ -139,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
         "φ2[0] = n_a ζθ1 + 1 is nearly zero by construction (≈ −g_b x2/k); measured, 1 %% of it moves a 1 s cost by "
         "~1e-13 relative, so leave it out to save budget",
     )
-    t.add_argument("--controller", choices=["poarc", "arc", "smc", "pid"], default="poarc")
+    t.add_argument("--controller", choices=list(FEEDBACK_CONTROLLERS), default="poarc")
     t.add_argument(
         "--method",
         choices=["auto", "gradient", "cmaes"],

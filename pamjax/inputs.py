@@ -50,11 +50,12 @@ SIM_FIELDS = {
 
 
 def _looks_numeric(text: str) -> bool:
+    """Whether ``text`` starts with a number ("8", "1e-3", "1,2,3")."""
     try:
-        float(text.replace(",", " ").split()[0]) if text.strip() else None
-        return bool(text.strip())
-    except ValueError:
+        float(text.replace(",", " ").split()[0])
+    except (IndexError, ValueError):
         return False
+    return True
 
 
 MAX_SEED = 2**63 - 1
@@ -273,7 +274,6 @@ def check_memory(
     bytes_per_step: int = TRACE_BYTES_PER_STEP,
     what: str = "the traces",
     fix: str = "shorten --duration or lower --chunk",
-    extra_bytes: int = 0,
 ) -> None:
     """Refuse a run whose arrays (``rollouts_at_once`` × ``steps`` × ``bytes_per_step``) would not
     fit in half of this machine's memory, before any work starts."""
@@ -333,6 +333,7 @@ def default_open_loop_commands(steps: int, period: float):
     return 0.6 * np.sign(np.sin(2 * np.pi * rates[None, :] * t[:, None] + np.array([0.0, 1.0, 2.0])))
 
 
+FEEDBACK_CONTROLLERS = ("poarc", "arc", "smc", "pid")  # every controller with gains (open-loop plays commands)
 PER_MUSCLE_CONTROLLERS = ("poarc", "arc")  # their equations are three SISO loops, elementwise in the gains
 
 
