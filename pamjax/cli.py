@@ -337,7 +337,15 @@ def main(argv=None) -> int:
         if hasattr(args, "coordinator"):
             args.cluster = from_flags_and_env(args.coordinator, args.num_processes, args.process_id, args.dist_timeout)
             join(args.cluster)
-        return HANDLERS[args.handler](args, inv) or 0
+        from .interrupts import watched
+
+        with watched() as ctrl_c:
+            code = HANDLERS[args.handler](args, inv) or 0
+        if ctrl_c.requested():  # a Ctrl-C that a finalizer swallowed: the run finished regardless
+            where = f" in {args.out}" if getattr(args, "out", None) else ""
+            print(f"pamjax: interrupted as the run finished; its outputs{where} are complete", file=sys.stderr)
+            return 130
+        return code
     except InputError as e:
         print(f"pamjax: error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -7,6 +7,10 @@ ends as if nothing happened), or between writing a checkpoint's parts. Inside
 after each step, writes its checkpoint and raises :class:`Interrupted` (a ``KeyboardInterrupt``)
 itself. A second Ctrl-C raises at once, for a user who does not want to wait for the step.
 Outside the main thread (no signal handlers there) the block changes nothing.
+
+Outside the loops, :func:`watched` keeps the default behaviour (Ctrl-C raises at once) but
+counts the signals, so a command whose ``KeyboardInterrupt`` was swallowed by a finalizer can
+still be reported as interrupted instead of ending as if no one had pressed Ctrl-C.
 """
 
 from __future__ import annotations
@@ -44,6 +48,27 @@ def deferred():
         state.count += 1
         if state.count > 1:
             raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield state
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
+def watched():
+    """Ctrl-C raises ``KeyboardInterrupt`` as usual, and is counted in the yielded state, so the
+    caller can tell afterwards that one arrived even where the exception was swallowed (raised
+    inside a ``__del__`` or a weakref callback, Python prints "Exception ignored" and goes on)."""
+    state = Deferred()
+    if threading.current_thread() is not threading.main_thread():
+        yield state
+        return
+
+    def handler(signum, frame):
+        state.count += 1
+        raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGINT, handler)
     try:

@@ -69,12 +69,65 @@ def contraction(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Arr
     return lengths(theta, geometry, muscle) / muscle.rest_length
 
 
+def _line_vectors(theta, geometry: Geometry, second: bool = True):
+    """v_i = R(θ) a_i − b_i + [0, 0, h] per component, and its first and (``second``) second
+    partials in θ: (v, v_x, v_y[, v_xx, v_xy, v_yy]), each a tuple of three (3,) arrays."""
+    base, plat = attachment_points(geometry)
+    ax, ay, az = plat[:, 0], plat[:, 1], plat[:, 2]
+    cx, sx = jnp.cos(theta[0]), jnp.sin(theta[0])
+    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
+    zero = jnp.zeros_like(cx * ax)
+    v = (
+        cy * ax + sy * az - base[:, 0],
+        sx * sy * ax + cx * ay - sx * cy * az - base[:, 1],
+        -cx * sy * ax + sx * ay + cx * cy * az + geometry.pole_height,
+    )
+    v_x = (zero, cx * sy * ax - sx * ay - cx * cy * az, sx * sy * ax + cx * ay - sx * cy * az)
+    v_y = (-sy * ax + cy * az, sx * cy * ax + sx * sy * az, -cx * cy * ax - cx * sy * az)
+    if not second:
+        return v, v_x, v_y
+    v_xx = (zero, -sx * sy * ax - cx * ay + sx * cy * az, cx * sy * ax - sx * ay - cx * cy * az)
+    v_xy = (zero, cx * cy * ax + cx * sy * az, sx * cy * ax + sx * sy * az)
+    v_yy = (-cy * ax - sy * az, -sx * sy * ax + sx * cy * az, cx * sy * ax - cx * cy * az)
+    return v, v_x, v_y, v_xx, v_xy, v_yy
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def jacobian(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Array:
-    """J(θ) = ∂l/∂θ, shape (3, 2), m/rad (forward-mode autodiff of :func:`lengths`, one jvp per axis)."""
-    # two explicit jvps rather than jacfwd: jacfwd vmaps over the basis, which adds an axis that
-    # defeats the elementwise fusion of line_lengths (measured 20x slower under a batch vmap)
-    f = lambda th: lengths(th, geometry, muscle)
-    one, zero = jnp.ones_like(theta[0]), jnp.zeros_like(theta[0])
-    dx = jax.jvp(f, (theta,), (jnp.stack([one, zero]),))[1]
-    dy = jax.jvp(f, (theta,), (jnp.stack([zero, one]),))[1]
-    return jnp.stack([dx, dy], axis=-1)
+    """J(θ) = ∂l/∂θ, shape (3, 2), m/rad: ∂L_i/∂θ_j = v_i·∂_j v_i / L_i, and l = L0 − (L − L_fit)."""
+    return lengths_and_jacobian(theta, geometry, muscle)[1]
+
+
+def lengths_and_jacobian(theta: jax.Array, geometry: Geometry, muscle: Muscle):
+    """(l (3,) m, J (3, 2) m/rad) from one evaluation of the line vectors."""
+    v, v_x, v_y = _line_vectors(theta, geometry, second=False)
+    return _lengths_and_jacobian(v, v_x, v_y, geometry, muscle)[:2]
+
+
+def _lengths_and_jacobian(v, v_x, v_y, geometry, muscle):
+    length = jnp.sqrt(_dot(v, v))
+    l = muscle.rest_length - (length - geometry.fitting_length)
+    return l, -jnp.stack([_dot(v, v_x), _dot(v, v_y)], axis=-1) / length[:, None], length
+
+
+def length_rates(theta: jax.Array, theta_dot: jax.Array, geometry: Geometry, muscle: Muscle):
+    """(l (3,) m, J (3, 2) m/rad, J̇θ̇ (3,) m/s²) at (θ, θ̇), in closed form.
+
+    J̇θ̇ = d/dt(J θ̇) at θ̈ = 0, the second derivative of l along θ̇: with v' = Σ_j θ̇_j ∂_j v and
+    v'' = Σ_jk θ̇_j θ̇_k ∂_jk v, L'' = (|v'|² + v·v'')/L − (v·v')²/L³. Written out rather than
+    as nested ``jax.jvp`` of :func:`lengths` (what the tests compare it with): the controller
+    differentiates these terms once more in its own jvp and the tuner a further time in reverse
+    mode, and nested autodiff of a square root of trigonometric products grows the program XLA
+    compiles several-fold at each level (BENCHMARKS.md, the gradient's compile time).
+    """
+    v, v_x, v_y, v_xx, v_xy, v_yy = _line_vectors(theta, geometry)
+    l, jac, length = _lengths_and_jacobian(v, v_x, v_y, geometry, muscle)
+    wx, wy = theta_dot[0], theta_dot[1]
+    v1 = tuple(wx * a + wy * b for a, b in zip(v_x, v_y))
+    v2 = tuple(wx * wx * a + 2.0 * wx * wy * b + wy * wy * c for a, b, c in zip(v_xx, v_xy, v_yy))
+    vv = _dot(v, v1)
+    l_ddot = (_dot(v1, v1) + _dot(v, v2)) / length - vv * vv / length**3
+    return l, jac, -l_ddot

@@ -61,7 +61,7 @@ def kinematics2(theta, theta_dot, rig):
         -1,
     )
     zero = 0 * cx * ax
-    dx = np.stack([zero, cx * sy * ax - sx * ay - cx * cy * az, sx * sy * ax + cx * ay + sx * cy * az], -1)
+    dx = np.stack([zero, cx * sy * ax - sx * ay - cx * cy * az, sx * sy * ax + cx * ay - sx * cy * az], -1)
     dy = np.stack([-sy * ax + cy * az, sx * cy * ax + sx * sy * az, -cx * cy * ax - cx * sy * az], -1)
     dxx = np.stack([zero, -sx * sy * ax - cx * ay + sx * cy * az, cx * sy * ax - sx * ay - cx * cy * az], -1)
     dxy = np.stack([zero, cx * cy * ax + cx * sy * az, sx * cy * ax + sx * sy * az], -1)

@@ -42,6 +42,18 @@ class PlantState:
     valves: unmodelled.ValveHistory | None = None
 
 
+CONTROL_PERIOD_S = (1e-3, 10e-3)  # the controller periods the simulator accepts (s)
+
+
+def control_period_problem(period: float, source: str) -> str | None:
+    """Why a log sampled every ``period`` s cannot be replayed one sample per control period
+    (None: it can); ``source`` names the log in the message."""
+    lo, hi = CONTROL_PERIOD_S
+    if not lo - 1e-12 <= period <= hi + 1e-12:  # NaN (fewer than two samples) fails too
+        return f"{source}: time step {period:g} s is not a control period in [{lo:g}, {hi:g}] s (one sample per period)"
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Static structure of a simulation (hashable; changing it recompiles).
@@ -91,7 +103,7 @@ class SimConfig:
             raise ValueError(f"remat = {self.remat!r}; allowed: 'auto', 'periods', 'none'")
         if self.integrator not in ("lawson", "rk4"):
             raise ValueError(f"integrator = {self.integrator!r}; allowed: 'lawson', 'rk4'")
-        if not 1e-3 <= self.control_period <= 10e-3:
+        if not CONTROL_PERIOD_S[0] <= self.control_period <= CONTROL_PERIOD_S[1]:
             raise ValueError(f"control_period = {self.control_period} s is outside the allowed range [0.001, 0.01] s")
         if self.valve_mode not in ("pwm", "average"):
             raise ValueError(f"valve_mode = {self.valve_mode!r}; allowed: 'pwm', 'average'")
@@ -136,8 +148,7 @@ def muscle_forces(rig: Rig, l, l_dot, p, friction_on: bool = True, z=None):
 def _derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool, with_damping: bool):
     g, m = rig.geometry, rig.muscle
     extended = x.z is not None  # the unmodelled plant (static: the state's structure)
-    l = kinematics.lengths(x.theta, g, m)
-    jac = kinematics.jacobian(x.theta, g, m)
+    l, jac = kinematics.lengths_and_jacobian(x.theta, g, m)
     l_dot = matvec(jac, x.theta_dot)
     force = muscle_forces(rig, l, l_dot, x.p, friction_on, x.z)
     torque = vecmat(force, jac) - jnp.array([rig.disturbance.torque_x, rig.disturbance.torque_y])

@@ -1,7 +1,8 @@
 """Posture references θ_d(t) and their muscle-space image l_d = l(θ_d).
 
 Every reference is a pytree with a method ``posture(t) -> θ_d (2,)`` (rad). Derivatives are never
-differenced: :func:`posture_derivatives` and :func:`muscle_reference` use nested ``jax.jvp`` in t.
+differenced: :func:`posture_derivatives` uses nested ``jax.jvp`` in t, and :func:`muscle_reference`
+carries them through the closed-form kinematics.
 
 * :class:`SmoothStep` — the paper's "initialised, generated" step (Fig. 2): a degree-7 polynomial
   blend from ``start`` to ``target`` over ``rise`` seconds from ``t0``; C³, so even the jerk that
@@ -18,6 +19,7 @@ import numpy as np
 
 from . import kinematics
 from .params import Rig, pytree_dataclass
+from .small import matvec
 
 
 @pytree_dataclass
@@ -105,12 +107,11 @@ def posture_derivatives(ref, t):
 
 
 def muscle_reference(ref, t, rig: Rig):
-    """(l_d, l̇_d, l̈_d), each (3,): the reference through the kinematics of ``rig``, by jvp."""
-    t = jnp.asarray(t, dtype=jnp.result_type(float))
-    l_of_t = lambda s: kinematics.lengths(ref.posture(s), rig.geometry, rig.muscle)
-    first = lambda s: jax.jvp(l_of_t, (s,), (jnp.ones_like(s),))
-    (l, l_dot), (_, l_ddot) = jax.jvp(first, (t,), (jnp.ones_like(t),))
-    return l, l_dot, l_ddot
+    """(l_d, l̇_d, l̈_d), each (3,): the reference through the kinematics of ``rig``."""
+    theta, theta_dot, theta_ddot = posture_derivatives(ref, t)
+    # the chain rule through the closed-form kinematics: l̈ = J θ̈ + J̇θ̇ (see kinematics.length_rates)
+    l, jac, jdot_qdot = kinematics.length_rates(theta, theta_dot, rig.geometry, rig.muscle)
+    return l, matvec(jac, theta_dot), matvec(jac, theta_ddot) + jdot_qdot
 
 
 def load_samples(path: str) -> Samples:

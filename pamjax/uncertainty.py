@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import distributed, unmodelled
+from . import distributed, interrupts, unmodelled
 from . import metrics as metrics_mod
 from . import progress as progress_mod
 from .distributions import RELATIVE, ParamSpec, draw, parse_entry, support
@@ -291,38 +291,50 @@ def sweep(
     # the bar moves per chunk, or per piece of the horizon within a chunk when the rollouts run in pieces
     bar = progress_mod.bar(n, "sweep", "rollouts", enabled=progress)
     t0 = time.perf_counter()
-    for start, skipped in zip(starts, skip):
-        stop = min(start + chunk, n)
-        saved = path(start)
-        if skipped:
-            if saved is not None and saved.exists():
-                with np.load(saved) as z:
-                    out.append({k: z[k] for k in z.files})
-            else:  # another process holds this chunk's results and writes them
-                out.append(None)
-            bar.update(stop - start)
-            continue
-        if pieces == 1:
-            res = run(*inputs(start))
-            bar.update(stop - start)
-        else:
-            rigs_c, idx_c = inputs(start)
-            carry, rows, shown = run_begin(rigs_c, idx_c), [], 0
-            for j in range(pieces):
-                carry, r = run_cont(carry, rigs_c, idx_c, jax.device_put(np.full(chunk, j * length), sharding))
-                rows.append(r)
-                jax.block_until_ready(carry.diverged)  # the bar shows finished work, not dispatched work
-                done = round((j + 1) * (stop - start) / pieces)
-                bar.update(done - shown)
-                shown = done
-            res = run_finish(carry, rows, rigs_c)
-        res = jax.tree.map(lambda x: x[: stop - start], distributed.gather(res))
-        out.append(res)
-        computed += stop - start
-        if saved is not None:
-            tmp = saved.with_name(saved.stem + ".tmp.npz")
-            np.savez(tmp, **res)
-            os.replace(tmp, saved)
+
+    def honour_ctrl_c():  # at a chunk's or a piece's end; the chunks saved so far are kept
+        if ctrl_c.requested():
+            bar.close()
+            kept = sum(path(s).exists() for s in starts) if checkpoint_dir is not None else 0
+            raise interrupts.Interrupted(
+                f"{kept} of {len(starts)} chunks in {checkpoint_dir} (--resume continues it)" if kept else ""
+            )
+
+    with interrupts.deferred() as ctrl_c:
+        for start, skipped in zip(starts, skip):
+            stop = min(start + chunk, n)
+            saved = path(start)
+            if skipped:
+                if saved is not None and saved.exists():
+                    with np.load(saved) as z:
+                        out.append({k: z[k] for k in z.files})
+                else:  # another process holds this chunk's results and writes them
+                    out.append(None)
+                bar.update(stop - start)
+                continue
+            if pieces == 1:
+                res = run(*inputs(start))
+                bar.update(stop - start)
+            else:
+                rigs_c, idx_c = inputs(start)
+                carry, rows, shown = run_begin(rigs_c, idx_c), [], 0
+                for j in range(pieces):
+                    carry, r = run_cont(carry, rigs_c, idx_c, jax.device_put(np.full(chunk, j * length), sharding))
+                    rows.append(r)
+                    jax.block_until_ready(carry.diverged)  # the bar shows finished work, not dispatched work
+                    done = round((j + 1) * (stop - start) / pieces)
+                    bar.update(done - shown)
+                    shown = done
+                    honour_ctrl_c()  # the chunk is dropped: it is recomputed on --resume
+                res = run_finish(carry, rows, rigs_c)
+            res = jax.tree.map(lambda x: x[: stop - start], distributed.gather(res))
+            out.append(res)
+            computed += stop - start
+            if saved is not None:
+                tmp = saved.with_name(saved.stem + ".tmp.npz")
+                np.savez(tmp, **res)
+                os.replace(tmp, saved)
+            honour_ctrl_c()
     bar.close()
     seconds = time.perf_counter() - t0
     merged = None if any(o is None for o in out) else {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}

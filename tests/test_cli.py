@@ -242,3 +242,55 @@ def test_rig_realistic_on_the_command_line(tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "n")]) == 0
     with open(tmp_path / "n" / "samples.csv") as fh:
         assert "line.length" not in next(csv.reader(fh))
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the point of the test
+def test_a_ctrl_c_swallowed_by_a_finalizer_still_exits_130(monkeypatch, capsys):
+    """Where a KeyboardInterrupt lands in a ``__del__``, Python prints "Exception ignored" and the
+    command carries on to its end; the run must not then report success."""
+    import os
+    import signal
+
+    from pamjax import cli
+
+    class Finalized:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)  # the interrupt arrives while a finalizer runs
+
+    def command(args, inv):
+        Finalized()  # dropped at once: its finalizer swallows the KeyboardInterrupt
+        return 0
+
+    monkeypatch.setitem(cli.HANDLERS, "params", command)
+    assert main(["params"]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted as the run finished" in err and "Traceback" not in err
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+
+
+def test_ctrl_c_mid_sweep_exits_130_keeps_its_chunks_and_resume_gives_the_uninterrupted_samples(tmp_path):
+    """SIGINT while a sweep's chunks run: the chunk in hand finishes or is dropped, the command
+    exits 130 naming the chunks it kept, and --resume ends on the samples of a sweep never stopped."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = ["sweep", "--n", "600", "--chunk", "2", "--duration", "0.1", "--controller", "pid", "--reference", "step"]
+    args += ["--worst-starts", "1", "--worst-steps", "1"]
+    cut = tmp_path / "cut"
+    code = "import sys; from pamjax.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", code, *args, "--out", str(cut)], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while not list((cut / ".partial").glob("chunk-*.npz")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=600)[1]
+    assert proc.returncode == 130, err
+    assert "interrupted; kept" in err and "chunks in" in err and "--resume continues it" in err, err
+    assert "Traceback" not in err, err
+    kept = len(list((cut / ".partial").glob("chunk-*.npz")))
+    assert 0 < kept < 300  # interrupted part way
+    assert main([*args, "--out", str(cut), "--resume"]) == 0
+    assert main([*args, "--out", str(tmp_path / "whole")]) == 0
+    assert (cut / "samples.csv").read_text() == (tmp_path / "whole" / "samples.csv").read_text()

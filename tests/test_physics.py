@@ -43,6 +43,45 @@ def test_jacobian_equals_central_difference(rig, theta):
     np.testing.assert_allclose(jac, fd, rtol=1e-8, atol=1e-11)
 
 
+@pytest.mark.parametrize("offset", [0.0, 0.03])  # a platform offset makes every partial of v count
+@pytest.mark.parametrize("theta, theta_dot", [((0.05, -0.03), (0.4, -0.9)), ((-0.3, 0.2), (1.5, 0.7))])
+def test_closed_form_length_rates_equal_nested_autodiff_of_the_lengths(rig, offset, theta, theta_dot):
+    """kinematics.length_rates' J and J̇θ̇ against jvps of l(θ): J by one jvp per axis, J̇θ̇ as
+    the second directional derivative along θ̇ (nested jvp); the NumPy peer's closed form too."""
+    import dataclasses
+
+    from pamjax import numpy_closed_loop
+
+    rig = dataclasses.replace(rig, geometry=dataclasses.replace(rig.geometry, platform_offset=offset))
+    theta, theta_dot = jnp.asarray(theta), jnp.asarray(theta_dot)
+    f = lambda th: kinematics.lengths(th, rig.geometry, rig.muscle)
+    jac_ad = jnp.stack([jax.jvp(f, (theta,), (e,))[1] for e in jnp.eye(2)], axis=-1)
+    jdot_ad = jax.jvp(lambda th: jax.jvp(f, (th,), (theta_dot,))[1], (theta,), (theta_dot,))[1]
+    l, jac, jdot = kinematics.length_rates(theta, theta_dot, rig.geometry, rig.muscle)
+    np.testing.assert_allclose(l, f(theta), rtol=TOL)
+    np.testing.assert_allclose(jac, jac_ad, rtol=TOL, atol=1e-15)
+    np.testing.assert_allclose(jdot, jdot_ad, rtol=TOL, atol=1e-15)
+    np.testing.assert_allclose(kinematics.jacobian(theta, rig.geometry, rig.muscle), jac_ad, rtol=TOL, atol=1e-15)
+    l_np, jac_np, jdot_np = numpy_closed_loop.kinematics2(np.asarray(theta), np.asarray(theta_dot), rig)
+    np.testing.assert_allclose(jac_np, jac_ad, rtol=TOL, atol=1e-15)
+    np.testing.assert_allclose(jdot_np, jdot_ad, rtol=TOL, atol=1e-15)
+
+
+def test_muscle_reference_equals_nested_autodiff_in_time(rig):
+    """l_d, l̇_d, l̈_d of the chain rule through the closed-form kinematics against the nested
+    jvp of t ↦ l(θ_d(t))."""
+    from pamjax.reference import muscle_reference, paper_sine
+
+    ref = paper_sine()
+    for t in (0.3, 4.1, 11.7):
+        t = jnp.asarray(t)
+        l_of_t = lambda s: kinematics.lengths(ref.posture(s), rig.geometry, rig.muscle)
+        first = lambda s: jax.jvp(l_of_t, (s,), (jnp.ones_like(s),))
+        (l, l_dot), (_, l_ddot) = jax.jvp(first, (t,), (jnp.ones_like(t),))
+        for got, want in zip(muscle_reference(ref, t, rig), (l, l_dot, l_ddot)):
+            np.testing.assert_allclose(got, want, rtol=TOL, atol=1e-15)
+
+
 def test_six_bar_at_zero_contraction_gives_datasheet_6000n(rig):
     f = muscle.static_force(jnp.array(0.0), 6e5, rig.muscle)
     assert abs(float(f) - 6000.0) / 6000.0 < 0.02

@@ -375,7 +375,7 @@ def fit_volume(
     from its measured first pressure for ``heldout_rms_kpa``.
     """
     from pamjax.params import get_path, set_path
-    from pamjax.plant import SimConfig
+    from pamjax.plant import SimConfig, control_period_problem
 
     for name in free:
         if name not in VOLUME_FREE:
@@ -384,8 +384,8 @@ def fit_volume(
     period = float(np.median(dt))
     if np.max(np.abs(dt - period)) > 1e-6 * period + 1e-9:
         raise FitError("the log's sampling is not uniform; volume fitting needs one sample per control period")
-    if not 1e-3 - 1e-12 <= period <= 10e-3 + 1e-12:
-        raise FitError(f"time step {period:g} s is not a control period in [0.001, 0.01] s (one sample per control period)")
+    if problem := control_period_problem(period, "the log"):
+        raise FitError(problem)
     config = SimConfig(control_period=period, valve_mode=valve_mode)
     l, p, u = _windows(log, segment)
     idx = np.arange(l.shape[0])

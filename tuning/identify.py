@@ -41,7 +41,7 @@ import numpy as np
 from pamjax import plant, unmodelled
 from pamjax.errors import InputError
 from pamjax.params import field_specs, get_path, set_path
-from pamjax.plant import PlantState, SimConfig
+from pamjax.plant import PlantState, SimConfig, control_period_problem
 
 RIG_DEFAULT_FREE = (
     "muscle.alpha0",
@@ -443,8 +443,8 @@ def check_request(log: RigLog, window_s: float, validate: RigLog | None = None) 
         )
     if window_s > duration + 1e-12:
         raise IdentifyError(f"--window {window_s:g}: longer than the log ({duration:g} s)")
-    if not 1e-3 - 1e-12 <= period <= 10e-3 + 1e-12:
-        raise IdentifyError(f"{log.source}: time step {period:g} s is not a control period in [0.001, 0.01] s")
+    if problem := control_period_problem(period, log.source):
+        raise IdentifyError(problem)
     if validate is not None:
         if abs(validate.period - period) > 1e-9 * period:
             raise IdentifyError(

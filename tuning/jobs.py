@@ -22,6 +22,7 @@ from pamjax import inputs
 from pamjax.errors import UsageError
 from pamjax.logs import read_force_log, read_timeseries_log
 from pamjax.outdir import write_json
+from pamjax.plant import control_period_problem
 
 from . import fit as fitting
 from . import identify as ident
@@ -158,8 +159,8 @@ def volume_fit(
         raise UsageError(f"--segment {segment}: must be at least 2 control periods")
     data = read_timeseries_log(log, columns)
     period = float(np.median(np.diff(data["t"]))) if len(data["t"]) > 1 else float("nan")
-    if not 1e-3 - 1e-12 <= period <= 10e-3 + 1e-12:
-        raise UsageError(f"{log}: time step {period:g} s is not a control period in [0.001, 0.01] s (one sample per period)")
+    if problem := control_period_problem(period, str(log)):
+        raise UsageError(problem)
     result = fitting.fit_volume(data, base, free=names, segment=segment, valve_mode=valve_mode, progress=progress)
     start = {k: float(v) for k, v in (rig_overrides or {}).items()}
     comment = f"volume fit of {log}\nRMS {result['rms_kpa']:.3f} kPa, held-out RMS {result['heldout_rms_kpa']:.3f} kPa, n = {result['n']}"

@@ -214,13 +214,22 @@ class POARC:
         v_ds = -(gains.k2 + robust_gain(h2, gains.eps2)) * z2 / terms.n_a
         return v_da + v_ds, (z2, phi2, omega, terms)
 
+    def virtual_linearized(self, gains, model, chi, reference, primals):
+        """(v_d, its linearization at ``primals``, aux), primals = (θ, θ̇, ζθ02, ζθ1, ζθ2, β̂2, t).
+
+        One evaluation of v_d serves both the adaptation (which needs z2 and φ2 before the
+        tangent β̂̇2 is known) and the rate v̇_dc, rather than v_d once plain and once in a jvp.
+        """
+        vd = lambda *args: self._virtual(gains, model, chi, reference, *args)
+        return jax.linearize(vd, *primals, has_aux=True)
+
     def virtual_and_rate(self, gains, model, chi, reference, primals, tangents):
         """(v_d, v̇_dc, aux): v̇_dc is the jvp of v_d along the calculable directions, Eq. (28).
 
         primals = (θ, θ̇, ζθ02, ζθ1, ζθ2, β̂2, t); tangents = (θ̂̇, θ̂̈, ζ̇θ02, ζ̇θ1, ζ̇θ2, β̂̇2, 1).
         """
-        vd = lambda *args: self._virtual(gains, model, chi, reference, *args)
-        return jax.jvp(vd, tuple(primals), tuple(tangents), has_aux=True)
+        v_d, rate, aux = self.virtual_linearized(gains, model, chi, reference, primals)
+        return v_d, rate(*tangents), aux
 
     # -- interface ---------------------------------------------------------------------------
 
@@ -266,11 +275,10 @@ class POARC:
         t = measurement.t
         primals = (theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
         # parameter adaptation: σ2 = φ2 z2 (needs z2 and φ2 first), projected Euler step
-        _, (z2, phi2, _, terms) = self._virtual(gains, model, chi, reference, *primals)
+        v_d, rate, (z2, phi2, _, terms) = self.virtual_linearized(gains, model, chi, reference, primals)
         beta2 = project(state.beta2, gains.gamma2 * phi2 * z2[:, None], gains.beta2_min, gains.beta2_max, dt, self.smooth)
         dbeta2 = (beta2 - state.beta2) / dt
-        tangents = (theta_dot, theta_ddot, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
-        v_d, vdot_dc, _ = self.virtual_and_rate(gains, model, chi, reference, primals, tangents)
+        vdot_dc = rate(theta_dot, theta_ddot, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
 
         z3 = zeta01 - v_d
         h3 = h3_bound(gains)

@@ -48,12 +48,8 @@ def flow_gain(model: Rig, p_ref) -> jax.Array:
 
 def siso_terms(model: Rig, theta, theta_dot, chi) -> SisoTerms:
     g, m, body, gas = model.geometry, model.muscle, model.body, model.gas
-    lengths = lambda th: kinematics.lengths(th, g, m)
-    l = lengths(theta)
-    jac = kinematics.jacobian(theta, g, m)
+    l, jac, jdot_qdot = kinematics.length_rates(theta, theta_dot, g, m)  # J̇θ̇ = d/dt (J θ̇) at θ̈ = 0
     x2 = matvec(jac, theta_dot)
-    # J̇θ̇ = d/dt (J θ̇) at θ̈ = 0: the second directional derivative of l(θ) along θ̇
-    _, jdot_qdot = jax.jvp(lambda th: jax.jvp(lengths, (th,), (theta_dot,))[1], (theta,), (theta_dot,))
     m_inv = inverse2(dynamics.mass_matrix(theta, body))
     h_a = matmul(matmul(jac, m_inv), jac.T)
     gains = muscle_model.force_gains(m)  # each muscle's own static force (1 + g_i)(A p + F_r)
