@@ -203,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="score on a fixed selection batch every N steps and keep the best iterate (0: keep the last; default 5, "
         "CMA-ES: off)",
     )
-    t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (CMA-ES: DIR/checkpoint.pkl)")
+    t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (CMA-ES: DIR/checkpoint-cmaes.npz)")
     t.add_argument("--check-grad", action="store_true", help="compare the gradient with finite differences first")
     t.add_argument(
         "--no-paper-check", action="store_true", help="skip the before/after check on the paper's two 30 s trajectories"

@@ -86,6 +86,12 @@ def _make_inputs(root):
         opt_2=np.zeros(1),
     )
     (tm / RUN_STATE_RECORD).write_text('["checkpoint.npz"]\n')
+    cp = root / "cmaes_pickle"  # a pickle where the CMA-ES checkpoint belongs: never unpickled
+    cp.mkdir()
+    import pickle
+
+    (cp / "checkpoint-cmaes.npz").write_bytes(pickle.dumps({"es": object(), "gen": 1}))
+    (cp / RUN_STATE_RECORD).write_text('["checkpoint-cmaes.npz"]\n')
     ts = root / "tune_seed"
     ts.mkdir()
     (ts / RUN_STATE_RECORD).write_text('["checkpoint.npz"]\n')
@@ -194,6 +200,11 @@ CASES = [
     ("tune-resume-nothing", T + ["--resume"], "no checkpoint"),
     ("tune-resume-corrupt", T + ["--resume", "--out", "{root}/tune_corrupt"], "checkpoint.npz is unreadable"),
     ("tune-resume-missing-array", T + ["--resume", "--out", "{root}/tune_missing"], "checkpoint.npz is unreadable (KeyError)"),
+    (
+        "tune-cmaes-resume-pickle",
+        T + ["--method", "cmaes", "--resume", "--out", "{root}/cmaes_pickle"],
+        "checkpoint-cmaes.npz is unreadable",
+    ),
     ("tune-resume-other-settings", T + ["--resume", "--out", "{root}/tune_seed"], "was made with other settings"),
     ("tune-force-bad-steps", T + ["--steps", "0", "--force", "--out", "{root}/own"], "--steps 0"),
     ("tune-gain", T + ["--set", "gains.k=-100"], "gains.k = '-100'"),

@@ -291,6 +291,9 @@ def test_ctrl_c_mid_sweep_exits_130_keeps_its_chunks_and_resume_gives_the_uninte
     assert "Traceback" not in err, err
     kept = len(list((cut / ".partial").glob("chunk-*.npz")))
     assert 0 < kept < 300  # interrupted part way
-    assert main([*args, "--out", str(cut), "--resume"]) == 0
-    assert main([*args, "--out", str(tmp_path / "whole")]) == 0
+    # in processes like the one interrupted: its device count is part of the sweep's signature,
+    # and the last bits of a sharded rollout's numbers depend on it
+    for extra, out in ((["--resume"], cut), ([], tmp_path / "whole")):
+        done = subprocess.run([sys.executable, "-c", code, *args, *extra, "--out", str(out)], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
     assert (cut / "samples.csv").read_text() == (tmp_path / "whole" / "samples.csv").read_text()

@@ -30,7 +30,7 @@ def test_cmaes_lowers_the_cost_and_resumes_to_the_same_gains(tmp_path):
     setup = _setup(duration=0.2)
     key = jax.random.PRNGKey(4)
     full = CM.tune_cmaes(setup, key=key, steps=6, popsize=4, progress=False)
-    ckpt = tmp_path / "checkpoint.pkl"
+    ckpt = tmp_path / "checkpoint-cmaes.npz"
     CM.tune_cmaes(setup, key=key, steps=3, popsize=4, checkpoint=ckpt, checkpoint_every=3, progress=False)
     resumed = CM.tune_cmaes(setup, key=key, steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
     np.testing.assert_array_equal(full["log_gains"], resumed["log_gains"])
@@ -45,6 +45,14 @@ def test_cmaes_lowers_the_cost_and_resumes_to_the_same_gains(tmp_path):
     assert float(cost(full["log_gains"], rigs, keys)) < 0.9 * float(cost(x0, rigs, keys))
     with pytest.raises(ValueError, match="another --seed"):
         CM.tune_cmaes(setup, key=jax.random.PRNGKey(5), steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
+    # the checkpoint is numbers only; one whose told values were altered does not replay to its
+    # own mean, and is refused rather than continued from a strategy it does not describe
+    with np.load(ckpt, allow_pickle=False) as z:
+        state = {k: z[k] for k in z.files}
+    assert state["told"].shape == (6, 4)  # the resumed run's, written at its end
+    np.savez(ckpt, **{**state, "told": state["told"][:, ::-1].copy()})
+    with pytest.raises(ValueError, match="does not reproduce its strategy"):
+        CM.tune_cmaes(setup, key=key, steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
 
 
 def test_budget_counts_optimisation_time_only():
@@ -90,7 +98,7 @@ def test_tune_command_with_cmaes(tmp_path, capsys):
     rep = json.loads((out / "report.json").read_text())
     assert rep["method"] == "cmaes" and rep["n_rollouts"] == 2 * 4 * 2 and rep["steps_done"] == 2
     assert rep["selected"] == "final (CMA-ES mean)" and np.isfinite(rep["after"]["cost"])
-    assert (out / "checkpoint.pkl").exists() and not (out / "checkpoint.npz").exists()
+    assert (out / "checkpoint-cmaes.npz").exists() and not (out / "checkpoint.npz").exists()
     assert rep["run"]["settings"]["method"] == "cmaes"
 
 
@@ -98,7 +106,7 @@ def test_auto_method_takes_cmaes_for_a_time_budget_unless_a_gradient_option_is_g
     from pamjax.tuning.session import TuneOptions
 
     assert TuneOptions(budget_s=60).method == "cmaes"
-    assert TuneOptions(budget_s=60).checkpoint_name == "checkpoint.pkl"
+    assert TuneOptions(budget_s=60).checkpoint_name == "checkpoint-cmaes.npz"
     assert TuneOptions().method == "gradient" and TuneOptions(steps=5).method == "gradient"
     gradient_options = (dict(check_grad=True), dict(select_every=3), dict(window=1.0), dict(lr=0.1), dict(mode="forward"))
     for gradient_only in gradient_options + (dict(schedule="constant"),):

@@ -10,8 +10,15 @@ sharded over the devices when the population divides their number.
 
 The returned gains are the distribution mean (``xfavorite``), CMA-ES's estimate of the optimum
 for a noisy objective (each generation sees other rigs, so the best single evaluation is a lucky
-draw as often as a good candidate). Checkpoints pickle the whole strategy atomically; resuming
-continues the same deterministic sequence.
+draw as often as a good candidate).
+
+Checkpoints hold numbers only (an ``.npz`` read with ``allow_pickle=False``): the objective
+values told to the strategy in each generation, beside the strategy's mean and step size. CMA-ES
+is deterministic given its seed and those values, so ``--resume`` rebuilds the strategy by
+replaying them (ask, tell the saved values; microseconds a generation) and checks that the
+replay lands on the saved mean and step size before it goes on. No object is unpickled from the
+output folder: a pickled ``cma`` strategy can only be restored by calling constructors and
+functions it names, and cma's options are strings that it evaluates.
 """
 
 from __future__ import annotations
@@ -19,7 +26,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import pickle
 import time
 from pathlib import Path
 
@@ -86,17 +92,27 @@ def tune_cmaes(
     check_tunable(setup.base_gains, setup.names)
     x0 = np.log(flat_gains(setup.base_gains, setup.names))
     lo, hi = x0 - math.log(box), x0 + math.log(box)
+    opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize, "seed": seed + 1, "verbose": -9}
+    # the strategy's own generator (the one its seed would put into NumPy's global one): nothing
+    # else drawing from NumPy's global generator can change its samples, so a replay reproduces them
+    opts["randn"] = np.random.RandomState(seed + 1).randn
+    es, gen, history, told = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts), 0, [], []
     if resume:
         if checkpoint is None or not checkpoint.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
-        with open(checkpoint, "rb") as fh:
-            state = pickle.load(fh)
+        state = _load_checkpoint(checkpoint)
         if not np.array_equal(state["key"], np.asarray(key)):
             raise CheckpointError("--resume: the checkpoint was made with another --seed")
-        es, gen, history = state["es"], state["gen"], state["history"]
-    else:
-        opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize, "seed": seed + 1, "verbose": -9}
-        es, gen, history = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts), 0, []
+        if state["told"].shape[1:] != (popsize,):
+            raise CheckpointError(f"--resume: checkpoint {checkpoint} holds another population size")
+        for fs in state["told"]:  # replay: the same samples, told the same values
+            es.tell(es.ask(), fs.tolist())
+        gen, history, told = len(state["told"]), [list(map(float, h)) for h in state["history"]], list(state["told"])
+        if not (np.array_equal(es.mean, state["mean"]) and es.sigma == float(state["sigma"])):
+            raise CheckpointError(
+                f"--resume: replaying checkpoint {checkpoint} does not reproduce its strategy "
+                "(another cma version or settings); start again without --resume"
+            )
     config = EXACT if exact else setup.grad_config
     pop, compile_s = compiled_population_cost(
         setup, config, _shard_population(np.tile(x0, (popsize, 1))), *minibatch(setup, key, gen)
@@ -106,19 +122,17 @@ def tune_cmaes(
     )
 
     def save():
-        tmp = checkpoint.with_name(checkpoint.name + ".tmp")
+        tmp = checkpoint.with_name(checkpoint.name + ".tmp.npz")
         record_run_state(checkpoint.parent, checkpoint.name, tmp.name)  # pamjax's own (outdir)
-        with open(tmp, "wb") as fh:
-            pickle.dump(
-                {
-                    "es": es,
-                    "gen": gen,
-                    "history": history,
-                    "key": np.asarray(key),
-                    "settings": json.dumps(settings or {}, sort_keys=True),
-                },
-                fh,
-            )
+        np.savez(
+            tmp,
+            told=np.asarray(told, float).reshape(-1, popsize),
+            history=np.asarray(history, float).reshape(len(history), -1 if history else 0),
+            mean=np.asarray(es.mean, float),
+            sigma=np.asarray(es.sigma, float),
+            key=np.asarray(key),
+            settings=np.asarray(json.dumps(settings or {}, sort_keys=True)),
+        )
         os.replace(tmp, checkpoint)  # atomic
 
     times, t0 = [], time.perf_counter()
@@ -128,7 +142,9 @@ def tune_cmaes(
             xs = np.asarray(es.ask())
             fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)
             # a diverged candidate (NaN/inf) ranks last instead of poisoning the update
-            es.tell(list(xs), np.where(np.isfinite(fs), fs, np.finfo(float).max).tolist())
+            ranked = np.where(np.isfinite(fs), fs, np.finfo(float).max)
+            es.tell(list(xs), ranked.tolist())
+            told.append(ranked)
             history.append(
                 [
                     gen,
@@ -162,12 +178,31 @@ def tune_cmaes(
     }
 
 
-def checkpoint_settings(path: Path) -> dict:
-    """The settings a CMA-ES checkpoint was made with; ValueError naming the file if unreadable."""
+CHECKPOINT_ARRAYS = ("told", "history", "mean", "sigma", "key", "settings")
+
+
+def _load_checkpoint(path: Path) -> dict:
+    """The arrays of a CMA-ES checkpoint (numbers and one JSON text; nothing is unpickled);
+    CheckpointError naming the file if it cannot be read or lacks one of them."""
+    import zipfile
+
     try:
-        with open(path, "rb") as fh:
-            return json.loads(pickle.load(fh)["settings"])
-    except (OSError, EOFError, KeyError, ValueError, pickle.UnpicklingError) as e:
+        with np.load(path, allow_pickle=False) as z:
+            state = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise CheckpointError(
             f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume"
         ) from None
+    missing = [k for k in CHECKPOINT_ARRAYS if k not in state]
+    if missing or state["told"].ndim != 2:
+        what = f"lacks {', '.join(missing)}" if missing else "holds no generations"
+        raise CheckpointError(f"--resume: checkpoint {path} {what}; start again without --resume")
+    return state
+
+
+def checkpoint_settings(path: Path) -> dict:
+    """The settings a CMA-ES checkpoint was made with; CheckpointError naming the file if unreadable."""
+    try:
+        return json.loads(str(_load_checkpoint(path)["settings"]))
+    except json.JSONDecodeError:
+        raise CheckpointError(f"--resume: checkpoint {path} is unreadable (settings); start again without --resume") from None

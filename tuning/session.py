@@ -163,7 +163,7 @@ class TuneOptions:
 
     @property
     def checkpoint_name(self) -> str:
-        return "checkpoint.pkl" if self.method == "cmaes" else "checkpoint.npz"  # CMA-ES pickles its strategy
+        return "checkpoint-cmaes.npz" if self.method == "cmaes" else "checkpoint.npz"  # not each other's
 
     @property
     def names(self) -> tuple:
