@@ -52,11 +52,11 @@ def run_method(method: str, setup, seed: int, budget_s: float, lr: float, popsiz
         )
         per_step = popsize * setup.batch
     return {
-        "times": list(res["times"]),
-        "xs": [list(h[3:-1]) for h in res["history"]],
-        "compile_s": res["compile_s"],
+        "times": list(res.times),
+        "xs": res.history.log_gains.tolist(),
+        "compile_s": res.compile_s,
         "rollouts_per_step": per_step,
-        "steps": res["steps_done"],
+        "steps": res.steps_done,
     }
 
 

@@ -44,7 +44,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 import pamjax as pj  # noqa: E402
-from pamjax import inputs  # noqa: E402
+from pamjax import inputs, logs  # noqa: E402
+from pamjax import sweep as sweep_mod  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
 from pamjax.cli import main as pamjax_main  # noqa: E402
 from pamjax.metrics import metrics as compute_metrics  # noqa: E402
@@ -72,7 +73,7 @@ def _pamjax(argv: list[str]) -> None:
 def record_log(out: Path, seed: int, duration: float) -> Path:
     path = out / "log.csv"
     log = ident.synthetic_rig_log(pj.realistic_rig(), duration=duration, key=jax.random.PRNGKey(seed))
-    ident.write_rig_log(
+    logs.write_rig_log(
         path, log, f"identification run on pamjax.realistic_rig(): POARC + PRBS dither, {duration:g} s, seed {seed}"
     )
     return path
@@ -90,7 +91,7 @@ def scorer(*, n: int, duration: float, key):
     uset = unc.load_set("default").free_on(base)[0]
     rigs, _ = unc.sample(uset, key, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
-    rigs, keys = unc.shard_batch((rigs, keys))
+    rigs, keys = sweep_mod.shard_batch((rigs, keys))
     config = SimConfig(valve_mode="pwm", unmodelled=True)
     objective = T.Objective()  # the tuner's default objective, the one both tunes minimised
 

@@ -57,13 +57,12 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
     rep = S.run(problem, checkpoint=None, progress=False, write_checkpoint=False)
     wall = time.perf_counter() - t0
     r = rep.report
-    # the iterate held at each fraction of the budget (history rows: step, cost, |g|, log-gains..., score)
-    hist = np.asarray(rep.history, float)
+    # the iterate held at each fraction of the budget
+    held = rep.history.log_gains
     times = np.asarray(r["step_times_s"], float)
     setup, key = problem.setup, jax.random.PRNGKey(seed)
     val_key = jax.random.fold_in(key, 999_983)
     points = []
-    n = T.flat_gains(problem.gains, problem.names).size
     for frac in FRACTIONS:
         if frac == 1.0:
             points.append({"t_s": r["optimisation_s"], "cost": r["after"]["cost"]})
@@ -71,8 +70,8 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
         if not times.size:
             break
         i = int(np.searchsorted(times, frac * w["budget_s"]))
-        i = min(i, hist.shape[0] - 1)
-        x = jnp.asarray(hist[i, 3 : 3 + n])
+        i = min(i, held.shape[0] - 1)
+        x = jnp.asarray(held[i])
         gains = T.unflatten(setup.base_gains, setup.names, jnp.exp(x))
         v = T.validate(setup, gains, key=val_key, n=opts.validate, config=problem.exact)
         points.append({"t_s": float(times[i]), "cost": v["cost_mean"]})

@@ -361,7 +361,7 @@ def flops_per_step(batch: int = 1024) -> dict:
     XLA counts a while loop's body once, so the period is costed piecewise: the controller step,
     the merged-grid segments, and one plant step (Lawson-RK4) times the number of steps in a period.
     """
-    from pamjax import plant
+    from pamjax import integrators, plant, valve_schedule
     from pamjax.controllers.common import Measurement
 
     config = SimConfig()
@@ -379,11 +379,11 @@ def flops_per_step(batch: int = 1024) -> dict:
         return float(analysis.get("flops", 0.0)) / batch
 
     c = cost(jax.vmap(lambda s, m: ctrl.step(gains, model, s, m, ref)[0]), state, meas)
-    seg = cost(jax.vmap(lambda r, uu: plant.segments(uu, r, config)), rigs, u)
-    lengths, oi, oo = jax.vmap(lambda r, uu: plant.segments(uu, r, config))(rigs, u)
+    seg = cost(jax.vmap(lambda r, uu: valve_schedule.segments(uu, r, config)), rigs, u)
+    lengths, oi, oo = jax.vmap(lambda r, uu: valve_schedule.segments(uu, r, config))(rigs, u)
     step = cost(
         jax.vmap(
-            lambda r, x, h, a, b: plant.lawson_rk4_step(
+            lambda r, x, h, a, b: integrators.lawson_rk4_step(
                 lambda s: plant._derivative(r, s, a, b, True, True), lambda s: plant.derivative(r, s, a, b), x, h
             )
         ),

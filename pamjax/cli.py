@@ -150,6 +150,8 @@ def cmd_sweep(args, inv: Invocation):
     missing = lambda out, _: f"--resume: no interrupted sweep in {out} ({out / '.partial'}/signature.json missing)"  # noqa: E731
     out = D.start_together(cluster, lambda: _out(args, ".partial/signature.json", missing)) or Path(args.out or ".")
     jax = _jax()
+    from . import statistics
+    from . import sweep as sweep_mod
     from . import uncertainty as unc
     from .plant import SimConfig
     from .simulate import n_periods
@@ -158,7 +160,7 @@ def cmd_sweep(args, inv: Invocation):
     for name in ("n", "chunk", "worst_starts", "worst_steps"):
         I.at_least("--" + name.replace("_", "-"), getattr(args, name), 1)
     I.check_duration(args.duration)
-    uset, specs = unc.load_set(args.uncertainty), [unc.parse_spec(s) for s in args.spec or []]
+    uset, specs = unc.load_set(args.uncertainty), [statistics.parse_spec(s) for s in args.spec or []]
     over = inv.overrides
     base = I.rig(args.rig, over.rig)
     uset = uset.free_on(base)[0]
@@ -167,10 +169,11 @@ def cmd_sweep(args, inv: Invocation):
     config = I.sim_config(SimConfig(valve_mode=args.valve_mode), over.sim)
     steps = n_periods(args.duration, config)
     ctrl, gains = I.controller_and_gains(args.controller, steps, config.control_period, None, over.gains)
+    reference = I.reference(args.reference)  # read before the checkpoint folder exists
     I.check_memory(steps, min(args.chunk, args.n))
     I.check_memory(1, args.n, I.SAMPLE_BYTES, "the samples' parameters and metrics", "lower --n")
     keys = ("n", "chunk", "seed", "duration", "controller", "reference")
-    signature = unc.checkpoint_signature(
+    signature = sweep_mod.checkpoint_signature(
         **{k: getattr(args, k) for k in keys},
         valve_mode=config.valve_mode,
         uncertainty=repr(uset),
@@ -179,14 +182,14 @@ def cmd_sweep(args, inv: Invocation):
         devices=len(jax.devices()),
     )
     partial = out / ".partial"
-    D.start_together(cluster, lambda: unc.prepare_checkpoint(partial, signature, args.resume, out))
+    D.start_together(cluster, lambda: sweep_mod.prepare_checkpoint(partial, signature, args.resume, out))
     _say(
         f"sweep: {args.n} rigs × {args.duration:g} s, {args.controller}, {config.valve_mode} valves, "
         f"{len(uset.params)} uncertain parameters, {len(jax.devices())} device(s)"
     )
     writer = D.writes(cluster)
     result = sweep_study(
-        ctrl, gains, uset, I.reference(args.reference), n=args.n, key=jax.random.PRNGKey(args.seed), duration=args.duration,
+        ctrl, gains, uset, reference, n=args.n, key=jax.random.PRNGKey(args.seed), duration=args.duration,
         config=config, chunk=args.chunk, base=base, specs=specs, sensitivity=args.sensitivity, worst_case=args.worst_case,
         worst_starts=args.worst_starts, worst_steps=args.worst_steps, checkpoint_dir=partial if writer else None,
         progress=_progress(args) and writer, writer=writer, model=cm.model,

@@ -1,7 +1,7 @@
 """Several processes, one job: ``jax.distributed`` for sweeps and tuning validation.
 
 Every process runs the same command. After :func:`initialize`, ``jax.devices()`` lists the
-devices of all processes, so the sweep's mesh (``pamjax.uncertainty.sweep``) and the tuner's
+devices of all processes, so the sweep's mesh (``pamjax.sweep.sweep``) and the tuner's
 validation batch are sharded over all of them; results are gathered to every process
 (:func:`gather`) and only process 0 writes (:func:`is_writer`).
 

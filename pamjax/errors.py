@@ -16,3 +16,7 @@ class InputError(ValueError):
 
 class UsageError(InputError):
     """A command-line option or setting that is not one of the specific kinds below."""
+
+
+class CheckpointError(InputError):
+    """A saved chunk or checkpoint cannot be read (corrupt, truncated, or another run's)."""

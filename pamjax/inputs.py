@@ -18,6 +18,7 @@ import math
 import os
 from pathlib import Path
 
+from .controllers import FEEDBACK
 from .errors import InputError, UsageError
 
 
@@ -333,7 +334,7 @@ def default_open_loop_commands(steps: int, period: float):
     return 0.6 * np.sign(np.sin(2 * np.pi * rates[None, :] * t[:, None] + np.array([0.0, 1.0, 2.0])))
 
 
-FEEDBACK_CONTROLLERS = ("poarc", "arc", "smc", "pid")  # every controller with gains (open-loop plays commands)
+FEEDBACK_CONTROLLERS = tuple(FEEDBACK)  # every controller with gains (open-loop plays commands)
 PER_MUSCLE_CONTROLLERS = ("poarc", "arc")  # their equations are three SISO loops, elementwise in the gains
 
 
@@ -379,13 +380,7 @@ def controller_and_gains(name: str, steps: int, period: float, commands_file: st
             cmds = default_open_loop_commands(steps, period)
         ctrl, gains = c.OpenLoop(), c.OpenLoopGains(jnp.asarray(cmds, float))
     else:
-        table = {
-            "poarc": (c.POARC(), c.default_poarc_gains),
-            "arc": (c.ARC(), c.default_arc_gains),
-            "smc": (c.SMC(), c.default_smc_gains),
-            "pid": (c.PID(), c.default_pid_gains),
-        }
-        ctrl, make = table[name]
+        ctrl, make = c.FEEDBACK[name]
         gains = make()
     return ctrl, apply_gain_overrides(gains, overrides or {})
 

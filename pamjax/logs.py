@@ -7,6 +7,7 @@ Columns: ``t_s``; per muscle i = 1..3 ``l{i}_m``, ``p{i}_kpa``, ``u{i}``; ``thet
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 
@@ -91,9 +92,12 @@ def _read_table(path, columns: list[str] | None) -> tuple[dict[str, np.ndarray],
     if path.endswith(".npz"):
         try:
             with np.load(path, allow_pickle=False) as z:
-                data = {k: np.asarray(z[k], float).reshape(-1) for k in z.files}
+                data = {k: np.asarray(z[k], float) for k in z.files}
         except (OSError, ValueError, TypeError, EOFError, KeyError, zipfile.BadZipFile) as e:
             raise LogError(f"{path}: cannot read NPZ ({type(e).__name__}: {e})") from None
+        for k, v in data.items():  # a column each: a table flattened row by row would interleave them
+            if v.ndim != 1:
+                raise LogError(f"{path}: array {k} has shape {v.shape}; each array of a log is one column (1-D)")
         sizes = {v.size for v in data.values()}
         if len(sizes) > 1:
             raise LogError(f"{path}: arrays have different lengths {sorted(sizes)}")
@@ -215,3 +219,73 @@ def read_timeseries_log(path, columns: str | None = None):
         "p": np.column_stack(p),
         "u": np.column_stack([data[f"u{i}"] for i in (1, 2, 3)]),
     }
+
+
+# ---- rig logs (posture, commands, pressures) ---------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RigLog:
+    """A rig log on a uniform grid: t (T,) s, theta (T, 2) rad, u (T, 3), p (T, 3) Pa or None."""
+
+    t: np.ndarray
+    theta: np.ndarray
+    u: np.ndarray
+    p: np.ndarray | None
+    source: str = "log"
+
+    @property
+    def period(self) -> float:
+        return float(self.t[1] - self.t[0])
+
+
+def read_rig_log(path, columns: str | None = None) -> RigLog:
+    """Read the rig-log CSV (``pamjax simulate``'s trace format; pressures optional)."""
+    data, lines = _read_table(path, parse_columns(columns) if columns else None)
+    need = ["t_s", "theta_x_deg", "theta_y_deg", "u1", "u2", "u3"]
+    missing = [c for c in need if c not in data]
+    if missing:
+        raise LogError(f"{path}: missing column(s) {', '.join(missing)} (posture and valve commands are required)")
+    t = data["t_s"]
+    if t.size < 2:
+        raise LogError(f"{path}: needs at least two samples")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.nonzero(dt <= 0)[0][0]) + 1
+        raise LogError(f"{path}: line {lines['t_s'][i]}: time t_s = {t[i]:g} does not increase (after {t[i - 1]:g})")
+    period = float(np.median(dt))
+    if np.max(np.abs(dt - period)) > 1e-6 * period + 1e-9:
+        i = int(np.argmax(np.abs(dt - period))) + 1
+        raise LogError(
+            f"{path}: line {lines['t_s'][i]}: non-uniform time step ({dt[i - 1]:g} s, the log's is {period:g} s); "
+            "fit rig needs one sample per control period"
+        )
+    u = np.column_stack([data[f"u{i}"] for i in (1, 2, 3)])
+    if np.any(np.abs(u) > 1):
+        raise LogError(f"{path}: commands u1..u3 must lie in [-1, 1]")
+    theta = np.deg2rad(np.column_stack([data["theta_x_deg"], data["theta_y_deg"]]))
+    have_p = [any(c.startswith(f"p{i}_") for c in data) for i in (1, 2, 3)]
+    if any(have_p) and not all(have_p):
+        raise LogError(f"{path}: pressure columns for some muscles only; give all three or none")
+    p = None
+    if all(have_p):
+        p = np.column_stack([_pressure_column(path, data, prefix=f"p{i}")[1] for i in (1, 2, 3)])
+    return RigLog(t=t, theta=theta, u=u, p=p, source=str(path))
+
+
+def write_rig_log(path, log: RigLog, comment: str = "") -> None:
+    """Write a :class:`RigLog` as the rig-log CSV (``t_s``, ``p{i}_kpa`` if logged, ``u{i}``, posture)."""
+    cols = (
+        ["t_s"]
+        + ([f"p{i}_kpa" for i in (1, 2, 3)] if log.p is not None else [])
+        + ["u1", "u2", "u3", "theta_x_deg", "theta_y_deg"]
+    )
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        for line in comment.splitlines():
+            fh.write(f"# {line}\n")
+        w = csv.writer(fh)
+        w.writerow(cols)
+        deg = np.rad2deg(log.theta)
+        for k in range(log.t.size):
+            row = [log.t[k]] + (list(log.p[k] / 1e3) if log.p is not None else []) + list(log.u[k]) + list(deg[k])
+            w.writerow([repr(float(v)) for v in row])

@@ -289,7 +289,7 @@ def _deriv(P, x, oi, oo, dx, l, jac, ldot):
 
 @_jit
 def _stiff_part(P, x, jac, ldot, h, a):
-    """The friction's velocity Jacobian beyond h|λ| = margin (pamjax.plant.stiff_part), into a (2, 2)."""
+    """The friction's velocity Jacobian beyond h|λ| = margin (pamjax.integrators.stiff_part), into a (2, 2)."""
     cy, sy = math.cos(x[1]), math.sin(x[1])
     d00 = d01 = d11 = 0.0
     for i in range(3):
@@ -309,7 +309,7 @@ def _stiff_part(P, x, jac, ldot, h, a):
 
 @_jit
 def _expm2(m00, m01, m10, m11, e):
-    """exp of a 2×2 matrix with real eigenvalues (Cayley–Hamilton, as pamjax.plant.expm2_real)."""
+    """exp of a 2×2 matrix with real eigenvalues (Cayley–Hamilton, as pamjax.integrators.expm2_real)."""
     s = 0.5 * (m00 + m11)
     z = max((0.5 * (m00 - m11)) ** 2 + m01 * m10, 0.0)
     es = math.exp(s)
@@ -342,7 +342,7 @@ def _n(P, a, y, oi, oo, k, l, jac, ldot):
 
 @_jit
 def _lawson_step(P, x, h, oi, oo, w):
-    """One Lawson–RK4 step of length h in place (pamjax.plant.lawson_rk4_step); w: workspace."""
+    """One Lawson–RK4 step of length h in place (pamjax.integrators.lawson_rk4_step); w: workspace."""
     k1, k2, k3, k4, y, ex, e2x, t1, t2 = w.k1, w.k2, w.k3, w.k4, w.y, w.ex, w.e2x, w.t1, w.t2
     l, jac, ldot, a, e = w.l, w.jac, w.ldot, w.a, w.e
     _deriv(P, x, oi, oo, k1, l, jac, ldot)
@@ -372,7 +372,7 @@ def _lawson_step(P, x, h, oi, oo, w):
 
 @_jit
 def _step_period(P, x, u, period, substeps, w):
-    """One control period under held u (3,) on the merged grid (pamjax.plant.segments), in place."""
+    """One control period under held u (3,) on the merged grid (pamjax.valve_schedule.segments), in place."""
     t_on = min(max(P[TON], 0.0), period)
     nb = substeps + 5
     bounds = w.bounds

@@ -302,7 +302,7 @@ RK4_STIFFNESS_MARGIN = 2.5  # as pamjax.plant
 
 
 def _stiff_part(rig, theta, jac, l_dot, p, h):
-    """As :func:`pamjax.plant.stiff_part` of :func:`pamjax.plant.friction_damping`, batched."""
+    """As :func:`pamjax.integrators.stiff_part` of :func:`pamjax.plant.friction_damping`, batched."""
     m, bo = rig.muscle, rig.body
     coulomb = npr._col(m.friction_coulomb) + npr._col(m.friction_coulomb_per_pa) * np.maximum(p, 0.0)
     th = np.tanh(l_dot / npr._col(m.friction_vs))
@@ -320,7 +320,7 @@ def _stiff_part(rig, theta, jac, l_dot, p, h):
 
 
 def _expm2(m):
-    """exp of a batch of 2×2 matrices with real eigenvalues (Cayley–Hamilton, as pamjax.plant.expm2_real)."""
+    """exp of a batch of 2×2 matrices with real eigenvalues (Cayley–Hamilton, as pamjax.integrators.expm2_real)."""
     s = 0.5 * (m[:, 0, 0] + m[:, 1, 1])
     z = np.maximum((0.5 * (m[:, 0, 0] - m[:, 1, 1])) ** 2 + m[:, 0, 1] * m[:, 1, 0], 0.0)
     small = z < 1e-4
@@ -336,13 +336,15 @@ def step_period(rig, theta, theta_dot, p, u, period: float, substeps: int, integ
     """One control period of the plant under held commands u (B, 3) on the merged grid.
 
     ``integrator``: ``"lawson"`` (RK4 with the friction's excess stiffness as an integrating
-    factor, the default of :class:`pamjax.SimConfig`; :func:`pamjax.plant.lawson_rk4_step`) or
+    factor, the default of :class:`pamjax.SimConfig`; :func:`pamjax.integrators.lawson_rk4_step`) or
     plain ``"rk4"``.
     """
     b = u.shape[0]
     t_on, close, inlet = valve_timing(u, period, rig.valve)
     grid = np.broadcast_to(np.arange(substeps + 1) * (period / substeps), (b, substeps + 1))
-    bounds = np.sort(np.concatenate([close, np.full((b, 1), t_on), grid], 1), 1, kind="stable")  # as pamjax.plant.segments
+    bounds = np.sort(
+        np.concatenate([close, np.full((b, 1), t_on), grid], 1), 1, kind="stable"
+    )  # as pamjax.valve_schedule.segments
     mv = lambda a, v: np.einsum("bij,bj->bi", a, v)
     for j in range(bounds.shape[1] - 1):
         h = (bounds[:, j + 1] - bounds[:, j])[:, None]

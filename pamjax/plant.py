@@ -7,7 +7,7 @@ stages, as MJX does: kinematics (l, J, l̇ = Jθ̇) → muscle forces (Eq. (2) +
 One control period is a zero-order hold of the command u. In ``pwm`` mode it is integrated by RK4
 on a uniform grid merged with the valve switching instants (t_on, and each muscle's closing time),
 so each step lies in one valve state; the step lengths depend on u, so the result is still
-differentiable in u (:func:`segments`). In ``average`` mode the uniform grid alone is used and
+differentiable in u (:func:`pamjax.valve_schedule.segments`). In ``average`` mode the uniform grid alone is used and
 every valve is open by its effective duty (the paper's "average flow rate" simplification).
 """
 
@@ -21,8 +21,10 @@ import jax.numpy as jnp
 
 from . import dynamics, kinematics, pneumatics, unmodelled
 from . import muscle as muscle_model
+from .integrators import lawson_rk4_step, rk4_step
 from .params import Rig, pytree_dataclass
 from .small import matvec, solve2, vecmat
+from .valve_schedule import delayed_segments, segments
 
 
 @pytree_dataclass
@@ -66,7 +68,7 @@ class SimConfig:
       16-rig sweep of the default set (5 and 6 did not: docs/model.md §8); stiffer rigs stay
       stable (``integrator``).
     integrator: ``"lawson"`` (default): RK4 with the friction's stiffness beyond RK4's stability
-      interval taken out as an exact integrating factor (:func:`lawson_rk4_step`), stable at
+      interval taken out as an exact integrating factor (:func:`pamjax.integrators.lawson_rk4_step`), stable at
       any step; ``"rk4"``: classical RK4, unstable once h|λ| > 2.79 (kept for comparison).
     valve_mode: ``"pwm"`` (exact switching) or ``"average"`` (duty-scaled flow).
     smooth: use the smooth forms of the non-smooth parts (valve minimum pulse, saturations), and
@@ -201,189 +203,6 @@ def friction_damping(rig: Rig, theta, jac, l_dot, p, coulomb_scale=None):
     return -damping * inv_mass[:, None]
 
 
-def _axpy(a, x: PlantState, y: PlantState) -> PlantState:
-    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
-
-
-def rk4_step(f, x, h):
-    """One classical RK4 step of ẋ = f(x) with step h."""
-    k1 = f(x)
-    k2 = f(_axpy(h / 2, k1, x))
-    k3 = f(_axpy(h / 2, k2, x))
-    k4 = f(_axpy(h, k3, x))
-    return jax.tree.map(lambda x0, a, b, c, d: x0 + h / 6 * (a + 2 * b + 2 * c + d), x, k1, k2, k3, k4)
-
-
-# RK4's stability interval on the negative real axis is |hλ| < 2.785; the integrating factor
-# takes over the part of the friction's stiffness that would push h|λ| above this margin.
-RK4_STIFFNESS_MARGIN = 2.5
-
-
-def expm2_real(m):
-    """exp(m) of a 2×2 matrix with real eigenvalues (here −M⁻¹D, D symmetric positive definite).
-
-    exp(m) = e^s [cosh(q) I + sinh(q)/q (m − s I)], s = tr(m)/2, q² = ((m00 − m11)/2)² + m01 m10
-    (Cayley–Hamilton); q² is written as a sum of non-negative terms, so it has no cancellation,
-    and the series branch keeps the gradient finite where the eigenvalues coincide (θ = 0 of
-    the symmetric rig).
-    """
-    s = 0.5 * (m[0, 0] + m[1, 1])
-    z = (0.5 * (m[0, 0] - m[1, 1])) ** 2 + m[0, 1] * m[1, 0]
-    z = jnp.maximum(z, 0.0)
-    small = z < 1e-4
-    q = jnp.sqrt(jnp.where(small, 1.0, z))
-    # e^s cosh q and e^s sinh(q)/q from e^(s±q): no overflow for the very stiff (s + q ≤ 0)
-    up, down = jnp.exp(s + q), jnp.exp(s - q)
-    es = jnp.exp(s)
-    ch = jnp.where(small, es * (1.0 + z / 2.0 + z * z / 24.0 + z**3 / 720.0), 0.5 * (up + down))
-    shc = jnp.where(small, es * (1.0 + z / 6.0 + z * z / 120.0 + z**3 / 5040.0), 0.5 * (up - down) / q)
-    eye = jnp.eye(2, dtype=m.dtype)
-    return ch * eye + shc * (m - s * eye)
-
-
-def stiff_part(a_friction, h):
-    """The part of the friction's θ̇-Jacobian that RK4 cannot take at step h, (2, 2) s⁻¹.
-
-    With λ the largest |eigenvalue| of ``a_friction`` (smoothly over-estimated where the two
-    coincide), the fraction 1 − min(1, margin / (hλ)) of it: zero wherever RK4 is stable, so
-    the step is then exactly RK4; above the margin what is left for RK4 has h|λ| = margin.
-    """
-    tr = -(a_friction[0, 0] + a_friction[1, 1])
-    disc = (0.5 * (a_friction[0, 0] - a_friction[1, 1])) ** 2 + a_friction[0, 1] * a_friction[1, 0]
-    lam = 0.5 * tr + jnp.sqrt(disc + (1e-3 * tr) ** 2 + 1e-30)
-    hl = h * lam
-    stiff = hl > RK4_STIFFNESS_MARGIN
-    # double where: zero-length steps (coinciding switching instants) must not put inf into the gradient
-    frac = jnp.where(stiff, 1.0 - RK4_STIFFNESS_MARGIN / jnp.where(stiff, hl, 1.0), 0.0)
-    return frac * a_friction
-
-
-def lawson_rk4_step(f_and_a, f, x: PlantState, h) -> PlantState:
-    """One integrating-factor RK4 (Lawson) step with the stiff friction taken out exactly.
-
-    Write ẋ = A x + N(x), where A acts on θ̇ only: A θ̇ is the part of the friction's velocity
-    Jacobian that explicit RK4 cannot take at step h (:func:`stiff_part`, frozen at the step's
-    start), and N = f − A x is the rest. With E = exp(hA/2) (2×2, closed form):
-
-        k1 = N(x),  k2 = N(E(x + h/2 k1)),  k3 = N(E x + h/2 k2),  k4 = N(E² x + h E k3)
-        x⁺ = E² x + h/6 (E² k1 + 2 E (k2 + k3) + k4)
-
-    Where A = 0 (the friction's stiffness within RK4's stability interval: low pressure, low
-    friction, short steps) this *is* classical RK4, fourth order, bit for bit in structure.
-    Above it the fast friction mode decays exactly through E, so the step stays stable at any
-    h, pressure or friction (docs/model.md, "Integration" has the measurements against RK4,
-    ROS2 and plain Lawson-RK4 that chose this scheme). Cost: RK4's four evaluations plus one
-    2×2 exponential and a few 2×2 products.
-    """
-    f1, a_fric = f_and_a(x)
-    a = stiff_part(a_fric, h)
-    e = expm2_real(0.5 * h * a)
-
-    def n(y, fy):  # N(y) = f(y) − A y
-        return dataclasses.replace(fy, theta_dot=fy.theta_dot - matvec(a, y.theta_dot))
-
-    def ev(y):  # E y
-        return dataclasses.replace(y, theta_dot=matvec(e, y.theta_dot))
-
-    k1 = n(x, f1)
-    y2 = ev(_axpy(h / 2, k1, x))
-    k2 = n(y2, f(y2))
-    ex = ev(x)
-    y3 = _axpy(h / 2, k2, ex)
-    k3 = n(y3, f(y3))
-    e2x = ev(ex)
-    y4 = _axpy(h, ev(k3), e2x)
-    k4 = n(y4, f(y4))
-    inc = jax.tree.map(lambda a1, b, c, d: a1 + 2.0 * (b + c) + d, ev(ev(k1)), ev(k2), ev(k3), k4)
-    return _axpy(h / 6, inc, e2x)
-
-
-def integrate(f, x, duration, substeps: int):
-    """Integrate ẋ = f(x) over ``duration`` with ``substeps`` equal RK4 steps (x: any pytree)."""
-    h = duration / substeps
-    return jax.lax.fori_loop(0, substeps, lambda _, y: rk4_step(f, y, h), x)
-
-
-def segments(u, rig: Rig, config: SimConfig):
-    """The RK4 steps of one period: (lengths (K,) s, open_in (K, 3), open_out (K, 3)).
-
-    ``pwm``: the uniform grid of ``substeps`` steps merged with the four switching instants
-    (t_on and the three closing times), so K = substeps + 4, no step is longer than
-    T/substeps, and every step lies in one valve state — the switching is integrated exactly,
-    and the lengths are continuous (piecewise linear) in u, so the period stays differentiable.
-    This costs K steps where cutting the period at the switches and subdividing each of the five
-    pieces into ``substeps`` steps costs 5·substeps for the same longest step (BENCHMARKS.md).
-    ``average``: ``substeps`` equal steps with every valve open by its duty.
-    """
-    period = config.control_period
-    n = config.substeps
-    close, inlet = pneumatics.valve_timing(u, period, rig.valve, config.smooth)
-    if config.valve_mode == "average":
-        duty = (close - rig.valve.t_on) / period
-        ones = jnp.ones((n, 1), close.dtype)
-        return jnp.full((n,), period / n, close.dtype), ones * (duty * inlet), ones * (duty * (1.0 - inlet))
-    t_on = jnp.clip(jnp.asarray(rig.valve.t_on, close.dtype), 0.0, period)
-    close = jnp.clip(close, t_on, period)
-    grid = jnp.arange(n + 1, dtype=close.dtype) * (period / n)
-    # closing times first, and a stable sort: where a closing time equals a grid point (u = −0.5
-    # closes at 4 ms, a point of the 1 ms grid) it sorts before it, so the zero-length step after it
-    # is the closed one and d/du moves the end of the open step (grid-first gave d/du ≈ 0 there)
-    bounds = jnp.sort(jnp.concatenate([close, t_on[None], grid]), stable=True)
-    lengths_ = bounds[1:] - bounds[:-1]
-    mid = jax.lax.stop_gradient(0.5 * (bounds[1:] + bounds[:-1]))
-    # a valve is open in a step iff the step lies in [t_on, close_i]
-    open_ = ((mid[:, None] > t_on) & (mid[:, None] < jax.lax.stop_gradient(close)[None, :])).astype(close.dtype)
-    return lengths_, open_ * inlet, open_ * (1.0 - inlet)
-
-
-def delayed_segments(u_prev, u, shift, rig: Rig, config: SimConfig):
-    """:func:`segments` of a period whose valve schedule arrives ``shift`` ∈ [0, T) s late.
-
-    The openings of command ``u`` move to [t_on + shift, close + shift]; what passes the period's
-    end spills into the next one, so the period also holds the spill of the previous command
-    ``u_prev``, [t_on + shift − T, close_prev + shift − T] clipped to [0, T]. Both sets of
-    instants join the grid (K = substeps + 8); the two intervals of a valve never overlap. With
-    shift = 0 the spill is empty and the steps are :func:`segments`' plus four of zero length.
-    ``average``: the duties of the two commands weighted by the time each one covers.
-    Each valve switches at its own times (``valve_dynamics.timing_*``): the opening instants are
-    one per muscle (K = substeps + 12; equal ones give zero-length steps, which change nothing).
-    """
-    period = config.control_period
-    n = config.substeps
-    valve, valve_p = _timed_valve(u, rig, config), _timed_valve(u_prev, rig, config)
-    close, inlet = pneumatics.valve_timing(u, period, valve, config.smooth)
-    close_p, inlet_p = pneumatics.valve_timing(u_prev, period, valve_p, config.smooth)
-    if config.valve_mode == "average":
-        w = shift / period
-        duty = (close - valve.t_on) / period
-        duty_p = (close_p - valve_p.t_on) / period
-        ones = jnp.ones((n, 1), close.dtype)
-        open_in = (1.0 - w) * duty * inlet + w * duty_p * inlet_p
-        open_out = (1.0 - w) * duty * (1.0 - inlet) + w * duty_p * (1.0 - inlet_p)
-        return jnp.full((n,), period / n, close.dtype), ones * open_in, ones * open_out
-    a = jnp.clip(valve.t_on + shift, 0.0, period)
-    b = jnp.clip(close + shift, a, period)
-    a_p = jnp.clip(valve_p.t_on + shift - period, 0.0, period)
-    b_p = jnp.clip(close_p + shift - period, a_p, period)
-    grid = jnp.arange(n + 1, dtype=close.dtype) * (period / n)
-    bounds = jnp.sort(jnp.concatenate([b, a, b_p, a_p, grid]), stable=True)  # closings first: see segments
-    lengths_ = bounds[1:] - bounds[:-1]
-    mid = jax.lax.stop_gradient(0.5 * (bounds[1:] + bounds[:-1]))[:, None]
-    sg = jax.lax.stop_gradient
-    now = ((mid > sg(a)[None, :]) & (mid < sg(b)[None, :])).astype(close.dtype)
-    spill = ((mid > sg(a_p)[None, :]) & (mid < sg(b_p)[None, :])).astype(close.dtype)
-    return lengths_, now * inlet + spill * inlet_p, now * (1.0 - inlet) + spill * (1.0 - inlet_p)
-
-
-def _timed_valve(u, rig: Rig, config: SimConfig):
-    """``rig.valve`` with the switching times of the valve each muscle's command ``u`` (3,) opens:
-    t_on, t_off (3,) scaled by the inlet's or the exhaust's timing factor (docs/model.md §9.2)."""
-    _, inlet = pneumatics.valve_timing(u, config.control_period, rig.valve, config.smooth)
-    f_in, f_out = unmodelled.valve_timing_factors(rig)
-    f = inlet * f_in + (1.0 - inlet) * f_out
-    return dataclasses.replace(rig.valve, t_on=rig.valve.t_on * f, t_off=rig.valve.t_off * f)
-
-
 def _integrate_steps(rig: Rig, x: PlantState, steps, config: SimConfig, friction_on: bool, spool=None):
     """Integrate through the steps (lengths (K,), open_in (K, 3), open_out (K, 3)) of one period.
 
@@ -501,7 +320,7 @@ def rest_pressures(rig: Rig, theta, p_mean=REST_PRESSURE, truth: bool = False, i
     theta = jnp.asarray(theta)
     dtype = theta.dtype
     # an orthonormal basis of the differential modes (⟂ [1, 1, 1])
-    basis = jnp.array([[1.0, 1.0], [-1.0, 1.0], [0.0, -2.0]], dtype) / jnp.array([jnp.sqrt(2.0), jnp.sqrt(6.0)], dtype)
+    basis = jnp.array([[1.0, 1.0], [-1.0, 1.0], [0.0, -2.0]], dtype) / jnp.array([[jnp.sqrt(2.0), jnp.sqrt(6.0)]], dtype)
     tol = 1e-9 * jnp.asarray(p_mean, dtype)
 
     def pressures(q):

@@ -6,10 +6,15 @@ and in a notebook the figures use whatever backend the notebook set up.
 
 from __future__ import annotations
 
+import math
+
+import jax
+import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
 from .controllers.common import pressure_estimate
+from .params import set_path
 
 
 def plot_trace(trace, path, title: str = "") -> None:
@@ -110,21 +115,21 @@ def plot_tuning(out_dir, history, before_costs, after_costs, names=()) -> None:
     """Cost vs step; the gradient norm vs step (or, without gradients — CMA-ES — each gain
     relative to its first iterate); held-out cost distribution before and after.
 
-    history rows: step, cost, gradient norm (NaN without gradients), log-gains…, selection cost."""
+    ``history``: the optimiser's :class:`pamjax.tuning.result.History`."""
     from pathlib import Path
 
-    h = np.asarray(history, float)
+    h = history
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
-    gradients = h.size and np.isfinite(h[:, 2]).any()
-    if h.size:
-        ax[0].plot(h[:, 0] + 1, h[:, 1])
+    gradients = len(h) and np.isfinite(h.grad_norm).any()
+    if len(h):
+        ax[0].plot(h.step + 1, h.cost)
     if gradients:
-        ax[1].semilogy(h[:, 0] + 1, np.maximum(h[:, 2], 1e-300))
+        ax[1].semilogy(h.step + 1, np.maximum(h.grad_norm, 1e-300))
         ax[1].set_ylabel("|gradient|")
-    elif h.size:  # the search's mean, gain by gain
-        rel = np.exp(h[:, 3:-1] - h[:1, 3:-1])
+    elif len(h):  # the search's mean, gain by gain
+        rel = np.exp(h.log_gains - h.log_gains[:1])
         for j in range(rel.shape[1]):
-            ax[1].semilogy(h[:, 0] + 1, rel[:, j], label=names[j] if j < len(names) else f"gain {j}")
+            ax[1].semilogy(h.step + 1, rel[:, j], label=names[j] if j < len(names) else f"gain {j}")
         ax[1].set_ylabel("gain / first iterate")
         ax[1].legend(fontsize=7, ncol=2)
     ax[0].set_xlabel("step"), ax[0].set_ylabel("minibatch objective")
@@ -137,4 +142,102 @@ def plot_tuning(out_dir, history, before_costs, after_costs, names=()) -> None:
         a.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(Path(out_dir) / "tuning.png", dpi=110)
+    plt.close(fig)
+
+
+def plot_rig_fit(path, fit, base) -> None:
+    """Held-out windows before and after (posture, and pressures when logged), the fitted force
+    curves with ±2σ bands from the parameters' covariance, and what moved. ``fit``: a
+    :class:`pamjax.tuning.identify.Identification`; ``base``: the rig the fit started from."""
+    import matplotlib.pyplot as plt
+
+    from pamjax import muscle as muscle_model
+
+    result, prob, wins = fit.report, fit.problem, fit.windows
+    fig, ax = plt.subplots(2, 3, figsize=(16, 8))
+    n_show = min(3, wins.theta.shape[0])
+    t = np.arange(wins.theta.shape[1]) * prob.config.control_period
+    for label, xx, style, colour in (
+        ("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--", "C0"),
+        ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-", "C3"),
+    ):
+        if n_show == 0:
+            break
+        th, u = jnp.asarray(wins.theta[:n_show]), jnp.asarray(wins.u[:n_show])
+        p = None if wins.p is None else jnp.asarray(wins.p[:n_show])
+        nu = np.asarray(wins.nuisance[label])[:n_show]  # the initial states identify() fitted for the score
+        rig = prob.rig_of(jnp.asarray(xx))
+        for i in range(n_show):
+            pred, pp = prob.run(rig, jnp.asarray(nu[i]), th[i], u[i])[:2]
+            for a in (0, 1):
+                ax[0, a].plot(
+                    t[1:] + i * t[-1],
+                    np.rad2deg(np.asarray(pred[:, a])),
+                    style,
+                    color=colour,
+                    lw=1,
+                    label=label if i == 0 else None,
+                )
+            if p is not None:
+                ax[0, 2].plot(
+                    t[1:] + i * t[-1], np.asarray(pp[:, 0]) / 1e3, style, color=colour, lw=1, label=label if i == 0 else None
+                )
+    for i in range(n_show):
+        for a in (0, 1):
+            ax[0, a].plot(t + i * t[-1], np.rad2deg(wins.theta[i, :, a]), "k.", ms=1.5, label="logged" if i == 0 else None)
+        if wins.p is not None:
+            ax[0, 2].plot(t + i * t[-1], wins.p[i, :, 0] / 1e3, "k.", ms=1.5, label="logged" if i == 0 else None)
+    for a, name in ((0, "θx (deg)"), (1, "θy (deg)"), (2, "p1 (kPa)")):
+        ax[0, a].set_title(f"held-out windows: {name}")
+        ax[0, a].set_xlabel("time within the shown windows (s)")
+        ax[0, a].legend(fontsize=8)
+    if wins.p is None:
+        ax[0, 2].text(0.5, 0.5, "no pressure columns in the log", ha="center", va="center", transform=ax[0, 2].transAxes)
+    # force curves with the linearised ±2σ band of the fitted parameters
+    eps = np.linspace(0.0, 0.25, 60)
+    l0 = float(base.muscle.rest_length)
+    names = list(result["params"])
+    se = np.array([result["stderr"][n] for n in names])
+    corr = np.array([[0.0 if v is None else v for v in row] for row in result["correlation"]])
+    cov = corr * np.outer(se, se)
+    values = jnp.asarray([result["params"][n] for n in names])
+
+    def force(v, pk):
+        r = base
+        for j, n in enumerate(names):
+            r = set_path(r, n, v[j])
+        return muscle_model.static_force(jnp.asarray(eps * l0), pk, r.muscle)
+
+    for pk, colour in ((100e3, "C0"), (300e3, "C1"), (500e3, "C2")):
+        f0 = np.asarray(muscle_model.static_force(jnp.asarray(eps * l0), pk, base.muscle))
+        f1 = np.asarray(force(values, pk))
+        g = np.asarray(jax.jacfwd(force)(values, pk))  # (60, P)
+        band = 2 * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, cov, g), 0.0))
+        ax[1, 0].plot(eps, f0, "--", color=colour, lw=1)
+        ax[1, 0].plot(eps, f1, "-", color=colour, lw=1.5, label=f"{pk / 1e3:.0f} kPa")
+        ax[1, 0].fill_between(eps, f1 - band, f1 + band, color=colour, alpha=0.25)
+    ax[1, 0].set_xlabel("contraction ε"), ax[1, 0].set_ylabel("static force (N)")
+    ax[1, 0].set_title("force curve: start (dashed), fitted (solid, ±2σ band)")
+    ax[1, 0].legend(fontsize=8)
+    # relative to the start; a parameter that starts at 0 (an extension of the model) in its own unit
+    start = [result["start"][n] for n in names]
+    moved = [result["params"][n] / s0 - 1 if s0 else result["params"][n] for n, s0 in zip(names, start)]
+    err = [2 * result["stderr"][n] / (abs(s0) if s0 else 1.0) for n, s0 in zip(names, start)]
+    err = [e if math.isfinite(e) else 0.0 for e in err]
+    ax[1, 1].barh(names, moved, xerr=err, color="C0", alpha=0.7)
+    ax[1, 1].axvline(0, color="k", lw=0.5)
+    ax[1, 1].set_xlabel("fitted / start − 1, or the value where the start is 0 (bars: ±2 standard errors)")
+    ax[1, 1].set_title("what moved")
+    sv = result["identifiability"]["singular_values_relative"]
+    ax[1, 2].semilogy(np.arange(1, len(sv) + 1), sv, "o-")
+    ax[1, 2].axhline(
+        result["identifiability"]["poor_singular_ratio"], color="r", lw=0.8, ls="--", label="poorly determined below"
+    )
+    ax[1, 2].set_xlabel("direction"), ax[1, 2].set_ylabel("singular value / largest")
+    ax[1, 2].set_title("identifiability (nuisance projected out)")
+    ax[1, 2].legend(fontsize=8)
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -19,7 +19,10 @@ import jax
 import numpy as np
 
 from . import metrics as metrics_mod
+from . import statistics
+from . import sweep as sweep_mod
 from . import uncertainty as unc
+from . import worst_case as worst_mod
 from .outdir import write_json
 from .params import Rig, nominal_rig, set_path
 from .plant import SimConfig
@@ -74,7 +77,7 @@ class SweepResult:
     """A Monte Carlo study over an uncertainty set.
 
     paths: the uncertain parameters (P,); values (n, P) their draws; columns: metric name → (n,)
-    (:func:`pamjax.uncertainty.metric_columns`); diverged (n,) bool and diverged_time_s (n,) s
+    (:func:`pamjax.statistics.metric_columns`); diverged (n,) bool and diverged_time_s (n,) s
     (inf if never), diverged_cause (n,) index into :data:`pamjax.metrics.DIVERGENCE_CAUSES`; rank: parameter → Spearman ρ with the tracking cost over the samples that did
     not diverge; summary: everything ``summary.json`` holds (statistics, yield, p-values, speed,
     and with them the sensitivity and worst case when asked for).
@@ -147,8 +150,8 @@ def sweep_study(
     writer: bool = True,
     model=None,
 ) -> SweepResult | None:
-    """:func:`pamjax.uncertainty.sweep`, then the statistics, the yield against ``specs``
-    (:func:`pamjax.uncertainty.parse_spec` triples), rank correlations with p-values, and, when
+    """:func:`pamjax.sweep.sweep`, then the statistics, the yield against ``specs``
+    (:func:`pamjax.statistics.parse_spec` triples), rank correlations with p-values, and, when
     asked for, the cost's gradient at the nominal point (``sensitivity``) and a projected-gradient
     worst case inside the box (``worst_case``, scored again on the exact path).
 
@@ -157,7 +160,7 @@ def sweep_study(
     default: the set's ``mismatch`` decides).
     """
     base = nominal_rig() if base is None else base
-    res = unc.sweep(
+    res = sweep_mod.sweep(
         controller,
         gains,
         uset,
@@ -174,10 +177,10 @@ def sweep_study(
     )
     if not writer:
         return None
-    cols = unc.metric_columns(res["metrics"])
+    cols = statistics.metric_columns(res["metrics"])
     diverged = np.asarray(res["metrics"]["diverged"], bool)
     ok = ~diverged
-    rank_p = {p: unc.rank_correlation(res["values"][ok, j], cols["cost_deg2"][ok]) for j, p in enumerate(uset.paths)}
+    rank_p = {p: statistics.rank_correlation(res["values"][ok, j], cols["cost_deg2"][ok]) for j, p in enumerate(uset.paths)}
     rank = {p: rho for p, (rho, _) in rank_p.items()}
     finite = lambda v: v if math.isfinite(v) else None  # noqa: E731
     summary: dict[str, Any] = {
@@ -189,8 +192,8 @@ def sweep_study(
         "control_steps_per_s": res["rollouts_per_s"] * res["steps"],
         "computed_this_run": res["computed"],
         "devices": [str(d) for d in jax.devices()],
-        "metrics": unc.statistics(cols, ok),
-        "yield": float(unc.meets(res["metrics"], specs).mean()) if specs else None,
+        "metrics": statistics.statistics(cols, ok),
+        "yield": float(statistics.meets(res["metrics"], specs).mean()) if specs else None,
         "spec": [f"{m}{op}{v:g}" for m, op, v in specs],
         "rank_correlation_with_cost": {k: finite(v) for k, v in rank.items()},
         # two-sided p-value of each ρ (scipy.stats.spearmanr); with 22 parameters, ~1 below 0.05 by chance
@@ -200,7 +203,9 @@ def sweep_study(
     }
     if worst_case or sensitivity:
         cfg_g = dataclasses.replace(config, valve_mode="average", smooth=True)
-        sens = unc.sensitivity(controller, gains, uset, reference, duration, cfg_g, base, model=model)
+        sens = worst_mod.sensitivity(
+            controller, gains, uset, reference, duration, cfg_g, base, key=jax.random.fold_in(key, 5), model=model
+        )
         summary["sensitivity"] = {
             "cost_nominal_deg2": sens["cost"],
             "path": "average valves, smooth",
@@ -208,7 +213,7 @@ def sweep_study(
             "grad_times_half_width": dict(zip(uset.paths, map(float, sens["scaled"]))),
         }
     if worst_case:
-        wc = unc.worst_case(
+        wc = worst_mod.worst_case(
             controller,
             gains,
             uset,

@@ -8,6 +8,10 @@ import matplotlib
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# an implicit broadcast between arrays of different ranks ((3,) against (3, 1), the per-muscle
+# gains against the muscles' arrays) is an error, here and in every process a test starts
+os.environ.setdefault("JAX_NUMPY_RANK_PROMOTION", "raise")
+jax.config.update("jax_numpy_rank_promotion", os.environ["JAX_NUMPY_RANK_PROMOTION"])
 # One persistent XLA compilation cache for the run: both xdist workers and every subprocess a test
 # starts (they inherit the environment) share it. The suites compile the same rollouts many times
 # over, and a hit replaces XLA's 10–20 s by a file read; the key is the program itself, its

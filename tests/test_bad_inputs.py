@@ -40,6 +40,7 @@ def _make_inputs(root):
     (d / "dup.csv").write_text("contraction,pressure_kpa,force_n,force_n\n0.1,300,100,100\n")
     (d / "noforce.csv").write_text("contraction,pressure_kpa\n0.1,300\n")
     (d / "corrupt.npz").write_bytes(b"PK\x03\x04 this is not a zip archive")
+    np.savez(d / "table.npz", contraction=np.zeros(4), pressure_kpa=np.zeros(4), force_n=np.zeros((4, 3)))
     (d / "file").write_text("x")
     (d / "ts.csv").write_text(
         "t_s,l1_m,l2_m,l3_m,p1_kpa,p2_kpa,p3_kpa,u1,u2,u3\n"
@@ -151,6 +152,7 @@ CASES = [
     ("reference-latin1", S + ["--reference", "{in}/latin1.csv"], "latin1.csv: not a UTF-8"),
     ("reference-dir", S + ["--reference", "{in}/adir"], "--reference"),
     ("reference-missing", S + ["--reference", "{in}/nope.csv"], "file not found: {in}/nope.csv"),
+    ("sweep-reference-missing", W + ["--reference", "{in}/nope.csv"], "file not found: {in}/nope.csv"),
     ("seed-too-big", S + ["--seed", str(2**64)], "--seed 18446744073709551616: outside the allowed range"),
     ("seed-negative", S + ["--seed", "-1"], "--seed -1: outside"),
     ("seed-text", S + ["--seed", "abc"], "--seed 'abc'"),
@@ -237,6 +239,7 @@ CASES = [
     ("fit-force-latin1", F + ["{in}/latin1.csv"], "latin1.csv: not a UTF-8"),
     ("fit-force-duplicate-column", F + ["{in}/dup.csv"], "duplicated column(s) force_n"),
     ("fit-force-corrupt-npz", F + ["{in}/corrupt.npz"], "corrupt.npz: cannot read NPZ"),
+    ("fit-force-2d-npz", F + ["{in}/table.npz"], "array force_n has shape (4, 3); each array of a log is one column"),
     ("fit-force-dir", F + ["{in}/adir"], "adir: is a directory"),
     ("fit-force-missing-log", F + ["{in}/nope.csv"], "nope.csv: file not found"),
     ("fit-force-missing-column", F + ["{in}/noforce.csv"], "missing column force_n"),

@@ -9,7 +9,7 @@ import pytest
 
 import pamjax as pj
 from pamjax import numpy_closed_loop as ncl
-from pamjax import plant
+from pamjax import plant, valve_schedule
 from pamjax.cli import main
 from pamjax.controllers import POARC, default_poarc_gains
 from pamjax.params import set_path
@@ -95,7 +95,7 @@ def test_merged_grid_is_fourth_order_through_valve_switches(quiet_rig):
     fine = run(512)
     ns = np.array([8, 16, 32])  # fine enough that the step is plain RK4 (no integrating factor)
     errs = [float(jnp.max(jnp.abs(run(int(n)).p - fine.p) / jnp.abs(fine.p - x.p))) for n in ns]
-    lengths, _, _ = plant.segments(u, quiet_rig, pj.SimConfig())
+    lengths, _, _ = valve_schedule.segments(u, quiet_rig, pj.SimConfig())
     n = pj.SimConfig().substeps
     assert lengths.shape == (n + 4,) and float(lengths.max()) <= 5e-3 / n + 1e-15
     np.testing.assert_allclose(float(lengths.sum()), 5e-3, rtol=1e-14)

@@ -33,16 +33,16 @@ def test_cmaes_lowers_the_cost_and_resumes_to_the_same_gains(tmp_path):
     ckpt = tmp_path / "checkpoint-cmaes.npz"
     CM.tune_cmaes(setup, key=key, steps=3, popsize=4, checkpoint=ckpt, checkpoint_every=3, progress=False)
     resumed = CM.tune_cmaes(setup, key=key, steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
-    np.testing.assert_array_equal(full["log_gains"], resumed["log_gains"])
-    assert [h[0] for h in resumed["history"]] == list(range(6)) and full["n_rollouts"] == 6 * 4 * 2
+    np.testing.assert_array_equal(full.log_gains, resumed.log_gains)
+    assert list(resumed.history.step) == list(range(6)) and full.n_rollouts == 6 * 4 * 2
     # the mean moved away from the start, inside the box
     x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
-    assert np.all(full["log_gains"] >= full["lo"]) and np.all(full["log_gains"] <= full["hi"])
-    assert np.max(np.abs(full["log_gains"] - x0)) > 1e-3
+    assert np.all(full.log_gains >= full.lo) and np.all(full.log_gains <= full.hi)
+    assert np.max(np.abs(full.log_gains - x0)) > 1e-3
     # and the cost fell: the final mean against the start on 8 rigs the run never drew, exact path
     rigs, keys = T.minibatch(setup, jax.random.fold_in(key, 999), 0, 8)
     cost = jax.jit(T.batch_cost_fn(setup, CM.EXACT))
-    assert float(cost(full["log_gains"], rigs, keys)) < 0.9 * float(cost(x0, rigs, keys))
+    assert float(cost(full.log_gains, rigs, keys)) < 0.9 * float(cost(x0, rigs, keys))
     with pytest.raises(ValueError, match="another --seed"):
         CM.tune_cmaes(setup, key=jax.random.PRNGKey(5), steps=6, popsize=4, checkpoint=ckpt, resume=True, progress=False)
     # the checkpoint is numbers only; one whose told values were altered does not replay to its
@@ -63,9 +63,9 @@ def test_budget_counts_optimisation_time_only():
         CM.tune_cmaes(setup, key=key, budget_s=1e-9, popsize=4, progress=False),
         T.tune(setup, steps=None, key=key, budget_s=1e-9, progress=False),
     ):
-        assert res["steps_done"] == 1 and len(res["times"]) == 1 and res["compile_s"] >= 0
+        assert res.steps_done == 1 and len(res.times) == 1 and res.compile_s >= 0
     capped = T.tune(setup, steps=3, key=key, budget_s=1e6, progress=False)  # steps end it first
-    assert capped["steps_done"] == 3 and capped["times"] == sorted(capped["times"])
+    assert capped.steps_done == 3 and list(capped.times) == sorted(capped.times)
 
 
 def test_tune_command_with_cmaes(tmp_path, capsys):

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 import pamjax as pj
+from pamjax import logs
+from pamjax.controllers.dither import prbs
 from pamjax.tuning import identify as I
 
 # the eight default free parameters, each moved by 15–30 % from the nominal rig
@@ -27,23 +29,23 @@ def _true_rig():
 
 
 def test_read_rig_log_round_trip(tmp_path):
-    log = I.RigLog(
+    log = logs.RigLog(
         t=np.arange(5) * 0.005,
         theta=np.deg2rad(np.tile([0.5, -1.0], (5, 1))),
         u=np.tile([0.2, -0.3, 0.0], (5, 1)),
         p=np.full((5, 3), 3e5),
     )
-    I.write_rig_log(tmp_path / "log.csv", log, comment="test")
-    back = I.read_rig_log(tmp_path / "log.csv")
+    logs.write_rig_log(tmp_path / "log.csv", log, comment="test")
+    back = logs.read_rig_log(tmp_path / "log.csv")
     np.testing.assert_allclose(back.theta, log.theta, rtol=1e-12)
     np.testing.assert_allclose(back.p, log.p, rtol=1e-12)
     assert back.period == pytest.approx(0.005)
 
 
 def test_prbs_is_binary_and_reproducible():
-    a = I.prbs(100, jax.random.PRNGKey(3), 0.2, hold=5)
+    a = prbs(100, jax.random.PRNGKey(3), 0.2, hold=5)
     assert set(np.unique(np.abs(a))) == {0.2} and a.shape == (100, 3)
-    np.testing.assert_array_equal(a, I.prbs(100, jax.random.PRNGKey(3), 0.2, hold=5))
+    np.testing.assert_array_equal(a, prbs(100, jax.random.PRNGKey(3), 0.2, hold=5))
     assert np.all(a[:5] == a[0])  # held for `hold` periods
 
 
@@ -58,16 +60,16 @@ def check_round_trip(with_pressures, ratio):
     log = I.synthetic_rig_log(true, duration=20.0, key=jax.random.PRNGKey(0), with_pressures=with_pressures)
     val = I.synthetic_rig_log(true, duration=10.0, key=jax.random.PRNGKey(1), with_pressures=with_pressures)
     res = I.identify(log, pj.nominal_rig(), validate=val, window_s=1.0, progress=False)
-    held = res["heldout"]
+    held = res.report["heldout"]
     assert held["theta_deg"] <= ratio * held["start_theta_deg"], held
-    ident = res["identifiability"]
+    ident = res.report["identifiability"]
     assert set(ident["determined"]) | set(ident["undetermined"]) == set(MOVES)
     for name in ident["determined"]:
         truth = float(pj.params.get_path(true, name))
-        z = (res["params"][name] - truth) / res["stderr"][name]
-        assert abs(z) <= Z_MAX, (name, res["params"][name], truth, res["stderr"][name])
+        z = (res.report["params"][name] - truth) / res.report["stderr"][name]
+        assert abs(z) <= Z_MAX, (name, res.report["params"][name], truth, res.report["stderr"][name])
     if with_pressures:
-        assert res["rms"]["p_kpa"] < res["nominal"]["p_kpa"]
+        assert res.report["rms"]["p_kpa"] < res.report["nominal"]["p_kpa"]
 
 
 def test_adequacy_tells_sensor_noise_from_a_model_that_cannot_follow(key):

@@ -8,6 +8,7 @@ import pytest
 from test_identify import Z_MAX
 
 import pamjax as pj
+from pamjax import logs
 from pamjax.cli import main
 from pamjax.tuning import identify as I
 
@@ -17,7 +18,7 @@ def test_fit_rig_command_feeds_simulate_sweep_and_tune(tmp_path, capsys):
     # only the two freed parameters differ from the starting rig, so a short log identifies them
     true = pj.with_overrides(pj.nominal_rig(), {"muscle.volume_scale": 1.2, "muscle.friction_viscous": 375.0})
     log = I.synthetic_rig_log(true, duration=4.0, key=jax.random.PRNGKey(2))
-    I.write_rig_log(tmp_path / "log.csv", log, comment="synthetic identification run")
+    logs.write_rig_log(tmp_path / "log.csv", log, comment="synthetic identification run")
     out = tmp_path / "fit"
     code = main(
         [

@@ -19,8 +19,8 @@ def test_fit_rig_finds_the_braid_hysteresis_it_is_given_to_free():
     true = pj.realistic_rig(["hysteresis"])
     log = I.synthetic_rig_log(true, duration=3.0, key=jax.random.PRNGKey(2))
     res = I.identify(log, pj.nominal_rig(), free=("hysteresis.fraction",), window_s=0.5, progress=False)
-    assert res["plant"].startswith("with the unmodelled effects")
-    eta, se = res["params"]["hysteresis.fraction"], res["stderr"]["hysteresis.fraction"]
+    assert res.report["plant"].startswith("with the unmodelled effects")
+    eta, se = res.report["params"]["hysteresis.fraction"], res.report["stderr"]["hysteresis.fraction"]
     assert abs(eta - 0.10) <= Z_MAX * se and se < 0.01, (eta, se)
-    assert res["adequacy"]["adequate"], res["adequacy"]
-    assert res["rms"]["theta_deg"] < 0.2 * res["nominal"]["theta_deg"]  # the starting rig (η = 0) is far off
+    assert res.report["adequacy"]["adequate"], res.report["adequacy"]
+    assert res.report["rms"]["theta_deg"] < 0.2 * res.report["nominal"]["theta_deg"]  # the starting rig (η = 0) is far off

@@ -22,12 +22,12 @@ def test_a_wrong_force_curve_is_flagged_and_the_flexible_model_predicts_better()
     flexible = I.identify(
         log, pj.nominal_rig(), free=force + I.FORCE_MODELS["tondu4"] + I.PER_MUSCLE, validate=val, window_s=1.0, progress=False
     )
-    assert not plain["adequacy"]["adequate"], plain["adequacy"]
+    assert not plain.report["adequacy"]["adequate"], plain.report["adequacy"]
     worst = lambda r: max(c["rms_sigma"] for c in r["adequacy"]["channels"].values())  # noqa: E731
     assert worst(flexible) < 0.7 * worst(plain), (worst(flexible), worst(plain))
-    ol = flexible["heldout"]["open_loop"]
+    ol = flexible.report["heldout"]["open_loop"]
     assert ol["theta_deg"] < 0.7 * ol["start_theta_deg"], ol
-    assert ol["theta_deg"] < plain["heldout"]["open_loop"]["theta_deg"]
+    assert ol["theta_deg"] < plain.report["heldout"]["open_loop"]["theta_deg"]
     # the muscles' differences (truth g = +2.5, −3, +1 %; a common gain trades with the curve's scale)
-    g = [flexible["params"][f"muscle.force_gain_{i}"] for i in (1, 2, 3)]
+    g = [flexible.report["params"][f"muscle.force_gain_{i}"] for i in (1, 2, 3)]
     assert g[0] - g[1] > 0.02 and g[2] - g[1] > 0.01, g

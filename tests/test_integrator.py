@@ -2,7 +2,7 @@
 
 The stiff term is the muscle friction's Coulomb tanh (slope (f_c0 + f_c1 p)/v_s near l̇ = 0);
 explicit RK4 turns its fast mode into a numerical limit cycle once h|λ| > 2.79. The default
-scheme (:func:`pamjax.plant.lawson_rk4_step`) takes the excess out as an integrating factor.
+scheme (:func:`pamjax.integrators.lawson_rk4_step`) takes the excess out as an integrating factor.
 """
 
 import jax
@@ -12,7 +12,7 @@ import pytest
 import scipy.linalg
 
 import pamjax as pj
-from pamjax import plant
+from pamjax import integrators, plant
 from pamjax import uncertainty as unc
 from pamjax.plant import PlantState, SimConfig
 
@@ -65,12 +65,12 @@ def test_stiff_part_is_zero_below_the_margin_and_leaves_the_margin_above(rig):
     a = plant.friction_damping(rig, x.theta, jac, jnp.zeros(3), x.p)
     lam = float(jnp.max(jnp.abs(jnp.linalg.eigvals(a))))
     assert 2500 < lam < 3100  # ≈ −2780 s⁻¹ at 400 kPa: the figure the stability analysis rests on
-    h_small = 0.9 * plant.RK4_STIFFNESS_MARGIN / lam
-    assert float(jnp.max(jnp.abs(plant.stiff_part(a, h_small)))) == 0.0
+    h_small = 0.9 * integrators.RK4_STIFFNESS_MARGIN / lam
+    assert float(jnp.max(jnp.abs(integrators.stiff_part(a, h_small)))) == 0.0
     h = 1e-3
-    left = a - plant.stiff_part(a, h)
+    left = a - integrators.stiff_part(a, h)
     lam_left = float(jnp.max(jnp.abs(jnp.linalg.eigvals(left))))
-    assert lam_left * h == pytest.approx(plant.RK4_STIFFNESS_MARGIN, rel=2e-3)
+    assert lam_left * h == pytest.approx(integrators.RK4_STIFFNESS_MARGIN, rel=2e-3)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -80,10 +80,10 @@ def test_expm2_matches_scipy_and_has_finite_gradients_at_equal_eigenvalues(seed)
     d = d @ d.T + 0.1 * np.eye(2)  # symmetric positive definite damping
     minv = np.diag(rng.uniform(0.5, 3.0, 2))
     m = -3.0 * minv @ d
-    np.testing.assert_allclose(plant.expm2_real(jnp.asarray(m)), scipy.linalg.expm(m), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(integrators.expm2_real(jnp.asarray(m)), scipy.linalg.expm(m), rtol=1e-12, atol=1e-15)
     equal = jnp.array([[-2.0, 0.0], [0.0, -2.0]])  # the nominal rig at θ = 0
-    np.testing.assert_allclose(plant.expm2_real(equal), scipy.linalg.expm(np.asarray(equal)), rtol=1e-14)
-    g = jax.grad(lambda s: jnp.sum(plant.expm2_real(equal * s)))(1.0)
+    np.testing.assert_allclose(integrators.expm2_real(equal), scipy.linalg.expm(np.asarray(equal)), rtol=1e-14)
+    g = jax.grad(lambda s: jnp.sum(integrators.expm2_real(equal * s)))(1.0)
     fd = (
         np.sum(scipy.linalg.expm(np.asarray(equal) * (1 + 1e-6))) - np.sum(scipy.linalg.expm(np.asarray(equal) * (1 - 1e-6)))
     ) / 2e-6

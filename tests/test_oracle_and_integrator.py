@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import pamjax as pj
+from pamjax import integrators, plant
 from pamjax import numpy_reference as npr
-from pamjax import plant
 
 ORACLE_RTOL = 1e-10
 
@@ -51,7 +51,7 @@ def test_rk4_error_falls_with_order_four(quiet_rig):
     x0 = plant.PlantState(jnp.array([0.03, -0.02]), jnp.array([0.5, -0.3]), jnp.array([3e5, 4e5, 3e5]))
     oi, oo = jnp.array([1.0, 0.0, 0.5]), jnp.array([0.0, 1.0, 0.0])
     f = lambda s: plant.derivative(rig, s, oi, oo)
-    run = jax.jit(lambda s, n: plant.integrate(f, s, 0.02, n), static_argnums=1)
+    run = jax.jit(lambda s, n: integrators.integrate(f, s, 0.02, n), static_argnums=1)
     fine = run(x0, 4096)
     ns = [32, 64, 128]
     errs = []

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import pamjax as pj
-from pamjax import dynamics, kinematics, muscle, plant, pneumatics
+from pamjax import dynamics, integrators, kinematics, muscle, plant, pneumatics
 from pamjax import numpy_reference as npr
 from pamjax.simulate import initial_state
 
@@ -170,7 +170,7 @@ def test_closed_chamber_is_polytropic(quiet_rig):
         return (s.p + rig.gas.p_atm) * muscle.volume(l, rig.muscle) ** rig.gas.lambda_a
 
     c0 = invariant(x)
-    step = jax.jit(lambda s: plant.integrate(f, s, 0.05, 500))
+    step = jax.jit(lambda s: integrators.integrate(f, s, 0.05, 500))
     moved = 0.0
     for _ in range(4):
         x = step(x)
@@ -204,7 +204,7 @@ def _energy_drift(rig, h, duration=2.0):
 
     n = int(round(duration / h))
     e0 = energy(x)
-    xs = jax.jit(lambda s: plant.integrate(f, s, duration, n))(x)
+    xs = jax.jit(lambda s: integrators.integrate(f, s, duration, n))(x)
     kinetic = float(dynamics.kinetic_energy(xs.theta, xs.theta_dot, rig.body))
     return abs(float(energy(xs) - e0)), abs(float(e0)), kinetic
 

@@ -17,7 +17,7 @@ def test_smooth_quantizer_is_uniform_noise_of_one_quantum(key):
     q = float(s.angle_quantum)
     theta = jnp.array([0.0123, -0.0456])
     keys = jax.random.split(key, 20_000)
-    err = jax.vmap(lambda k: sensors.measure_angles(theta, 0.0, k, s, smooth=True))(keys) - theta
+    err = jax.vmap(lambda k: sensors.measure_angles(theta, 0.0, k, s, smooth=True))(keys) - theta[None, :]
     err = np.asarray(err) / q
     assert err.min() >= -0.5 and err.max() <= 0.5
     assert abs(err.mean()) < 4 * np.sqrt(1 / 12 / err.size) and abs(err.var() - 1 / 12) < 0.003

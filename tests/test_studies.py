@@ -63,7 +63,7 @@ def test_every_input_error_is_one_class():
     from pamjax.tuning.fit import FitError
     from pamjax.tuning.identify import IdentifyError
 
-    for cls in (pj.ParameterError, LogError, OutDirError, unc.CheckpointError, ClusterError, FitError, IdentifyError):
+    for cls in (pj.ParameterError, LogError, OutDirError, errors.CheckpointError, ClusterError, FitError, IdentifyError):
         assert issubclass(cls, errors.InputError), cls
     with pytest.raises(errors.InputError, match=r"gains.k = .*outside the allowed range"):
         inputs.apply_gain_overrides(pj.default_poarc_gains(), {"k": -1.0})

@@ -83,12 +83,12 @@ def test_line_search_never_raises_the_cost_of_its_own_minibatch(quiet_rig):
     mult = (0.5, 1.0, 4.0, 16.0)
     res = T.tune(setup, steps=4, key=key, lr=0.3, line_search=mult, progress=False)
     f = jax.jit(T.batch_cost_fn(setup))
-    xs = [jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))] + [jnp.asarray(h[3:-1]) for h in res["history"]]
+    xs = [jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))] + [jnp.asarray(g) for g in res.history.log_gains]
     for step in range(4):
         rigs, keys = T.minibatch(setup, key, step)
         assert float(f(xs[step + 1], rigs, keys)) <= float(f(xs[step], rigs, keys)) + 1e-15
-    assert set(res["line_search_choices"]) <= {0.0, *mult} and len(res["line_search_choices"]) == 4
-    assert any(c > 0 for c in res["line_search_choices"])  # it moved
+    assert set(res.line_search_choices) <= {0.0, *mult} and len(res.line_search_choices) == 4
+    assert any(c > 0 for c in res.line_search_choices)  # it moved
 
 
 def test_kill_and_resume_gives_the_same_gains(tmp_path):
@@ -99,10 +99,10 @@ def test_kill_and_resume_gives_the_same_gains(tmp_path):
     ckpt = tmp_path / "checkpoint.npz"
     T.tune(setup, steps=10, key=key, lr=0.2, checkpoint=ckpt, checkpoint_every=5, select_every=4, progress=False)
     resumed = T.tune(setup, steps=20, key=key, lr=0.2, checkpoint=ckpt, resume=True, select_every=4, progress=False)
-    np.testing.assert_allclose(resumed["log_gains"], full["log_gains"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(resumed["history"]), np.asarray(full["history"]), rtol=0, atol=1e-12)
-    assert len(resumed["history"]) == 20 and resumed["selected_step"] == full["selected_step"]
-    assert np.ptp(np.asarray(full["history"])[:, 3]) > 0  # it really moved
+    np.testing.assert_allclose(resumed.log_gains, full.log_gains, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(resumed.history.to_array(), full.history.to_array(), rtol=0, atol=1e-12)
+    assert len(resumed.history) == 20 and resumed.selected_step == full.selected_step
+    assert np.ptp(full.history.log_gains[:, 0]) > 0  # it really moved
     with pytest.raises(ValueError, match="another --seed"):
         T.tune(setup, steps=20, key=jax.random.PRNGKey(8), checkpoint=ckpt, resume=True, progress=False)
 
@@ -110,9 +110,9 @@ def test_kill_and_resume_gives_the_same_gains(tmp_path):
 def test_gains_never_leave_their_box_even_with_a_huge_learning_rate():
     setup = _setup(duration=0.2)
     res = T.tune(setup, steps=6, key=jax.random.PRNGKey(1), lr=1e3, clip=1e6, box=3.0, progress=False)
-    h = np.asarray(res["history"])[:, 3:-1]
-    assert np.all(h >= res["lo"] - 1e-12) and np.all(h <= res["hi"] + 1e-12)
-    assert np.any(np.isclose(h, res["lo"]) | np.isclose(h, res["hi"]))  # it did hit the box
+    h = res.history.log_gains
+    assert np.all(h >= res.lo - 1e-12) and np.all(h <= res.hi + 1e-12)
+    assert np.any(np.isclose(h, res.lo) | np.isclose(h, res.hi))  # it did hit the box
 
 
 def test_unknown_or_non_positive_gain_is_refused():
@@ -144,7 +144,7 @@ def test_user_objective_plugs_in(tmp_path):
             )(rigs, keys)
         )
     )
-    assert res["history"][0][1] == pytest.approx(direct, rel=1e-12)
+    assert res.history.cost[0] == pytest.approx(direct, rel=1e-12)
 
 
 def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys, monkeypatch):
@@ -271,3 +271,16 @@ def test_ctrl_c_mid_tune_exits_130_keeps_a_checkpoint_and_resume_gives_the_unint
     assert main([*args, "--out", str(cut), "--resume"]) == 0
     assert main([*args, "--out", str(tmp_path / "whole")]) == 0
     assert (cut / "gains.json").read_text() == (tmp_path / "whole" / "gains.json").read_text()
+
+
+def test_compiled_functions_are_cached_per_setup_until_cleared():
+    setup = _setup()
+    make = lambda: jax.jit(lambda a: a + 1.0)
+    first, seconds = T.compile_cached(setup, "t", make, jnp.zeros(3))
+    again, cached = T.compile_cached(setup, "t", make, jnp.zeros(3))
+    assert again is first and cached == 0.0 and seconds > 0
+    other, _ = T.compile_cached(setup, "t", make, jnp.zeros(4))  # another shape compiles apart
+    assert other is not first
+    T.clear_compiled()
+    fresh, seconds = T.compile_cached(setup, "t", make, jnp.zeros(3))
+    assert fresh is not first and seconds > 0

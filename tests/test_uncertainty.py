@@ -12,7 +12,10 @@ import numpy as np
 import pytest
 
 import pamjax as pj
+from pamjax import statistics, worst_case
+from pamjax import sweep as sweep_mod
 from pamjax import uncertainty as unc
+from pamjax.errors import CheckpointError
 from pamjax.params import ParameterError
 
 PID = pj.PID()
@@ -83,7 +86,7 @@ def _small_sweep(key, n=6, chunk=4, uset=None, base=None, duration=0.3, checkpoi
     uset = uset or _set(
         {"path": "body.mass", "dist": "uniform_rel", "rel": 0.3}, {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2}
     )
-    return unc.sweep(
+    return sweep_mod.sweep(
         PID,
         pj.default_pid_gains(),
         uset,
@@ -125,8 +128,8 @@ def test_unstable_rigs_are_counted_and_the_rest_unchanged(key):
     assert 0 < heavy.sum() < n
     np.testing.assert_array_equal(np.asarray(res["metrics"]["diverged"], bool), heavy)
     ok = ~heavy
-    cols = unc.metric_columns(res["metrics"])
-    stats = unc.statistics(cols, ok)
+    cols = statistics.metric_columns(res["metrics"])
+    stats = statistics.statistics(cols, ok)
     assert all(np.isfinite(stats[c]["max"]) for c in ("L2_deg_x", "cost_deg2", "u_tv_per_s"))
     ref = _small_sweep(key, n=n, chunk=4, uset=stable, base=base, duration=1.0)  # same draws, 9 kg for 600 kg
     np.testing.assert_allclose(res["metrics"]["cost_deg2"][ok], ref["metrics"]["cost_deg2"][ok], rtol=1e-12)
@@ -141,9 +144,9 @@ def test_four_host_devices_give_the_same_numbers(key, tmp_path):
         sys.path.insert(0, "tests")
         import test_uncertainty as t
         assert len(jax.devices()) == 4, jax.devices()
-        from pamjax import uncertainty as unc
-        assert len(unc.shard_batch(jax.numpy.arange(8.0)).sharding.device_set) == 4
-        assert len(unc.shard_batch(jax.numpy.arange(6.0)).sharding.device_set) == 1  # 6 does not divide by 4
+        from pamjax import sweep as sweep_mod
+        assert len(sweep_mod.shard_batch(jax.numpy.arange(8.0)).sharding.device_set) == 4
+        assert len(sweep_mod.shard_batch(jax.numpy.arange(6.0)).sharding.device_set) == 1  # 6 does not divide by 4
         r = t._small_sweep(jax.random.PRNGKey(1234), n=6, chunk=4)
         print(json.dumps({k: r["metrics"][k].tolist() for k in ("cost_deg2", "L2_deg")}))
         """
@@ -159,9 +162,9 @@ def test_four_host_devices_give_the_same_numbers(key, tmp_path):
 
 
 def test_specs_and_rank_correlation():
-    assert unc.parse_spec("L2_deg<=0.3") == ("L2_deg", "<=", 0.3)
+    assert statistics.parse_spec("L2_deg<=0.3") == ("L2_deg", "<=", 0.3)
     with pytest.raises(ParameterError, match="unknown metric"):
-        unc.parse_spec("L3_deg<=1")
+        statistics.parse_spec("L3_deg<=1")
     m = {
         "diverged": np.array([False, False, True]),
         "L2_deg": np.array([[0.1, 0.2], [0.1, 0.4], [0.0, 0.0]]),
@@ -169,18 +172,18 @@ def test_specs_and_rank_correlation():
         "eM_deg": np.zeros((3, 2)),
         "eF_deg": np.zeros((3, 2)),
     }
-    np.testing.assert_array_equal(unc.meets(m, [unc.parse_spec("L2_deg<=0.3")]), [True, False, False])
+    np.testing.assert_array_equal(statistics.meets(m, [statistics.parse_spec("L2_deg<=0.3")]), [True, False, False])
     x = np.arange(10.0)
-    assert unc.rank_correlation(x, x**3)[0] == pytest.approx(1.0)
-    assert unc.rank_correlation(x, -np.exp(x))[0] == pytest.approx(-1.0)
+    assert statistics.rank_correlation(x, x**3)[0] == pytest.approx(1.0)
+    assert statistics.rank_correlation(x, -np.exp(x))[0] == pytest.approx(-1.0)
     # ties take average ranks: Pearson's r of the rank vectors, written out by hand
-    rho, _ = unc.rank_correlation(np.array([1.0, 2, 2, 4, 5]), np.array([2.0, 1, 4, 3, 5]))
+    rho, _ = statistics.rank_correlation(np.array([1.0, 2, 2, 4, 5]), np.array([2.0, 1, 4, 3, 5]))
     assert rho == pytest.approx(np.corrcoef([1, 2.5, 2.5, 4, 5], [2, 1, 4, 3, 5])[0, 1], rel=1e-12)
     rng = np.random.default_rng(0)
     a = rng.standard_normal(400)
-    assert unc.rank_correlation(a, rng.standard_normal(400))[1] > 0.01  # independent: no evidence
-    assert unc.rank_correlation(a, a + 0.5 * rng.standard_normal(400))[1] < 1e-20  # strongly related
-    assert all(np.isnan(unc.rank_correlation(np.ones(5), a[:5])))
+    assert statistics.rank_correlation(a, rng.standard_normal(400))[1] > 0.01  # independent: no evidence
+    assert statistics.rank_correlation(a, a + 0.5 * rng.standard_normal(400))[1] < 1e-20  # strongly related
+    assert all(np.isnan(statistics.rank_correlation(np.ones(5), a[:5])))
 
 
 @pytest.mark.slow
@@ -194,8 +197,10 @@ def test_worst_case_is_at_least_as_bad_as_a_random_sweep(key):
     # a step inside the 1 s horizon (the paper's step starts at 1 s: before it the PID holds the
     # symmetric equilibrium exactly and every cost is rounding noise, ~1e-24 deg²)
     ref = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.3)
-    res = unc.sweep(PID, pj.default_pid_gains(), uset, ref, n=256, key=key, duration=1.0, config=cfg, chunk=128, progress=False)
-    wc = unc.worst_case(PID, pj.default_pid_gains(), uset, ref, 1.0, cfg, key=key, starts=3, steps=10, progress=False)
+    res = sweep_mod.sweep(
+        PID, pj.default_pid_gains(), uset, ref, n=256, key=key, duration=1.0, config=cfg, chunk=128, progress=False
+    )
+    wc = worst_case.worst_case(PID, pj.default_pid_gains(), uset, ref, 1.0, cfg, key=key, starts=3, steps=10, progress=False)
     # the sweep's noise differs per sample, the search uses one key: compare on the noise-free cost scale
     assert wc["cost"] >= 0.98 * np.max(res["metrics"]["cost_deg2"]), (wc["cost"], np.max(res["metrics"]["cost_deg2"]))
     lo, hi = unc.box(uset)
@@ -222,7 +227,7 @@ def test_a_sweep_run_in_pieces_of_the_horizon_gives_the_same_numbers(key):
     uset = _set(
         {"path": "body.mass", "dist": "uniform_rel", "rel": 0.3}, {"path": "valve.conductance", "dist": "uniform_rel", "rel": 0.2}
     )
-    pieces = unc.sweep(PID, pj.default_pid_gains(), uset, STEP, segments=4, **kw)
+    pieces = sweep_mod.sweep(PID, pj.default_pid_gains(), uset, STEP, segments=4, **kw)
     for k in ("cost_deg2", "L2_deg", "eM_deg", "u_tv_per_s", "diverged", "diverged_time_s"):
         np.testing.assert_allclose(
             np.asarray(pieces["metrics"][k], float), np.asarray(whole["metrics"][k], float), rtol=1e-12, err_msg=k
@@ -240,7 +245,7 @@ def test_a_sweep_where_every_rollout_diverged_is_a_result_with_its_figures(tmp_p
     plotting.plot_sweep(cols, values, list(rank), np.ones(4, bool), tmp_path, rank)
     for name in ("histograms.png", "metric_vs_params.png", "sensitivity_ranking.png"):
         assert (tmp_path / name).stat().st_size > 1000, name
-    assert unc.statistics(cols, np.zeros(4, bool))["cost_deg2"] == dict.fromkeys(("mean", "p50", "p95", "p99", "max"))
+    assert statistics.statistics(cols, np.zeros(4, bool))["cost_deg2"] == dict.fromkeys(("mean", "p50", "p95", "p99", "max"))
 
 
 def test_saved_chunks_of_another_shape_are_refused_before_any_work(tmp_path):
@@ -249,7 +254,7 @@ def test_saved_chunks_of_another_shape_are_refused_before_any_work(tmp_path):
     good = {"cost_deg2": np.zeros(4), "diverged": np.zeros(4, bool)}
     np.savez(tmp_path / "chunk-00000000.npz", **good)
     np.savez(tmp_path / "chunk-00000004.npz", **good)
-    assert unc.check_chunks(tmp_path, n=8, chunk=4) == 2
+    assert sweep_mod.check_chunks(tmp_path, n=8, chunk=4) == 2
     cases = {
         "chunk-00000004.npz": ({"cost_deg2": np.zeros(3), "diverged": np.zeros(3, bool)}, "does not hold 4 rows"),
         "chunk-00000002.npz": (good, "not a chunk of this sweep (--n 8, --chunk 4)"),
@@ -257,10 +262,10 @@ def test_saved_chunks_of_another_shape_are_refused_before_any_work(tmp_path):
     }
     for name, (arrays, text) in cases.items():
         np.savez(tmp_path / name, **arrays)
-        with pytest.raises(unc.CheckpointError, match=re.escape(text)):
-            unc.check_chunks(tmp_path, n=8, chunk=4)
+        with pytest.raises(CheckpointError, match=re.escape(text)):
+            sweep_mod.check_chunks(tmp_path, n=8, chunk=4)
         (tmp_path / name).unlink()
         np.savez(tmp_path / "chunk-00000004.npz", **good)
     np.savez(tmp_path / "chunk-00000004.npz", cost_deg2=np.zeros(4), L2=np.zeros(4))
-    with pytest.raises(unc.CheckpointError, match="other arrays"):
-        unc.check_chunks(tmp_path, n=8, chunk=4)
+    with pytest.raises(CheckpointError, match="other arrays"):
+        sweep_mod.check_chunks(tmp_path, n=8, chunk=4)

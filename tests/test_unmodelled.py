@@ -10,7 +10,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import pamjax as pj
-from pamjax import plant, unmodelled
+from pamjax import plant, unmodelled, valve_schedule
 from pamjax.params import EFFECTS, ParameterError, active_effects, realistic_rig, to_table, with_overrides, without_effects
 from pamjax.simulate import initial_state
 
@@ -65,8 +65,8 @@ def test_presets_and_their_errors():
 
 
 def test_vmap_over_realistic_rigs_integrates_the_realistic_plant(key):
-    """The rig's static marker survives vmap: a batch of 4 drawn realistic rigs equals 4 calls (it
-    used to integrate the nominal plant once the rig was traced), and differs from the nominal plant."""
+    """The rig's static marker survives vmap: a batch of 4 drawn realistic rigs equals 4 calls
+    (a traced rig's values cannot say which plant to integrate), and differs from the nominal plant."""
     from pamjax import uncertainty as unc
 
     base = realistic_rig()
@@ -116,7 +116,7 @@ def test_line_delay_shifts_the_valve_schedule_by_length_over_c(rig):
     rng = np.random.default_rng(0)
     for k in range(whole + 1, len(commands)):
         t_local = np.sort(rng.uniform(0.0, period, 400))
-        lengths, o_in, o_out = plant.delayed_segments(
+        lengths, o_in, o_out = valve_schedule.delayed_segments(
             jnp.asarray(commands[k - whole - 1]), jnp.asarray(commands[k - whole]), shift, line_rig, config
         )
         got_in, got_out = _open_at(t_local, lengths, o_in), _open_at(t_local, lengths, o_out)
@@ -124,7 +124,7 @@ def test_line_delay_shifts_the_valve_schedule_by_length_over_c(rig):
         t_src = k * period + t_local - float(unmodelled.line_delay(line_rig))
         for i, ts in enumerate(t_src):
             j = int(ts // period)
-            lengths0, i0, e0 = plant.segments(jnp.asarray(commands[j]), rig, config)
+            lengths0, i0, e0 = valve_schedule.segments(jnp.asarray(commands[j]), rig, config)
             want_in, want_out = (
                 _open_at(np.array([ts - j * period]), lengths0, i0),
                 _open_at(np.array([ts - j * period]), lengths0, e0),
@@ -203,7 +203,7 @@ def test_each_valve_switches_at_its_own_times(rig):
     tau = {"valve_dynamics.timing_in_1": -0.2, "valve_dynamics.timing_out_2": 0.1, "valve_dynamics.timing_in_3": 0.05}
     r = with_overrides(realistic_rig(["valve_dynamics"], base=rig), tau)
     u = jnp.array([0.5, -0.6, 0.7])  # each pulse longer than its valve's t_on (a shorter one never opens)
-    lengths, open_in, open_out = plant.delayed_segments(jnp.zeros(3), u, 0.0, r, config)
+    lengths, open_in, open_out = valve_schedule.delayed_segments(jnp.zeros(3), u, 0.0, r, config)
     factor = np.array([0.8, 1.1, 1.05])
     t_on, t_off, period = 1.9e-3 * factor, 1.7e-3 * factor, config.control_period
     expected = np.minimum(np.abs(np.asarray(u)) * period + t_off, period) - t_on

@@ -34,10 +34,11 @@ import numpy as np
 
 from pamjax import interrupts
 from pamjax import progress as progress_mod
+from pamjax.errors import CheckpointError
 from pamjax.outdir import record_run_state
 from pamjax.plant import SimConfig
-from pamjax.uncertainty import CheckpointError
 
+from .result import History, TuneResult
 from .tune import (  # noqa: F401  (population_cost_fn: this module's public name before it moved)
     StepEnd,
     TuneSetup,
@@ -71,13 +72,13 @@ def tune_cmaes(
     write_checkpoint: bool = True,
     settings: dict | None = None,
     progress: bool | None = None,
-) -> dict:
+) -> TuneResult:
     """Run CMA-ES for ``steps`` generations and/or ``budget_s`` seconds (compilation excluded).
 
     ``sigma0``: initial step size in log-gain units (0.3: about ±35 %). ``exact``: evaluate on the
-    exact ``pwm`` path (default) or on the tuner's smooth path. Returns the same fields as
-    :func:`pamjax.tuning.tune.tune` (history rows: generation, best objective of the generation, NaN for
-    the gradient norm, the mean's log-gains, NaN) plus ``times``, ``compile_s``, ``n_rollouts``.
+    exact ``pwm`` path (default) or on the tuner's smooth path. Returns the
+    :class:`pamjax.tuning.result.TuneResult` the gradient tuner returns (its history: the
+    generation's best objective, NaN gradient norms, the mean's log-gains) with ``n_rollouts``.
     """
     try:
         import cma
@@ -107,7 +108,11 @@ def tune_cmaes(
             raise CheckpointError(f"--resume: checkpoint {checkpoint} holds another population size")
         for fs in state["told"]:  # replay: the same samples, told the same values
             es.tell(es.ask(), fs.tolist())
-        gen, history, told = len(state["told"]), [list(map(float, h)) for h in state["history"]], list(state["told"])
+        try:
+            history = History.from_array(state["history"], x0.size).rows()
+        except ValueError:
+            raise CheckpointError(f"--resume: checkpoint {checkpoint} holds another set of gains") from None
+        gen, told = len(state["told"]), list(state["told"])
         if not (np.array_equal(es.mean, state["mean"]) and es.sigma == float(state["sigma"])):
             raise CheckpointError(
                 f"--resume: replaying checkpoint {checkpoint} does not reproduce its strategy "
@@ -127,7 +132,7 @@ def tune_cmaes(
         np.savez(
             tmp,
             told=np.asarray(told, float).reshape(-1, popsize),
-            history=np.asarray(history, float).reshape(len(history), -1 if history else 0),
+            history=History.from_rows(history, x0.size).to_array(),
             mean=np.asarray(es.mean, float),
             sigma=np.asarray(es.sigma, float),
             key=np.asarray(key),
@@ -145,15 +150,8 @@ def tune_cmaes(
             ranked = np.where(np.isfinite(fs), fs, np.finfo(float).max)
             es.tell(list(xs), ranked.tolist())
             told.append(ranked)
-            history.append(
-                [
-                    gen,
-                    float(np.nanmin(fs)) if np.isfinite(fs).any() else float("nan"),
-                    float("nan"),
-                    *map(float, es.result.xfavorite),
-                    float("nan"),
-                ]
-            )
+            best = float(np.nanmin(fs)) if np.isfinite(fs).any() else float("nan")
+            history.append(History.row(gen, best, math.nan, es.result.xfavorite))
             gen += 1
             end_of_step(
                 StepEnd(gen, steps, budget_s, times, t0, bar, "generation", checkpoint_every, checkpoint),
@@ -163,19 +161,19 @@ def tune_cmaes(
             )
     bar.close()
     x = np.clip(np.asarray(es.result.xfavorite), lo, hi)
-    return {
-        "gains": unflatten(setup.base_gains, setup.names, jnp.exp(jnp.asarray(x))),
-        "log_gains": x,
-        "history": history,
-        "lo": lo,
-        "hi": hi,
-        "selected_step": None,
-        "selected": "final (CMA-ES mean)",
-        "times": times,
-        "compile_s": compile_s,
-        "steps_done": gen,
-        "n_rollouts": gen * popsize * setup.batch,
-    }
+    return TuneResult(
+        gains=unflatten(setup.base_gains, setup.names, jnp.exp(jnp.asarray(x))),
+        log_gains=x,
+        history=History.from_rows(history, x0.size),
+        lo=lo,
+        hi=hi,
+        selected="final (CMA-ES mean)",
+        selected_step=None,
+        times=tuple(times),
+        compile_s=compile_s,
+        steps_done=gen,
+        n_rollouts=gen * popsize * setup.batch,
+    )
 
 
 CHECKPOINT_ARRAYS = ("told", "history", "mean", "sigma", "key", "settings")

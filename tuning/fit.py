@@ -304,10 +304,10 @@ VOLUME_DEFAULT = ("muscle.volume_scale", "muscle.volume_curvature", "muscle.dead
 
 def _pressure_period(rig, p, l0, l1, u, config):
     """One control period of Eq. (5) for one muscle along the logged length (linear in the period)."""
-    from pamjax import muscle, plant, pneumatics
+    from pamjax import integrators, muscle, pneumatics, valve_schedule
 
     period = config.control_period
-    seg_len, open_in, open_out = plant.segments(jnp.full(3, u), rig, config)
+    seg_len, open_in, open_out = valve_schedule.segments(jnp.full(3, u), rig, config)
     l_dot = (l1 - l0) / period
 
     def seg(carry, inp):
@@ -318,7 +318,7 @@ def _pressure_period(rig, p, l0, l1, u, config):
             v, dv = muscle.volume_and_slope(l0 + l_dot * t, rig.muscle)
             return pneumatics.pressure_rate(q, v, dv * l_dot, oi, oo, rig.valve, rig.gas), jnp.ones_like(t)
 
-        return plant.rk4_step(rhs, carry, dt), None
+        return integrators.rk4_step(rhs, carry, dt), None
 
     (p, _), _ = jax.lax.scan(seg, (p, jnp.zeros_like(p)), (seg_len, open_in[:, 0], open_out[:, 0]))
     return p
@@ -418,7 +418,7 @@ def fit_volume(
         rows_pred = jd[: n_win * segment].reshape(n_win, segment)
         block = jnp.zeros((n_win, segment, n_win)).at[jnp.arange(n_win), :, jnp.arange(n_win)].set(rows_pred)
         return jnp.concatenate(
-            [jp, jnp.concatenate([block.reshape(n_win * segment, n_win), jnp.eye(n_win) * jd[n_win * segment :]], 0)], 1
+            [jp, jnp.concatenate([block.reshape(n_win * segment, n_win), jnp.diag(jd[n_win * segment :])], 0)], 1
         )
 
     lo = np.concatenate([np.array([VOLUME_FREE[f][0] for f in free]) / scale, np.full(n_win, -101.325)])

@@ -39,8 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from pamjax import plant, unmodelled
+from pamjax.controllers.dither import Dithered, DitheredGains, prbs
 from pamjax.errors import InputError
-from pamjax.params import field_specs, get_path, set_path
+from pamjax.logs import RigLog
+from pamjax.params import Rig, field_specs, get_path, set_path
 from pamjax.plant import PlantState, SimConfig, control_period_problem
 
 RIG_DEFAULT_FREE = (
@@ -70,63 +72,6 @@ POOR_SINGULAR_RATIO = 1e-3  # a direction is "poorly determined" below this frac
 
 class IdentifyError(InputError):
     """The log or the request cannot be used (the message names the problem)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class RigLog:
-    """A rig log on a uniform grid: t (T,) s, theta (T, 2) rad, u (T, 3), p (T, 3) Pa or None."""
-
-    t: np.ndarray
-    theta: np.ndarray
-    u: np.ndarray
-    p: np.ndarray | None
-    source: str = "log"
-
-    @property
-    def period(self) -> float:
-        return float(self.t[1] - self.t[0])
-
-
-def read_rig_log(path, columns: str | None = None) -> RigLog:
-    """Read the rig-log CSV (``pamjax simulate``'s trace format; pressures optional)."""
-    from pamjax.logs import LogError, _pressure_column, _read_table, parse_columns
-
-    try:
-        data, lines = _read_table(path, parse_columns(columns) if columns else None)
-    except LogError as e:
-        raise IdentifyError(str(e)) from None
-    need = ["t_s", "theta_x_deg", "theta_y_deg", "u1", "u2", "u3"]
-    missing = [c for c in need if c not in data]
-    if missing:
-        raise IdentifyError(f"{path}: missing column(s) {', '.join(missing)} (posture and valve commands are required)")
-    t = data["t_s"]
-    if t.size < 2:
-        raise IdentifyError(f"{path}: needs at least two samples")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
-        i = int(np.nonzero(dt <= 0)[0][0]) + 1
-        raise IdentifyError(f"{path}: line {lines['t_s'][i]}: time t_s = {t[i]:g} does not increase (after {t[i - 1]:g})")
-    period = float(np.median(dt))
-    if np.max(np.abs(dt - period)) > 1e-6 * period + 1e-9:
-        i = int(np.argmax(np.abs(dt - period))) + 1
-        raise IdentifyError(
-            f"{path}: line {lines['t_s'][i]}: non-uniform time step ({dt[i - 1]:g} s, the log's is {period:g} s); "
-            "fit rig needs one sample per control period"
-        )
-    u = np.column_stack([data[f"u{i}"] for i in (1, 2, 3)])
-    if np.any(np.abs(u) > 1):
-        raise IdentifyError(f"{path}: commands u1..u3 must lie in [-1, 1]")
-    theta = np.deg2rad(np.column_stack([data["theta_x_deg"], data["theta_y_deg"]]))
-    have_p = [any(c.startswith(f"p{i}_") for c in data) for i in (1, 2, 3)]
-    if any(have_p) and not all(have_p):
-        raise IdentifyError(f"{path}: pressure columns for some muscles only; give all three or none")
-    p = None
-    if all(have_p):
-        try:
-            p = np.column_stack([_pressure_column(path, data, prefix=f"p{i}")[1] for i in (1, 2, 3)])
-        except LogError as e:
-            raise IdentifyError(str(e)) from None
-    return RigLog(t=t, theta=theta, u=u, p=p, source=str(path))
 
 
 def check_free(free, base) -> tuple[str, ...]:
@@ -469,12 +414,12 @@ def identify(
     max_nfev: int = 60,
     substeps: int | None = None,
     progress: bool = True,
-) -> dict:
+) -> Identification:
     """Fit the ``free`` rig parameters to a rig log by multiple shooting (see the module docstring).
 
-    Returns a dict with ``params``, ``stderr``, ``correlation``, ``identifiability``, ``rms``,
-    ``nominal`` (the same residuals with the starting rig), ``heldout``, ``n_windows``,
-    ``converged``, ``seconds`` and the fitted rig under ``"_rig"``.
+    Returns an :class:`Identification`: its ``report`` has ``params``, ``stderr``, ``correlation``,
+    ``identifiability``, ``rms``, ``nominal`` (the same residuals with the starting rig),
+    ``heldout``, ``n_windows``, ``converged``, ``seconds``; its ``rig`` is the fitted rig.
     """
     from scipy.optimize import least_squares
 
@@ -652,7 +597,7 @@ def identify(
     fit_adequacy = adequacy(e_th, e_p, sig_theta, sig_p)
     from .fit import at_bounds
 
-    return {
+    report = {
         "params": params,
         "start": {f: float(x0[j] * scale[j]) for j, f in enumerate(free)},
         "stderr": stderr,
@@ -662,6 +607,7 @@ def identify(
             "singular_values_relative": [float(s_i / sv[0]) for s_i in sv],
             "determined": determined,
             "undetermined": [f for f in free if f not in determined],
+            "poor_singular_ratio": POOR_SINGULAR_RATIO,
             "poorly_determined_directions": poor,
             "rule": f"determined: relative standard error < {DETERMINED_REL_STDERR}; poor direction: singular value "
             f"< {POOR_SINGULAR_RATIO} of the largest (parameters scaled to relative changes, window initial "
@@ -682,58 +628,37 @@ def identify(
         "nfev": int(sol.nfev),
         "at_bounds": at_bounds(free, x, lo_p, hi_p),
         "seconds": time.perf_counter() - t_start,
-        "_rig": rig,
-        "_windows": {
-            "theta": np.asarray(th_h),
-            "u": np.asarray(u_h),
-            "p": None if p_h is None else np.asarray(p_h),
-            "nuisance": heldout_nu,
-        },
-        "_problem": prob,
     }
+    held_out = HeldOutWindows(np.asarray(th_h), np.asarray(u_h), None if p_h is None else np.asarray(p_h), heldout_nu)
+    return Identification(report, rig, held_out, prob)
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldOutWindows:
+    """The held-out windows an identification scored, for replaying them (:func:`plot_rig_fit`):
+    theta (N, W+1, 2) rad, u (N, W + history, 3), p (N, W+1, 3) Pa or None, and ``nuisance``:
+    the window initial states fitted for the starting and the fitted rig ("start", "fitted")."""
+
+    theta: np.ndarray
+    u: np.ndarray
+    p: np.ndarray | None
+    nuisance: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class Identification:
+    """What :func:`identify` found. report: the numbers ``fit.json`` holds (JSON values only);
+    rig: the starting rig with the fitted parameters; windows: the held-out windows
+    (:class:`HeldOutWindows`); problem: the fitted problem (the free parameters, their scaling,
+    the simulation settings), which replays a window for any parameter vector."""
+
+    report: dict
+    rig: Rig
+    windows: HeldOutWindows
+    problem: _Problem
 
 
 # ---- synthetic identification logs -------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class Dithered:
-    """A feedback controller plus a pseudo-random binary dither on its command (identification runs).
-
-    The dither table lives in the gains (:class:`DitheredGains`), so the wrapper stays a static,
-    hashable controller like the others.
-    """
-
-    inner: object
-    period: float = 5e-3
-    smooth: bool = False
-    name: str = "dithered"
-
-    def _inner(self):
-        return dataclasses.replace(self.inner, period=self.period, smooth=self.smooth)
-
-    def init(self, gains, model, measurement):
-        return (self._inner().init(gains.inner, model, measurement), jnp.zeros((), jnp.int32))
-
-    def step(self, gains, model, state, measurement, reference):
-        inner_state, k = state
-        u, inner_state, diag = self._inner().step(gains.inner, model, inner_state, measurement, reference)
-        d = gains.table[jnp.minimum(k, gains.table.shape[0] - 1)]
-        return jnp.clip(u + d, -1.0, 1.0), (inner_state, k + 1), diag
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class DitheredGains:
-    inner: object
-    table: jax.Array  # (T, 3) dither added to u at each period
-
-
-def prbs(steps: int, key, amplitude: float = 0.15, hold: int = 6) -> np.ndarray:
-    """Pseudo-random binary dither ±amplitude, each muscle switching at random multiples of ``hold`` periods."""
-    n = -(-steps // hold)
-    signs = np.where(np.asarray(jax.random.bernoulli(key, 0.5, (n, 3))), 1.0, -1.0)
-    return amplitude * np.repeat(signs, hold, axis=0)[:steps]
 
 
 def synthetic_rig_log(
@@ -790,26 +715,6 @@ def synthetic_rig_log(
     return RigLog(t=np.asarray(tr.t), theta=th, u=np.asarray(tr.u), p=p, source="synthetic")
 
 
-def write_rig_log(path, log: RigLog, comment: str = "") -> None:
-    """Write a :class:`RigLog` as the rig-log CSV (``t_s``, ``p{i}_kpa`` if logged, ``u{i}``, posture)."""
-    import csv
-
-    cols = (
-        ["t_s"]
-        + ([f"p{i}_kpa" for i in (1, 2, 3)] if log.p is not None else [])
-        + ["u1", "u2", "u3", "theta_x_deg", "theta_y_deg"]
-    )
-    with open(path, "w", newline="", encoding="utf-8") as fh:
-        for line in comment.splitlines():
-            fh.write(f"# {line}\n")
-        w = csv.writer(fh)
-        w.writerow(cols)
-        deg = np.rad2deg(log.theta)
-        for k in range(log.t.size):
-            row = [log.t[k]] + (list(log.p[k] / 1e3) if log.p is not None else []) + list(log.u[k]) + list(deg[k])
-            w.writerow([repr(float(v)) for v in row])
-
-
 # ---- outputs --------------------------------------------------------------------------------
 
 
@@ -834,99 +739,3 @@ def uncertainty_toml(result: dict, inflate: float = 1.0) -> str:
             "",
         ]
     return "\n".join(lines)
-
-
-def plot_rig_fit(path, result: dict, base) -> None:
-    """Held-out windows before and after (posture, and pressures when logged), the fitted force
-    curves with ±2σ bands from the parameters' covariance, and what moved."""
-    import matplotlib.pyplot as plt
-
-    from pamjax import muscle as muscle_model
-
-    prob = result["_problem"]
-    wins = result["_windows"]
-    fig, ax = plt.subplots(2, 3, figsize=(16, 8))
-    n_show = min(3, wins["theta"].shape[0])
-    t = np.arange(wins["theta"].shape[1]) * prob.config.control_period
-    for label, xx, style, colour in (
-        ("start", np.array([result["start"][f] for f in prob.free]) / prob.scale, "--", "C0"),
-        ("fitted", np.array([result["params"][f] for f in prob.free]) / prob.scale, "-", "C3"),
-    ):
-        if n_show == 0:
-            break
-        th, u = jnp.asarray(wins["theta"][:n_show]), jnp.asarray(wins["u"][:n_show])
-        p = None if wins["p"] is None else jnp.asarray(wins["p"][:n_show])
-        nu = np.asarray(wins["nuisance"][label])[:n_show]  # the initial states identify() fitted for the score
-        rig = prob.rig_of(jnp.asarray(xx))
-        for i in range(n_show):
-            pred, pp = prob.run(rig, jnp.asarray(nu[i]), th[i], u[i])[:2]
-            for a in (0, 1):
-                ax[0, a].plot(
-                    t[1:] + i * t[-1],
-                    np.rad2deg(np.asarray(pred[:, a])),
-                    style,
-                    color=colour,
-                    lw=1,
-                    label=label if i == 0 else None,
-                )
-            if p is not None:
-                ax[0, 2].plot(
-                    t[1:] + i * t[-1], np.asarray(pp[:, 0]) / 1e3, style, color=colour, lw=1, label=label if i == 0 else None
-                )
-    for i in range(n_show):
-        for a in (0, 1):
-            ax[0, a].plot(t + i * t[-1], np.rad2deg(wins["theta"][i, :, a]), "k.", ms=1.5, label="logged" if i == 0 else None)
-        if wins["p"] is not None:
-            ax[0, 2].plot(t + i * t[-1], wins["p"][i, :, 0] / 1e3, "k.", ms=1.5, label="logged" if i == 0 else None)
-    for a, name in ((0, "θx (deg)"), (1, "θy (deg)"), (2, "p1 (kPa)")):
-        ax[0, a].set_title(f"held-out windows: {name}")
-        ax[0, a].set_xlabel("time within the shown windows (s)")
-        ax[0, a].legend(fontsize=8)
-    if wins["p"] is None:
-        ax[0, 2].text(0.5, 0.5, "no pressure columns in the log", ha="center", va="center", transform=ax[0, 2].transAxes)
-    # force curves with the linearised ±2σ band of the fitted parameters
-    eps = np.linspace(0.0, 0.25, 60)
-    l0 = float(base.muscle.rest_length)
-    names = list(result["params"])
-    se = np.array([result["stderr"][n] for n in names])
-    corr = np.array([[0.0 if v is None else v for v in row] for row in result["correlation"]])
-    cov = corr * np.outer(se, se)
-    values = jnp.asarray([result["params"][n] for n in names])
-
-    def force(v, pk):
-        r = base
-        for j, n in enumerate(names):
-            r = set_path(r, n, v[j])
-        return muscle_model.static_force(jnp.asarray(eps * l0), pk, r.muscle)
-
-    for pk, colour in ((100e3, "C0"), (300e3, "C1"), (500e3, "C2")):
-        f0 = np.asarray(muscle_model.static_force(jnp.asarray(eps * l0), pk, base.muscle))
-        f1 = np.asarray(force(values, pk))
-        g = np.asarray(jax.jacfwd(force)(values, pk))  # (60, P)
-        band = 2 * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, cov, g), 0.0))
-        ax[1, 0].plot(eps, f0, "--", color=colour, lw=1)
-        ax[1, 0].plot(eps, f1, "-", color=colour, lw=1.5, label=f"{pk / 1e3:.0f} kPa")
-        ax[1, 0].fill_between(eps, f1 - band, f1 + band, color=colour, alpha=0.25)
-    ax[1, 0].set_xlabel("contraction ε"), ax[1, 0].set_ylabel("static force (N)")
-    ax[1, 0].set_title("force curve: start (dashed), fitted (solid, ±2σ band)")
-    ax[1, 0].legend(fontsize=8)
-    # relative to the start; a parameter that starts at 0 (an extension of the model) in its own unit
-    start = [result["start"][n] for n in names]
-    moved = [result["params"][n] / s0 - 1 if s0 else result["params"][n] for n, s0 in zip(names, start)]
-    err = [2 * result["stderr"][n] / (abs(s0) if s0 else 1.0) for n, s0 in zip(names, start)]
-    err = [e if math.isfinite(e) else 0.0 for e in err]
-    ax[1, 1].barh(names, moved, xerr=err, color="C0", alpha=0.7)
-    ax[1, 1].axvline(0, color="k", lw=0.5)
-    ax[1, 1].set_xlabel("fitted / start − 1, or the value where the start is 0 (bars: ±2 standard errors)")
-    ax[1, 1].set_title("what moved")
-    sv = result["identifiability"]["singular_values_relative"]
-    ax[1, 2].semilogy(np.arange(1, len(sv) + 1), sv, "o-")
-    ax[1, 2].axhline(POOR_SINGULAR_RATIO, color="r", lw=0.8, ls="--", label="poorly determined below")
-    ax[1, 2].set_xlabel("direction"), ax[1, 2].set_ylabel("singular value / largest")
-    ax[1, 2].set_title("identifiability (nuisance projected out)")
-    ax[1, 2].legend(fontsize=8)
-    for a in ax.flat:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -20,9 +20,10 @@ import numpy as np
 
 from pamjax import inputs
 from pamjax.errors import UsageError
-from pamjax.logs import read_force_log, read_timeseries_log
+from pamjax.logs import read_force_log, read_rig_log, read_timeseries_log
 from pamjax.outdir import write_json
 from pamjax.plant import control_period_problem
+from pamjax.plotting import plot_rig_fit
 
 from . import fit as fitting
 from . import identify as ident
@@ -202,12 +203,13 @@ def rig_fit(
     listed = inputs.free_names(free, ident.RIG_DEFAULT_FREE)
     extra = ident.FORCE_MODELS[force_model] + (ident.PER_MUSCLE if per_muscle else ())
     names = ident.check_free(tuple(listed) + tuple(n for n in extra if n not in listed), base)
-    data = ident.read_rig_log(log, columns)
-    val = ident.read_rig_log(validate, columns) if validate else None
+    data = read_rig_log(log, columns)
+    val = read_rig_log(validate, columns) if validate else None
     ident.check_request(data, window, val)
-    result = ident.identify(
+    fit = ident.identify(
         data, base, free=names, window_s=window, validate=val, valve_mode=valve_mode, loss=loss, progress=progress
     )
+    result = fit.report
     held = result["heldout"] or {}
     comment = (
         f"rig identified by pamjax fit rig from {log}\nfree: {', '.join(names)}\n"
@@ -246,8 +248,8 @@ def rig_fit(
         "rig",
         result,
         lines,
-        (to_table(result["_rig"]), comment),
-        lambda path: ident.plot_rig_fit(path, result, base),
+        (to_table(fit.rig), comment),
+        lambda path: plot_rig_fit(path, fit, base),
         {"uncertainty.toml": ident.uncertainty_toml(result)},
         record,
     )

@@ -28,6 +28,7 @@ from pamjax.simulate import n_periods
 
 from . import cmaes as CM
 from . import tune as T
+from .result import History
 
 DEFAULT_STEPS = 50  # when neither a step count nor a time budget is given
 DEFAULT_SMOOTHING = 0.0  # σ of the gradient's log-gain perturbation
@@ -301,12 +302,11 @@ def _strip(v: dict) -> dict:
 class TuneReport:
     """A finished tuning job: the tuned ``gains`` (the full gains pytree), ``report`` (what
     ``report.json`` holds: before/after held-out numbers, their breakdown, rollouts, times, the
-    paper trajectories), the optimiser ``history`` rows (step, cost, |∇|, log-gains…, selection
-    cost), the held-out costs ``before_costs``/``after_costs`` and the gradient check rows."""
+    paper trajectories), the optimiser's :class:`pamjax.tuning.result.History`, the held-out costs ``before_costs``/``after_costs`` and the gradient check rows."""
 
     gains: object
     report: dict
-    history: list
+    history: History
     flat_names: tuple
     before_costs: np.ndarray
     after_costs: np.ndarray
@@ -327,15 +327,11 @@ class TuneReport:
         with open(folder / "history.csv", "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["step", "cost", "grad_norm", *self.flat_names, "selection_cost"])
-            for h in self.history:
+            h = self.history
+            for i in range(len(h)):
+                gains = (repr(float(np.exp(v))) for v in h.log_gains[i])
                 w.writerow(
-                    [
-                        int(h[0]),
-                        repr(float(h[1])),
-                        repr(float(h[2])),
-                        *(repr(float(np.exp(v))) for v in h[3:-1]),
-                        repr(float(h[-1])),
-                    ]
+                    [int(h.step[i]), repr(float(h.cost[i])), repr(float(h.grad_norm[i])), *gains, repr(float(h.selection[i]))]
                 )
         plot_tuning(folder, self.history, self.before_costs, self.after_costs, self.flat_names)
         return ["gains.json", "history.csv", "report.json", "tuning.png"]
@@ -399,7 +395,7 @@ def run(
     exact = problem.exact
     val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
     before = T.validate(setup, gains, key=val_key, n=o.validate, config=exact)
-    after = T.validate(setup, res["gains"], key=val_key, n=o.validate, config=exact)
+    after = T.validate(setup, res.gains, key=val_key, n=o.validate, config=exact)
     from pamjax.reference import paper_sine, paper_step
 
     paper = {}
@@ -407,15 +403,15 @@ def run(
         s2 = dataclasses.replace(setup, reference=ref, duration=30.0)
         paper[rname] = {
             "before": _strip(T.validate(s2, gains, key=val_key, n=1, config=exact, nominal=True)),
-            "after": _strip(T.validate(s2, res["gains"], key=val_key, n=1, config=exact, nominal=True)),
+            "after": _strip(T.validate(s2, res.gains, key=val_key, n=1, config=exact, nominal=True)),
         }
     w_tv = setup.objective.w_tv
-    n_rollouts = res.get("n_rollouts")
+    n_rollouts = res.n_rollouts
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
-        scored = len([h for h in res["history"] if math.isfinite(h[-1])]) + 2
-        n_rollouts = len(res["history"]) * o.batch + scored * o.batch * bool(o.select_every)
+        scored = res.history.scored() + 2
+        n_rollouts = len(res.history) * o.batch + scored * o.batch * bool(o.select_every)
         if o.line_search_multipliers:  # each step's candidates, staying put among them
-            n_rollouts += len(res["line_search_choices"]) * (len(o.line_search_multipliers) + 1) * o.batch
+            n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
     report = {
         "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
         "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
@@ -430,14 +426,14 @@ def run(
         },
         "n_rollouts": n_rollouts,
         "method": o.method,
-        "optimisation_s": res["times"][-1] if res["times"] else 0.0,  # this run's steps, compilation excluded
-        "compile_s": res["compile_s"],
-        "steps_done": res["steps_done"],
-        "step_times_s": [float(t) for t in res["times"]],  # optimisation seconds at the end of each step
+        "optimisation_s": res.times[-1] if res.times else 0.0,  # this run's steps, compilation excluded
+        "compile_s": res.compile_s,
+        "steps_done": res.steps_done,
+        "step_times_s": [float(t) for t in res.times],  # optimisation seconds at the end of each step
         "validation": {"n": o.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
         "paper_trajectories": paper,
-        "selected_step": res["selected_step"],
-        "selected": res["selected"],
+        "selected_step": res.selected_step,
+        "selected": res.selected,
         "tuned": list(names),
         "mode": o.mode,
         "gradient_window_s": o.window,
@@ -449,4 +445,4 @@ def run(
         for n in names
         for i in range(np.asarray(getattr(gains, n)).size)
     )
-    return TuneReport(res["gains"], report, res["history"], flat_names, before["costs"], after["costs"], rows)
+    return TuneReport(res.gains, report, res.history, flat_names, before["costs"], after["costs"], rows)

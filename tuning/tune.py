@@ -36,15 +36,18 @@ import optax
 
 from pamjax import distributed, interrupts
 from pamjax import progress as progress_mod
+from pamjax import sweep as sweep_mod
 from pamjax import uncertainty as unc
 from pamjax.controllers import pressure_estimate
-from pamjax.errors import InputError
+from pamjax.errors import CheckpointError, InputError
 from pamjax.metrics import metrics as rollout_metrics
 from pamjax.metrics import tracking_cost
 from pamjax.outdir import record_run_state
 from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
 from pamjax.simulate import Scenario
+
+from .result import History, TuneResult
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,17 +212,30 @@ def minibatch(setup: TuneSetup, key, step: int, n: int | None = None):
     return rigs, keys
 
 
-_VG_CACHE: dict[int, tuple] = {}
+# What the tuners build per setup (jitted and compiled functions), keyed by the setup's identity
+# and what was built: a TuneSetup holds arrays and a user objective, so it is not hashable. The
+# setup is kept beside the value, so a recycled id() never returns another setup's function.
+_CACHE: dict[tuple, tuple] = {}
+
+
+def _cached(setup: TuneSetup, what, make: Callable):
+    hit = _CACHE.get((id(setup), what))
+    if hit is not None and hit[0] is setup:
+        return hit[1]
+    value = make()
+    _CACHE[(id(setup), what)] = (setup, value)
+    return value
+
+
+def clear_compiled() -> None:
+    """Forget every function the tuners compiled (each holds its XLA program and its setup alive):
+    for a long-lived process that tunes many setups."""
+    _CACHE.clear()
 
 
 def value_and_grad_fn(setup: TuneSetup):
     """Jitted (cost, gradient) of the batch objective; cached per setup so resuming reuses it."""
-    hit = _VG_CACHE.get(id(setup))
-    if hit is not None and hit[0] is setup:
-        return hit[1]
-    vg = _make_value_and_grad(setup)
-    _VG_CACHE[id(setup)] = (setup, vg)
-    return vg
+    return _cached(setup, "value_and_grad", lambda: _make_value_and_grad(setup))
 
 
 def _make_value_and_grad(setup: TuneSetup):
@@ -244,7 +260,7 @@ def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str
         step=step,
         x=np.asarray(x),
         key=np.asarray(key),
-        history=np.asarray(history, float).reshape(-1, 4 + len(x)),
+        history=History.from_rows(history, len(x)).to_array(),
         settings=np.asarray(settings),
         **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)},
     )
@@ -266,11 +282,10 @@ def checkpoint_settings(path: Path) -> dict:
                 raise KeyError("opt_*")
             for i in opt:
                 z[f"opt_{i}"]
-            if z["history"].size and z["history"].shape[-1] != 4 + z["x"].size:
-                raise ValueError("history")
+            History.from_array(z["history"], z["x"].size)  # ValueError: another width
             return json.loads(str(z["settings"])) if "settings" in z.files else {}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
-        raise unc.CheckpointError(
+        raise CheckpointError(
             f"--resume: checkpoint {path} is unreadable ({type(e).__name__}); start again without --resume"
         ) from None
 
@@ -279,15 +294,11 @@ def _load_checkpoint(path: Path, opt_state_template):
     n = len(jax.tree_util.tree_leaves(opt_state_template))
     with np.load(path) as z:
         if sorted(k for k in z.files if k.startswith("opt_")) != sorted(f"opt_{i}" for i in range(n)):
-            raise unc.CheckpointError(
-                f"--resume: checkpoint {path} holds another optimiser's state; start again without --resume"
-            )
+            raise CheckpointError(f"--resume: checkpoint {path} holds another optimiser's state; start again without --resume")
         leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(n)]
         opt_state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(opt_state_template), leaves)
-        return int(z["step"]), jnp.asarray(z["x"]), opt_state, [list(r) for r in z["history"]], jnp.asarray(z["key"])
-
-
-_COMPILED_CACHE: dict[tuple, tuple] = {}
+        history = History.from_array(z["history"], z["x"].size).rows()
+        return int(z["step"]), jnp.asarray(z["x"]), opt_state, history, jnp.asarray(z["key"])
 
 
 def compile_cached(setup: TuneSetup, tag, make: Callable, *args):
@@ -295,13 +306,9 @@ def compile_cached(setup: TuneSetup, tag, make: Callable, *args):
     setup, ``tag`` and argument shapes (0 s when cached): resumed and repeated runs compile once,
     and the optimisers compile ahead of their loops so that budgets count optimisation only."""
     shapes = tuple((np.shape(a), str(np.asarray(a).dtype)) for a in jax.tree_util.tree_leaves(args))
-    hit = _COMPILED_CACHE.get((id(setup), tag, shapes))
-    if hit is not None and hit[0] is setup:
-        return hit[1], 0.0
-    t0 = time.perf_counter()
-    compiled = make().lower(*args).compile()
-    _COMPILED_CACHE[(id(setup), tag, shapes)] = (setup, compiled)
-    return compiled, time.perf_counter() - t0
+    t0, built = time.perf_counter(), []
+    compiled = _cached(setup, ("compiled", tag, shapes), lambda: built.append(True) or make().lower(*args).compile())
+    return compiled, (time.perf_counter() - t0) if built else 0.0
 
 
 def compiled_value_and_grad(setup: TuneSetup, x, rigs, keys):
@@ -413,8 +420,8 @@ def tune(
     write_checkpoint: bool = True,
     budget_s: float | None = None,
     line_search: tuple[float, ...] = (),
-) -> dict:
-    """Run the tuner; returns gains, history (step, cost, grad norm, log-gains...) and the box.
+) -> TuneResult:
+    """Run the tuner; returns a :class:`pamjax.tuning.result.TuneResult`.
 
     ``steps``: gradient steps (None: until ``budget_s`` is spent). ``budget_s``: stop after that
     many seconds of optimisation — compilation is done ahead of the loop and not counted; the
@@ -451,7 +458,7 @@ def tune(
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
         start, x, opt_state, history, saved_key = _load_checkpoint(checkpoint, opt_state)
         if not np.array_equal(np.asarray(saved_key), np.asarray(key)):
-            raise unc.CheckpointError("--resume: the checkpoint was made with another --seed")
+            raise CheckpointError("--resume: the checkpoint was made with another --seed")
     t_compile = time.perf_counter()
     vg, _ = compiled_value_and_grad(setup, x, *minibatch(setup, key, start))
     mult = np.concatenate([[0.0], np.asarray(line_search, float)]) if len(line_search) else None
@@ -466,8 +473,9 @@ def tune(
         sel_cost = jax.jit(batch_cost_fn(setup)).lower(x, sel_rigs, sel_keys).compile()
         sel = lambda z: float(sel_cost(z, sel_rigs, sel_keys))
     compile_s = time.perf_counter() - t_compile
-    # history rows: step, cost, grad norm, log-gains..., selection score (NaN when not scored)
-    best = min(((r[-1], i) for i, r in enumerate(history) if np.isfinite(r[-1])), default=(np.inf, None))
+    # the best scored iterate so far (a resumed run's earlier rows included)
+    restored = History.from_rows(history, x0.size)
+    best = min(((c, i) for i, c in enumerate(restored.selection) if np.isfinite(c)), default=(np.inf, None))
     # progress: default on where stderr is a terminal; the first step compiles the gradient
     bar = progress_mod.bar(steps, "tune", "steps", enabled=progress_mod.wanted() if progress is None else progress, initial=start)
     times, t0, step = [], time.perf_counter(), start
@@ -499,7 +507,7 @@ def tune(
                 score = sel(x)
                 if np.isfinite(score) and score < best[0]:
                     best = (score, len(history))
-            history.append([step, float(cost), gnorm, *map(float, x), score])
+            history.append(History.row(step, cost, gnorm, x, score))
             step += 1
             end_of_step(
                 StepEnd(step, steps, budget_s, times, t0, bar, "step", checkpoint_every, checkpoint),
@@ -509,41 +517,38 @@ def tune(
             )
     bar.close()
     choice, selected_step = "last", None
+    record = History.from_rows(history, x0.size)
     if sel is not None:
         # candidates: the scored iterates, the final one and the starting gains
         final_score, start_score = sel(x), sel(x0)
         if best[1] is not None and best[0] < min(final_score, start_score):
-            choice, selected_step = "scored", int(history[best[1]][0])
-            x = jnp.asarray(history[best[1]][3 : 3 + x0.size])
+            choice, selected_step = "scored", int(record.step[best[1]])
+            x = jnp.asarray(record.log_gains[best[1]])
         elif start_score < final_score:
             choice, x = "start", x0  # nothing beat the starting gains on the selection batch
         else:
             choice = "final"
-    gains = unflatten(setup.base_gains, setup.names, jnp.exp(x))
-    return {
-        "gains": gains,
-        "log_gains": np.asarray(x),
-        "history": history,
-        "lo": np.asarray(lo),
-        "hi": np.asarray(hi),
-        "selected_step": selected_step,
-        "selected": choice,
-        "times": times,
-        "compile_s": compile_s,
-        "steps_done": step,
-        "line_search_choices": choices,
-    }
-
-
-_VALIDATOR_CACHE: dict[tuple, tuple] = {}
+    return TuneResult(
+        gains=unflatten(setup.base_gains, setup.names, jnp.exp(x)),
+        log_gains=np.asarray(x),
+        history=record,
+        lo=np.asarray(lo),
+        hi=np.asarray(hi),
+        selected=choice,
+        selected_step=selected_step,
+        times=tuple(times),
+        compile_s=compile_s,
+        steps_done=step,
+        line_search_choices=tuple(choices),
+    )
 
 
 def _validator(setup: TuneSetup, config: SimConfig):
     """Jitted (gains, rigs, keys) → (costs, metrics); cached so before/after share one compile."""
-    cache_key = (id(setup), config)
-    hit = _VALIDATOR_CACHE.get(cache_key)
-    if hit is not None and hit[0] is setup:
-        return hit[1]
+    return _cached(setup, ("validator", config), lambda: _make_validator(setup, config))
+
+
+def _make_validator(setup: TuneSetup, config: SimConfig):
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     config = unc.config_for_set(config, setup.uset, base)
 
@@ -554,9 +559,7 @@ def _validator(setup: TuneSetup, config: SimConfig):
         cost = setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
         return cost, rollout_metrics(tr, rig, config.control_period)
 
-    run = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
-    _VALIDATOR_CACHE[cache_key] = (setup, run)
-    return run
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
 def validate(
@@ -570,7 +573,7 @@ def validate(
     else:
         rigs, _ = unc.sample(setup.uset, key, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
-    rigs, keys = unc.shard_batch((rigs, keys))
+    rigs, keys = sweep_mod.shard_batch((rigs, keys))
     # sharded over every device (of every process, in a multi-process run): gather the results
     costs, m = distributed.gather(_validator(setup, config)(gains, rigs, keys))
     return summarize(costs, m)

@@ -27,7 +27,20 @@ from .poarc import POARC, POARCDiagnostics, POARCGains, POARCState, default_poar
 from .simple import PID, OpenLoop, OpenLoopGains, PIDDiagnostics, PIDGains, default_pid_gains
 from .siso import SisoTerms, coupling_prior, flow_gain, siso_terms
 
+# The controllers with gains, by their ``name`` field: what the command's --controller chooses
+# from and what pamjax.inputs builds (open-loop, which plays given commands, is built apart).
+FEEDBACK = {
+    c.name: (c, defaults)
+    for c, defaults in (
+        (POARC(), default_poarc_gains),
+        (ARC(), default_arc_gains),
+        (SMC(), default_smc_gains),
+        (PID(), default_pid_gains),
+    )
+}
+
 __all__ = [
+    "FEEDBACK",
     "ARC",
     "OpenLoop",
     "PID",

@@ -22,7 +22,7 @@ from .. import kinematics
 from ..params import Rig, pytree_dataclass
 from ..reference import muscle_reference
 from ..small import matvec
-from .common import FilterState, Measurement, filter_init, filter_update, gain, project, saturate
+from .common import FilterState, Measurement, filter_init, filter_update, gain, per_unit, project, saturate
 from .poarc import robust_gain
 from .siso import coupling_prior, flow_gain, siso_terms
 
@@ -100,7 +100,7 @@ class ARC:
         z1 = terms.x1 - l_d
         e_dot = terms.x2 - l_d_dot
         z2 = e_dot + gains.kc * z1
-        h2 = gains.beta_max[0] - gains.beta_min[0]
+        h2 = (per_unit(gains.beta_max) - per_unit(gains.beta_min))[:, 0]  # (3,): each muscle its own
         alpha = (
             -terms.f_b - beta[:, 0] + l_d_ddot - gains.kc * e_dot - (gains.k2 + robust_gain(h2, gains.eps2)) * z2
         ) / terms.n_a
@@ -110,7 +110,7 @@ class ARC:
         theta = measurement.theta
         terms = siso_terms(model, theta, jnp.zeros_like(theta), flow_gain(model, gains.p_ref))
         prior = coupling_prior(terms, jnp.full(3, gains.p_ref))
-        beta = jnp.clip(jnp.stack([prior, jnp.zeros(3)], -1), gains.beta_min, gains.beta_max)
+        beta = jnp.clip(jnp.stack([prior, jnp.zeros(3)], -1), per_unit(gains.beta_min), per_unit(gains.beta_max))
         return ARCState(filter_init(theta), beta)
 
     def step(self, gains: ARCGains, model: Rig, state: ARCState, measurement: Measurement, reference):
@@ -122,12 +122,14 @@ class ARC:
         alpha0, (z2, terms) = alpha_fn(theta, theta_dot, state.beta, t)
         z3 = p - alpha0
         sigma = jnp.stack([z2, z3], -1)
-        beta = project(state.beta, gains.gamma * sigma, gains.beta_min, gains.beta_max, dt, self.smooth)
+        beta = project(
+            state.beta, per_unit(gains.gamma) * sigma, per_unit(gains.beta_min), per_unit(gains.beta_max), dt, self.smooth
+        )
         dbeta = (beta - state.beta) / dt
         alpha, alpha_dot, _ = jax.jvp(
             alpha_fn, (theta, theta_dot, state.beta, t), (theta_dot, theta_ddot, dbeta, jnp.ones_like(t)), has_aux=True
         )
-        h3 = gains.beta_max[1] - gains.beta_min[1]
+        h3 = (per_unit(gains.beta_max) - per_unit(gains.beta_min))[:, 1]
         u = (
             -terms.g_b * terms.x2 * p
             - terms.g_c * terms.x2

@@ -130,6 +130,13 @@ def saturate(u, smooth: bool, width: float = 0.02):
     return -1.0 + sp(u + 1.0) - sp(u - 1.0)
 
 
+def per_unit(g) -> jax.Array:
+    """A gain of a two-vector estimate ([d̂x0, d̂p0]) as (3, 2), one row per muscle: the shared
+    (2,) form repeated, the per-muscle (3, 2) form as it is (an explicit broadcast, so the
+    arithmetic never relies on rank promotion)."""
+    return jnp.broadcast_to(g, (3, 2))
+
+
 def project(beta, rate, beta_min, beta_max, dt, smooth: bool, width_frac: float = 1e-3):
     """Discrete discontinuous projection, Eqs. (9)–(10): Euler step of β̂̇ = Γσ, then clip to the box.
 

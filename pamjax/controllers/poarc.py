@@ -48,7 +48,7 @@ import jax.numpy as jnp
 
 from ..params import Rig, pytree_dataclass
 from ..reference import muscle_reference
-from .common import FilterState, Measurement, filter_init, filter_update, gain, project, saturate
+from .common import FilterState, Measurement, filter_init, filter_update, gain, per_unit, project, saturate
 from .siso import coupling_prior, flow_gain, siso_terms
 
 
@@ -166,7 +166,8 @@ def pressure_estimate(zeta01, zeta02, zeta1, zeta2, beta2, omega):
 
 def h2_bound(phi2, n_a, gains):
     """h2 ≥ |φ2ᵀ β̃2| + n_a |ζ̃| for every β̂2, β2 in the box and |ζ̃| ≤ ζ̃_max, (3,)."""
-    return jnp.sum(jnp.abs(phi2) * (gains.beta2_max - gains.beta2_min), -1) + n_a * gains.zeta_err_max
+    width = jnp.broadcast_to(gains.beta2_max - gains.beta2_min, jnp.shape(phi2))  # shared or per muscle
+    return jnp.sum(jnp.abs(phi2) * width, -1) + n_a * gains.zeta_err_max
 
 
 def h3_bound(gains):
@@ -241,7 +242,7 @@ class POARC:
         omega, domega_dx2 = observer_omega(terms, gains.k)
         p_ref = jnp.full(3, gains.p_ref)
         beta2 = jnp.stack([coupling_prior(terms, p_ref), jnp.zeros(3)], axis=-1)
-        beta2 = jnp.clip(beta2, gains.beta2_min, gains.beta2_max)
+        beta2 = jnp.clip(beta2, per_unit(gains.beta2_min), per_unit(gains.beta2_max))
         zeta1 = -domega_dx2 / gains.k
         zeta2 = jnp.ones(3) / gains.k
         zeta02 = p_ref - omega - zeta1 * beta2[:, 0] - zeta2 * beta2[:, 1]
@@ -276,7 +277,8 @@ class POARC:
         primals = (theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
         # parameter adaptation: σ2 = φ2 z2 (needs z2 and φ2 first), projected Euler step
         v_d, rate, (z2, phi2, _, terms) = self.virtual_linearized(gains, model, chi, reference, primals)
-        beta2 = project(state.beta2, gains.gamma2 * phi2 * z2[:, None], gains.beta2_min, gains.beta2_max, dt, self.smooth)
+        rate2 = per_unit(gains.gamma2) * phi2 * z2[:, None]
+        beta2 = project(state.beta2, rate2, per_unit(gains.beta2_min), per_unit(gains.beta2_max), dt, self.smooth)
         dbeta2 = (beta2 - state.beta2) / dt
         vdot_dc = rate(theta_dot, theta_ddot, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
 

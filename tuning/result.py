@@ -1,0 +1,95 @@
+"""What both tuners return: the optimiser's result and its history with named columns.
+
+The gradient tuner (:func:`pamjax.tuning.tune.tune`) and CMA-ES (:func:`pamjax.tuning.cmaes.tune_cmaes`)
+record the same columns, one row per gradient step or generation, so the report, ``history.csv``,
+the plots and the race read one layout, and the checkpoints store it as one array
+(:meth:`History.to_array` / :meth:`History.from_array`: the only place that knows the order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class History:
+    """The optimiser's record, S rows.
+
+    step (S,): the step's or generation's index, from 0. cost (S,): the objective it saw — the
+    minibatch's for the gradient tuner, the best candidate's of the generation for CMA-ES.
+    grad_norm (S,): |∇| of the minibatch objective (NaN for CMA-ES). log_gains (S, P): the
+    iterate after the step (CMA-ES: the search mean), log of the tuned gains. selection (S,): the
+    iterate's cost on the selection batch where it was scored, NaN elsewhere.
+    """
+
+    step: np.ndarray
+    cost: np.ndarray
+    grad_norm: np.ndarray
+    log_gains: np.ndarray
+    selection: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.step.shape[0])
+
+    @staticmethod
+    def row(step: int, cost: float, grad_norm: float, log_gains, selection: float = math.nan) -> list[float]:
+        """One row as the loops collect it (see :meth:`from_rows`)."""
+        return [float(step), float(cost), float(grad_norm), *map(float, np.ravel(log_gains)), float(selection)]
+
+    @classmethod
+    def from_rows(cls, rows, n_params: int) -> History:
+        return cls.from_array(np.asarray(rows, float).reshape(len(rows), 4 + n_params), n_params)
+
+    @classmethod
+    def from_array(cls, a: np.ndarray, n_params: int) -> History:
+        """From the (S, 4 + P) array of :meth:`to_array`; ValueError if it has another width."""
+        a = np.asarray(a, float)
+        if a.size == 0:
+            a = a.reshape(0, 4 + n_params)
+        if a.ndim != 2 or a.shape[1] != 4 + n_params:
+            raise ValueError(f"a history of {n_params} gains has {4 + n_params} columns, not {a.shape[1:]}")
+        return cls(a[:, 0].astype(int), a[:, 1], a[:, 2], a[:, 3:-1], a[:, -1])
+
+    def to_array(self) -> np.ndarray:
+        """(S, 4 + P): step, cost, grad_norm, log-gains…, selection."""
+        return np.column_stack([self.step, self.cost, self.grad_norm, self.log_gains, self.selection]).reshape(
+            len(self), 4 + self.log_gains.shape[-1]
+        )
+
+    def rows(self) -> list[list[float]]:
+        return self.to_array().tolist()
+
+    def scored(self) -> int:
+        """How many iterates were scored on the selection batch."""
+        return int(np.isfinite(self.selection).sum())
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneResult:
+    """A finished optimisation (before validation: :func:`pamjax.tuning.session.run` adds that).
+
+    gains: the tuned gains pytree; log_gains (P,): their logs. history: :class:`History`.
+    lo, hi (P,): the log-gain box. selected: which iterate was returned ("last", "final",
+    "scored", "start" for the gradient tuner; "final (CMA-ES mean)"); selected_step: the scored
+    step returned, else None. times: seconds of optimisation at the end of each step (compilation
+    excluded, ``compile_s`` apart). steps_done: steps or generations in total, a resumed run's
+    earlier ones included. n_rollouts: closed-loop rollouts the optimiser ran (None: the caller
+    counts them from its settings). line_search_choices: the multiplier taken at each step
+    (empty without ``line_search``).
+    """
+
+    gains: object
+    log_gains: np.ndarray
+    history: History
+    lo: np.ndarray
+    hi: np.ndarray
+    selected: str
+    selected_step: int | None
+    times: tuple
+    compile_s: float
+    steps_done: int
+    n_rollouts: int | None = None
+    line_search_choices: tuple = ()
