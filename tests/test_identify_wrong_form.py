@@ -23,7 +23,7 @@ def test_a_wrong_force_curve_is_flagged_and_the_flexible_model_predicts_better()
         log, pj.nominal_rig(), free=force + I.FORCE_MODELS["tondu4"] + I.PER_MUSCLE, validate=val, window_s=1.0, progress=False
     )
     assert not plain.report["adequacy"]["adequate"], plain.report["adequacy"]
-    worst = lambda r: max(c["rms_sigma"] for c in r["adequacy"]["channels"].values())  # noqa: E731
+    worst = lambda r: max(c["rms_sigma"] for c in r.report["adequacy"]["channels"].values())  # noqa: E731
     assert worst(flexible) < 0.7 * worst(plain), (worst(flexible), worst(plain))
     ol = flexible.report["heldout"]["open_loop"]
     assert ol["theta_deg"] < 0.7 * ol["start_theta_deg"], ol

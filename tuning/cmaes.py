@@ -47,6 +47,7 @@ from .tune import (  # noqa: F401  (population_cost_fn: this module's public nam
     compiled_population_cost,
     end_of_step,
     flat_gains,
+    keep_going,
     minibatch,
     population_cost_fn,
     unflatten,
@@ -142,7 +143,7 @@ def tune_cmaes(
 
     times, t0 = [], time.perf_counter()
     with interrupts.deferred() as stop:
-        while (steps is None or gen < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
+        while keep_going(gen, steps, budget_s, times):
             rigs, keys = minibatch(setup, key, gen)
             xs = np.asarray(es.ask())
             fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)

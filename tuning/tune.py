@@ -348,6 +348,12 @@ class StepEnd(NamedTuple):
     checkpoint: Path | None
 
 
+def keep_going(done: int, steps: int | None, budget_s: float | None, times: list) -> bool:
+    """Whether an optimiser loop makes another step or generation: fewer than ``steps`` done
+    (None: no limit) and the budget not spent (checked after each step, so at least one is made)."""
+    return (steps is None or done < steps) and not (budget_s is not None and times and times[-1] >= budget_s)
+
+
 def end_of_step(at: StepEnd, postfix: str, save: Callable | None, stop) -> None:
     """What both tuners do after each step or generation: record its time, move the bar, write
     the checkpoint (``save``; None: none) on its cadence and after the last step, and honour a
@@ -484,8 +490,7 @@ def tune(
         _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
 
     with interrupts.deferred() as stop:
-        # the budget is checked after each step: at least one step is always made
-        while (steps is None or step < steps) and not (budget_s is not None and times and times[-1] >= budget_s):
+        while keep_going(step, steps, budget_s, times):
             rigs, keys = minibatch(setup, key, step)
             cost, grad = vg(x, rigs, keys)
             gnorm = float(jnp.linalg.norm(grad))
