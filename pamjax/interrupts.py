@@ -36,31 +36,22 @@ class Deferred:
         return self.count > 0
 
 
-@contextlib.contextmanager
 def deferred():
     """Within the block the first SIGINT is deferred to the loop (see the module docstring)."""
-    state = Deferred()
-    if threading.current_thread() is not threading.main_thread():
-        yield state
-        return
-
-    def handler(signum, frame):
-        state.count += 1
-        if state.count > 1:
-            raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGINT, handler)
-    try:
-        yield state
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    return _counted(raise_from=2)
 
 
-@contextlib.contextmanager
 def watched():
     """Ctrl-C raises ``KeyboardInterrupt`` as usual, and is counted in the yielded state, so the
     caller can tell afterwards that one arrived even where the exception was swallowed (raised
     inside a ``__del__`` or a weakref callback, Python prints "Exception ignored" and goes on)."""
+    return _counted(raise_from=1)
+
+
+@contextlib.contextmanager
+def _counted(raise_from: int):
+    """SIGINTs counted in the yielded :class:`Deferred`; from the ``raise_from``-th on each raises
+    ``KeyboardInterrupt``. The previous handler is restored on leaving."""
     state = Deferred()
     if threading.current_thread() is not threading.main_thread():
         yield state
@@ -68,7 +59,8 @@ def watched():
 
     def handler(signum, frame):
         state.count += 1
-        raise KeyboardInterrupt
+        if state.count >= raise_from:
+            raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGINT, handler)
     try:

@@ -189,13 +189,12 @@ def read_force_log(path, nominal_length: float | None = None, columns: str | Non
     return eps, p, data["force_n"]
 
 
-def read_timeseries_log(path, columns: str | None = None):
-    """A time-series rig log: dict with t (T,), l (T, 3) m, p (T, 3) Pa, u (T, 3)."""
-    data, lines = _read_table(path, parse_columns(columns) if columns else None)
-    need = ["t_s"] + [f"l{i}_m" for i in (1, 2, 3)] + [f"u{i}" for i in (1, 2, 3)]
+def _time_column(path, data: dict, lines: dict, need: list[str], why: str = ""):
+    """(t, its steps) of a time-series log that has every column of ``need`` and a time column
+    ``t_s`` of at least two strictly increasing samples; LogError naming the line otherwise."""
     missing = [c for c in need if c not in data]
     if missing:
-        raise LogError(f"{path}: missing column(s) {', '.join(missing)}")
+        raise LogError(f"{path}: missing column(s) {', '.join(missing)}{why}")
     t = data["t_s"]
     if t.size < 2:
         raise LogError(f"{path}: needs at least two samples")
@@ -205,6 +204,14 @@ def read_timeseries_log(path, columns: str | None = None):
         i = bad[0] + 1
         what = "duplicated" if dt[bad[0]] == 0 else "non-increasing"
         raise LogError(f"{path}: line {lines['t_s'][i]}: {what} time t_s = {t[i]:g} after {t[i - 1]:g}")
+    return t, dt
+
+
+def read_timeseries_log(path, columns: str | None = None):
+    """A time-series rig log: dict with t (T,), l (T, 3) m, p (T, 3) Pa, u (T, 3)."""
+    data, lines = _read_table(path, parse_columns(columns) if columns else None)
+    need = ["t_s"] + [f"l{i}_m" for i in (1, 2, 3)] + [f"u{i}" for i in (1, 2, 3)]
+    t, _ = _time_column(path, data, lines, need)
     p = []
     for i in (1, 2, 3):
         col, pi = _pressure_column(path, data, prefix=f"p{i}")
@@ -243,16 +250,7 @@ def read_rig_log(path, columns: str | None = None) -> RigLog:
     """Read the rig-log CSV (``pamjax simulate``'s trace format; pressures optional)."""
     data, lines = _read_table(path, parse_columns(columns) if columns else None)
     need = ["t_s", "theta_x_deg", "theta_y_deg", "u1", "u2", "u3"]
-    missing = [c for c in need if c not in data]
-    if missing:
-        raise LogError(f"{path}: missing column(s) {', '.join(missing)} (posture and valve commands are required)")
-    t = data["t_s"]
-    if t.size < 2:
-        raise LogError(f"{path}: needs at least two samples")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
-        i = int(np.nonzero(dt <= 0)[0][0]) + 1
-        raise LogError(f"{path}: line {lines['t_s'][i]}: time t_s = {t[i]:g} does not increase (after {t[i - 1]:g})")
+    t, dt = _time_column(path, data, lines, need, " (posture and valve commands are required)")
     period = float(np.median(dt))
     if np.max(np.abs(dt - period)) > 1e-6 * period + 1e-9:
         i = int(np.argmax(np.abs(dt - period))) + 1

@@ -262,7 +262,7 @@ CASES = [
     ("fit-rig-nan", ["fit", "rig", "{in}/rig_nan.csv"], "line 12: column u1: NaN or infinite value"),
     ("fit-rig-text", ["fit", "rig", "{in}/rig_text.csv"], "line 12: column u1: non-numeric value 'open'"),
     ("fit-rig-nonuniform", ["fit", "rig", "{in}/rig_nonuniform.csv"], "non-uniform time step"),
-    ("fit-rig-decreasing", ["fit", "rig", "{in}/rig_decreasing.csv"], "does not increase"),
+    ("fit-rig-decreasing", ["fit", "rig", "{in}/rig_decreasing.csv"], "non-increasing time t_s"),
     ("fit-rig-shorter-than-window", ["fit", "rig", "{in}/rig_short.csv"], "--window 1: longer than the log"),
     ("fit-rig-partial-pressures", ["fit", "rig", "{in}/rig_partial_p.csv"], "pressure columns for some muscles only"),
     ("fit-rig-free-unknown", ["fit", "rig", "{in}/rig.csv", "--free", "muscle.alpa0"], "did you mean muscle.alpha0"),

@@ -102,8 +102,9 @@ class TuneOptions:
                 put(name, default)
         if self.method == "auto":
             # measured (docs/results.md, "The race"): at equal wall time CMA-ES ends lower than the
-            # gradient tuner at six shared gains and at fifteen per-muscle ones, so a time budget
-            # gets CMA-ES, unless a gradient-only option asks otherwise
+            # gradient tuner at six shared gains and ties it at fifteen per-muscle ones, where the
+            # gradient also crossed a stability cliff mid-run; so a time budget gets CMA-ES, unless
+            # a gradient-only option asks otherwise
             wants_gradient = self.check_grad or self.select_every is not None or self.window is not None or bool(given)
             put("method", "cmaes" if self.budget_s is not None and not wants_gradient else "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
