@@ -1,8 +1,9 @@
 """pamjax: a differentiable JAX simulator of a pneumatic-muscle parallel manipulator and its POARC.
 
 The public surface is re-exported here; implementation lives in modules named after the paper's
-concepts (kinematics, dynamics, muscle, pneumatics, plant, sensors, controllers, reference,
-simulate, metrics, uncertainty, logs). Tuning and fitting live in ``pamjax.tuning`` (the folder tuning/).
+concepts (kinematics, dynamics, muscle, pneumatics, plant and its integrators and valve schedule,
+sensors, controllers, reference, simulate, metrics, uncertainty, sweep, statistics, worst_case,
+logs). Tuning and fitting live in ``pamjax.tuning`` (the folder tuning/).
 """
 
 from . import (  # noqa: E402  (they build on the names above)
@@ -10,6 +11,7 @@ from . import (  # noqa: E402  (they build on the names above)
     dynamics,
     errors,
     inputs,
+    integrators,
     kinematics,
     logs,
     metrics,
@@ -19,9 +21,13 @@ from . import (  # noqa: E402  (they build on the names above)
     pneumatics,
     reference,
     sensors,
+    statistics,
     studies,
+    sweep,
     uncertainty,
     unmodelled,
+    valve_schedule,
+    worst_case,
 )
 from .controllers import (
     ARC,
@@ -95,4 +101,9 @@ __all__ = [
     "logs",
     "uncertainty",
     "unmodelled",
+    "integrators",
+    "valve_schedule",
+    "sweep",
+    "statistics",
+    "worst_case",
 ]
