@@ -49,14 +49,8 @@ def line_lengths(theta: jax.Array, geometry: Geometry) -> jax.Array:
     then a plain elementwise array over the batch, which XLA fuses into one vectorised loop
     (see :mod:`pamjax.small`). ``rotation`` is the same R, kept for readers and tests.
     """
-    base, plat = attachment_points(geometry)
-    ax, ay, az = plat[:, 0], plat[:, 1], plat[:, 2]
-    cx, sx = jnp.cos(theta[0]), jnp.sin(theta[0])
-    cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
-    vx = cy * ax + sy * az - base[:, 0]
-    vy = sx * sy * ax + cx * ay - sx * cy * az - base[:, 1]
-    vz = -cx * sy * ax + sx * ay + cx * cy * az + geometry.pole_height
-    return jnp.sqrt(vx * vx + vy * vy + vz * vz)
+    (v,) = _line_vectors(theta, geometry, order=0)
+    return jnp.sqrt(_dot(v, v))
 
 
 def lengths(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Array:
@@ -69,22 +63,24 @@ def contraction(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Arr
     return lengths(theta, geometry, muscle) / muscle.rest_length
 
 
-def _line_vectors(theta, geometry: Geometry, second: bool = True):
-    """v_i = R(θ) a_i − b_i + [0, 0, h] per component, and its first and (``second``) second
-    partials in θ: (v, v_x, v_y[, v_xx, v_xy, v_yy]), each a tuple of three (3,) arrays."""
+def _line_vectors(theta, geometry: Geometry, order: int = 2):
+    """v_i = R(θ) a_i − b_i + [0, 0, h] per component and its partials in θ up to ``order``:
+    (v[, v_x, v_y[, v_xx, v_xy, v_yy]]), each a tuple of three (3,) arrays (x, y, z)."""
     base, plat = attachment_points(geometry)
     ax, ay, az = plat[:, 0], plat[:, 1], plat[:, 2]
     cx, sx = jnp.cos(theta[0]), jnp.sin(theta[0])
     cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
-    zero = jnp.zeros_like(cx * ax)
     v = (
         cy * ax + sy * az - base[:, 0],
         sx * sy * ax + cx * ay - sx * cy * az - base[:, 1],
         -cx * sy * ax + sx * ay + cx * cy * az + geometry.pole_height,
     )
+    if order == 0:
+        return (v,)
+    zero = jnp.zeros_like(cx * ax)
     v_x = (zero, cx * sy * ax - sx * ay - cx * cy * az, sx * sy * ax + cx * ay - sx * cy * az)
     v_y = (-sy * ax + cy * az, sx * cy * ax + sx * sy * az, -cx * cy * ax - cx * sy * az)
-    if not second:
+    if order == 1:
         return v, v_x, v_y
     v_xx = (zero, -sx * sy * ax - cx * ay + sx * cy * az, cx * sy * ax - sx * ay - cx * cy * az)
     v_xy = (zero, cx * cy * ax + cx * sy * az, sx * cy * ax + sx * sy * az)
@@ -103,7 +99,7 @@ def jacobian(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Array:
 
 def lengths_and_jacobian(theta: jax.Array, geometry: Geometry, muscle: Muscle):
     """(l (3,) m, J (3, 2) m/rad) from one evaluation of the line vectors."""
-    v, v_x, v_y = _line_vectors(theta, geometry, second=False)
+    v, v_x, v_y = _line_vectors(theta, geometry, order=1)
     return _lengths_and_jacobian(v, v_x, v_y, geometry, muscle)[:2]
 
 
