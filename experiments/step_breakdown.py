@@ -26,7 +26,7 @@ from pamjax.bench import _setup  # noqa: E402
 from pamjax.controllers.common import Measurement  # noqa: E402
 from pamjax.plant import SimConfig  # noqa: E402
 from pamjax.reference import paper_sine  # noqa: E402
-from pamjax.simulate import _configure, initial_state  # noqa: E402
+from pamjax.simulate import configured, initial_state  # noqa: E402
 
 N = 50
 
@@ -46,7 +46,7 @@ def main(batch: int = 1024) -> dict:
     config = SimConfig()
     rigs, model, gains, keys, p0 = _setup(batch, jnp.float64)
     ref = paper_sine()
-    ctrl = _configure(controllers.POARC(), config)
+    ctrl = configured(controllers.POARC(), config)
     x0 = jax.vmap(lambda r, p: initial_state(r, p, ref.posture(0.0)))(rigs, p0)
     meas = jax.vmap(lambda x: Measurement(jnp.zeros(()), x.theta, x.p))(x0)
     state = jax.vmap(lambda m: ctrl.init(gains, model, m))(meas)

@@ -50,7 +50,7 @@ from .metrics import metrics as compute_metrics
 from .params import EFFECTS, ParameterError, Rig, nominal_rig, realistic_rig, with_overrides
 from .plant import PlantState, SimConfig
 from .reference import Samples, Sinusoid, SmoothStep, paper_sine, paper_step
-from .simulate import Scenario, Trace, simulate
+from .simulate import Scenario, Trace, batched_rollout, simulate
 
 __all__ = [
     "ARC",
@@ -84,6 +84,7 @@ __all__ = [
     "paper_sine",
     "paper_step",
     "simulate",
+    "batched_rollout",
     "with_overrides",
     "controllers",
     "dynamics",

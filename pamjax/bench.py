@@ -38,7 +38,7 @@ from pamjax import progress as progress_mod
 from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
 from pamjax.reference import paper_sine
-from pamjax.simulate import _configure, _rollout, initial_state
+from pamjax.simulate import Scenario, batched_rollout, configured, initial_state
 
 TUNED = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
 
@@ -152,16 +152,15 @@ def _setup(batch: int, dtype, key=0):
     return rigs, model, gains, keys, p0
 
 
-def _loop_fn(steps: int, config: SimConfig = SimConfig()):
-    """jit(vmap(rollout)) reduced to the tracking cost per rig, so no (B, T) trace is returned."""
-    ctrl = _configure(controllers.POARC(), config)
-    ref = paper_sine()
-
-    def one(rig, model, gains, key, p0):
-        tr = _rollout(ctrl, config, steps, gains, rig, model, ref, key, p0)
-        return metrics.tracking_cost(tr)
-
-    return jax.jit(jax.vmap(one, in_axes=(0, None, None, 0, 0)))
+def _loop(batch: int, dtype, steps: int, config: SimConfig = SimConfig()):
+    """The public batched rollout (:func:`pamjax.batched_rollout`) of ``batch`` rigs from the
+    default set under the nominal model, reduced to the tracking cost per rig so no (B, T) trace
+    is returned: (jitted f, its arguments (rigs, keys, gains))."""
+    rigs, model, gains, keys, p0 = _setup(batch, dtype)
+    scenario = Scenario(
+        controllers.POARC(), gains, paper_sine(), steps * config.control_period, config, model=model, p_init=p0[0]
+    )
+    return batched_rollout(scenario, lambda tr, rig: metrics.tracking_cost(tr)), (rigs, keys, gains)
 
 
 def _best_time(fn, args, repeats: int) -> float:
@@ -181,8 +180,8 @@ def _compile(fn, args) -> tuple:
 
 def jax_throughput(batch: int, dtype: str, plan: Plan, log) -> float:
     steps = int(round(plan.rate_seconds / 5e-3))
-    args = _setup(batch, jnp.dtype(dtype))
-    compiled, tc = _compile(_loop_fn(steps), args)
+    fn, args = _loop(batch, jnp.dtype(dtype), steps)
+    compiled, tc = _compile(fn, args)
     t = _best_time(compiled, args, plan.repeats)
     log(f"  jax   batch {batch:5d} {dtype}: {batch * steps / t:12.0f} steps/s (compile {tc:.1f} s)")
     return batch * steps / t
@@ -257,11 +256,10 @@ def scipy_peer(steps: int) -> float | None:
 
 def compile_times(plan: Plan, log) -> list:
     out = []
-    args = _setup(plan.compile_batch, jnp.float64)
     for horizon in plan.compile_horizons:
-        steps = int(round(horizon / 5e-3))
+        fn, args = _loop(plan.compile_batch, jnp.float64, int(round(horizon / 5e-3)))
         jax.clear_caches()
-        _, tc = _compile(_loop_fn(steps), args)
+        _, tc = _compile(fn, args)
         log(f"  compile, horizon {horizon:5.1f} s, batch {plan.compile_batch}: {tc:.1f} s")
         out.append({"horizon_s": horizon, "compile_s": tc})
     return out
@@ -269,8 +267,8 @@ def compile_times(plan: Plan, log) -> list:
 
 def single_rollout_s(plan: Plan) -> float:
     steps = int(round(plan.single_seconds / 5e-3))
-    args = _setup(1, jnp.float64)
-    compiled, _ = _compile(_loop_fn(steps), args)
+    fn, args = _loop(1, jnp.float64, steps)
+    compiled, _ = _compile(fn, args)
     return _best_time(compiled, args, plan.repeats)
 
 
@@ -280,8 +278,7 @@ def single_rollout_s(plan: Plan) -> float:
 def _objective(batch: int, seconds: float):
     """J(log-gains) = mean tracking cost of ``batch`` rigs on the smooth path; returns (J, log-gains x0)."""
     config = SimConfig(smooth=True)
-    loop = _loop_fn(int(round(seconds / 5e-3)), config)
-    rigs, model, gains, keys, p0 = _setup(batch, jnp.float64)
+    loop, (rigs, keys, gains) = _loop(batch, jnp.float64, int(round(seconds / 5e-3)), config)
     sizes = [int(np.size(getattr(gains, n))) for n in TUNED]
     x0 = jnp.concatenate([jnp.log(jnp.ravel(getattr(gains, n))) for n in TUNED])
 
@@ -291,7 +288,7 @@ def _objective(batch: int, seconds: float):
             value = jnp.exp(x[i : i + size])
             parts[name] = value.reshape(np.shape(getattr(gains, name)))
             i += size
-        return jnp.mean(loop(rigs, model, dataclasses.replace(gains, **parts), keys, p0))
+        return jnp.mean(loop(rigs, keys, dataclasses.replace(gains, **parts)))
 
     return objective, x0
 
@@ -343,12 +340,18 @@ def tuner_gradient_cost(plan: Plan, log) -> dict:
         "substeps": setup.grad_config.substeps,
     }
     times = {}
-    for name, fn in (("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))), ("reverse", T.value_and_grad_fn(setup))):
+    fns = (
+        ("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))),
+        ("reverse", T._make_value_and_grad(setup)),
+        ("forward", T._make_value_and_grad(dataclasses.replace(setup, mode="forward"))),  # --mode forward
+    )
+    for name, fn in fns:
         compiled, tc = _compile(fn, (x, rigs, keys))
         times[name] = _best_time(compiled, (x, rigs, keys), max(1, plan.repeats - 1))
         result[f"{name}_s"], result[f"{name}_compile_s"] = times[name], tc
         log(f"  tuner {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s)")
     result["reverse_over_objective"] = times["reverse"] / times["objective"]
+    result["forward_over_objective"] = times["forward"] / times["objective"]
     return result
 
 
@@ -366,7 +369,7 @@ def flops_per_step(batch: int = 1024) -> dict:
 
     config = SimConfig()
     rigs, model, gains, keys, p0 = _setup(batch, jnp.float64)
-    ctrl = _configure(controllers.POARC(), config)
+    ctrl = configured(controllers.POARC(), config)
     ref = paper_sine()
     x0 = jax.vmap(lambda r, p: initial_state(r, p, ref.posture(0.0)))(rigs, p0)
     meas = jax.vmap(lambda x: Measurement(jnp.zeros(()), x.theta, x.p))(x0)
@@ -509,8 +512,7 @@ def format_table(r: dict) -> str:
             f"{row['numpy_steps_per_s']:,.0f} | {row['speedup']:.1f}× | "
             + (f"{nb:,.0f} | {row['jax_over_numba']:.2f}× |" if nb else "– | – |")
         )
-    s = r["single_rollout"]
-    g = r["grad"]
+    s, g, t = r["single_rollout"], r["grad"], r["tuner_grad"]
     lines += [
         "",
         f"- SciPy solve_ivp peer (one rollout): {r['scipy_steps_per_s'] or float('nan'):,.1f} steps/s",
@@ -520,9 +522,10 @@ def format_table(r: dict) -> str:
         f"- gradient, batch {g['batch']} × {g['horizon_s']:g} s, {g['n_params']} gains: objective {g['objective_s']:.2f} s, "
         f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_objective']:.1f}×, {g['reverse_peak_mb']:.0f} MB), "
         f"forward {g['forward_s']:.2f} s ({g['forward_over_objective']:.1f}×, {g['forward_peak_mb']:.0f} MB)",
-        f"- the tuner's gradient, batch {r['tuner_grad']['batch']} × {r['tuner_grad']['horizon_s']:g} s: cost "
-        f"{r['tuner_grad']['objective_s']:.2f} s, cost and gradient {r['tuner_grad']['reverse_s']:.2f} s "
-        f"({r['tuner_grad']['reverse_over_objective']:.1f}×; compile {r['tuner_grad']['reverse_compile_s']:.0f} s)",
+        f"- the tuner's gradient, batch {t['batch']} × {t['horizon_s']:g} s: cost {t['objective_s']:.2f} s, "
+        f"cost and gradient {t['reverse_s']:.2f} s in reverse mode ({t['reverse_over_objective']:.1f}×; compile "
+        f"{t['reverse_compile_s']:.0f} s), {t['forward_s']:.2f} s in forward mode ({t['forward_over_objective']:.1f}×; "
+        f"compile {t['forward_compile_s']:.0f} s)",
         f"- FLOPs per control step: {r['flops_per_step']:,.0f}; fraction of float64 peak at batch 1024: "
         + (f"{100 * r['peak_fraction']:.2f} %" if r["peak_fraction"] is not None else "unknown"),
     ]

@@ -116,7 +116,7 @@ def _sensed(theta, rig: Rig, config: SimConfig):
     return unmodelled.sensed_posture(theta, rig.sensor_error) if config.unmodelled else theta
 
 
-def _configure(controller, config: SimConfig):
+def configured(controller, config: SimConfig):
     """The controller's static period and smoothing follow the simulation's config."""
     return dataclasses.replace(controller, period=config.control_period, smooth=config.smooth)
 
@@ -242,7 +242,7 @@ def _prepare(controller, rig: Rig, config: SimConfig, p_init=None):
     start posture with a mean pressure of 300 kPa, :func:`rest_state`)."""
     config = unmodelled.config_for(rig, config)
     p_init = None if p_init is None else jnp.asarray(p_init, jnp.result_type(float))
-    return _configure(controller, config), config, p_init
+    return configured(controller, config), config, p_init
 
 
 def _trace(carry: _Carry, rows) -> Trace:
@@ -339,6 +339,7 @@ class Scenario:
     base: Rig | None = None
     mismatch: bool = True
     model: Rig | str | None = None
+    p_init: Any = None
 
     def model_for(self, rig: Rig) -> Rig:
         """The controller's model when the plant is ``rig``."""
@@ -348,7 +349,7 @@ class Scenario:
         return controller_model(self.model, rig)
 
     def _parts(self, rig: Rig, gains):
-        ctrl, config, p_init = _prepare(self.controller, rig, self.config)
+        ctrl, config, p_init = _prepare(self.controller, rig, self.config, self.p_init)
         return ctrl, config, self.gains if gains is None else gains, self.model_for(rig), p_init
 
     def start(self, rig: Rig, key, gains=None):
@@ -378,4 +379,34 @@ class Scenario:
             model=self.model_for(rig),
             config=self.config,
             key=key,
+            p_init=self.p_init,
         )
+
+
+def batched_rollout(scenario: Scenario, measure=None, *, per_rig_gains: bool = False, compile: bool = True):
+    """The scenario's closed loop over a batch of rigs: ``f(rigs, keys, gains=None)``.
+
+    rigs: a :class:`Rig` whose leaves carry a leading batch axis B (:func:`pamjax.uncertainty.sample`);
+    keys: (B,) PRNG keys, one sensor-noise stream per rollout; gains: the controller's gains
+    pytree shared by the batch (default the scenario's), or with ``per_rig_gains`` one per rig
+    (leading axis B). Returns ``measure(trace, rig)`` for each rollout, stacked along B (default
+    ``measure``: the :class:`Trace` itself), so a reduction to a few numbers per rig keeps the
+    (B, T) trace out of memory. With ``compile`` (default) the function is ``jax.jit``-ed: call
+    ``.lower(rigs, keys, gains).compile()`` to compile ahead, or call it; without, it is the
+    plain ``vmap`` to compose under ``jax.grad`` or another ``jit``.
+
+    The Monte Carlo sweep, the gain tuner's objective and validation and ``pamjax bench`` all run
+    their rollouts through this function. Rigs with an unmodelled effect on carry it in their
+    static structure (``Rig.unmodelled``), so the batch integrates the realistic plant.
+    """
+    measure = (lambda trace, rig: trace) if measure is None else measure
+
+    def one(rig, key, gains):
+        return measure(scenario.rollout(rig, key, gains), rig)
+
+    def run(rigs, keys, gains=None):
+        if gains is None:
+            gains = scenario.gains
+        return jax.vmap(one, in_axes=(0, 0, 0 if per_rig_gains else None))(rigs, keys, gains)
+
+    return jax.jit(run) if compile else run

@@ -177,23 +177,23 @@ def sweep_study(
     )
     if not writer:
         return None
-    cols = statistics.metric_columns(res["metrics"])
-    diverged = np.asarray(res["metrics"]["diverged"], bool)
+    cols = statistics.metric_columns(res.metrics)
+    diverged = np.asarray(res.metrics["diverged"], bool)
     ok = ~diverged
-    rank_p = {p: statistics.rank_correlation(res["values"][ok, j], cols["cost_deg2"][ok]) for j, p in enumerate(uset.paths)}
+    rank_p = {p: statistics.rank_correlation(res.values[ok, j], cols["cost_deg2"][ok]) for j, p in enumerate(uset.paths)}
     rank = {p: rho for p, (rho, _) in rank_p.items()}
     finite = lambda v: v if math.isfinite(v) else None  # noqa: E731
     summary: dict[str, Any] = {
         "n": n,
         "n_diverged": int(diverged.sum()),
-        "seconds": res["seconds"],  # the rollouts, compilation excluded
-        "compile_s": res["compile_s"],
-        "rollouts_per_s": res["rollouts_per_s"],
-        "control_steps_per_s": res["rollouts_per_s"] * res["steps"],
-        "computed_this_run": res["computed"],
+        "seconds": res.seconds,  # the rollouts, compilation excluded
+        "compile_s": res.compile_s,
+        "rollouts_per_s": res.rollouts_per_s,
+        "control_steps_per_s": res.rollouts_per_s * res.steps,
+        "computed_this_run": res.computed,
         "devices": [str(d) for d in jax.devices()],
         "metrics": statistics.statistics(cols, ok),
-        "yield": float(statistics.meets(res["metrics"], specs).mean()) if specs else None,
+        "yield": float(statistics.meets(res.metrics, specs).mean()) if specs else None,
         "spec": [f"{m}{op}{v:g}" for m, op, v in specs],
         "rank_correlation_with_cost": {k: finite(v) for k, v in rank.items()},
         # two-sided p-value of each ρ (scipy.stats.spearmanr); with 22 parameters, ~1 below 0.05 by chance
@@ -239,11 +239,11 @@ def sweep_study(
         }
     return SweepResult(
         tuple(uset.paths),
-        np.asarray(res["values"]),
+        np.asarray(res.values),
         cols,
         diverged,
-        np.asarray(res["metrics"]["diverged_time_s"], float),
-        np.asarray(res["metrics"]["diverged_cause"], int),
+        np.asarray(res.metrics["diverged_time_s"], float),
+        np.asarray(res.metrics["diverged_cause"], int),
         rank,
         summary,
     )

@@ -9,6 +9,7 @@ interrupted sweep resumes from its saved chunks to the same numbers.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -28,8 +29,33 @@ from .errors import CheckpointError
 from .metrics import tracking_cost
 from .params import Rig, nominal_rig
 from .plant import SimConfig
-from .simulate import Scenario, n_periods
+from .simulate import Scenario, batched_rollout, n_periods
 from .uncertainty import UncertaintySet, sample
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepRun:
+    """What one :func:`sweep` returns.
+
+    values: (n, P) the drawn parameters, in the set's path order; metrics: {name: (n, ...)} per
+    sample (:func:`pamjax.metrics.metrics` and ``cost_deg2``), divergent samples flagged in
+    ``diverged`` / ``diverged_time_s`` / ``diverged_cause``; None on a process other than 0 that
+    resumed chunks only process 0 holds. seconds: the rollouts' wall time (compilation excluded),
+    compile_s: the compilation's; steps: control periods per rollout; computed: rollouts run by
+    this call (the rest loaded from the checkpoint).
+    """
+
+    values: np.ndarray
+    metrics: dict | None
+    seconds: float
+    compile_s: float
+    steps: int
+    computed: int
+
+    @property
+    def rollouts_per_s(self) -> float:
+        """Rollouts per second of the rollouts this call ran (nan when all were loaded)."""
+        return self.computed / self.seconds if self.computed else float("nan")
 
 
 def sweep(
@@ -49,13 +75,9 @@ def sweep(
     checkpoint_dir=None,
     segments: int | None = None,
     model=None,
-) -> dict:
-    """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample.
-
-    Returns ``{"values": (n, P) drawn parameters, "metrics": {name: (n, ...)}, "seconds" (the
-    rollouts), "compile_s", "rollouts_per_s", "steps", "computed"}``; with several processes
-    ``metrics`` is None on a process other than 0 that resumed chunks only process 0 holds.
-    Divergent samples are flagged in ``metrics["diverged"]``, never fatal.
+) -> SweepRun:
+    """Monte Carlo sweep: ``n`` rigs from ``uset``, closed-loop rollouts, metrics per sample
+    (a :class:`SweepRun`). Divergent samples are flagged in ``metrics["diverged"]``, never fatal.
     With ``checkpoint_dir``, each finished chunk is saved there atomically and chunks already
     there are loaded instead of recomputed, so an interrupted sweep resumes to the same numbers
     (every sample's draws and noise depend only on the key and its index). The caller makes sure
@@ -87,8 +109,8 @@ def sweep(
     def measure(tr, rig):
         return {**metrics_mod.metrics(tr, rig, period), "cost_deg2": tracking_cost(tr)}
 
-    def one(rig, idx):
-        return measure(scenario.rollout(rig, jax.random.fold_in(key_noise, idx)), rig)
+    # sample i's sensor noise: its own stream, whatever chunk it falls in
+    noise_keys = jax.jit(jax.vmap(lambda i: jax.random.fold_in(key_noise, i)))
 
     out: list[dict] = []
     computed = 0
@@ -101,11 +123,11 @@ def sweep(
     pieces = int(distributed.agree(np.array([pieces]))[0])
     length = steps // pieces
 
-    def begin(rig, idx):
-        return scenario.start(rig, jax.random.fold_in(key_noise, idx))
+    def begin(rig, key):
+        return scenario.start(rig, key)
 
-    def cont(carry, rig, idx, k0):
-        return scenario.advance(carry, k0 + jnp.arange(length), rig, jax.random.fold_in(key_noise, idx))
+    def cont(carry, rig, key, k0):
+        return scenario.advance(carry, k0 + jnp.arange(length), rig, key)
 
     def finish(carry, rows, rig):
         return measure(Scenario.finish(carry, rows), rig)
@@ -120,7 +142,8 @@ def sweep(
     def inputs(start):
         idx = np.arange(start, start + chunk)
         take = np.minimum(idx, n - 1)  # pad the last chunk with copies; their results are dropped
-        return jax.tree.map(lambda x: jax.device_put(x[take], sharding), host_rigs), jax.device_put(idx, sharding)
+        keys = np.asarray(noise_keys(jnp.asarray(idx)))
+        return jax.tree.map(lambda x: jax.device_put(x[take], sharding), host_rigs), jax.device_put(keys, sharding)
 
     # compiled ahead of the loop, so that the rate below is the rollouts' alone
     t0 = time.perf_counter()
@@ -129,16 +152,17 @@ def sweep(
         if progress:
             print("sweep: compiling the batched rollout ...", file=sys.stderr, flush=True)
         if pieces == 1:
-            run = jax.jit(jax.vmap(one)).lower(*inputs(todo[0])).compile()
+            run = batched_rollout(scenario, measure).lower(*inputs(todo[0])).compile()
         else:  # the horizon in pieces: start, advance (compiled once for every piece), measure
             # every input and output is batch-sharded (the piece's first period too), so the
             # compiled pieces accept each other's outputs
-            rigs0, idx0 = inputs(todo[0])
+            rigs0, keys0 = inputs(todo[0])
+            first0 = jax.device_put(np.zeros(chunk, int), sharding)
             sharded = dict(in_shardings=sharding, out_shardings=sharding)
-            run_begin = jax.jit(jax.vmap(begin), **sharded).lower(rigs0, idx0).compile()
-            carry0 = run_begin(rigs0, idx0)
-            run_cont = jax.jit(jax.vmap(cont), **sharded).lower(carry0, rigs0, idx0, idx0).compile()
-            rows0 = run_cont(carry0, rigs0, idx0, idx0)[1]
+            run_begin = jax.jit(jax.vmap(begin), **sharded).lower(rigs0, keys0).compile()
+            carry0 = run_begin(rigs0, keys0)
+            run_cont = jax.jit(jax.vmap(cont), **sharded).lower(carry0, rigs0, keys0, first0).compile()
+            rows0 = run_cont(carry0, rigs0, keys0, first0)[1]
             run_finish = jax.jit(jax.vmap(finish), **sharded).lower(carry0, [rows0] * pieces, rigs0).compile()
             del carry0, rows0
     compile_s = time.perf_counter() - t0
@@ -170,10 +194,10 @@ def sweep(
                 res = run(*inputs(start))
                 bar.update(stop - start)
             else:
-                rigs_c, idx_c = inputs(start)
-                carry, rows, shown = run_begin(rigs_c, idx_c), [], 0
+                rigs_c, keys_c = inputs(start)
+                carry, rows, shown = run_begin(rigs_c, keys_c), [], 0
                 for j in range(pieces):
-                    carry, r = run_cont(carry, rigs_c, idx_c, jax.device_put(np.full(chunk, j * length), sharding))
+                    carry, r = run_cont(carry, rigs_c, keys_c, jax.device_put(np.full(chunk, j * length), sharding))
                     rows.append(r)
                     jax.block_until_ready(carry.diverged)  # the bar shows finished work, not dispatched work
                     done = round((j + 1) * (stop - start) / pieces)
@@ -192,15 +216,7 @@ def sweep(
     bar.close()
     seconds = time.perf_counter() - t0
     merged = None if any(o is None for o in out) else {k: np.concatenate([o[k] for o in out], axis=0) for k in out[0]}
-    return {
-        "values": values,
-        "metrics": merged,
-        "seconds": seconds,
-        "compile_s": compile_s,
-        "rollouts_per_s": computed / seconds if computed else float("nan"),
-        "steps": steps,
-        "computed": computed,
-    }
+    return SweepRun(values=values, metrics=merged, seconds=seconds, compile_s=compile_s, steps=steps, computed=computed)
 
 
 def shard_batch(tree, devices: Sequence | None = None):

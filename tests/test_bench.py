@@ -127,5 +127,6 @@ def test_bench_quick_writes_the_report(tmp_path):
     assert g["reverse_over_objective"] == pytest.approx(g["reverse_s"] / g["objective_s"])
     t = result["tuner_grad"]
     assert t["reverse_over_objective"] == pytest.approx(t["reverse_s"] / t["objective_s"])
+    assert t["forward_over_objective"] == pytest.approx(t["forward_s"] / t["objective_s"])
     assert len(result["compile_vs_horizon"]) == 2
     assert "| batch |" in (out / "bench.md").read_text()

@@ -20,7 +20,7 @@ def test_a_generation_is_one_batch_equal_to_its_candidates_one_by_one():
     rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
     x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
     xs = x0 + 0.2 * np.random.default_rng(0).standard_normal((4, x0.size))
-    batched = np.asarray(CM.population_cost_fn(setup, CM.EXACT)(xs, rigs, keys))
+    batched = np.asarray(T.population_cost_fn(setup, CM.EXACT)(xs, rigs, keys))
     one = jax.jit(T.batch_cost_fn(setup, CM.EXACT))
     np.testing.assert_allclose(batched, [float(one(x, rigs, keys)) for x in xs], rtol=1e-12)
     assert np.ptp(batched) > 0

@@ -43,6 +43,30 @@ def test_vmap_over_rigs_equals_loop(rig, key):
     assert float(jnp.std(batched.theta[:, -1, 1])) > 0  # the masses really changed the runs
 
 
+def test_batched_rollout_equals_separate_simulate_calls(rig, key):
+    """The public batched rollout (what the sweep, the tuner and the bench run) against one
+    ``simulate`` per rig: shared gains with a reduction, per-rig gains, a start pressure."""
+    masses = jnp.array([6.0, 8.0, 10.0])
+    rigs = jax.vmap(lambda m: dataclasses.replace(rig, body=dataclasses.replace(rig.body, mass=m)))(masses)
+    keys = jax.random.split(key, 3)
+    p0 = jnp.array([3.1e5, 2.9e5, 3.0e5])
+    scenario = pj.Scenario(pj.PID(), _pid(), STEP, 0.2, model=rig, p_init=p0)
+    cost = lambda tr, r: (jnp.sum((tr.theta - tr.theta_ref) ** 2), r.body.mass)
+    got, mass = pj.batched_rollout(scenario, cost)(rigs, keys)
+    gains = jax.vmap(lambda kp: _pid(kp=kp))(jnp.array([200.0, 400.0, 800.0]))
+    traces = pj.batched_rollout(scenario, per_rig_gains=True)(rigs, keys, gains)
+    for i in range(3):
+        one = jax.tree.map(lambda x: x[i], rigs)
+        single = pj.simulate(pj.PID(), _pid(), one, STEP, duration=0.2, model=rig, key=keys[i], p_init=p0)
+        np.testing.assert_allclose(got[i], jnp.sum((single.theta - single.theta_ref) ** 2), rtol=1e-12)
+        own = pj.simulate(
+            pj.PID(), jax.tree.map(lambda x: x[i], gains), one, STEP, duration=0.2, model=rig, key=keys[i], p_init=p0
+        )
+        np.testing.assert_allclose(traces.theta[i], own.theta, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(mass, masses)
+    assert float(jnp.ptp(traces.theta[:, -1, 0])) > 1e-5  # the gains really differed
+
+
 def _cost(c1, kp, rig):
     r = dataclasses.replace(rig, muscle=dataclasses.replace(rig.muscle, c1=c1))
     tr = pj.simulate(pj.PID(), _pid(kp=kp), r, STEP, duration=0.5, config=SMOOTH, model=rig, key=jax.random.PRNGKey(0))

@@ -20,17 +20,17 @@ def test_noise_free_synthetic_force_recovered_to_one_percent(rig):
     e, p, f = F.synthetic_force_log(rig, EPS, PRESS)
     r = F.fit_force(e, p, f)
     for k, v in TRUE.items():
-        assert abs(r["params"][k] / v - 1) < 0.01, (k, r["params"][k])
-    assert r["rms_n"] < 1e-6 and r["r2"] > 1 - 1e-12
+        assert abs(r.params[k] / v - 1) < 0.01, (k, r.params[k])
+    assert r.report["rms_n"] < 1e-6 and r.report["r2"] > 1 - 1e-12
 
 
 def test_noisy_synthetic_force_truth_within_three_standard_errors(rig):
     e, p, f = F.synthetic_force_log(rig, EPS, PRESS, noise_n=20.0, key=jax.random.PRNGKey(11))
     r = F.fit_force(e, p, f)
     for k, v in TRUE.items():
-        assert abs(r["params"][k] - v) < 3 * r["stderr"][k], (k, r["params"][k], r["stderr"][k])
-    assert 15.0 < r["rms_n"] < 25.0  # the noise level comes back
-    assert r["heldout_rms_n"] >= r["rms_n"]
+        assert abs(r.params[k] - v) < 3 * r.stderr[k], (k, r.params[k], r.stderr[k])
+    assert 15.0 < r.report["rms_n"] < 25.0  # the noise level comes back
+    assert r.report["heldout_rms_n"] >= r.report["rms_n"]
 
 
 def test_poly_model_reproduces_a_polynomial_exactly():
@@ -40,7 +40,7 @@ def test_poly_model_reproduces_a_polynomial_exactly():
     q = p / 1e5
     f = coef @ np.stack([np.ones_like(e), e, e**2, q, e * q, e**2 * q])
     r = F.fit_force(e, p, f, model="poly")
-    np.testing.assert_allclose(list(r["params"].values()), coef, rtol=1e-8, atol=1e-6)
+    np.testing.assert_allclose(list(r.params.values()), coef, rtol=1e-8, atol=1e-6)
 
 
 def test_huber_resists_outliers(rig):
@@ -49,7 +49,7 @@ def test_huber_resists_outliers(rig):
     f[[3, 20, 41]] += 2000.0  # three gross outliers
     plain = F.fit_force(e, p, f)
     robust = F.fit_force(e, p, f, huber=15.0)
-    err = lambda r: max(abs(r["params"][k] / v - 1) for k, v in TRUE.items())
+    err = lambda r: max(abs(r.params[k] / v - 1) for k, v in TRUE.items())
     assert err(robust) < 0.02 < err(plain)
 
 
@@ -171,11 +171,11 @@ VOL_TRUE = {"muscle.volume_scale": 1.15, "muscle.volume_curvature": 2.0, "muscle
 @pytest.mark.parametrize("moving", [True, False])
 def test_noise_free_volume_recovered_to_one_percent(moving):
     true = pj.with_overrides(pj.nominal_rig(), VOL_TRUE)
-    log = F.synthetic_volume_log(true, duration=4.0, moving=moving)
+    log = F.synthetic_volume_log(true, duration=4.0, moving=moving, key=jax.random.PRNGKey(0))
     assert not log["diverged"]
     r = F.fit_volume(log, pj.nominal_rig())
     for k, v in VOL_TRUE.items():
-        assert abs(r["params"][k] / v - 1) < 0.01, (k, r["params"][k])
+        assert abs(r.params[k] / v - 1) < 0.01, (k, r.params[k])
 
 
 def test_noisy_volume_truth_within_three_standard_errors():
@@ -183,16 +183,16 @@ def test_noisy_volume_truth_within_three_standard_errors():
     log = F.synthetic_volume_log(true, duration=4.0, pressure_noise=500.0, key=jax.random.PRNGKey(5))
     r = F.fit_volume(log, pj.nominal_rig())
     for k, v in VOL_TRUE.items():
-        assert abs(r["params"][k] - v) < 3 * r["stderr"][k], (k, r["params"][k], r["stderr"][k])
-    assert r["converged"]
+        assert abs(r.params[k] - v) < 3 * r.stderr[k], (k, r.params[k], r.stderr[k])
+    assert r.report["converged"]
     # three correlated volume parameters from a 4 s log are loosely determined; with the curvature
     # known, the scale is pinned down and still honest
     known = pj.with_overrides(pj.nominal_rig(), {"muscle.volume_curvature": 2.0})
     r2 = F.fit_volume(log, known, free=("muscle.volume_scale", "muscle.dead_volume"))
-    for k in r2["params"]:
-        assert abs(r2["params"][k] - VOL_TRUE[k]) < 3 * r2["stderr"][k], (k, r2["params"][k], r2["stderr"][k])
-    assert r2["stderr"]["muscle.volume_scale"] < 0.05 < r["stderr"]["muscle.volume_scale"]
-    assert 0.3 < r["rms_kpa"] < 1.0  # about the noise level
+    for k in r2.params:
+        assert abs(r2.params[k] - VOL_TRUE[k]) < 3 * r2.stderr[k], (k, r2.params[k], r2.stderr[k])
+    assert r2.stderr["muscle.volume_scale"] < 0.05 < r.stderr["muscle.volume_scale"]
+    assert 0.3 < r.report["rms_kpa"] < 1.0  # about the noise level
 
 
 def test_volume_round_trip_through_simulate_and_the_log(tmp_path, capsys):

@@ -106,10 +106,10 @@ def test_sweep_deterministic_and_independent_of_chunk_size(key):
     b = _small_sweep(key, chunk=4)
     c = _small_sweep(key, chunk=6)
     for name in ("L2_deg", "eM_deg", "u_tv_per_s", "cost_deg2"):
-        np.testing.assert_array_equal(a["metrics"][name], b["metrics"][name])
-        np.testing.assert_allclose(a["metrics"][name], c["metrics"][name], rtol=1e-12)
-    np.testing.assert_array_equal(a["values"], c["values"])
-    assert np.ptp(a["metrics"]["cost_deg2"]) > 0
+        np.testing.assert_array_equal(a.metrics[name], b.metrics[name])
+        np.testing.assert_allclose(a.metrics[name], c.metrics[name], rtol=1e-12)
+    np.testing.assert_array_equal(a.values, c.values)
+    assert np.ptp(a.metrics["cost_deg2"]) > 0
 
 
 def test_unstable_rigs_are_counted_and_the_rest_unchanged(key):
@@ -124,15 +124,15 @@ def test_unstable_rigs_are_counted_and_the_rest_unchanged(key):
     )
     n = 8
     res = _small_sweep(key, n=n, chunk=4, uset=mixed, base=base, duration=1.0)
-    heavy = res["values"][:, 0] == 600.0
+    heavy = res.values[:, 0] == 600.0
     assert 0 < heavy.sum() < n
-    np.testing.assert_array_equal(np.asarray(res["metrics"]["diverged"], bool), heavy)
+    np.testing.assert_array_equal(np.asarray(res.metrics["diverged"], bool), heavy)
     ok = ~heavy
-    cols = statistics.metric_columns(res["metrics"])
+    cols = statistics.metric_columns(res.metrics)
     stats = statistics.statistics(cols, ok)
     assert all(np.isfinite(stats[c]["max"]) for c in ("L2_deg_x", "cost_deg2", "u_tv_per_s"))
     ref = _small_sweep(key, n=n, chunk=4, uset=stable, base=base, duration=1.0)  # same draws, 9 kg for 600 kg
-    np.testing.assert_allclose(res["metrics"]["cost_deg2"][ok], ref["metrics"]["cost_deg2"][ok], rtol=1e-12)
+    np.testing.assert_allclose(res.metrics["cost_deg2"][ok], ref.metrics["cost_deg2"][ok], rtol=1e-12)
 
 
 def test_four_host_devices_give_the_same_numbers(key, tmp_path):
@@ -148,7 +148,7 @@ def test_four_host_devices_give_the_same_numbers(key, tmp_path):
         assert len(sweep_mod.shard_batch(jax.numpy.arange(8.0)).sharding.device_set) == 4
         assert len(sweep_mod.shard_batch(jax.numpy.arange(6.0)).sharding.device_set) == 1  # 6 does not divide by 4
         r = t._small_sweep(jax.random.PRNGKey(1234), n=6, chunk=4)
-        print(json.dumps({k: r["metrics"][k].tolist() for k in ("cost_deg2", "L2_deg")}))
+        print(json.dumps({k: r.metrics[k].tolist() for k in ("cost_deg2", "L2_deg")}))
         """
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
@@ -157,8 +157,8 @@ def test_four_host_devices_give_the_same_numbers(key, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     four = json.loads(out.stdout.strip().splitlines()[-1])
     one = _small_sweep(key, n=6, chunk=4)
-    np.testing.assert_allclose(four["cost_deg2"], one["metrics"]["cost_deg2"], rtol=1e-12)
-    np.testing.assert_allclose(four["L2_deg"], one["metrics"]["L2_deg"], rtol=1e-12)
+    np.testing.assert_allclose(four["cost_deg2"], one.metrics["cost_deg2"], rtol=1e-12)
+    np.testing.assert_allclose(four["L2_deg"], one.metrics["L2_deg"], rtol=1e-12)
 
 
 def test_specs_and_rank_correlation():
@@ -202,7 +202,7 @@ def test_worst_case_is_at_least_as_bad_as_a_random_sweep(key):
     )
     wc = worst_case.worst_case(PID, pj.default_pid_gains(), uset, ref, 1.0, cfg, key=key, starts=3, steps=10, progress=False)
     # the sweep's noise differs per sample, the search uses one key: compare on the noise-free cost scale
-    assert wc["cost"] >= 0.98 * np.max(res["metrics"]["cost_deg2"]), (wc["cost"], np.max(res["metrics"]["cost_deg2"]))
+    assert wc["cost"] >= 0.98 * np.max(res.metrics["cost_deg2"]), (wc["cost"], np.max(res.metrics["cost_deg2"]))
     lo, hi = unc.box(uset)
     assert np.all(wc["values"] >= lo) and np.all(wc["values"] <= hi)
 
@@ -212,12 +212,12 @@ def test_interrupted_sweep_resumes_to_the_same_numbers(key, tmp_path):
     ckpt = tmp_path / "partial"
     ckpt.mkdir()
     first = _small_sweep(key, n=6, chunk=3, checkpoint_dir=ckpt)
-    assert first["computed"] == 6 and len(list(ckpt.glob("chunk-*.npz"))) == 2
+    assert first.computed == 6 and len(list(ckpt.glob("chunk-*.npz"))) == 2
     (ckpt / "chunk-00000003.npz").unlink()  # as if killed during the second chunk
     resumed = _small_sweep(key, n=6, chunk=3, checkpoint_dir=ckpt)
-    assert resumed["computed"] == 3
+    assert resumed.computed == 3
     for name in ("cost_deg2", "L2_deg", "diverged"):
-        np.testing.assert_array_equal(resumed["metrics"][name], full["metrics"][name])
+        np.testing.assert_array_equal(resumed.metrics[name], full.metrics[name])
 
 
 def test_a_sweep_run_in_pieces_of_the_horizon_gives_the_same_numbers(key):
@@ -230,7 +230,7 @@ def test_a_sweep_run_in_pieces_of_the_horizon_gives_the_same_numbers(key):
     pieces = sweep_mod.sweep(PID, pj.default_pid_gains(), uset, STEP, segments=4, **kw)
     for k in ("cost_deg2", "L2_deg", "eM_deg", "u_tv_per_s", "diverged", "diverged_time_s"):
         np.testing.assert_allclose(
-            np.asarray(pieces["metrics"][k], float), np.asarray(whole["metrics"][k], float), rtol=1e-12, err_msg=k
+            np.asarray(pieces.metrics[k], float), np.asarray(whole.metrics[k], float), rtol=1e-12, err_msg=k
         )
 
 

@@ -256,7 +256,7 @@ def test_force_map_shape_is_the_tondu_lopez_residual_on_the_datasheet():
     keep = (eps >= 0) & (eps <= 0.25)
     eps, p, f = eps[keep], p[keep], f[keep]
     fit = F.fit_force(eps, p, f, model="tondu", diameter=0.02)
-    theta = jnp.array([fit["params"][k] for k in ("alpha0", "k", "c1", "c2")])
+    theta = jnp.array([fit.params[k] for k in ("alpha0", "k", "c1", "c2")])
     residual = f - np.asarray(F.MODELS["tondu"].predict(theta, jnp.asarray(eps), jnp.asarray(p), 0.02))
     basis = C.chebvander2d(2 * eps / 0.25 - 1, 2 * p / 6e5 - 1, [4, 2])
     c = np.linalg.lstsq(basis, residual, rcond=None)[0]

@@ -26,30 +26,25 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
-from pamjax import interrupts
-from pamjax import progress as progress_mod
 from pamjax.errors import CheckpointError
 from pamjax.outdir import record_run_state
 from pamjax.plant import SimConfig
 
 from .result import History, TuneResult
-from .tune import (  # noqa: F401  (population_cost_fn: this module's public name before it moved)
-    StepEnd,
+from .tune import (
+    Optimiser,
     TuneSetup,
     _shard_population,
     check_tunable,
     compiled_population_cost,
-    end_of_step,
     flat_gains,
-    keep_going,
     minibatch,
-    population_cost_fn,
+    optimise,
     unflatten,
 )
 
@@ -123,11 +118,19 @@ def tune_cmaes(
     pop, compile_s = compiled_population_cost(
         setup, config, _shard_population(np.tile(x0, (popsize, 1))), *minibatch(setup, key, gen)
     )
-    bar = progress_mod.bar(
-        steps, "tune (CMA-ES)", "generations", enabled=progress_mod.wanted() if progress is None else progress, initial=gen
-    )
 
-    def save():
+    def step(es, index, rigs, keys):
+        xs = np.asarray(es.ask())
+        fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)
+        # a diverged candidate (NaN/inf) ranks last instead of poisoning the update
+        ranked = np.where(np.isfinite(fs), fs, np.finfo(float).max)
+        es.tell(list(xs), ranked.tolist())
+        told.append(ranked)
+        best = float(np.nanmin(fs)) if np.isfinite(fs).any() else float("nan")
+        history.append(History.row(index, best, math.nan, es.result.xfavorite))
+        return es, f"best {best:.5g}, σ {es.sigma:.3g}"
+
+    def save(es, done):
         tmp = checkpoint.with_name(checkpoint.name + ".tmp.npz")
         record_run_state(checkpoint.parent, checkpoint.name, tmp.name)  # pamjax's own (outdir)
         np.savez(
@@ -141,26 +144,18 @@ def tune_cmaes(
         )
         os.replace(tmp, checkpoint)  # atomic
 
-    times, t0 = [], time.perf_counter()
-    with interrupts.deferred() as stop:
-        while keep_going(gen, steps, budget_s, times):
-            rigs, keys = minibatch(setup, key, gen)
-            xs = np.asarray(es.ask())
-            fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)
-            # a diverged candidate (NaN/inf) ranks last instead of poisoning the update
-            ranked = np.where(np.isfinite(fs), fs, np.finfo(float).max)
-            es.tell(list(xs), ranked.tolist())
-            told.append(ranked)
-            best = float(np.nanmin(fs)) if np.isfinite(fs).any() else float("nan")
-            history.append(History.row(gen, best, math.nan, es.result.xfavorite))
-            gen += 1
-            end_of_step(
-                StepEnd(gen, steps, budget_s, times, t0, bar, "generation", checkpoint_every, checkpoint),
-                f"best {history[-1][1]:.5g}, σ {es.sigma:.3g}",
-                save if checkpoint is not None and write_checkpoint else None,
-                stop,
-            )
-    bar.close()
+    es, times, gen = optimise(
+        Optimiser(step, save if checkpoint is not None and write_checkpoint else None, "tune (CMA-ES)", "generation"),
+        es,
+        setup=setup,
+        key=key,
+        start=gen,
+        steps=steps,
+        budget_s=budget_s,
+        checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+    )
     x = np.clip(np.asarray(es.result.xfavorite), lo, hi)
     return TuneResult(
         gains=unflatten(setup.base_gains, setup.names, jnp.exp(jnp.asarray(x))),

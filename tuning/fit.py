@@ -32,6 +32,30 @@ from pamjax.errors import InputError
 
 
 @dataclasses.dataclass(frozen=True)
+class CurveFit:
+    """One fit of :func:`fit_force` or :func:`fit_volume`.
+
+    report: what ``fit.json`` holds (model, params, stderr, correlation, RMS and R², held-out RMS,
+    convergence, parameters at a bound, data sizes); residuals: prediction − data of the fitted
+    points (N for a force fit in the data's order; kPa for a volume fit, training windows in
+    order), for the residual plots.
+    """
+
+    report: dict
+    residuals: np.ndarray
+
+    @property
+    def params(self) -> dict[str, float]:
+        """Fitted value of each parameter, by name."""
+        return self.report["params"]
+
+    @property
+    def stderr(self) -> dict[str, float]:
+        """Standard error of each parameter, by name."""
+        return self.report["stderr"]
+
+
+@dataclasses.dataclass(frozen=True)
 class ForceModel:
     name: str
     names: tuple[str, ...]
@@ -139,8 +163,8 @@ def fit_force(
     folds: int = 5,
     seed: int = 0,
     progress: bool = False,
-) -> dict:
-    """Fit ``model`` to the data; returns the ``fit.json`` dictionary plus arrays for plots.
+) -> CurveFit:
+    """Fit ``model`` to the data (a :class:`CurveFit`).
     ``progress``: a bar over the fits (the whole data, then each fold of the held-out score)."""
 
     m = MODELS[model]
@@ -196,7 +220,7 @@ def fit_force(
         held[test] = np.asarray(m.predict(xf, eps[test], p[test], diameter) - force[test])
 
     bar.close()
-    return {
+    report = {
         "model": model,
         "params": dict(zip(m.names, map(float, x))),
         "stderr": dict(zip(m.names, map(float, se))),
@@ -211,17 +235,17 @@ def fit_force(
         "huber_delta_n": huber,
         "converged": bool(ok),
         "at_bounds": at_bounds(m.names, x, m.lower, m.upper),
-        "_residuals": r,
     }
+    return CurveFit(report, r)
 
 
-def rig_overrides(fit: dict) -> dict[str, float]:
-    """``muscle.*`` overrides of a ``tondu`` fit (for ``rig.toml``)."""
-    if fit["model"] != "tondu":
+def rig_overrides(fit: CurveFit) -> dict[str, float]:
+    """``muscle.*`` overrides of a ``tondu`` force fit (for ``rig.toml``)."""
+    if fit.report["model"] != "tondu":
         return {}
-    prm = fit["params"]
+    prm = fit.params
     return {
-        "muscle.diameter": fit["diameter_m"],
+        "muscle.diameter": fit.report["diameter_m"],
         "muscle.alpha0": prm["alpha0"],
         "muscle.k": prm["k"],
         "muscle.c1": prm["c1"],
@@ -243,13 +267,14 @@ def write_rig_toml(path, overrides: dict[str, float], comment: str) -> None:
                 fh.write(f"{name} = {v!r}\n")
 
 
-def plot_force_fit(path, eps, p, force, fit: dict) -> None:
+def plot_force_fit(path, eps, p, force, result: CurveFit) -> None:
     import matplotlib.pyplot as plt
 
+    fit = result.report
     m = MODELS[fit["model"]]
     theta = jnp.asarray([fit["params"][k] for k in m.names])
     eps, p, force = map(np.asarray, (eps, p, force))
-    r = fit["_residuals"]
+    r = result.residuals
     fig, ax = plt.subplots(1, 3, figsize=(14, 4.2))
     grid = np.linspace(eps.min(), eps.max(), 100)
     for level in np.unique(p):
@@ -278,14 +303,16 @@ def plot_force_fit(path, eps, p, force, fit: dict) -> None:
 
 
 def synthetic_force_log(rig, eps, pressures, *, noise_n: float = 0.0, key=None):
-    """Static force points from the simulator's own force model (ground truth = ``rig.muscle``)."""
+    """Static force points from the simulator's own force model (ground truth = ``rig.muscle``);
+    with ``noise_n`` > 0, plus Gaussian noise of that standard deviation (N) drawn from ``key``."""
     from pamjax import muscle
 
     eg, pg = np.meshgrid(np.asarray(eps, float), np.asarray(pressures, float), indexing="ij")
     eg, pg = eg.ravel(), pg.ravel()
     f = np.asarray(muscle.static_force(jnp.asarray(eg) * rig.muscle.rest_length, jnp.asarray(pg), rig.muscle))
     if noise_n:
-        key = jax.random.PRNGKey(0) if key is None else key
+        if key is None:
+            raise ValueError("synthetic_force_log: noise_n > 0 needs a key (jax.random.PRNGKey)")
         f = f + noise_n * np.asarray(jax.random.normal(key, f.shape))
     return eg, pg, f
 
@@ -364,7 +391,7 @@ def fit_volume(
     valve_mode: str = "pwm",
     holdout_every: int = 5,
     progress: bool = False,
-) -> dict:
+) -> CurveFit:
     """Fit the volume curve (and optionally conductance, λa) by multiple shooting of Eq. (5).
 
     The log's lengths and commands drive each muscle's pressure ODE over windows of ``segment``
@@ -457,7 +484,7 @@ def fit_volume(
         rh = np.array([np.nan])
     r_pred = r[: n_win * segment]
     meas = np.asarray(pt[:, 1:]).reshape(-1) / 1e3
-    return {
+    report = {
         "model": "chou-hannaford × scale (1 + curvature ε²) + dead volume",
         "params": {f: float(x[j] * scale[j]) for j, f in enumerate(free)},
         "stderr": {f: float(sd[j] * scale[j]) for j, f in enumerate(free)},
@@ -471,8 +498,8 @@ def fit_volume(
         "valve_mode": valve_mode,
         "converged": bool(ok),
         "at_bounds": at_bounds(list(free), np.asarray(z[:k]), lo[:k], hi[:k]),
-        "_residuals": r_pred,
     }
+    return CurveFit(report, r_pred)
 
 
 def identification_commands(steps: int, period: float, key) -> np.ndarray:
@@ -483,8 +510,9 @@ def identification_commands(steps: int, period: float, key) -> np.ndarray:
     return np.repeat(levels[k], hold, axis=0)[:steps]
 
 
-def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key=None, pressure_noise: float = 0.0):
-    """A time-series log with known ground truth ``rig``: open-loop identification commands.
+def synthetic_volume_log(rig, *, key: jax.Array, duration: float = 6.0, moving: bool = True, pressure_noise: float = 0.0):
+    """A time-series log with known ground truth ``rig``: open-loop identification commands drawn
+    from ``key`` (as are the sensor and ``pressure_noise`` streams).
 
     ``moving=False`` approximates a fixed posture: open-loop valves cannot hold the platform still,
     so that case uses a 50× larger inertia, which keeps it nearly still over the log.
@@ -493,7 +521,6 @@ def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key
     from pamjax.params import set_path
     from pamjax.plant import SimConfig
 
-    key = jax.random.PRNGKey(0) if key is None else key
     config = SimConfig()
     steps = int(round(duration / config.control_period))
     cmds = identification_commands(steps, config.control_period, key)
@@ -518,10 +545,10 @@ def synthetic_volume_log(rig, *, duration: float = 6.0, moving: bool = True, key
     return {"t": np.asarray(tr.t), "l": np.asarray(tr.l), "p": p, "u": np.asarray(tr.u), "diverged": bool(tr.diverged)}
 
 
-def plot_volume_fit(path, fit: dict) -> None:
+def plot_volume_fit(path, result: CurveFit) -> None:
     import matplotlib.pyplot as plt
 
-    r = fit["_residuals"]
+    fit, r = result.report, result.residuals
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     ax[0].plot(r, lw=0.5)
     ax[0].set_xlabel("sample (training windows, in order)"), ax[0].set_ylabel("pressure residual (kPa)")

@@ -665,7 +665,7 @@ def synthetic_rig_log(
     true_rig,
     *,
     duration: float = 20.0,
-    key=None,
+    key: jax.Array,
     model=None,
     dither: float = 0.15,
     with_pressures: bool = True,
@@ -684,7 +684,6 @@ def synthetic_rig_log(
     from pamjax import POARC, Sinusoid, default_poarc_gains, nominal_rig, simulate
     from pamjax import sensors as sensor_model
 
-    key = jax.random.PRNGKey(0) if key is None else key
     config = SimConfig() if config is None else config
     model = nominal_rig() if model is None else model
     steps = int(round(duration / config.control_period))

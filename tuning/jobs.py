@@ -46,8 +46,7 @@ class FitReport:
 
     def write(self, folder: Path, run: dict | None = None) -> list[str]:
         """``fit.json`` (with ``run``), ``fit.png``, ``rig.toml`` when there is one, and the extras."""
-        body = {k: v for k, v in self.result.items() if not k.startswith("_")}
-        write_json(folder / "fit.json", {**body, **self.record, **({"run": run} if run is not None else {})})
+        write_json(folder / "fit.json", {**self.result, **self.record, **({"run": run} if run is not None else {})})
         self.plot(folder / "fit.png")
         names = ["fit.json", "fit.png"]
         if self.rig_toml is not None:
@@ -119,10 +118,9 @@ def force_fit(
         keep = (eps >= lo) & (eps <= hi)
         eps, p, force = eps[keep], p[keep], force[keep]
     diameter = float(base.muscle.diameter) if diameter is None else diameter
-    result = fitting.fit_force(
-        eps, p, force, model=model, diameter=diameter, huber=huber, folds=folds, seed=seed, progress=progress
-    )
-    overrides = fitting.rig_overrides(result)
+    fit = fitting.fit_force(eps, p, force, model=model, diameter=diameter, huber=huber, folds=folds, seed=seed, progress=progress)
+    overrides = fitting.rig_overrides(fit)
+    result = fit.report
     comment = (
         f"muscle force fit ({result['model']}) of {log}\n"
         f"RMS {result['rms_n']:.1f} N, held-out RMS {result['heldout_rms_n']:.1f} N, n = {result['n']}"
@@ -137,7 +135,7 @@ def force_fit(
         result,
         lines,
         (overrides, comment) if overrides else None,
-        lambda path: fitting.plot_force_fit(path, eps, p, force, result),
+        lambda path: fitting.plot_force_fit(path, eps, p, force, fit),
     )
 
 
@@ -162,7 +160,8 @@ def volume_fit(
     period = float(np.median(np.diff(data["t"]))) if len(data["t"]) > 1 else float("nan")
     if problem := control_period_problem(period, str(log)):
         raise UsageError(problem)
-    result = fitting.fit_volume(data, base, free=names, segment=segment, valve_mode=valve_mode, progress=progress)
+    fit = fitting.fit_volume(data, base, free=names, segment=segment, valve_mode=valve_mode, progress=progress)
+    result = fit.report
     start = {k: float(v) for k, v in (rig_overrides or {}).items()}
     comment = f"volume fit of {log}\nRMS {result['rms_kpa']:.3f} kPa, held-out RMS {result['heldout_rms_kpa']:.3f} kPa, n = {result['n']}"
     lines = (
@@ -170,7 +169,7 @@ def volume_fit(
         f"RMS {result['rms_kpa']:.3g} kPa, held-out RMS {result['heldout_rms_kpa']:.3g} kPa, n = {result['n']}",
     )
     return FitReport(
-        "volume", result, lines, ({**start, **result["params"]}, comment), lambda path: fitting.plot_volume_fit(path, result)
+        "volume", result, lines, ({**start, **result["params"]}, comment), lambda path: fitting.plot_volume_fit(path, fit)
     )
 
 

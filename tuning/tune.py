@@ -45,7 +45,7 @@ from pamjax.metrics import tracking_cost
 from pamjax.outdir import record_run_state
 from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
-from pamjax.simulate import Scenario
+from pamjax.simulate import Scenario, batched_rollout
 
 from .result import History, TuneResult
 
@@ -166,6 +166,13 @@ def scenario_of(setup: TuneSetup, config: SimConfig) -> Scenario:
     )
 
 
+def _measure(setup: TuneSetup) -> Callable:
+    """(trace, rig) → the setup's cost of one rollout (its own objective, or the built-in one)."""
+    if setup.user_objective:
+        return lambda tr, rig: setup.user_objective(tr)
+    return lambda tr, rig: rollout_cost(tr, rig, setup.objective)
+
+
 PERTURB_STREAM = 0x5E7  # fold_in tag of the gains' perturbation, apart from the sensor noise's stream
 
 
@@ -182,19 +189,19 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bo
     config = unc.config_for_set(setup.grad_config if config is None else config, setup.uset, base)
     sigma = setup.smoothing if perturb else 0.0
 
-    scenario = scenario_of(setup, config)
+    measure = _measure(setup)
+    rollouts = batched_rollout(scenario_of(setup, config), measure, per_rig_gains=sigma > 0, compile=False)
 
-    def one(log_gains, rig, key):
-        if sigma > 0:
-            eps = jax.random.normal(jax.random.fold_in(key, PERTURB_STREAM), log_gains.shape, log_gains.dtype)
-            log_gains = log_gains + sigma * eps
-        gains = unflatten(setup.base_gains, setup.names, jnp.exp(log_gains))
-        tr = scenario.rollout(rig, key, gains)
-        return setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
+    def perturbed(log_gains, key):
+        eps = jax.random.normal(jax.random.fold_in(key, PERTURB_STREAM), log_gains.shape, log_gains.dtype)
+        return unflatten(setup.base_gains, setup.names, jnp.exp(log_gains + sigma * eps))
 
     def f(log_gains, rigs, keys):
-        costs = jax.vmap(one, in_axes=(None, 0, 0))(log_gains, rigs, keys)
-        return aggregate(costs, setup.objective)
+        if sigma > 0:
+            gains = jax.vmap(perturbed, in_axes=(None, 0))(log_gains, keys)
+        else:
+            gains = unflatten(setup.base_gains, setup.names, jnp.exp(log_gains))
+        return aggregate(rollouts(rigs, keys, gains), setup.objective)
 
     return f
 
@@ -334,43 +341,69 @@ def _shard_population(xs: np.ndarray):
     return jax.device_put(xs, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pop")))
 
 
-class StepEnd(NamedTuple):
-    """Where an optimiser loop stands after a step or generation (see :func:`end_of_step`)."""
-
-    done: int  # steps or generations done so far
-    steps: int | None  # how many were asked for (None: until the budget is spent)
-    budget_s: float | None
-    times: list  # seconds of optimisation at the end of each step (appended to here)
-    t0: float  # perf_counter at the loop's start
-    bar: object  # the progress bar
-    unit: str  # "step" or "generation", for the interrupt's message
-    checkpoint_every: int
-    checkpoint: Path | None
-
-
 def keep_going(done: int, steps: int | None, budget_s: float | None, times: list) -> bool:
     """Whether an optimiser loop makes another step or generation: fewer than ``steps`` done
     (None: no limit) and the budget not spent (checked after each step, so at least one is made)."""
     return (steps is None or done < steps) and not (budget_s is not None and times and times[-1] >= budget_s)
 
 
-def end_of_step(at: StepEnd, postfix: str, save: Callable | None, stop) -> None:
-    """What both tuners do after each step or generation: record its time, move the bar, write
-    the checkpoint (``save``; None: none) on its cadence and after the last step, and honour a
-    deferred Ctrl-C (``stop``, :func:`pamjax.interrupts.deferred`) by writing it and raising
-    :class:`pamjax.interrupts.Interrupted`."""
-    at.times.append(time.perf_counter() - at.t0)
-    at.bar.set_postfix_str(postfix)
-    at.bar.update(1)
-    last = at.done == at.steps or (at.budget_s is not None and at.times[-1] >= at.budget_s)
-    if save is not None and (at.done % at.checkpoint_every == 0 or last):
-        save()
-    if stop.requested():
-        at.bar.close()
-        if save is None:
-            raise interrupts.Interrupted()
-        save()
-        raise interrupts.Interrupted(f"{at.checkpoint} after {at.unit} {at.done} (--resume continues it)")
+class Optimiser(NamedTuple):
+    """What a tuner plugs into :func:`optimise`: how it makes one step and how it saves its state.
+
+    step(state, index, rigs, keys) → (state, postfix): one gradient step or CMA-ES generation on
+    minibatch ``index`` (its rigs and noise keys, :func:`minibatch`); postfix: the progress bar's
+    text. save(state, done) writes the checkpoint after ``done`` steps (None: no checkpoint).
+    label and unit name the bar and the interrupt message ("tune", "step").
+    """
+
+    step: Callable
+    save: Callable | None
+    label: str
+    unit: str
+
+
+def optimise(
+    opt: Optimiser,
+    state,
+    *,
+    setup: TuneSetup,
+    key,
+    start: int,
+    steps: int | None,
+    budget_s: float | None,
+    checkpoint: Path | None,
+    checkpoint_every: int,
+    progress: bool | None,
+):
+    """The loop both tuners run: from step ``start`` (a resumed run's) until ``steps`` are done or
+    ``budget_s`` seconds of optimisation are spent (checked after each step), with a progress bar,
+    the checkpoint written every ``checkpoint_every`` steps and after the last one, and a Ctrl-C
+    deferred to the end of the step, where the checkpoint is written and
+    :class:`pamjax.interrupts.Interrupted` raised (exit 130, naming what ``--resume`` continues).
+
+    Returns (state, times, done): the final state, the seconds of optimisation at the end of each
+    step of this call, and the steps done in all (``start`` included).
+    """
+    enabled = progress_mod.wanted() if progress is None else progress
+    bar = progress_mod.bar(steps, opt.label, opt.unit + "s", enabled=enabled, initial=start)
+    times, t0, done = [], time.perf_counter(), start
+    with interrupts.deferred() as stop:
+        while keep_going(done, steps, budget_s, times):
+            state, postfix = opt.step(state, done, *minibatch(setup, key, done))
+            done += 1
+            times.append(time.perf_counter() - t0)
+            bar.set_postfix_str(postfix)
+            bar.update(1)
+            if opt.save is not None and (done % checkpoint_every == 0 or not keep_going(done, steps, budget_s, times)):
+                opt.save(state, done)
+            if stop.requested():
+                bar.close()
+                if opt.save is None:
+                    raise interrupts.Interrupted()
+                opt.save(state, done)
+                raise interrupts.Interrupted(f"{checkpoint} after {opt.unit} {done} (--resume continues it)")
+    bar.close()
+    return state, times, done
 
 
 class SkipOutliersState(NamedTuple):
@@ -482,45 +515,48 @@ def tune(
     # the best scored iterate so far (a resumed run's earlier rows included)
     restored = History.from_rows(history, x0.size)
     best = min(((c, i) for i, c in enumerate(restored.selection) if np.isfinite(c)), default=(np.inf, None))
-    # progress: default on where stderr is a terminal; the first step compiles the gradient
-    bar = progress_mod.bar(steps, "tune", "steps", enabled=progress_mod.wanted() if progress is None else progress, initial=start)
-    times, t0, step = [], time.perf_counter(), start
 
-    def save():  # the current iterate, optimiser state and history (read when called)
-        _save_checkpoint(checkpoint, step, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+    def step(state, index, rigs, keys):
+        x, opt_state, best = state
+        cost, grad = vg(x, rigs, keys)
+        gnorm = float(jnp.linalg.norm(grad))
+        # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
+        grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
+        updates, opt_state = opt.update(grad, opt_state, x)
+        if mult is None:
+            x = optax.projections.projection_box(optax.apply_updates(x, updates), lo, hi)
+        else:
+            cands = np.clip(np.asarray(x)[None] + mult[:, None] * np.asarray(updates)[None], np.asarray(lo), np.asarray(hi))
+            fs = np.asarray(pop(_shard_population(cands), rigs, keys), float)
+            j = int(np.argmin(np.where(np.isfinite(fs), fs, np.inf)))
+            choices.append(float(mult[j]))
+            x = jnp.asarray(cands[j])
+        score = float("nan")
+        # scored on a fixed schedule (not "and the last step"), so a run cut short and resumed
+        # records exactly the same candidates as one that ran through
+        if sel is not None and (index + 1) % select_every == 0:
+            score = sel(x)
+            if np.isfinite(score) and score < best[0]:
+                best = (score, len(history))
+        history.append(History.row(index, cost, gnorm, x, score))
+        return (x, opt_state, best), f"cost {float(cost):.5g}, |grad| {gnorm:.3g}"
 
-    with interrupts.deferred() as stop:
-        while keep_going(step, steps, budget_s, times):
-            rigs, keys = minibatch(setup, key, step)
-            cost, grad = vg(x, rigs, keys)
-            gnorm = float(jnp.linalg.norm(grad))
-            # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
-            grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
-            updates, opt_state = opt.update(grad, opt_state, x)
-            if mult is None:
-                x = optax.projections.projection_box(optax.apply_updates(x, updates), lo, hi)
-            else:
-                cands = np.clip(np.asarray(x)[None] + mult[:, None] * np.asarray(updates)[None], np.asarray(lo), np.asarray(hi))
-                fs = np.asarray(pop(_shard_population(cands), rigs, keys), float)
-                j = int(np.argmin(np.where(np.isfinite(fs), fs, np.inf)))
-                choices.append(float(mult[j]))
-                x = jnp.asarray(cands[j])
-            score = float("nan")
-            # scored on a fixed schedule (not "and the last step"), so a run cut short and resumed
-            # records exactly the same candidates as one that ran through
-            if sel is not None and (step + 1) % select_every == 0:
-                score = sel(x)
-                if np.isfinite(score) and score < best[0]:
-                    best = (score, len(history))
-            history.append(History.row(step, cost, gnorm, x, score))
-            step += 1
-            end_of_step(
-                StepEnd(step, steps, budget_s, times, t0, bar, "step", checkpoint_every, checkpoint),
-                f"cost {float(cost):.5g}, |grad| {gnorm:.3g}",
-                save if checkpoint is not None and write_checkpoint else None,
-                stop,
-            )
-    bar.close()
+    def save(state, done):  # the iterate, optimiser state and history after ``done`` steps
+        x, opt_state, _ = state
+        _save_checkpoint(checkpoint, done, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+
+    (x, opt_state, best), times, step_count = optimise(
+        Optimiser(step, save if checkpoint is not None and write_checkpoint else None, "tune", "step"),
+        (x, opt_state, best),
+        setup=setup,
+        key=key,
+        start=start,
+        steps=steps,
+        budget_s=budget_s,
+        checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+    )
     choice, selected_step = "last", None
     record = History.from_rows(history, x0.size)
     if sel is not None:
@@ -543,13 +579,13 @@ def tune(
         selected_step=selected_step,
         times=tuple(times),
         compile_s=compile_s,
-        steps_done=step,
+        steps_done=step_count,
         line_search_choices=tuple(choices),
     )
 
 
 def _validator(setup: TuneSetup, config: SimConfig):
-    """Jitted (gains, rigs, keys) → (costs, metrics); cached so before/after share one compile."""
+    """Jitted (rigs, keys, gains) → (costs, metrics); cached so before/after share one compile."""
     return _cached(setup, ("validator", config), lambda: _make_validator(setup, config))
 
 
@@ -557,14 +593,12 @@ def _make_validator(setup: TuneSetup, config: SimConfig):
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     config = unc.config_for_set(config, setup.uset, base)
 
-    scenario = scenario_of(setup, config)
+    measure = _measure(setup)
 
-    def one(gains, rig, k):
-        tr = scenario.rollout(rig, k, gains)
-        cost = setup.user_objective(tr) if setup.user_objective else rollout_cost(tr, rig, setup.objective)
-        return cost, rollout_metrics(tr, rig, config.control_period)
+    def both(tr, rig):
+        return measure(tr, rig), rollout_metrics(tr, rig, config.control_period)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    return batched_rollout(scenario_of(setup, config), both)
 
 
 def validate(
@@ -580,7 +614,7 @@ def validate(
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
     rigs, keys = sweep_mod.shard_batch((rigs, keys))
     # sharded over every device (of every process, in a multi-process run): gather the results
-    costs, m = distributed.gather(_validator(setup, config)(gains, rigs, keys))
+    costs, m = distributed.gather(_validator(setup, config)(rigs, keys, gains))
     return summarize(costs, m)
 
 
