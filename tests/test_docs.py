@@ -50,3 +50,13 @@ def test_the_readme_python_block_runs_on_its_own_as_written(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     last = run.stdout.strip().splitlines()[-1]
     assert last == "0 (8, 400, 2)", run.stdout
+
+
+def test_the_batched_rollout_block_of_the_commands_page_runs_as_written(tmp_path):
+    """docs/commands.md's second block (the public batched rollout) in a fresh interpreter."""
+    import sys
+
+    block = _python_blocks(ROOT / "docs" / "commands.md")[1]
+    run = subprocess.run([sys.executable, "-c", block], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip().splitlines()[-1] == "(64,) True", run.stdout
