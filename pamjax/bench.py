@@ -59,6 +59,7 @@ class Plan:
     grad_seconds: float = 30.0
     tuner_batch: int = 8  # the gradient tuner's own function at its default size (pamjax tune)
     tuner_seconds: float = 10.0
+    breakdown_periods: int = 50  # the per-part timing, at the tuner's batch and on its path
     repeats: int = 3
 
 
@@ -74,6 +75,7 @@ QUICK = Plan(
     grad_seconds=0.5,
     tuner_batch=2,
     tuner_seconds=0.5,
+    breakdown_periods=5,
     repeats=1,
 )
 
@@ -320,17 +322,23 @@ def gradient_cost(plan: Plan, log) -> dict:
     return result
 
 
+def _tuner_setup(plan: Plan):
+    """The gradient tuner's setup with its defaults at ``plan.tuner_batch`` rigs × ``plan.tuner_seconds``."""
+    from .inputs import Overrides
+    from .params import nominal_rig
+    from .tuning import session
+
+    opts = session.TuneOptions(method="gradient", batch=plan.tuner_batch, duration=plan.tuner_seconds, steps=1)
+    return session.prepare(opts, nominal_rig(), Overrides.collect()).setup
+
+
 def tuner_gradient_cost(plan: Plan, log) -> dict:
     """The gradient tuner's own compiled (cost, gradient) — ``pamjax tune --method gradient`` with
     its defaults at ``plan.tuner_batch`` rigs × ``plan.tuner_seconds`` — against its cost alone,
     each timed after compilation, compile times apart."""
-    from .inputs import Overrides
-    from .params import nominal_rig
-    from .tuning import session
     from .tuning import tune as T
 
-    opts = session.TuneOptions(method="gradient", batch=plan.tuner_batch, duration=plan.tuner_seconds, steps=1)
-    setup = session.prepare(opts, nominal_rig(), Overrides.collect()).setup
+    setup = _tuner_setup(plan)
     x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
     rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
     result = {
@@ -353,6 +361,69 @@ def tuner_gradient_cost(plan: Plan, log) -> dict:
     result["reverse_over_objective"] = times["reverse"] / times["objective"]
     result["forward_over_objective"] = times["forward"] / times["objective"]
     return result
+
+
+# ---- where the time goes --------------------------------------------------------------------
+
+
+def step_breakdown(batch: int, periods: int, config: SimConfig, repeats: int = 3, log=print) -> list[dict]:
+    """Microseconds per sample and period of each part of a control step, forward and reverse.
+
+    Each part runs alone for ``periods`` periods in one jitted loop over ``batch`` rigs of the
+    default set (the batch unsharded, as the tuner's gradient runs): the plant's period under a
+    held command, the POARC step with a held measurement, the angle sensors. Forward: the loop;
+    reverse: the loop's value and gradient (a sum of its end state, with respect to the plant's
+    state and command, the controller's gains, the sensed angles). The parts are timed apart,
+    so their sum is only close to the full step (which also writes the trace rows and checks
+    divergence). Returns one row per part: part, forward_us, reverse_us, reverse_over_forward,
+    reverse_compile_s.
+    """
+    from pamjax import plant, sensors
+    from pamjax.controllers.common import Measurement
+
+    rigs, model, gains, keys, p0 = _setup(batch, jnp.float64)
+    rigs, keys, p0 = jax.device_put((rigs, keys, p0), jax.devices()[0])
+    ref = paper_sine()
+    ctrl = configured(controllers.POARC(), config)
+    x0 = jax.vmap(lambda r, p: initial_state(r, p, ref.posture(0.0)))(rigs, p0)
+    meas = jax.vmap(lambda x: Measurement(jnp.zeros(()), x.theta, x.p))(x0)
+    state = jax.vmap(lambda m: ctrl.init(gains, model, m))(meas)
+    u = jnp.tile(jnp.array([0.6, -0.4, 0.25]), (batch, 1))
+    loop = lambda body, y: jax.lax.fori_loop(0, periods, lambda i, c: body(c), y)
+    plant_step = jax.vmap(lambda r, x, uu: plant.step_period(r, x, uu, config))
+
+    def plant_loop(x, uu):
+        return jnp.sum(loop(lambda y: plant_step(rigs, y, uu), x).theta)
+
+    def ctrl_loop(g, st):
+        step = jax.vmap(lambda s_, m: ctrl.step(g, model, s_, m, ref)[:2])
+
+        def body(c):
+            u_, s_ = step(c[1], meas)
+            return c[0] + jnp.sum(u_), s_
+
+        return loop(body, (jnp.zeros(()), st))[0]
+
+    def sensor_loop(th):
+        measure = jax.vmap(lambda t_, k, r: sensors.measure_angles(t_, 0.0, k, r.sensors, config.smooth))
+        return jnp.sum(loop(lambda y: measure(y, keys, rigs), th))
+
+    parts = (
+        (f"plant period ({config.substeps} substeps, {config.valve_mode})", plant_loop, (x0, u), (0, 1)),
+        ("POARC step", ctrl_loop, (gains, state), (0,)),
+        ("angle sensors (noise, quantizer)", sensor_loop, (x0.theta,), (0,)),
+    )
+    rows = []
+    for name, fn, args, wrt in parts:
+        fwd, _ = _compile(jax.jit(fn), args)
+        rev, tc = _compile(jax.jit(jax.value_and_grad(fn, argnums=wrt)), args)
+        scale = 1e6 / (periods * batch)
+        t_f, t_r = _best_time(fwd, args, repeats) * scale, _best_time(rev, args, repeats) * scale
+        rows.append(
+            {"part": name, "forward_us": t_f, "reverse_us": t_r, "reverse_over_forward": t_r / t_f, "reverse_compile_s": tc}
+        )
+        log(f"  {name:40s} forward {t_f:8.3f} µs, reverse {t_r:8.3f} µs ({t_r / t_f:.1f}×; compile {tc:.1f} s)")
+    return rows
 
 
 # ---- roofline -------------------------------------------------------------------------------
@@ -459,6 +530,8 @@ def run(out: Path, quick: bool = False, log=print, progress: bool = False) -> di
     grad = gradient_cost(plan, log)
     log(f"the tuner's gradient (batch {plan.tuner_batch}, {plan.tuner_seconds:g} s, its smooth path):")
     tuner_grad = tuner_gradient_cost(plan, log)
+    log(f"where a step's time goes (batch {plan.tuner_batch}, the tuner's gradient path):")
+    breakdown = step_breakdown(plan.tuner_batch, plan.breakdown_periods, _tuner_setup(plan).grad_config, plan.repeats, log)
     bar.update(1)
     bar.close()
     flops = flops_per_step()
@@ -481,6 +554,7 @@ def run(out: Path, quick: bool = False, log=print, progress: bool = False) -> di
         "compile_vs_horizon": compiles,
         "grad": grad,
         "tuner_grad": tuner_grad,
+        "step_breakdown": breakdown,
         "flops_per_step": flops["total"],
         "flops_breakdown": flops,
         "peak_fraction": flops["total"] * ref_rate / peak if peak else None,
@@ -528,6 +602,15 @@ def format_table(r: dict) -> str:
         f"compile {t['forward_compile_s']:.0f} s)",
         f"- FLOPs per control step: {r['flops_per_step']:,.0f}; fraction of float64 peak at batch 1024: "
         + (f"{100 * r['peak_fraction']:.2f} %" if r["peak_fraction"] is not None else "unknown"),
+        "",
+        f"Where a step's time goes (batch {t['batch']}, the tuner's gradient path; µs per sample and period):",
+        "",
+        "| part | forward | reverse (value and gradient) | reverse / forward |",
+        "|---|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {b['part']} | {b['forward_us']:.2f} | {b['reverse_us']:.2f} | {b['reverse_over_forward']:.1f}× |"
+        for b in r["step_breakdown"]
     ]
     return "\n".join(lines)
 

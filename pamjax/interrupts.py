@@ -6,7 +6,8 @@ ends as if nothing happened), or between writing a checkpoint's parts. Inside
 :func:`deferred`, the first SIGINT only sets a flag; the loop asks :meth:`Deferred.requested`
 after each step, writes its checkpoint and raises :class:`Interrupted` (a ``KeyboardInterrupt``)
 itself. A second Ctrl-C raises at once, for a user who does not want to wait for the step.
-Outside the main thread (no signal handlers there) the block changes nothing.
+Outside the main thread (no signal handlers there), or where SIGINT is ignored (a process
+started under ``nohup`` or as a background job), the block changes nothing.
 
 Outside the loops, :func:`watched` keeps the default behaviour (Ctrl-C raises at once) but
 counts the signals, so a command whose ``KeyboardInterrupt`` was swallowed by a finalizer can
@@ -53,7 +54,9 @@ def _counted(raise_from: int):
     """SIGINTs counted in the yielded :class:`Deferred`; from the ``raise_from``-th on each raises
     ``KeyboardInterrupt``. The previous handler is restored on leaving."""
     state = Deferred()
-    if threading.current_thread() is not threading.main_thread():
+    # no handlers outside the main thread; and a process started with SIGINT ignored (nohup, a
+    # background job of a non-interactive shell) keeps ignoring it, as Python itself does
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         yield state
         return
 

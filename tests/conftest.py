@@ -44,3 +44,12 @@ def quiet_rig():
     return pj.with_overrides(
         pj.nominal_rig(), {"sensors.angle_noise": 0.0, "sensors.angle_quantum": 0.0, "sensors.pressure_quantum": 0.0}
     )
+
+
+def terminal_sigint():
+    """``preexec_fn`` of a child a test interrupts: SIGINT as a terminal's foreground job has it
+    (a test runner started in the background hands its children SIGINT ignored, which pamjax,
+    like Python, then keeps ignoring)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -128,5 +128,9 @@ def test_bench_quick_writes_the_report(tmp_path):
     t = result["tuner_grad"]
     assert t["reverse_over_objective"] == pytest.approx(t["reverse_s"] / t["objective_s"])
     assert t["forward_over_objective"] == pytest.approx(t["forward_s"] / t["objective_s"])
+    parts = result["step_breakdown"]
+    assert [b["part"].split(" (")[0] for b in parts] == ["plant period", "POARC step", "angle sensors"]
+    for b in parts:
+        assert b["forward_us"] > 0 and b["reverse_over_forward"] == pytest.approx(b["reverse_us"] / b["forward_us"])
     assert len(result["compile_vs_horizon"]) == 2
     assert "| batch |" in (out / "bench.md").read_text()

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import terminal_sigint
 
 from pamjax.cli import main
 from pamjax.logs import TRACE_COLUMNS, read_csv_columns
@@ -262,10 +263,32 @@ def test_a_ctrl_c_swallowed_by_a_finalizer_still_exits_130(monkeypatch, capsys):
         return 0
 
     monkeypatch.setitem(cli.HANDLERS, "params", command)
-    assert main(["params"]) == 130
-    err = capsys.readouterr().err
-    assert "interrupted as the run finished" in err and "Traceback" not in err
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    # as in a terminal: a worker started in the background inherits SIGINT ignored
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        assert main(["params"]) == 130
+        err = capsys.readouterr().err
+        assert "interrupted as the run finished" in err and "Traceback" not in err
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_a_process_that_ignores_sigint_keeps_ignoring_it():
+    """Under nohup or as a background job SIGINT is ignored: the loops' handlers leave it so."""
+    import signal
+
+    from pamjax import interrupts
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        for block in (interrupts.deferred, interrupts.watched):
+            with block() as state:
+                assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+                signal.raise_signal(signal.SIGINT)  # ignored: neither counted nor raised
+            assert not state.requested()
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_ctrl_c_mid_sweep_exits_130_keeps_its_chunks_and_resume_gives_the_uninterrupted_samples(tmp_path):
@@ -280,7 +303,9 @@ def test_ctrl_c_mid_sweep_exits_130_keeps_its_chunks_and_resume_gives_the_uninte
     args += ["--worst-starts", "1", "--worst-steps", "1"]
     cut = tmp_path / "cut"
     code = "import sys; from pamjax.cli import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.Popen([sys.executable, "-c", code, *args, "--out", str(cut)], stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, *args, "--out", str(cut)], stderr=subprocess.PIPE, text=True, preexec_fn=terminal_sigint
+    )
     deadline = time.time() + 600
     while not list((cut / ".partial").glob("chunk-*.npz")) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import terminal_sigint
 
 import pamjax as pj
 from pamjax import plotting
@@ -259,7 +260,9 @@ def test_ctrl_c_mid_tune_exits_130_keeps_a_checkpoint_and_resume_gives_the_unint
     args += ["--validate", "2", "--no-paper-check", "--checkpoint-every", "1", "--seed", "3", "--select-every", "0"]
     cut = tmp_path / "cut"
     code = "import sys; from pamjax.cli import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.Popen([sys.executable, "-c", code, *args, "--out", str(cut)], stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, *args, "--out", str(cut)], stderr=subprocess.PIPE, text=True, preexec_fn=terminal_sigint
+    )
     deadline = time.time() + 600
     while not (cut / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.2)
