@@ -99,9 +99,9 @@ def main(argv=None):
     for seed in map(int, a.seeds.split(",")):
         key = jax.random.PRNGKey(seed)
         val_key = jax.random.fold_in(key, 999_983)
-        score = lambda x, vk=val_key: T.validate(
-            setup, T.unflatten(setup.base_gains, NAMES, jnp.exp(jnp.asarray(x))), key=vk, n=a.validate
-        )["cost_mean"]
+        score = lambda x, vk=val_key: (
+            T.validate(setup, T.unflatten(setup.base_gains, NAMES, jnp.exp(jnp.asarray(x))), key=vk, n=a.validate).cost_mean
+        )
         per = {}
         for m in METHODS:
             run = run_method(m, setup, seed, a.budget_s, a.lr, a.popsize)

@@ -52,8 +52,8 @@ def main(argv=None):
     key = jax.random.PRNGKey(0)
     res = T.tune(setup, steps=a.steps, key=key, checkpoint=out / "checkpoint.npz")
     val = jax.random.fold_in(key, 999_983)
-    before = T.validate(setup, setup.base_gains, key=val, n=8)["cost_mean"]
-    after = T.validate(setup, res.gains, key=val, n=8)["cost_mean"]
+    before = T.validate(setup, setup.base_gains, key=val, n=8).cost_mean
+    after = T.validate(setup, res.gains, key=val, n=8).cost_mean
     (out / "gains.json").write_text(json.dumps(T.gains_to_json(res.gains), indent=2))
     print(f"held-out objective (exact path): {before:.4f} → {after:.4f}")
 

@@ -53,6 +53,7 @@ from pamjax.outdir import write_json  # noqa: E402
 from pamjax.plant import SimConfig  # noqa: E402
 from pamjax.tuning import identify as ident  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
+from pamjax.tuning.result import Validation  # noqa: E402
 
 GAINS = ("default", "nominal_tuned", "fitted_tuned")
 MODELS = ("nominal", "fitted")
@@ -102,14 +103,14 @@ def scorer(*, n: int, duration: float, key):
     run = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
 
     def score(gains, model) -> dict:
-        v = T.summarize(*run(gains, model, rigs, keys))
+        v = Validation.of(*run(gains, model, rigs, keys))
         return {
-            "objective_mean": v["cost_mean"],
-            "objective_p95": v["cost_p95"],
-            "L2_mean_deg": v["L2_deg_mean"],
-            "L2_p95_deg": v["L2_deg_p95"],
-            "u_tv_per_s_mean": v["u_tv_per_s_mean"],
-            "n_diverged": v["n_diverged"],
+            "objective_mean": v.cost_mean,
+            "objective_p95": v.cost_p95,
+            "L2_mean_deg": v.L2_deg_mean,
+            "L2_p95_deg": v.L2_deg_p95,
+            "u_tv_per_s_mean": v.u_tv_per_s_mean,
+            "n_diverged": v.n_diverged,
         }
 
     return score

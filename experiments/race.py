@@ -74,7 +74,7 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
         x = jnp.asarray(held[i])
         gains = T.unflatten(setup.base_gains, setup.names, jnp.exp(x))
         v = T.validate(setup, gains, key=val_key, n=opts.validate, config=problem.exact)
-        points.append({"t_s": float(times[i]), "cost": v["cost_mean"]})
+        points.append({"t_s": float(times[i]), "cost": v.cost_mean})
     return {
         "width": width,
         "method": method,

@@ -67,8 +67,7 @@ def main(argv=None):
         results[name] = {}
         for label, gains in (("default", c.default_poarc_gains()), ("tuned", tuned)):
             t0 = time.perf_counter()
-            v = T.validate(setup, gains, key=key, n=a.n)
-            v.pop("costs")
+            v = T.validate(setup, gains, key=key, n=a.n).summary()
             v["wall_s"] = round(time.perf_counter() - t0, 1)
             results[name][label] = v
             print(

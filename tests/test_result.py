@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from pamjax.tuning.result import History
+from pamjax.tuning.result import History, Validation
 
 
 def test_history_columns_round_trip_through_the_checkpoint_array():
@@ -21,3 +21,22 @@ def test_history_columns_round_trip_through_the_checkpoint_array():
     assert History.from_rows([], 3).to_array().shape == (0, 7)
     with pytest.raises(ValueError, match="a history of 4 gains has 8 columns"):
         History.from_array(h.to_array(), 4)  # a checkpoint of other gains
+
+
+def test_a_validation_skips_diverged_rollouts_and_reports_without_the_costs():
+    """Held-out statistics by hand: a diverged rollout (NaN cost) is counted, not averaged in."""
+    import json
+
+    costs = np.array([1.0, 3.0, np.nan, 2.0])
+    metrics = {
+        "L2_deg": np.array([[0.1, 0.2], [0.3, 0.4], [np.nan, np.nan], [0.2, 0.3]]),
+        "u_tv_per_s": np.array([10.0, 20.0, np.nan, 30.0]),
+        "diverged": np.array([False, False, True, False]),
+    }
+    v = Validation.of(costs, metrics)
+    assert v.cost_mean == pytest.approx(2.0) and v.n_diverged == 1
+    assert v.cost_p95 == pytest.approx(np.percentile([1.0, 3.0, 2.0], 95))
+    assert v.L2_deg_mean == pytest.approx([0.2, 0.3]) and v.u_tv_per_s_mean == pytest.approx(20.0)
+    summary = v.summary()
+    assert "costs" not in summary and set(summary) == {f for f in Validation.__dataclass_fields__} - {"costs"}
+    json.dumps(summary)  # what report.json holds

@@ -1,4 +1,4 @@
-"""What both tuners return: the optimiser's result and its history with named columns.
+"""What both tuners return: the optimiser's result and its history with named columns; a held-out score.
 
 The gradient tuner (:func:`pamjax.tuning.tune.tune`) and CMA-ES (:func:`pamjax.tuning.cmaes.tune_cmaes`)
 record the same columns, one row per gradient step or generation, so the report, ``history.csv``,
@@ -93,3 +93,40 @@ class TuneResult:
     steps_done: int
     n_rollouts: int | None = None
     line_search_choices: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Validation:
+    """A held-out score of one set of gains (:func:`pamjax.tuning.tune.validate`) over n rollouts.
+
+    cost_mean, cost_p95: the objective's mean and 95th percentile; L2_deg_mean, L2_deg_p95: the
+    same of L2[e] per axis (x, y), degrees; u_tv_per_s_mean: the command's mean total variation
+    per second (chattering); n_diverged: rollouts that diverged; costs (n,): each rollout's
+    objective (NaN where it diverged; the statistics skip those).
+    """
+
+    cost_mean: float
+    cost_p95: float
+    L2_deg_mean: list
+    L2_deg_p95: list
+    u_tv_per_s_mean: float
+    n_diverged: int
+    costs: np.ndarray
+
+    @classmethod
+    def of(cls, costs, metrics) -> Validation:
+        """The score of per-rollout ``costs`` (n,) and metrics (``pamjax.metrics.metrics``, each (n, ...))."""
+        l2 = np.asarray(metrics["L2_deg"])
+        return cls(
+            cost_mean=float(np.nanmean(costs)),
+            cost_p95=float(np.nanpercentile(costs, 95)),
+            L2_deg_mean=np.nanmean(l2, axis=0).tolist(),
+            L2_deg_p95=np.nanpercentile(l2, 95, axis=0).tolist(),
+            u_tv_per_s_mean=float(np.nanmean(np.asarray(metrics["u_tv_per_s"]))),
+            n_diverged=int(np.asarray(metrics["diverged"]).sum()),
+            costs=np.asarray(costs),
+        )
+
+    def summary(self) -> dict:
+        """The statistics as ``report.json`` holds them (every field but the per-rollout costs)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "costs"}

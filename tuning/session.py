@@ -295,10 +295,6 @@ def prepare_checkpoint(problem: TuneProblem, checkpoint: Path, resume: bool) -> 
     make_dirs(checkpoint.parent)
 
 
-def _strip(v: dict) -> dict:
-    return {k: val for k, val in v.items() if k != "costs"}
-
-
 @dataclasses.dataclass(frozen=True)
 class TuneReport:
     """A finished tuning job: the tuned ``gains`` (the full gains pytree), ``report`` (what
@@ -403,8 +399,8 @@ def run(
     for rname, ref in () if o.no_paper_check else (("step", paper_step()), ("sine", paper_sine())):
         s2 = dataclasses.replace(setup, reference=ref, duration=30.0)
         paper[rname] = {
-            "before": _strip(T.validate(s2, gains, key=val_key, n=1, config=exact, nominal=True)),
-            "after": _strip(T.validate(s2, res.gains, key=val_key, n=1, config=exact, nominal=True)),
+            "before": T.validate(s2, gains, key=val_key, n=1, config=exact, nominal=True).summary(),
+            "after": T.validate(s2, res.gains, key=val_key, n=1, config=exact, nominal=True).summary(),
         }
     w_tv = setup.objective.w_tv
     n_rollouts = res.n_rollouts
@@ -414,14 +410,14 @@ def run(
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
     report = {
-        "before": {"cost": before["cost_mean"], "metrics": _strip(before)},
-        "after": {"cost": after["cost_mean"], "metrics": _strip(after)},
-        "improvement": 1 - after["cost_mean"] / before["cost_mean"] if before["cost_mean"] > 0 else None,
+        "before": {"cost": before.cost_mean, "metrics": before.summary()},
+        "after": {"cost": after.cost_mean, "metrics": after.summary()},
+        "improvement": 1 - after.cost_mean / before.cost_mean if before.cost_mean > 0 else None,
         # why the objective moved: its tracking part and its chattering part (default objective)
         "breakdown": {
             when: {
-                "tracking_and_pressure": v["cost_mean"] - w_tv * v["u_tv_per_s_mean"],
-                "chattering_penalty": w_tv * v["u_tv_per_s_mean"],
+                "tracking_and_pressure": v.cost_mean - w_tv * v.u_tv_per_s_mean,
+                "chattering_penalty": w_tv * v.u_tv_per_s_mean,
             }
             for when, v in (("before", before), ("after", after))
         },
@@ -446,4 +442,4 @@ def run(
         for n in names
         for i in range(np.asarray(getattr(gains, n)).size)
     )
-    return TuneReport(res.gains, report, res.history, flat_names, before["costs"], after["costs"], rows)
+    return TuneReport(res.gains, report, res.history, flat_names, before.costs, after.costs, rows)

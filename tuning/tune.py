@@ -47,7 +47,7 @@ from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
 from pamjax.simulate import Scenario, batched_rollout
 
-from .result import History, TuneResult
+from .result import History, TuneResult, Validation
 
 
 @dataclasses.dataclass(frozen=True)
@@ -615,21 +615,7 @@ def validate(
     rigs, keys = sweep_mod.shard_batch((rigs, keys))
     # sharded over every device (of every process, in a multi-process run): gather the results
     costs, m = distributed.gather(_validator(setup, config)(rigs, keys, gains))
-    return summarize(costs, m)
-
-
-def summarize(costs, m) -> dict:
-    """What a held-out score reports of per-rollout ``costs`` (n,) and metrics ``m`` (each (n, ...))."""
-    l2 = np.asarray(m["L2_deg"])
-    return {
-        "cost_mean": float(np.nanmean(costs)),
-        "cost_p95": float(np.nanpercentile(costs, 95)),
-        "L2_deg_mean": np.nanmean(l2, axis=0).tolist(),
-        "L2_deg_p95": np.nanpercentile(l2, 95, axis=0).tolist(),
-        "u_tv_per_s_mean": float(np.nanmean(np.asarray(m["u_tv_per_s"]))),
-        "n_diverged": int(np.asarray(m["diverged"]).sum()),
-        "costs": costs,
-    }
+    return Validation.of(costs, m)
 
 
 def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict]:
