@@ -332,13 +332,13 @@ def _tuner_setup(plan: Plan):
     return session.prepare(opts, nominal_rig(), Overrides.collect()).setup
 
 
-def tuner_gradient_cost(plan: Plan, log) -> dict:
+def tuner_gradient_cost(plan: Plan, log, setup=None) -> dict:
     """The gradient tuner's own compiled (cost, gradient) — ``pamjax tune --method gradient`` with
-    its defaults at ``plan.tuner_batch`` rigs × ``plan.tuner_seconds`` — against its cost alone,
-    each timed after compilation, compile times apart."""
+    its defaults at ``plan.tuner_batch`` rigs × ``plan.tuner_seconds`` (``setup``: that setup,
+    default built here) — against its cost alone, each timed after compilation, compile times apart."""
     from .tuning import tune as T
 
-    setup = _tuner_setup(plan)
+    setup = _tuner_setup(plan) if setup is None else setup
     x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
     rigs, keys = T.minibatch(setup, jax.random.PRNGKey(0), 0)
     result = {
@@ -529,9 +529,10 @@ def run(out: Path, quick: bool = False, log=print, progress: bool = False) -> di
     log(f"gradient cost (batch {plan.grad_batch}, {plan.grad_seconds:g} s, smooth path):")
     grad = gradient_cost(plan, log)
     log(f"the tuner's gradient (batch {plan.tuner_batch}, {plan.tuner_seconds:g} s, its smooth path):")
-    tuner_grad = tuner_gradient_cost(plan, log)
+    tuner_setup = _tuner_setup(plan)
+    tuner_grad = tuner_gradient_cost(plan, log, tuner_setup)
     log(f"where a step's time goes (batch {plan.tuner_batch}, the tuner's gradient path):")
-    breakdown = step_breakdown(plan.tuner_batch, plan.breakdown_periods, _tuner_setup(plan).grad_config, plan.repeats, log)
+    breakdown = step_breakdown(plan.tuner_batch, plan.breakdown_periods, tuner_setup.grad_config, plan.repeats, log)
     bar.update(1)
     bar.close()
     flops = flops_per_step()
