@@ -35,13 +35,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
+from experiments.race import FRACTIONS  # noqa: E402  (the race's scoring points)
 from pamjax import inputs  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
 from pamjax.params import nominal_rig  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
 
-FRACTIONS = (0.1, 0.25, 0.5, 0.75, 1.0)
 SAMPLES = 0x6E5  # fold_in tag of the perturbations' stream
 
 

@@ -394,13 +394,14 @@ def optimise(
             times.append(time.perf_counter() - t0)
             bar.set_postfix_str(postfix)
             bar.update(1)
-            if opt.save is not None and (done % checkpoint_every == 0 or not keep_going(done, steps, budget_s, times)):
+            interrupted = stop.requested()  # read once: the checkpoint written is the one named
+            due = done % checkpoint_every == 0 or not keep_going(done, steps, budget_s, times)
+            if opt.save is not None and (due or interrupted):
                 opt.save(state, done)
-            if stop.requested():
+            if interrupted:
                 bar.close()
                 if opt.save is None:
                     raise interrupts.Interrupted()
-                opt.save(state, done)
                 raise interrupts.Interrupted(f"{checkpoint} after {opt.unit} {done} (--resume continues it)")
     bar.close()
     return state, times, done
