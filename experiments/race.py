@@ -138,6 +138,8 @@ def main(argv=None) -> int:
     ap.add_argument("--smoothing", type=float, help="the gradient's --smoothing (default: the tuner's)")
     ap.add_argument("--lr", type=float, help="the gradient's --lr (default: the tuner's)")
     ap.add_argument("--line-search", help="the gradient's --line-search (default: the tuner's)")
+    ap.add_argument("--margin", type=float, help="the gradient's --margin (default: the tuner's)")
+    ap.add_argument("--mode", help="the gradient's --mode (default: the tuner's)")
     ap.add_argument("--tag", default="", help="a label stored with each run (variants of one method)")
     ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json")
     a = ap.parse_args(argv)
@@ -159,7 +161,13 @@ def main(argv=None) -> int:
                     continue
                 extra = {
                     k: v
-                    for k, v in (("smoothing", a.smoothing), ("lr", a.lr), ("line_search", a.line_search))
+                    for k, v in (
+                        ("smoothing", a.smoothing),
+                        ("lr", a.lr),
+                        ("line_search", a.line_search),
+                        ("margin", a.margin),
+                        ("mode", a.mode),
+                    )
                     if v is not None and method == "gradient"
                 }
                 r = one_run(width, method, seed, extra) | {"tag": a.tag}

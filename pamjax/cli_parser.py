@@ -172,7 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, help="gradient: Adam step in log-gain units (default 0.05)")
     t.add_argument("--schedule", choices=["constant", "cosine"], help="gradient: step schedule (default constant)")
     t.add_argument("--box", type=float, default=10.0, help="gains stay within [g0/box, g0·box]")
-    t.add_argument("--mode", choices=["reverse", "forward"], help="gradient: reverse (checkpointed, default) or forward (jacfwd)")
+    t.add_argument(
+        "--mode",
+        choices=["auto", "reverse", "forward"],
+        help="gradient: forward (jacfwd, one tangent per tuned number), reverse (checkpointed) or auto (default: "
+        "forward up to 8 tuned numbers, reverse beyond)",
+    )
     t.add_argument(
         "--line-search",
         metavar="C1,C2,...",
@@ -184,6 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="gradient: each rollout runs at the log-gains plus σ·N(0, I), so the gradient is that of the cost "
         "smoothed at scale σ (default 0)",
+    )
+    t.add_argument(
+        "--margin",
+        type=float,
+        help="gradient: minimise the mean of the cost at the gains and at every gain e^δ higher, a gain margin "
+        "the gradient can see (δ in log-gain units, default 0: off; twice the rollouts per step)",
     )
     t.add_argument(
         "--window",

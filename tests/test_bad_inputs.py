@@ -223,6 +223,9 @@ CASES = [
     ("tune-cmaes-line-search", T + ["--method", "cmaes", "--line-search", "1,2"], "--line-search: a gradient option"),
     ("tune-smoothing-range", T + ["--smoothing", "2"], "--smoothing 2.0: must lie in [0, 1]"),
     ("tune-smoothing-nan", T + ["--smoothing", "nan"], "--smoothing nan: must lie in [0, 1]"),
+    ("tune-margin-range", T + ["--margin", "-0.1"], "--margin -0.1: must lie in [0, 1]"),
+    ("tune-cmaes-margin", T + ["--method", "cmaes", "--margin", "0.1"], "--margin: a gradient option"),
+    ("tune-mode", T + ["--mode", "sideways"], "invalid choice"),
     ("tune-per-muscle-smc", T + ["--controller", "smc", "--per-muscle", "--tune", "k"], "--per-muscle: the smc controller"),
     ("tune-model-bad", T + ["--model", "{in}/model.toml"], "model.toml: muscle.alpha0 = 7.0 is outside"),
     (

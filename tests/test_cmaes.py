@@ -108,11 +108,41 @@ def test_auto_method_takes_cmaes_for_a_time_budget_unless_a_gradient_option_is_g
     assert TuneOptions(budget_s=60).method == "cmaes"
     assert TuneOptions(budget_s=60).checkpoint_name == "checkpoint-cmaes.npz"
     assert TuneOptions().method == "gradient" and TuneOptions(steps=5).method == "gradient"
-    gradient_options = (dict(check_grad=True), dict(select_every=3), dict(window=1.0), dict(lr=0.1), dict(mode="forward"))
+    gradient_options = (
+        dict(check_grad=True),
+        dict(select_every=3),
+        dict(window=1.0),
+        dict(lr=0.1),
+        dict(mode="forward"),
+        dict(margin=0.1),
+    )
     for gradient_only in gradient_options + (dict(schedule="constant"),):
         assert TuneOptions(budget_s=60, **gradient_only).method == "gradient", gradient_only
     assert TuneOptions(budget_s=60, method="gradient").method == "gradient"
-    assert TuneOptions().lr == 0.05 and TuneOptions().mode == "reverse" and TuneOptions().schedule == "constant"
-    for flag, option in (("--lr", dict(lr=0.1)), ("--mode", dict(mode="forward")), ("--schedule", dict(schedule="cosine"))):
+    assert TuneOptions().lr == 0.05 and TuneOptions().mode == "auto" and TuneOptions().schedule == "constant"
+    assert TuneOptions().margin == 0.0
+    for flag, option in (
+        ("--lr", dict(lr=0.1)),
+        ("--mode", dict(mode="forward")),
+        ("--schedule", dict(schedule="cosine")),
+        ("--margin", dict(margin=0.1)),
+    ):
         with pytest.raises(pj.InputError, match=f"{flag}: a gradient option; --method cmaes does not use gradients"):
             TuneOptions(method="cmaes", budget_s=60, **option)
+
+
+def test_auto_mode_is_forward_for_few_tuned_numbers_and_reverse_for_many(rig):
+    """``--mode auto`` resolves on the count of tuned numbers (per-muscle gains count three each);
+    the setup, the settings a checkpoint records and the header carry the mode that runs."""
+    from pamjax import inputs
+    from pamjax.tuning import session as S
+
+    assert S.gradient_mode("auto", S.FORWARD_MODE_MAX_NUMBERS) == "forward"
+    assert S.gradient_mode("auto", S.FORWARD_MODE_MAX_NUMBERS + 1) == "reverse"
+    assert S.gradient_mode("reverse", 1) == "reverse" and S.gradient_mode("forward", 99) == "forward"
+    for per_muscle, numbers in ((False, 7), (True, 15)):
+        opts = S.TuneOptions(tune="k,kc,k2,k3,gamma2,gamma3" if not per_muscle else "k,kc,k2,k3,gamma3", per_muscle=per_muscle)
+        problem = S.prepare(opts, rig, inputs.Overrides.collect())
+        assert T.flat_gains(problem.gains, problem.names).size == numbers
+        want = "forward" if numbers <= S.FORWARD_MODE_MAX_NUMBERS else "reverse"
+        assert problem.setup.mode == problem.settings["mode"] == want and f"gradient, {want} mode" in problem.header()

@@ -75,6 +75,28 @@ def test_smoothed_gradient_is_the_gradient_of_the_cost_at_the_perturbed_gains(qu
         assert float(g[j]) == pytest.approx(fd, rel=1e-5)
 
 
+def test_margin_objective_is_the_mean_of_the_cost_at_the_gains_and_above_them(quiet_rig):
+    """With margin δ the step's objective is ½ [J(x) + J(x + δ)] on the same rigs and noise, each
+    term the plain batch cost evaluated on its own; the tuner's gradient (forward and reverse
+    mode) is the mean of the plain gradients at the two points. Validation ignores the margin."""
+    import dataclasses
+
+    delta = 0.15
+    setup = dataclasses.replace(_setup(rig=quiet_rig, duration=0.2), margin=delta)
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(5), 0)
+    plain = jax.jit(T.batch_cost_fn(setup))
+    low, high = float(plain(x, rigs, keys)), float(plain(x + delta, rigs, keys))
+    assert abs(high - low) > 1e-3 * abs(low)  # the raised gains change the cost
+    margin = jax.jit(T.batch_cost_fn(setup, perturb=True))
+    assert float(margin(x, rigs, keys)) == pytest.approx(0.5 * (low + high), rel=1e-12)
+    want = 0.5 * (jax.grad(plain)(x, rigs, keys) + jax.grad(plain)(x + delta, rigs, keys))
+    for mode in ("reverse", "forward"):
+        value, g = T.value_and_grad_fn(dataclasses.replace(setup, mode=mode))(x, rigs, keys)
+        assert float(value) == pytest.approx(0.5 * (low + high), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-9)
+
+
 def test_line_search_never_raises_the_cost_of_its_own_minibatch(quiet_rig):
     """With --line-search, every step moves to the best scored candidate of its own rigs and noise
     (c = 0, staying put, among them): on that minibatch the cost after the step is never higher

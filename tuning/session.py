@@ -38,6 +38,11 @@ DEFAULT_SMOOTHING = 0.0  # σ of the gradient's log-gain perturbation
 # cost by 7 % (BENCHMARKS.md). The exact path, validation included, keeps sim.substeps (8).
 GRADIENT_SUBSTEPS = 4
 DEFAULT_LINE_SEARCH = "off"
+DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off)
+# --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
+# reverse beyond. Measured at the defaults (8 rigs × 10 s, BENCHMARKS.md): forward's cost grows
+# with the tangents, reverse's does not; forward also compiles in about half reverse's time.
+FORWARD_MODE_MAX_NUMBERS = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,9 +64,10 @@ class TuneOptions:
     lr: float | None = None  # gradient only (default 0.05)
     schedule: str | None = None  # gradient only (default constant)
     box: float = 10.0
-    mode: str | None = None  # gradient only (default reverse)
+    mode: str | None = None  # gradient only: auto (default), reverse or forward
     line_search: str | None = None  # gradient only: step multipliers scored each step ("off": none; default DEFAULT_LINE_SEARCH)
     smoothing: float | None = None  # gradient only: σ of the per-rollout log-gain perturbation (default DEFAULT_SMOOTHING)
+    margin: float | None = None  # gradient only: δ of the gain margin in log-gain units (default DEFAULT_MARGIN)
     window: float | None = None
     aggregate: str = "mean"
     alpha: float = 0.2
@@ -88,14 +94,16 @@ class TuneOptions:
             "--schedule": self.schedule,
             "--mode": self.mode,
             "--smoothing": self.smoothing,
+            "--margin": self.margin,
             "--line-search": self.line_search,
         }
         given = [flag for flag, v in gradient_only.items() if v is not None]
         for name, default in (
             ("lr", 0.05),
             ("schedule", "constant"),
-            ("mode", "reverse"),
+            ("mode", "auto"),
             ("smoothing", DEFAULT_SMOOTHING),
+            ("margin", DEFAULT_MARGIN),
             ("line_search", DEFAULT_LINE_SEARCH),
         ):
             if getattr(self, name) is None:
@@ -136,6 +144,10 @@ class TuneOptions:
         self.line_search_multipliers  # noqa: B018  (checked here, before any work)
         if not (math.isfinite(self.smoothing) and 0 <= self.smoothing <= 1):
             raise UsageError(f"--smoothing {self.smoothing}: must lie in [0, 1] (log-gain units; 0: off)")
+        if not (math.isfinite(self.margin) and 0 <= self.margin <= 1):
+            raise UsageError(f"--margin {self.margin}: must lie in [0, 1] (log-gain units; 0: off)")
+        if self.mode not in ("auto", "reverse", "forward"):
+            raise UsageError(f"--mode {self.mode!r}: allowed: auto, reverse, forward")
         inputs.at_least("--checkpoint-every", self.checkpoint_every, 1, " step")
         if self.select_every < 0:
             raise UsageError(f"--select-every {self.select_every}: must be 0 (off) or a number of steps")
@@ -203,13 +215,23 @@ class TuneProblem:
     def header(self) -> str:
         o = self.options
         length = " and ".join(([f"{o.steps} steps"] if o.steps else []) + ([f"{o.budget_s:g} s"] if o.budget_s else []))
-        how = f"CMA-ES, population {o.popsize}, {o.cmaes_path} path" if o.method == "cmaes" else f"gradient, {o.mode} mode"
+        how = (
+            f"CMA-ES, population {o.popsize}, {o.cmaes_path} path" if o.method == "cmaes" else f"gradient, {self.setup.mode} mode"
+        )
         if o.per_muscle:
             how += f", per muscle: {T.flat_gains(self.gains, self.names).size} numbers"
         return (
             f"tuning {', '.join(self.names)} of {o.controller}: {length} × {o.batch} rigs × {o.duration:g} s ({how}), "
             f"model {self.model.label}"
         )
+
+
+def gradient_mode(mode: str, numbers: int) -> str:
+    """``--mode`` resolved: ``auto`` is forward mode for up to :data:`FORWARD_MODE_MAX_NUMBERS`
+    tuned numbers and reverse mode beyond; ``reverse`` and ``forward`` stay as given."""
+    if mode != "auto":
+        return mode
+    return "forward" if numbers <= FORWARD_MODE_MAX_NUMBERS else "reverse"
 
 
 def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str | None = None) -> TuneProblem:
@@ -231,6 +253,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         gains = inputs.per_muscle_gains(gains, names, defaults, o.controller)
     T.check_tunable(gains, names)
     _check_memory(o, n_periods(o.duration, exact))
+    mode = gradient_mode(o.mode, T.flat_gains(gains, names).size)
     window = 0 if o.window is None else n_periods(o.window, exact)
     setup = T.TuneSetup(
         ctrl,
@@ -241,8 +264,9 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         o.duration,
         batch=o.batch,
         objective=objective,
-        mode=o.mode,
+        mode=mode,
         smoothing=o.smoothing if o.method == "gradient" else 0.0,
+        margin=o.margin if o.method == "gradient" else 0.0,
         base_rig=base,
         model=cm.model,
         grad_config=dataclasses.replace(
@@ -264,8 +288,12 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         "lr": o.lr,
         "schedule": o.schedule,
         "box": o.box,
-        "mode": o.mode,
-        **({"smoothing": o.smoothing, "line_search": list(o.line_search_multipliers)} if o.method == "gradient" else {}),
+        "mode": mode,
+        **(
+            {"smoothing": o.smoothing, "margin": o.margin, "line_search": list(o.line_search_multipliers)}
+            if o.method == "gradient"
+            else {}
+        ),
         "window": o.window,
         "aggregate": o.aggregate,
         "alpha": o.alpha,
@@ -406,7 +434,8 @@ def run(
     n_rollouts = res.n_rollouts
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
         scored = res.history.scored() + 2
-        n_rollouts = len(res.history) * o.batch + scored * o.batch * bool(o.select_every)
+        # a gain margin scores every rig of a step twice (at the gains and e^δ higher)
+        n_rollouts = len(res.history) * o.batch * (2 if setup.margin > 0 else 1) + scored * o.batch * bool(o.select_every)
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
     report = {
@@ -432,7 +461,8 @@ def run(
         "selected_step": res.selected_step,
         "selected": res.selected,
         "tuned": list(names),
-        "mode": o.mode,
+        "mode": setup.mode,
+        "margin": setup.margin,
         "gradient_window_s": o.window,
         "aggregate": o.aggregate,
         "box_factor": o.box,

@@ -121,6 +121,9 @@ class TuneSetup:
     # σ of the Gaussian perturbation of the log-gains, one draw per rollout, in the gradient step
     # (0: none): the gradient of the cost smoothed at that scale (see :func:`batch_cost_fn`)
     smoothing: float = 0.0
+    # δ of the gain margin in log-gain units (0: none): the gradient step's objective is the mean
+    # of the cost at the gains and at every gain e^δ higher (see :func:`batch_cost_fn`)
+    margin: float = 0.0
 
 
 def flat_gains(gains, names) -> np.ndarray:
@@ -179,29 +182,46 @@ PERTURB_STREAM = 0x5E7  # fold_in tag of the gains' perturbation, apart from the
 def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bool = False) -> Callable:
     """(log-gains (P,), rigs batch, keys (B,)) → aggregated objective.
 
-    ``perturb`` (the gradient step, with ``setup.smoothing`` = σ > 0): rollout i runs at the
-    log-gains x + σ εᵢ, εᵢ ~ N(0, I) drawn from its own key, so the batch's gradient is an
-    unbiased estimate of the gradient of the Gaussian-smoothed cost E[J(x + σε)] — the mean of
-    exact gradients at perturbed gains, at no extra cost (one rollout per rig as before). Steps
-    and cliffs narrower than σ are averaged out of the direction (Suh et al., ICML 2022).
+    ``perturb`` (the gradient step) switches on what only the step's objective has:
+
+    - smoothing (``setup.smoothing`` = σ > 0): rollout i runs at the log-gains x + σ εᵢ,
+      εᵢ ~ N(0, I) drawn from its own key, so the batch's gradient is an unbiased estimate of the
+      gradient of the Gaussian-smoothed cost E[J(x + σε)] — the mean of exact gradients at
+      perturbed gains, at no extra cost (one rollout per rig as before). Steps and cliffs
+      narrower than σ are averaged out of the direction (Suh et al., ICML 2022).
+    - a gain margin (``setup.margin`` = δ > 0): every rig also runs with every tuned gain e^δ
+      higher (same rig, same noise), and the objective is the mean of the two aggregates,
+      ½ [J(x) + J(x + δ)]. The cost jumps where the loop loses stability at high gains (the
+      cliff, docs/results.md); the second term meets it δ earlier, so its gradient pushes the
+      iterate away from the cliff before the first term falls over it. Twice the rollouts.
     """
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     config = unc.config_for_set(setup.grad_config if config is None else config, setup.uset, base)
     sigma = setup.smoothing if perturb else 0.0
+    margin = setup.margin if perturb else 0.0
+    per_rig = sigma > 0 or margin > 0
 
     measure = _measure(setup)
-    rollouts = batched_rollout(scenario_of(setup, config), measure, per_rig_gains=sigma > 0, compile=False)
+    rollouts = batched_rollout(scenario_of(setup, config), measure, per_rig_gains=per_rig, compile=False)
 
-    def perturbed(log_gains, key):
-        eps = jax.random.normal(jax.random.fold_in(key, PERTURB_STREAM), log_gains.shape, log_gains.dtype)
-        return unflatten(setup.base_gains, setup.names, jnp.exp(log_gains + sigma * eps))
+    def gains_of(log_gains, key, shift):
+        if sigma > 0:
+            eps = jax.random.normal(jax.random.fold_in(key, PERTURB_STREAM), log_gains.shape, log_gains.dtype)
+            log_gains = log_gains + sigma * eps
+        return unflatten(setup.base_gains, setup.names, jnp.exp(log_gains + shift))
 
     def f(log_gains, rigs, keys):
-        if sigma > 0:
-            gains = jax.vmap(perturbed, in_axes=(None, 0))(log_gains, keys)
-        else:
+        if not per_rig:
             gains = unflatten(setup.base_gains, setup.names, jnp.exp(log_gains))
-        return aggregate(rollouts(rigs, keys, gains), setup.objective)
+            return aggregate(rollouts(rigs, keys, gains), setup.objective)
+
+        def cost_at(shift):
+            gains = jax.vmap(gains_of, in_axes=(None, 0, None))(log_gains, keys, shift)
+            return aggregate(rollouts(rigs, keys, gains), setup.objective)
+
+        if margin > 0:  # both in one batched rollout of 2B
+            return jnp.mean(jax.vmap(cost_at)(jnp.array([0.0, margin], log_gains.dtype)))
+        return cost_at(0.0)
 
     return f
 
@@ -252,7 +272,9 @@ def _make_value_and_grad(setup: TuneSetup):
     if setup.mode == "forward":
 
         def vg(x, rigs, keys):
-            return f(x, rigs, keys), jax.jacfwd(f)(x, rigs, keys)
+            # the value rides along as jacfwd's aux: one pass for the cost and its P tangents
+            grad, value = jax.jacfwd(lambda y: (f(y, rigs, keys),) * 2, has_aux=True)(x)
+            return value, grad
 
         return jax.jit(vg)
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
