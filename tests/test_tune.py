@@ -77,8 +77,9 @@ def test_smoothed_gradient_is_the_gradient_of_the_cost_at_the_perturbed_gains(qu
 
 def test_margin_objective_is_the_mean_of_the_cost_at_the_gains_and_above_them(quiet_rig):
     """With margin δ the step's objective is ½ [J(x) + J(x + δ)] on the same rigs and noise, each
-    term the plain batch cost evaluated on its own; the tuner's gradient (forward and reverse
-    mode) is the mean of the plain gradients at the two points. Validation ignores the margin."""
+    term the plain batch cost evaluated on its own, and the tuner's gradient is the mean of the
+    plain gradients at the two points (forward mode: the cheaper compile; both modes
+    differentiate the same function, checked against finite differences elsewhere)."""
     import dataclasses
 
     delta = 0.15
@@ -90,11 +91,12 @@ def test_margin_objective_is_the_mean_of_the_cost_at_the_gains_and_above_them(qu
     assert abs(high - low) > 1e-3 * abs(low)  # the raised gains change the cost
     margin = jax.jit(T.batch_cost_fn(setup, perturb=True))
     assert float(margin(x, rigs, keys)) == pytest.approx(0.5 * (low + high), rel=1e-12)
-    want = 0.5 * (jax.grad(plain)(x, rigs, keys) + jax.grad(plain)(x + delta, rigs, keys))
-    for mode in ("reverse", "forward"):
-        value, g = T.value_and_grad_fn(dataclasses.replace(setup, mode=mode))(x, rigs, keys)
-        assert float(value) == pytest.approx(0.5 * (low + high), rel=1e-12)
-        np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-9)
+    grad_plain = jax.jit(jax.jacfwd(T.batch_cost_fn(setup)))
+    want = 0.5 * (grad_plain(x, rigs, keys) + grad_plain(x + delta, rigs, keys))
+    value, g = T.value_and_grad_fn(dataclasses.replace(setup, mode="forward"))(x, rigs, keys)
+    assert float(value) == pytest.approx(0.5 * (low + high), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-9)
+    assert np.all(np.abs(np.asarray(want)) > 0)
 
 
 def test_line_search_never_raises_the_cost_of_its_own_minibatch(quiet_rig):

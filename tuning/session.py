@@ -40,9 +40,11 @@ GRADIENT_SUBSTEPS = 4
 DEFAULT_LINE_SEARCH = "off"
 DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off)
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
-# reverse beyond. Measured at the defaults (8 rigs × 10 s, BENCHMARKS.md): forward's cost grows
-# with the tangents, reverse's does not; forward also compiles in about half reverse's time.
-FORWARD_MODE_MAX_NUMBERS = 8
+# reverse beyond. Measured at the defaults (8 rigs × 10 s, BENCHMARKS.md): a step costs 2.09 s
+# forward against 2.64 s reverse at 7 numbers, 3.85 s against 2.87 s at 15; forward's cost
+# grows with the tangents (about 0.55 s + 0.22 s per number), reverse's does not, so they cross
+# near 10. Forward also compiles in 19–24 s where reverse takes 46–49 s.
+FORWARD_MODE_MAX_NUMBERS = 9
 
 
 @dataclasses.dataclass(frozen=True)
