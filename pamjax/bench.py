@@ -350,7 +350,7 @@ def tuner_gradient_cost(plan: Plan, log, setup=None) -> dict:
     times = {}
     fns = (
         ("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))),
-        ("reverse", T._make_value_and_grad(setup)),
+        ("reverse", T._make_value_and_grad(dataclasses.replace(setup, mode="reverse"))),  # --mode reverse
         ("forward", T._make_value_and_grad(dataclasses.replace(setup, mode="forward"))),  # --mode forward
     )
     for name, fn in fns:
