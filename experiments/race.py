@@ -97,7 +97,8 @@ def plot(runs: list, path: Path) -> None:
     widths = [w for w in WIDTHS if any(r["width"] == w for r in runs)]
     fig, axes = plt.subplots(1, len(widths), figsize=(7 * len(widths), 4.6), squeeze=False)
     variants = sorted({(r["method"], r.get("tag", "")) for r in runs}, key=lambda v: (v[1] != "", v))
-    colours = dict(zip(variants, ["C0", "C3", "C2", "C1", "C4", "C5", "C6", "C7"]))
+    palette = ["C0", "C3", "C2", "C1", "C4", "C5", "C6", "C7", "C8", "C9", "k", "tab:olive"]
+    colours = {v: palette[i % len(palette)] for i, v in enumerate(variants)}
     seeds = sorted({r["seed"] for r in runs})
     styles = dict(zip(seeds, ["-", "--", ":", "-."]))
     for ax, width in zip(axes[0], widths):
