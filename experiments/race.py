@@ -119,6 +119,7 @@ def plot(runs: list, path: Path) -> None:
             )
         ax.set_xlabel("seconds of optimisation (compilation excluded)")
         ax.set_ylabel("held-out cost of the iterate held (exact path)")
+        ax.set_yscale("log")  # a cliff crossing is 2–10× the cost; the differences that decide are %
         ax.set_title(
             f"{width} gains, budget {WIDTHS[width]['budget_s']:g} s; seeds " + ", ".join(f"{s} {styles[s]!s}" for s in seeds)
         )
