@@ -196,9 +196,8 @@ def _check_memory(o: TuneOptions, steps: int) -> None:
     )
     if o.method == "gradient":
         remat = "none" if steps <= REMAT_AUTO_MAX_PERIODS else "periods"
-        inputs.check_memory(
-            steps, o.batch, inputs.TAPE_BYTES_PER_STEP[remat], "the gradient's tape", "lower --batch or --duration"
-        )
+        rigs = o.batch * (2 if o.margin > 0 else 1)  # a gain margin runs every rig twice
+        inputs.check_memory(steps, rigs, inputs.TAPE_BYTES_PER_STEP[remat], "the gradient's tape", "lower --batch or --duration")
 
 
 @dataclasses.dataclass(frozen=True)
