@@ -57,6 +57,7 @@ class Plan:
     single_seconds: float = 30.0  # the "one 30 s rollout" figure
     grad_batch: int = 64
     grad_seconds: float = 30.0
+    grad_forward: bool = True  # the 64 × 30 s gradient also in forward mode (the tuner's stage always has both)
     tuner_batch: int = 8  # the gradient tuner's own function at its default size (pamjax tune)
     tuner_seconds: float = 10.0
     breakdown_periods: int = 50  # the per-part timing, at the tuner's batch and on its path
@@ -73,6 +74,7 @@ QUICK = Plan(
     single_seconds=2.0,
     grad_batch=4,
     grad_seconds=0.5,
+    grad_forward=False,  # a 45 s compile; the tuner's stage below still times forward mode
     tuner_batch=2,
     tuner_seconds=0.5,
     breakdown_periods=5,
@@ -310,7 +312,8 @@ def gradient_cost(plan: Plan, log) -> dict:
     fwd_mode = jax.jit(jax.jacfwd(lambda x: (objective(x), objective(x)), has_aux=True))
     result = {"batch": plan.grad_batch, "horizon_s": plan.grad_seconds, "n_params": int(x0.size)}
     times = {}
-    for name, fn in (("objective", forward_only), ("reverse", reverse), ("forward", fwd_mode)):
+    fns = (("objective", forward_only), ("reverse", reverse)) + ((("forward", fwd_mode),) if plan.grad_forward else ())
+    for name, fn in fns:
         compiled, tc = _compile(fn, (x0,))
         times[name] = _best_time(compiled, (x0,), max(1, plan.repeats - 1))
         result[f"{name}_s"] = times[name]
@@ -318,7 +321,8 @@ def gradient_cost(plan: Plan, log) -> dict:
         result[f"{name}_peak_mb"] = _peak_mb(compiled)
         log(f"  {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s, XLA peak {result[f'{name}_peak_mb']:.1f} MB)")
     result["reverse_over_objective"] = times["reverse"] / times["objective"]
-    result["forward_over_objective"] = times["forward"] / times["objective"]
+    if plan.grad_forward:
+        result["forward_over_objective"] = times["forward"] / times["objective"]
     return result
 
 
@@ -595,8 +599,12 @@ def format_table(r: dict) -> str:
         + (f" ({s['speedup_vs_scipy']:,.0f}× SciPy)" if s["speedup_vs_scipy"] else ""),
         "- compile: " + ", ".join(f"{c['compile_s']:.1f} s at {c['horizon_s']:g} s" for c in r["compile_vs_horizon"]),
         f"- gradient, batch {g['batch']} × {g['horizon_s']:g} s, {g['n_params']} gains: objective {g['objective_s']:.2f} s, "
-        f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_objective']:.1f}×, {g['reverse_peak_mb']:.0f} MB), "
-        f"forward {g['forward_s']:.2f} s ({g['forward_over_objective']:.1f}×, {g['forward_peak_mb']:.0f} MB)",
+        f"reverse {g['reverse_s']:.2f} s ({g['reverse_over_objective']:.1f}×, {g['reverse_peak_mb']:.0f} MB)"
+        + (
+            f", forward {g['forward_s']:.2f} s ({g['forward_over_objective']:.1f}×, {g['forward_peak_mb']:.0f} MB)"
+            if "forward_s" in g
+            else ""
+        ),
         f"- the tuner's gradient, batch {t['batch']} × {t['horizon_s']:g} s: cost {t['objective_s']:.2f} s, "
         f"cost and gradient {t['reverse_s']:.2f} s in reverse mode ({t['reverse_over_objective']:.1f}×; compile "
         f"{t['reverse_compile_s']:.0f} s), {t['forward_s']:.2f} s in forward mode ({t['forward_over_objective']:.1f}×; "

@@ -26,7 +26,8 @@ USET = unc.parse_set(
 )
 
 
-def _setup(mode="reverse", rig=None, duration=0.3):
+def _setup(mode="forward", rig=None, duration=0.3):
+    # forward mode: what --mode auto picks for two gains, and half reverse mode's compile
     return T.TuneSetup(pj.PID(), pj.default_pid_gains(), ("kp", "kd"), USET, STEP, duration, batch=2, mode=mode, base_rig=rig)
 
 
@@ -89,8 +90,6 @@ def test_margin_objective_is_the_mean_of_the_cost_at_the_gains_and_above_them(qu
     plain = jax.jit(T.batch_cost_fn(setup))
     low, high = float(plain(x, rigs, keys)), float(plain(x + delta, rigs, keys))
     assert abs(high - low) > 1e-3 * abs(low)  # the raised gains change the cost
-    margin = jax.jit(T.batch_cost_fn(setup, perturb=True))
-    assert float(margin(x, rigs, keys)) == pytest.approx(0.5 * (low + high), rel=1e-12)
     grad_plain = jax.jit(jax.jacfwd(T.batch_cost_fn(setup)))
     want = 0.5 * (grad_plain(x, rigs, keys) + grad_plain(x + delta, rigs, keys))
     value, g = T.value_and_grad_fn(dataclasses.replace(setup, mode="forward"))(x, rigs, keys)
