@@ -306,10 +306,12 @@ def _peak_mb(compiled) -> float | None:
 
 
 def gradient_cost(plan: Plan, log) -> dict:
+    from .tuning.tune import value_and_jacfwd
+
     objective, x0 = _objective(plan.grad_batch, plan.grad_seconds)
     forward_only = jax.jit(objective)
     reverse = jax.jit(jax.value_and_grad(objective))
-    fwd_mode = jax.jit(jax.jacfwd(lambda x: (objective(x), objective(x)), has_aux=True))
+    fwd_mode = jax.jit(value_and_jacfwd(objective))
     result = {"batch": plan.grad_batch, "horizon_s": plan.grad_seconds, "n_params": int(x0.size)}
     times = {}
     fns = (("objective", forward_only), ("reverse", reverse)) + ((("forward", fwd_mode),) if plan.grad_forward else ())

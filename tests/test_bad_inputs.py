@@ -286,8 +286,13 @@ CASES = [
     ("tune-memory", ["tune", "--steps", "1", "--batch", "5000000", "--duration", "3600"], "the traces would need"),
     (
         "tune-tape-memory",
-        ["tune", "--steps", "1", "--batch", "2000", "--validate", "2", "--duration", "5"],
+        ["tune", "--steps", "1", "--batch", "2000", "--validate", "2", "--duration", "5", "--mode", "reverse"],
         "the gradient's tape would need",
+    ),
+    (  # forward mode (what --mode auto takes for the six gains) keeps a tangent per tuned number instead
+        "tune-tangent-memory",
+        ["tune", "--steps", "1", "--batch", "20000", "--validate", "2", "--duration", "2"],
+        "the gradient's forward-mode traces would need",
     ),
     ("sweep-memory", ["sweep", "--n", "1000000000", "--duration", "0.1"], "the samples' parameters and metrics would need"),
     ("out-dangling-symlink", S + ["--out", "{in}/dangling"], "a symbolic link to {in}/missing/x, which does not exist"),

@@ -186,18 +186,28 @@ class TuneOptions:
         return inputs.names(self.tune, "--tune", "gain", "gain names")
 
 
-def _check_memory(o: TuneOptions, steps: int) -> None:
-    """Refuse, before compiling, a tune whose rollouts at once (the gradient's tape, a CMA-ES
-    generation, the validation batch) would not fit in half of this machine's memory."""
+def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int) -> None:
+    """Refuse, before compiling, a tune whose rollouts at once (the gradient's tape in reverse
+    mode or its tangents in forward mode, a CMA-ES generation, the validation batch) would not
+    fit in half of this machine's memory."""
     from pamjax.plant import REMAT_AUTO_MAX_PERIODS
 
     inputs.check_memory(
         steps, max(o.validate, o.batch * (o.popsize if o.method == "cmaes" else 1)), fix="lower --batch, --validate or --duration"
     )
-    if o.method == "gradient":
+    if o.method != "gradient":
+        return
+    rigs = o.batch * T.rollouts_per_rig(o.margin)
+    if mode == "reverse":
         remat = "none" if steps <= REMAT_AUTO_MAX_PERIODS else "periods"
-        rigs = o.batch * (2 if o.margin > 0 else 1)  # a gain margin runs every rig twice
         inputs.check_memory(steps, rigs, inputs.TAPE_BYTES_PER_STEP[remat], "the gradient's tape", "lower --batch or --duration")
+    else:  # forward mode keeps no tape, but every trace row carries one tangent per tuned number
+        inputs.check_memory(
+            steps,
+            rigs * (numbers + 1),
+            what="the gradient's forward-mode traces",
+            fix="lower --batch or --duration, or --mode reverse",
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,8 +263,9 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         defaults = inputs.controller_and_gains(o.controller, n_periods(o.duration, exact), exact.control_period)[1]
         gains = inputs.per_muscle_gains(gains, names, defaults, o.controller)
     T.check_tunable(gains, names)
-    _check_memory(o, n_periods(o.duration, exact))
-    mode = gradient_mode(o.mode, T.flat_gains(gains, names).size)
+    numbers = T.flat_gains(gains, names).size
+    mode = gradient_mode(o.mode, numbers)
+    _check_memory(o, n_periods(o.duration, exact), mode, numbers)
     window = 0 if o.window is None else n_periods(o.window, exact)
     setup = T.TuneSetup(
         ctrl,
@@ -435,8 +446,7 @@ def run(
     n_rollouts = res.n_rollouts
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
         scored = res.history.scored() + 2
-        # a gain margin scores every rig of a step twice (at the gains and e^δ higher)
-        n_rollouts = len(res.history) * o.batch * (2 if setup.margin > 0 else 1) + scored * o.batch * bool(o.select_every)
+        n_rollouts = len(res.history) * o.batch * T.rollouts_per_rig(setup.margin) + scored * o.batch * bool(o.select_every)
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
     report = {

@@ -179,6 +179,12 @@ def _measure(setup: TuneSetup) -> Callable:
 PERTURB_STREAM = 0x5E7  # fold_in tag of the gains' perturbation, apart from the sensor noise's stream
 
 
+def rollouts_per_rig(margin: float) -> int:
+    """Rollouts a gradient step runs per rig: two with a gain margin δ > 0 (at the gains and
+    e^δ higher, :func:`batch_cost_fn`), one otherwise."""
+    return 2 if margin > 0 else 1
+
+
 def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bool = False) -> Callable:
     """(log-gains (P,), rigs batch, keys (B,)) → aggregated objective.
 
@@ -265,18 +271,24 @@ def value_and_grad_fn(setup: TuneSetup):
     return _cached(setup, "value_and_grad", lambda: _make_value_and_grad(setup))
 
 
+def value_and_jacfwd(f: Callable) -> Callable:
+    """(value, gradient) of a scalar ``f`` in its first argument by forward mode: one pass for
+    the value and its P tangents (the value rides along as ``jax.jacfwd``'s aux, so ``f`` is
+    traced once)."""
+
+    def vg(x, *args):
+        grad, value = jax.jacfwd(lambda y: (f(y, *args),) * 2, has_aux=True)(x)
+        return value, grad
+
+    return vg
+
+
 def _make_value_and_grad(setup: TuneSetup):
     f = batch_cost_fn(setup, perturb=True)
     if setup.mode == "reverse":
         return jax.jit(jax.value_and_grad(f))
     if setup.mode == "forward":
-
-        def vg(x, rigs, keys):
-            # the value rides along as jacfwd's aux: one pass for the cost and its P tangents
-            grad, value = jax.jacfwd(lambda y: (f(y, rigs, keys),) * 2, has_aux=True)(x)
-            return value, grad
-
-        return jax.jit(vg)
+        return jax.jit(value_and_jacfwd(f))
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
 
