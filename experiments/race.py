@@ -95,7 +95,7 @@ def plot(runs: list, path: Path) -> None:
     """Held-out cost of the iterate each run held against wall time: a colour per method and
     variant (the defaults bold), a line style per seed."""
     widths = [w for w in WIDTHS if any(r["width"] == w for r in runs)]
-    fig, axes = plt.subplots(1, len(widths), figsize=(7 * len(widths), 4.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(widths), figsize=(7 * len(widths), 8.0), squeeze=False)
     variants = sorted({(r["method"], r.get("tag", "")) for r in runs}, key=lambda v: (v[1] != "", v))
     palette = ["C0", "C3", "C2", "C1", "C4", "C5", "C6", "C7", "C8", "C9", "k", "tab:olive"]
     colours = {v: palette[i % len(palette)] for i, v in enumerate(variants)}
@@ -114,6 +114,7 @@ def plot(runs: list, path: Path) -> None:
                 ms=3,
                 ls=styles[r["seed"]],
                 lw=2.0 if not v[1] else 1.0,
+                alpha=1.0 if not v[1] else 0.5,  # the defaults in front, the variants behind
                 color=colours[v],
                 label=label,
             )
@@ -124,7 +125,7 @@ def plot(runs: list, path: Path) -> None:
             f"{width} gains, budget {WIDTHS[width]['budget_s']:g} s; seeds " + ", ".join(f"{s} {styles[s]!s}" for s in seeds)
         )
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=1)  # below: the curves stay visible
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -142,6 +143,10 @@ def main(argv=None) -> int:
     ap.add_argument("--line-search", help="the gradient's --line-search (default: the tuner's)")
     ap.add_argument("--margin", type=float, help="the gradient's --margin (default: the tuner's)")
     ap.add_argument("--mode", help="the gradient's --mode (default: the tuner's)")
+    ap.add_argument("--retreat", type=float, help="the gradient's --retreat (default: the tuner's)")
+    ap.add_argument("--select-every", type=int, help="the gradient's --select-every (default: the tuner's)")
+    ap.add_argument("--select-path", help="the gradient's --select-path (default: the tuner's)")
+    ap.add_argument("--select-batch", type=int, help="the gradient's --select-batch (default: the tuner's)")
     ap.add_argument("--tag", default="", help="a label stored with each run (variants of one method)")
     ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json")
     a = ap.parse_args(argv)
@@ -169,6 +174,10 @@ def main(argv=None) -> int:
                         ("line_search", a.line_search),
                         ("margin", a.margin),
                         ("mode", a.mode),
+                        ("retreat", a.retreat),
+                        ("select_every", a.select_every),
+                        ("select_path", a.select_path),
+                        ("select_batch", a.select_batch),
                     )
                     if v is not None and method == "gradient"
                 }

@@ -197,6 +197,23 @@ def build_parser() -> argparse.ArgumentParser:
         "the gradient can see (δ in log-gain units, default 0: off; twice the rollouts per step)",
     )
     t.add_argument(
+        "--retreat",
+        type=float,
+        help="gradient: when a scored iterate's selection cost exceeds this factor × the best so far (a stability "
+        "cliff crossed), go back to the best iterate, restart Adam there and halve its step (default 0: off)",
+    )
+    t.add_argument(
+        "--select-batch",
+        type=int,
+        help="gradient: rigs of the fixed selection batch (default: --batch)",
+    )
+    t.add_argument(
+        "--select-path",
+        choices=("smooth", "exact"),
+        help="gradient: the path the selection batch runs: smooth (the gradient's, default) or exact (pwm valves, "
+        "the validation's)",
+    )
+    t.add_argument(
         "--window",
         type=float,
         help="truncated gradient windows of this many seconds (default: the whole "

@@ -226,6 +226,13 @@ CASES = [
     ("tune-margin-range", T + ["--margin", "-0.1"], "--margin -0.1: must lie in [0, 1]"),
     ("tune-cmaes-margin", T + ["--method", "cmaes", "--margin", "0.1"], "--margin: a gradient option"),
     ("tune-mode", T + ["--mode", "sideways"], "invalid choice"),
+    ("tune-retreat-range", T + ["--retreat", "0.9"], "--retreat 0.9: must be 0 (off) or a factor in (1, 100]"),
+    ("tune-retreat-nan", T + ["--retreat", "nan"], "--retreat nan: must be 0 (off)"),
+    ("tune-retreat-unwatched", T + ["--retreat", "1.2", "--select-every", "0"], "--retreat watches the selection costs"),
+    ("tune-cmaes-retreat", T + ["--method", "cmaes", "--retreat", "1.2"], "--retreat: a gradient option"),
+    ("tune-select-path", T + ["--select-path", "rough"], "invalid choice"),
+    ("tune-select-batch", T + ["--select-batch", "0"], "--select-batch 0"),
+    ("tune-cmaes-select-batch", T + ["--method", "cmaes", "--select-batch", "16"], "--select-batch: a gradient option"),
     ("tune-per-muscle-smc", T + ["--controller", "smc", "--per-muscle", "--tune", "k"], "--per-muscle: the smc controller"),
     ("tune-model-bad", T + ["--model", "{in}/model.toml"], "model.toml: muscle.alpha0 = 7.0 is outside"),
     (

@@ -310,3 +310,33 @@ def test_compiled_functions_are_cached_per_setup_until_cleared():
     T.clear_compiled()
     fresh, seconds = T.compile_cached(setup, "t", make, jnp.zeros(3))
     assert fresh is not first and seconds > 0
+
+
+def test_retreat_goes_back_to_the_best_iterate_with_half_the_step(tmp_path):
+    """With ``retreat`` r, a scored iterate whose selection cost exceeds r × the best so far (the
+    start's included) sends the tuner back to the best one with Adam restarted and its step
+    halved: Adam's first step moves every coordinate by its learning rate (m̂/√v̂ = ±1), so the
+    iterate after a retreat lies exactly lr · 0.5^n (n retreats so far) from the best per
+    coordinate. A run cut short and resumed makes the same retreats."""
+    setup = _setup(duration=0.2)
+    key, lr, r = jax.random.PRNGKey(7), 1.0, 1.0 + 1e-9  # r just above 1: any worse iterate retreats
+    kw = dict(key=key, lr=lr, select_every=1, retreat=r, box=1e3, progress=False)  # steps long enough to overshoot
+    res = T.tune(setup, steps=10, **kw)
+    x0 = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    sel_rigs, sel_keys = T.minibatch(setup, jax.random.fold_in(key, 424_242), 0, 8)
+    best_cost, best_x = float(jax.jit(T.batch_cost_fn(setup))(x0, sel_rigs, sel_keys)), np.asarray(x0)
+    h, retreats = res.history, 0
+    for i in range(len(h) - 1):
+        if h.selection[i] < best_cost:
+            best_cost, best_x = h.selection[i], h.log_gains[i]
+        elif not h.selection[i] <= r * best_cost:  # worse, or not finite
+            retreats += 1
+            np.testing.assert_allclose(np.abs(h.log_gains[i + 1] - best_x), lr * 0.5**retreats, rtol=1e-4)
+    assert retreats >= 2
+    ckpt = tmp_path / "checkpoint.npz"
+    T.tune(setup, steps=5, checkpoint=ckpt, checkpoint_every=5, **kw)
+    resumed = T.tune(setup, steps=10, checkpoint=ckpt, resume=True, **kw)
+    np.testing.assert_allclose(resumed.history.to_array(), h.to_array(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(resumed.log_gains, res.log_gains, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="select_every"):
+        T.tune(setup, steps=1, key=key, retreat=1.5, progress=False)

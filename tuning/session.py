@@ -39,6 +39,8 @@ DEFAULT_SMOOTHING = 0.0  # σ of the gradient's log-gain perturbation
 GRADIENT_SUBSTEPS = 4
 DEFAULT_LINE_SEARCH = "off"
 DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off)
+DEFAULT_RETREAT = 0.0  # the gradient's cliff retreat: selection cost above this × the best (0: off)
+DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
 # reverse beyond. Measured at the defaults (8 rigs × 10 s, BENCHMARKS.md): a step costs 2.09 s
 # forward against 2.64 s reverse at 7 numbers, 3.85 s against 2.87 s at 15; forward's cost
@@ -70,6 +72,9 @@ class TuneOptions:
     line_search: str | None = None  # gradient only: step multipliers scored each step ("off": none; default DEFAULT_LINE_SEARCH)
     smoothing: float | None = None  # gradient only: σ of the per-rollout log-gain perturbation (default DEFAULT_SMOOTHING)
     margin: float | None = None  # gradient only: δ of the gain margin in log-gain units (default DEFAULT_MARGIN)
+    retreat: float | None = None  # gradient only: the cliff retreat's factor (default DEFAULT_RETREAT; 0: off)
+    select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
+    select_batch: int | None = None  # gradient only: rigs of the selection batch (default: --batch)
     window: float | None = None
     aggregate: str = "mean"
     alpha: float = 0.2
@@ -98,6 +103,9 @@ class TuneOptions:
             "--smoothing": self.smoothing,
             "--margin": self.margin,
             "--line-search": self.line_search,
+            "--retreat": self.retreat,
+            "--select-path": self.select_path,
+            "--select-batch": self.select_batch,
         }
         given = [flag for flag, v in gradient_only.items() if v is not None]
         for name, default in (
@@ -107,6 +115,8 @@ class TuneOptions:
             ("smoothing", DEFAULT_SMOOTHING),
             ("margin", DEFAULT_MARGIN),
             ("line_search", DEFAULT_LINE_SEARCH),
+            ("retreat", DEFAULT_RETREAT),
+            ("select_path", DEFAULT_SELECT_PATH),
         ):
             if getattr(self, name) is None:
                 put(name, default)
@@ -123,7 +133,14 @@ class TuneOptions:
         given_select = self.select_every is not None
         if self.select_every is None:
             put("select_every", 0 if self.method == "cmaes" else 5)
-        for flag, v, lo in (("--steps", self.steps, 1), ("--batch", self.batch, 1), ("--validate", self.validate, 1)):
+        if self.select_batch is None:
+            put("select_batch", self.batch)
+        for flag, v, lo in (
+            ("--steps", self.steps, 1),
+            ("--batch", self.batch, 1),
+            ("--validate", self.validate, 1),
+            ("--select-batch", self.select_batch, 1),
+        ):
             inputs.at_least(flag, v, lo)
         inputs.at_least("--popsize", self.popsize, 2)
         inputs.positive("--sigma0", self.sigma0, "a positive step in log-gain units")
@@ -148,11 +165,17 @@ class TuneOptions:
             raise UsageError(f"--smoothing {self.smoothing}: must lie in [0, 1] (log-gain units; 0: off)")
         if not (math.isfinite(self.margin) and 0 <= self.margin <= 1):
             raise UsageError(f"--margin {self.margin}: must lie in [0, 1] (log-gain units; 0: off)")
+        if not (self.retreat == 0 or (math.isfinite(self.retreat) and 1 < self.retreat <= 100)):
+            raise UsageError(f"--retreat {self.retreat}: must be 0 (off) or a factor in (1, 100]")
+        if self.select_path not in ("smooth", "exact"):
+            raise UsageError(f"--select-path {self.select_path!r}: allowed: smooth, exact")
         if self.mode not in ("auto", "reverse", "forward"):
             raise UsageError(f"--mode {self.mode!r}: allowed: auto, reverse, forward")
         inputs.at_least("--checkpoint-every", self.checkpoint_every, 1, " step")
         if self.select_every < 0:
             raise UsageError(f"--select-every {self.select_every}: must be 0 (off) or a number of steps")
+        if self.method == "gradient" and self.retreat and not self.select_every:
+            raise UsageError("--retreat watches the selection costs: it needs --select-every > 0")
         if not (self.box > 1 and math.isfinite(self.box)):
             raise UsageError(f"--box {self.box}: must be a finite factor above 1 (gains stay within [g0/box, g0·box])")
         if not (self.w_tv >= 0 and math.isfinite(self.w_tv)):
@@ -193,7 +216,9 @@ def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int) -> None:
     from pamjax.plant import REMAT_AUTO_MAX_PERIODS
 
     inputs.check_memory(
-        steps, max(o.validate, o.batch * (o.popsize if o.method == "cmaes" else 1)), fix="lower --batch, --validate or --duration"
+        steps,
+        max(o.validate, o.batch * (o.popsize if o.method == "cmaes" else 1), o.select_batch if o.select_every else 0),
+        fix="lower --batch, --validate, --select-batch or --duration",
     )
     if o.method != "gradient":
         return
@@ -302,7 +327,14 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         "box": o.box,
         "mode": mode,
         **(
-            {"smoothing": o.smoothing, "margin": o.margin, "line_search": list(o.line_search_multipliers)}
+            {
+                "smoothing": o.smoothing,
+                "margin": o.margin,
+                "line_search": list(o.line_search_multipliers),
+                "retreat": o.retreat,
+                "select_path": o.select_path,
+                "select_batch": o.select_batch,
+            }
             if o.method == "gradient"
             else {}
         ),
@@ -425,8 +457,10 @@ def run(
             lr=o.lr,
             schedule=o.schedule,
             select_every=o.select_every,
-            select_batch=o.batch,
+            select_batch=o.select_batch,
             line_search=o.line_search_multipliers,
+            retreat=o.retreat,
+            select_config=problem.exact if o.select_path == "exact" else None,
             **common,
         )
     exact = problem.exact
@@ -445,8 +479,10 @@ def run(
     w_tv = setup.objective.w_tv
     n_rollouts = res.n_rollouts
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
-        scored = res.history.scored() + 2
-        n_rollouts = len(res.history) * o.batch * T.rollouts_per_rig(setup.margin) + scored * o.batch * bool(o.select_every)
+        scored = res.history.scored() + 2 + bool(o.retreat)  # a retreat also scores the start before step 1
+        n_rollouts = len(res.history) * o.batch * T.rollouts_per_rig(setup.margin) + scored * o.select_batch * bool(
+            o.select_every
+        )
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
     report = {
@@ -474,6 +510,9 @@ def run(
         "tuned": list(names),
         "mode": setup.mode,
         "margin": setup.margin,
+        **(
+            {"retreat": o.retreat, "select_path": o.select_path, "select_batch": o.select_batch} if o.method == "gradient" else {}
+        ),
         "gradient_window_s": o.window,
         "aggregate": o.aggregate,
         "box_factor": o.box,

@@ -474,6 +474,36 @@ def skip_outliers(factor: float, window: int = 4096) -> optax.GradientTransforma
     return optax.GradientTransformation(init, update)
 
 
+class StepScaleState(NamedTuple):
+    scale: jax.Array  # () the factor every update is multiplied by: 1, halved at each retreat
+
+
+def step_scale() -> optax.GradientTransformation:
+    """An optax transformation that multiplies the update by the factor its state holds (1 at
+    the start). Why a state, not a constant: :func:`tune`'s retreat halves it, and in the
+    optimiser's state it is checkpointed with the rest, so a resumed run continues at the same
+    step length."""
+
+    def init(params):
+        del params
+        return StepScaleState(jnp.ones(()))
+
+    def update(updates, state, params=None):
+        del params
+        return jax.tree.map(lambda u: state.scale * u, updates), state
+
+    return optax.GradientTransformation(init, update)
+
+
+def retreated(opt: optax.GradientTransformation, opt_state, x):
+    """The optimiser's state after a retreat to ``x``: Adam's moments (and its step count, so a
+    schedule starts again) as at a fresh start from ``x``, the step scale halved; the outlier
+    filter's record of gradient norms kept."""
+    fresh = opt.init(x)
+    scale = opt_state[-1].scale
+    return (opt_state[0], *fresh[1:-1], StepScaleState(0.5 * scale))
+
+
 def tune(
     setup: TuneSetup,
     *,
@@ -494,6 +524,8 @@ def tune(
     write_checkpoint: bool = True,
     budget_s: float | None = None,
     line_search: tuple[float, ...] = (),
+    retreat: float = 0.0,
+    select_config: SimConfig | None = None,
 ) -> TuneResult:
     """Run the tuner; returns a :class:`pamjax.tuning.result.TuneResult`.
 
@@ -506,8 +538,17 @@ def tune(
     ``experiments/gradient_horizon.py``): a minibatch gradient whose norm exceeds ``outlier_factor``
     times the median of the previous norms is treated like a divergent minibatch and skipped.
     With ``select_every > 0`` the iterate is scored every that many steps on a fixed *selection*
-    batch (its own key, smooth path; not the held-out validation set) and the best one is returned
-    (early stopping); the selection rollouts are counted in ``n_rollouts``.
+    batch (its own key; not the held-out validation set) and the best one is returned (early
+    stopping); the selection rollouts are counted in ``n_rollouts``. ``select_config``: the path
+    the selection batch runs (None: the gradient's, ``setup.grad_config``).
+
+    ``retreat`` (a factor > 1; 0: off; needs ``select_every``): when a scored iterate's selection
+    cost exceeds ``retreat`` × the best so far (or is not finite), the iterate has crossed a
+    stability cliff: the tuner goes back to the best scored iterate (the start before any),
+    restarts Adam's moments there and halves its step length. Why: Adam's steps have nearly
+    constant length along a consistent gradient, so the iterate walks into the cliff at full
+    speed, and once past it its momentum (and the outlier filter's zeroed gradients) keep it
+    there for the rest of the budget (docs/results.md, "The race").
 
     ``line_search`` (multipliers c, e.g. (0.5, 1, 2, 4, 8); empty: off): each step also scores
     x + c·Δ for every c and c = 0 (Δ: the optimiser's update) on the step's own rigs and noise,
@@ -525,7 +566,9 @@ def tune(
         raise ValueError("the cosine schedule needs a number of steps")
     sched = optax.cosine_decay_schedule(lr, max(steps, 1)) if schedule == "cosine" else optax.constant_schedule(lr)
     # a divergent or exploding minibatch is skipped, the rest clipped; the box is a projection
-    opt = optax.chain(skip_outliers(outlier_factor), optax.clip_by_global_norm(clip), optax.adam(sched))
+    opt = optax.chain(skip_outliers(outlier_factor), optax.clip_by_global_norm(clip), optax.adam(sched), step_scale())
+    if retreat and not select_every:
+        raise ValueError("retreat needs select_every > 0 (it watches the selection costs)")
     x, opt_state, history, start = x0, opt.init(x0), [], 0
     if resume:
         if checkpoint is None or not checkpoint.exists():
@@ -544,12 +587,15 @@ def tune(
     sel = None
     if select_every:
         sel_rigs, sel_keys = minibatch(setup, jax.random.fold_in(key, 424_242), 0, select_batch)
-        sel_cost = jax.jit(batch_cost_fn(setup)).lower(x, sel_rigs, sel_keys).compile()
+        sel_cost = jax.jit(batch_cost_fn(setup, select_config)).lower(x, sel_rigs, sel_keys).compile()
         sel = lambda z: float(sel_cost(z, sel_rigs, sel_keys))
     compile_s = time.perf_counter() - t_compile
     # the best scored iterate so far (a resumed run's earlier rows included)
     restored = History.from_rows(history, x0.size)
     best = min(((c, i) for i, c in enumerate(restored.selection) if np.isfinite(c)), default=(np.inf, None))
+    if retreat:  # the start counts as scored: a retreat before any better iterate goes there
+        start_score = sel(x0)
+        best = best if best[0] < start_score else (start_score, None)
 
     def step(state, index, rigs, keys):
         x, opt_state, best = state
@@ -569,11 +615,15 @@ def tune(
         score = float("nan")
         # scored on a fixed schedule (not "and the last step"), so a run cut short and resumed
         # records exactly the same candidates as one that ran through
-        if sel is not None and (index + 1) % select_every == 0:
+        scored = sel is not None and (index + 1) % select_every == 0
+        if scored:
             score = sel(x)
             if np.isfinite(score) and score < best[0]:
                 best = (score, len(history))
         history.append(History.row(index, cost, gnorm, x, score))
+        if retreat and scored and not score <= retreat * best[0]:  # over a cliff (or diverged)
+            x = x0 if best[1] is None else jnp.asarray(history[best[1]][3:-1])
+            opt_state = retreated(opt, opt_state, x)
         return (x, opt_state, best), f"cost {float(cost):.5g}, |grad| {gnorm:.3g}"
 
     def save(state, done):  # the iterate, optimiser state and history after ``done`` steps
