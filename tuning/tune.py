@@ -593,7 +593,9 @@ def tune(
     # the best scored iterate so far (a resumed run's earlier rows included)
     restored = History.from_rows(history, x0.size)
     best = min(((c, i) for i, c in enumerate(restored.selection) if np.isfinite(c)), default=(np.inf, None))
-    if retreat:  # the start counts as scored: a retreat before any better iterate goes there
+    # with a retreat the start counts as scored (scored here, before the budget's clock starts,
+    # like the compilation): a retreat before any better iterate goes back to it
+    if retreat:
         start_score = sel(x0)
         best = best if best[0] < start_score else (start_score, None)
 
