@@ -86,6 +86,8 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
         "steps_done": r["steps_done"],
         "n_rollouts": r["n_rollouts"],
         "curve": [{"t_s": 0.0, "cost": r["before"]["cost"]}] + points,
+        # the gains the run returned, so they can be scored again later (e.g. on more rigs)
+        "gains_after": T.gains_to_json(rep.gains, setup.names),
         "wall_s": wall,
         "options": {k: v for k, v in extra.items()},
     }
