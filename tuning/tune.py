@@ -624,7 +624,7 @@ def tune(
                 best = (score, len(history))
         history.append(History.row(index, cost, gnorm, x, score))
         if retreat and scored and not score <= retreat * best[0]:  # over a cliff (or diverged)
-            x = x0 if best[1] is None else jnp.asarray(history[best[1]][3:-1])
+            x = x0 if best[1] is None else jnp.asarray(History.from_rows(history, x0.size).log_gains[best[1]])
             opt_state = retreated(opt, opt_state, x)
         return (x, opt_state, best), f"cost {float(cost):.5g}, |grad| {gnorm:.3g}"
 
