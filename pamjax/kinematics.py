@@ -49,7 +49,7 @@ def line_lengths(theta: jax.Array, geometry: Geometry) -> jax.Array:
     then a plain elementwise array over the batch, which XLA fuses into one vectorised loop
     (see :mod:`pamjax.small`). ``rotation`` is the same R, kept for readers and tests.
     """
-    (v,) = _line_vectors(theta, geometry, order=0)
+    v = _line_terms(theta, geometry)[-1]
     return jnp.sqrt(_dot(v, v))
 
 
@@ -63,29 +63,28 @@ def contraction(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Arr
     return lengths(theta, geometry, muscle) / muscle.rest_length
 
 
-def _line_vectors(theta, geometry: Geometry, order: int = 2):
-    """v_i = R(θ) a_i − b_i + [0, 0, h] per component and its partials in θ up to ``order``:
-    (v[, v_x, v_y[, v_xx, v_xy, v_yy]]), each a tuple of three (3,) arrays (x, y, z)."""
+def _line_terms(theta, geometry: Geometry):
+    """The pieces every line vector v_i = R(θ) a_i − b_i + [0, 0, h] and its θ-partials are made
+    of, each (3,) over the muscles: with P = cy ax + sy az, Q = cy az − sy ax, A = cx ay − sx Q
+    and B = sx ay + cx Q (c, s: cosine and sine of θx, θy; a = (ax, ay, az) the platform points),
+
+        v = (P − bx, A − by, B + h),   ∂x v = (0, −B, A),          ∂y v = (Q, sx P, −cx P),
+        ∂xx v = (0, −A, −B),           ∂xy v = (0, cx P, sx P),    ∂yy v = (−P, sx Q, −cx Q).
+
+    Returns (cx, sx, P, Q, A, B, v). The shared factors and the zeros written out, rather than
+    each partial of R multiplied out on its own, keep the program small: the controller
+    linearizes these terms and the tuner differentiates that again, so every op here is traced
+    and compiled several times per control period.
+    """
     base, plat = attachment_points(geometry)
     ax, ay, az = plat[:, 0], plat[:, 1], plat[:, 2]
     cx, sx = jnp.cos(theta[0]), jnp.sin(theta[0])
     cy, sy = jnp.cos(theta[1]), jnp.sin(theta[1])
-    v = (
-        cy * ax + sy * az - base[:, 0],
-        sx * sy * ax + cx * ay - sx * cy * az - base[:, 1],
-        -cx * sy * ax + sx * ay + cx * cy * az + geometry.pole_height,
-    )
-    if order == 0:
-        return (v,)
-    zero = jnp.zeros_like(cx * ax)
-    v_x = (zero, cx * sy * ax - sx * ay - cx * cy * az, sx * sy * ax + cx * ay - sx * cy * az)
-    v_y = (-sy * ax + cy * az, sx * cy * ax + sx * sy * az, -cx * cy * ax - cx * sy * az)
-    if order == 1:
-        return v, v_x, v_y
-    v_xx = (zero, -sx * sy * ax - cx * ay + sx * cy * az, cx * sy * ax - sx * ay - cx * cy * az)
-    v_xy = (zero, cx * cy * ax + cx * sy * az, sx * cy * ax + sx * sy * az)
-    v_yy = (-cy * ax - sy * az, -sx * sy * ax + sx * cy * az, cx * sy * ax - cx * cy * az)
-    return v, v_x, v_y, v_xx, v_xy, v_yy
+    p = cy * ax + sy * az
+    q = cy * az - sy * ax
+    a = cx * ay - sx * q
+    b = sx * ay + cx * q
+    return cx, sx, p, q, a, b, (p - base[:, 0], a - base[:, 1], b + geometry.pole_height)
 
 
 def _dot(a, b):
@@ -98,15 +97,18 @@ def jacobian(theta: jax.Array, geometry: Geometry, muscle: Muscle) -> jax.Array:
 
 
 def lengths_and_jacobian(theta: jax.Array, geometry: Geometry, muscle: Muscle):
-    """(l (3,) m, J (3, 2) m/rad) from one evaluation of the line vectors."""
-    v, v_x, v_y = _line_vectors(theta, geometry, order=1)
-    return _lengths_and_jacobian(v, v_x, v_y, geometry, muscle)[:2]
+    """(l (3,) m, J (3, 2) m/rad) from one evaluation of the line terms."""
+    return _lengths_and_jacobian(_line_terms(theta, geometry), geometry, muscle)[:2]
 
 
-def _lengths_and_jacobian(v, v_x, v_y, geometry, muscle):
+def _lengths_and_jacobian(line, geometry, muscle):
+    """(l, J, L) from :func:`_line_terms`: L = |v|, ∂_j L = v·∂_j v / L and l = L0 − (L − L_fit)."""
+    cx, sx, p, q, a, b, v = line
     length = jnp.sqrt(_dot(v, v))
     l = muscle.rest_length - (length - geometry.fitting_length)
-    return l, -jnp.stack([_dot(v, v_x), _dot(v, v_y)], axis=-1) / length[:, None], length
+    v_dx = v[2] * a - v[1] * b  # v·∂x v
+    v_dy = v[0] * q + p * (sx * v[1] - cx * v[2])  # v·∂y v
+    return l, -jnp.stack([v_dx, v_dy], axis=-1) / length[:, None], length
 
 
 def length_rates(theta: jax.Array, theta_dot: jax.Array, geometry: Geometry, muscle: Muscle):
@@ -119,11 +121,14 @@ def length_rates(theta: jax.Array, theta_dot: jax.Array, geometry: Geometry, mus
     mode, and nested autodiff of a square root of trigonometric products grows the program XLA
     compiles several-fold at each level (BENCHMARKS.md, the gradient's compile time).
     """
-    v, v_x, v_y, v_xx, v_xy, v_yy = _line_vectors(theta, geometry)
-    l, jac, length = _lengths_and_jacobian(v, v_x, v_y, geometry, muscle)
+    line = _line_terms(theta, geometry)
+    cx, sx, p, q, a, b, v = line
+    l, jac, length = _lengths_and_jacobian(line, geometry, muscle)
     wx, wy = theta_dot[0], theta_dot[1]
-    v1 = tuple(wx * a + wy * b for a, b in zip(v_x, v_y))
-    v2 = tuple(wx * wx * a + 2.0 * wx * wy * b + wy * wy * c for a, b, c in zip(v_xx, v_xy, v_yy))
+    wxx, wxy, wyy = wx * wx, 2.0 * wx * wy, wy * wy
+    # v' and v'' from the partials of _line_terms
+    v1 = (wy * q, wy * sx * p - wx * b, wx * a - wy * cx * p)
+    v2 = (-wyy * p, wxy * cx * p + wyy * sx * q - wxx * a, wxy * sx * p - wyy * cx * q - wxx * b)
     vv = _dot(v, v1)
     l_ddot = (_dot(v1, v1) + _dot(v, v2)) / length - vv * vv / length**3
     return l, jac, -l_ddot

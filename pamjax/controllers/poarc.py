@@ -21,9 +21,10 @@ smooth path for gradients needs nothing extra.
 **Erratum, Eq. (29):** u_da contains −n_a z2 (not −n_a z3): only −n_a z2 cancels the cross term
 n_a z2 z3 of V̇2, Eq. (27), and yields Eq. (32) (docs/controllers.md).
 
-v̇_dc, the calculable part of v̇_d (Eq. (28)), is one ``jax.jvp`` of v_d along (θ̂̇, θ̂̈, ζ̇θ02,
+v̇_dc, the calculable part of v̇_d (Eq. (28)), is the derivative of v_d along (θ̂̇, θ̂̈, ζ̇θ02,
 ζ̇θ1, ζ̇θ2, β̂̇2, ∂/∂t = 1): the filtered posture derivatives stand in for (x̂2, x̂̇2) through the
-kinematics (ẋ1 = J θ̂̇, ẋ2 = J θ̂̈ + J̇ θ̂̇). The differential filter runs on θ rather than on
+kinematics (ẋ1 = J θ̂̇, ẋ2 = J θ̂̈ + J̇ θ̂̇). It is computed in two linearizations: the SISO terms
+in (θ, θ̇), whose tangent map also gives ∂ω/∂x1·x2, and v_d in (terms, ζθ02, ζθ1, ζθ2, β̂2, t). The differential filter runs on θ rather than on
 each x1, which keeps x̂2 = J θ̂̇ kinematically consistent across the three muscles.
 
 Adaptation (Eq. (10)): β̂2 = [d̂x0, d̂p0] with σ2 = φ2 z2, β̂3 = d̂v0 with σ3 = −z3, through the
@@ -190,20 +191,28 @@ class POARC:
 
     # -- pieces ------------------------------------------------------------------------------
 
-    def _observer_inputs(self, gains, model, chi, theta, theta_dot, terms):
-        """(ζη02, ζη1) at the current state (``terms`` = its SISO terms); ∂ω/∂x1·x2 by jvp of ω
-        in θ with x2 held."""
+    def _terms_and_rates(self, model, chi, theta, theta_dot, directions):
+        """SISO terms at (θ, θ̇) and their derivatives along each (δθ, δθ̇) of ``directions`` (a
+        pair of (n, 2) arrays): one linearization of :func:`.siso.siso_terms`, its tangent map
+        applied to all n directions at once.
 
-        def omega_at(th):
-            held = dataclasses.replace(siso_terms(model, th, theta_dot, chi), x2=terms.x2)
-            return observer_omega(held, gains.k)[0]
+        The step needs the terms' rate along two directions (x2 held for ∂ω/∂x1·x2, and (θ̂̇, θ̂̈)
+        for v̇_dc). Tracing the terms once plain, once in a jvp and once in a linearization, as
+        a direct transcription does, triples the kinematics and rigid-body ops in the program,
+        and those dominate what XLA compiles for a closed loop and for its gradient
+        (BENCHMARKS.md, compile time).
+        """
+        terms, tangent = jax.linearize(lambda th, thd: siso_terms(model, th, thd, chi), theta, theta_dot)
+        return terms, jax.vmap(tangent)(*directions)
 
-        _, domega_dx1_x2 = jax.jvp(omega_at, (theta,), (theta_dot,))
-        return observer_inputs(terms, gains.k, domega_dx1_x2)
+    @staticmethod
+    def _domega_dx1_x2(gains, terms, d_terms):
+        """(∂ω/∂x1) x2 from the terms' rate ``d_terms`` along (θ̇, 0): ω's rate with x2 held."""
+        held = dataclasses.replace(d_terms, x2=jnp.zeros_like(d_terms.x2))
+        return jax.jvp(lambda tm: observer_omega(tm, gains.k)[0], (terms,), (held,))[1]
 
-    def _virtual(self, gains, model, chi, reference, theta, theta_dot, zeta02, zeta1, zeta2, beta2, t):
-        """v_d of Eq. (24) for the three units, with (z2, φ2, ω, terms) as aux."""
-        terms = siso_terms(model, theta, theta_dot, chi)
+    def _virtual_from_terms(self, gains, model, reference, terms, zeta02, zeta1, zeta2, beta2, t):
+        """v_d of Eq. (24) for the three units from their SISO terms, with (z2, φ2, ω, terms) as aux."""
         omega, _ = observer_omega(terms, gains.k)
         l_d, l_d_dot, l_d_ddot = muscle_reference(reference, t, model)
         z1 = terms.x1 - l_d
@@ -215,22 +224,27 @@ class POARC:
         v_ds = -(gains.k2 + robust_gain(h2, gains.eps2)) * z2 / terms.n_a
         return v_da + v_ds, (z2, phi2, omega, terms)
 
-    def virtual_linearized(self, gains, model, chi, reference, primals):
-        """(v_d, its linearization at ``primals``, aux), primals = (θ, θ̇, ζθ02, ζθ1, ζθ2, β̂2, t).
+    def _virtual(self, gains, model, chi, reference, theta, theta_dot, zeta02, zeta1, zeta2, beta2, t):
+        """v_d of Eq. (24) at the posture (θ, θ̇), with (z2, φ2, ω, terms) as aux."""
+        terms = siso_terms(model, theta, theta_dot, chi)
+        return self._virtual_from_terms(gains, model, reference, terms, zeta02, zeta1, zeta2, beta2, t)
 
-        One evaluation of v_d serves both the adaptation (which needs z2 and φ2 before the
-        tangent β̂̇2 is known) and the rate v̇_dc, rather than v_d once plain and once in a jvp.
-        """
-        vd = lambda *args: self._virtual(gains, model, chi, reference, *args)
-        return jax.linearize(vd, *primals, has_aux=True)
+    def _virtual_linearized(self, gains, model, reference, terms, others):
+        """(v_d, its linearization in (terms, ζθ02, ζθ1, ζθ2, β̂2, t), aux), others = (ζθ02, ζθ1,
+        ζθ2, β̂2, t): one evaluation of v_d serves the adaptation (which needs z2 and φ2 before
+        the tangent β̂̇2 is known) and the rate v̇_dc."""
+        vd = lambda tm, *rest: self._virtual_from_terms(gains, model, reference, tm, *rest)
+        return jax.linearize(vd, terms, *others, has_aux=True)
 
     def virtual_and_rate(self, gains, model, chi, reference, primals, tangents):
-        """(v_d, v̇_dc, aux): v̇_dc is the jvp of v_d along the calculable directions, Eq. (28).
+        """(v_d, v̇_dc, aux): v̇_dc is the derivative of v_d along the calculable directions, Eq. (28).
 
         primals = (θ, θ̇, ζθ02, ζθ1, ζθ2, β̂2, t); tangents = (θ̂̇, θ̂̈, ζ̇θ02, ζ̇θ1, ζ̇θ2, β̂̇2, 1).
         """
-        v_d, rate, aux = self.virtual_linearized(gains, model, chi, reference, primals)
-        return v_d, rate(*tangents), aux
+        terms, d_terms = self._terms_and_rates(model, chi, primals[0], primals[1], (tangents[0][None], tangents[1][None]))
+        v_d, rate, aux = self._virtual_linearized(gains, model, reference, terms, primals[2:])
+        d_terms = jax.tree.map(lambda a: a[0], d_terms)
+        return v_d, rate(d_terms, *tangents[2:]), aux
 
     # -- interface ---------------------------------------------------------------------------
 
@@ -246,7 +260,7 @@ class POARC:
         zeta1 = -domega_dx2 / gains.k
         zeta2 = jnp.ones(3) / gains.k
         zeta02 = p_ref - omega - zeta1 * beta2[:, 0] - zeta2 * beta2[:, 1]
-        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, jnp.zeros_like(theta), terms)
+        eta02, eta1 = observer_inputs(terms, gains.k, jnp.zeros(3))  # at rest x2 = 0, so (∂ω/∂x1) x2 = 0
         zero = jnp.zeros(3)
         return POARCState(filter_init(theta), zero, zeta02, zeta1, zeta2, zero, eta02, eta1, beta2, zero)
 
@@ -263,24 +277,30 @@ class POARC:
             gains.k,
             dt,
         )
-        terms_now = siso_terms(model, theta, theta_dot, chi)
-        eta02, eta1 = self._observer_inputs(gains, model, chi, theta, theta_dot, terms_now)
+        # the terms and their rates along (θ̂̇, 0) (x2 held, for ∂ω/∂x1·x2) and (θ̂̇, θ̂̈) (for v̇_dc)
+        zero = jnp.zeros_like(theta_dot)
+        terms, rates = self._terms_and_rates(
+            model, chi, theta, theta_dot, (jnp.stack([theta_dot, theta_dot]), jnp.stack([zero, theta_ddot]))
+        )
+        d_held, d_terms = (jax.tree.map(lambda r, i=i: r[i], rates) for i in (0, 1))
+        eta02, eta1 = observer_inputs(terms, gains.k, self._domega_dx1_x2(gains, terms, d_held))
         dzeta02 = -gains.k * zeta02 + eta02
         dzeta1 = -gains.k * zeta1 + eta1
         dzeta2 = -gains.k * zeta2 + 1.0
 
         # x̂3 at this sample, Eq. (20)
-        omega, _ = observer_omega(terms_now, gains.k)
+        omega, _ = observer_omega(terms, gains.k)
         p_hat = pressure_estimate(zeta01, zeta02, zeta1, zeta2, state.beta2, omega)
 
         t = measurement.t
-        primals = (theta, theta_dot, zeta02, zeta1, zeta2, state.beta2, t)
         # parameter adaptation: σ2 = φ2 z2 (needs z2 and φ2 first), projected Euler step
-        v_d, rate, (z2, phi2, _, terms) = self.virtual_linearized(gains, model, chi, reference, primals)
+        v_d, rate, (z2, phi2, _, _) = self._virtual_linearized(
+            gains, model, reference, terms, (zeta02, zeta1, zeta2, state.beta2, t)
+        )
         rate2 = per_unit(gains.gamma2) * phi2 * z2[:, None]
         beta2 = project(state.beta2, rate2, per_unit(gains.beta2_min), per_unit(gains.beta2_max), dt, self.smooth)
         dbeta2 = (beta2 - state.beta2) / dt
-        vdot_dc = rate(theta_dot, theta_ddot, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
+        vdot_dc = rate(d_terms, dzeta02, dzeta1, dzeta2, dbeta2, jnp.ones_like(t))
 
         z3 = zeta01 - v_d
         h3 = h3_bound(gains)
