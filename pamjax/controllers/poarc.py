@@ -191,19 +191,20 @@ class POARC:
 
     # -- pieces ------------------------------------------------------------------------------
 
-    def _terms_and_rates(self, model, chi, theta, theta_dot, directions):
-        """SISO terms at (θ, θ̇) and their derivatives along each (δθ, δθ̇) of ``directions`` (a
-        pair of (n, 2) arrays): one linearization of :func:`.siso.siso_terms`, its tangent map
-        applied to all n directions at once.
+    def _terms_and_rates(self, model, chi, theta, theta_dot, *directions):
+        """SISO terms at (θ, θ̇) and their derivatives along each direction (δθ, δθ̇): one
+        linearization of :func:`.siso.siso_terms`, its tangent map applied to every direction.
 
         The step needs the terms' rate along two directions (x2 held for ∂ω/∂x1·x2, and (θ̂̇, θ̂̈)
         for v̇_dc). Tracing the terms once plain, once in a jvp and once in a linearization, as
         a direct transcription does, triples the kinematics and rigid-body ops in the program,
         and those dominate what XLA compiles for a closed loop and for its gradient
-        (BENCHMARKS.md, compile time).
+        (BENCHMARKS.md, compile time). The tangent map is applied once per direction, not
+        ``vmap``-ed over them: batching the directions put a (2, 3) axis under the rigs' batch
+        axis and cost a quarter of the closed loop's throughput at 1024 rigs.
         """
         terms, tangent = jax.linearize(lambda th, thd: siso_terms(model, th, thd, chi), theta, theta_dot)
-        return terms, jax.vmap(tangent)(*directions)
+        return terms, [tangent(*d) for d in directions]
 
     @staticmethod
     def _domega_dx1_x2(gains, terms, d_terms):
@@ -241,9 +242,8 @@ class POARC:
 
         primals = (θ, θ̇, ζθ02, ζθ1, ζθ2, β̂2, t); tangents = (θ̂̇, θ̂̈, ζ̇θ02, ζ̇θ1, ζ̇θ2, β̂̇2, 1).
         """
-        terms, d_terms = self._terms_and_rates(model, chi, primals[0], primals[1], (tangents[0][None], tangents[1][None]))
+        terms, (d_terms,) = self._terms_and_rates(model, chi, primals[0], primals[1], tangents[:2])
         v_d, rate, aux = self._virtual_linearized(gains, model, reference, terms, primals[2:])
-        d_terms = jax.tree.map(lambda a: a[0], d_terms)
         return v_d, rate(d_terms, *tangents[2:]), aux
 
     # -- interface ---------------------------------------------------------------------------
@@ -279,10 +279,7 @@ class POARC:
         )
         # the terms and their rates along (θ̂̇, 0) (x2 held, for ∂ω/∂x1·x2) and (θ̂̇, θ̂̈) (for v̇_dc)
         zero = jnp.zeros_like(theta_dot)
-        terms, rates = self._terms_and_rates(
-            model, chi, theta, theta_dot, (jnp.stack([theta_dot, theta_dot]), jnp.stack([zero, theta_ddot]))
-        )
-        d_held, d_terms = (jax.tree.map(lambda r, i=i: r[i], rates) for i in (0, 1))
+        terms, (d_held, d_terms) = self._terms_and_rates(model, chi, theta, theta_dot, (theta_dot, zero), (theta_dot, theta_ddot))
         eta02, eta1 = observer_inputs(terms, gains.k, self._domega_dx1_x2(gains, terms, d_held))
         dzeta02 = -gains.k * zeta02 + eta02
         dzeta1 = -gains.k * zeta1 + eta1
