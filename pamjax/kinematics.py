@@ -16,6 +16,8 @@ from .params import Geometry, Muscle
 
 # numpy, not jnp: a module-level jnp array would be created before x64 can be enabled
 ANGLES = np.deg2rad(np.array([90.0, 210.0, 330.0]))
+# constants of the program rather than ops in it: every integration stage places the points
+COS_ANGLES, SIN_ANGLES = np.cos(ANGLES), np.sin(ANGLES)
 
 
 def rotation(theta: jax.Array) -> jax.Array:
@@ -35,7 +37,7 @@ def rotation(theta: jax.Array) -> jax.Array:
 
 def attachment_points(geometry: Geometry) -> tuple[jax.Array, jax.Array]:
     """Base points b_i (world) and platform points a_i (platform frame), each (3, 3) rows i."""
-    c, s = jnp.cos(ANGLES), jnp.sin(ANGLES)
+    c, s = COS_ANGLES, SIN_ANGLES
     z = jnp.zeros(3)
     base = geometry.r_base * jnp.stack([c, s, z], axis=1)
     plat = jnp.stack([geometry.r_platform * c, geometry.r_platform * s, z - geometry.platform_offset], axis=1)

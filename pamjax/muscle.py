@@ -54,20 +54,34 @@ def end_stop_force(l: jax.Array, muscle: Muscle) -> jax.Array:
     return muscle.stop_stiffness * (under - over)
 
 
-def volume(l: jax.Array, muscle: Muscle) -> jax.Array:
-    """Inner volume V(l) including the dead volume (m³)."""
+def _volume_factors(l, muscle: Muscle):
+    """(ε, s = 1 − ε, cos²α0, V0 / sin²α0, the curvature factor 1 + κ ε²) of V(l)."""
     eps = l / muscle.rest_length
-    s = 1.0 - eps
     ca2 = jnp.cos(muscle.alpha0) ** 2
-    sa2 = jnp.sin(muscle.alpha0) ** 2
     v0 = jnp.pi * muscle.diameter**2 * muscle.rest_length / 4.0
-    body = v0 * s * (1.0 - ca2 * s**2) / sa2
-    return muscle.volume_scale * body * (1.0 + muscle.volume_curvature * eps**2) + muscle.dead_volume
+    return eps, 1.0 - eps, ca2, v0 / (1.0 - ca2), 1.0 + muscle.volume_curvature * eps**2
+
+
+def volume(l: jax.Array, muscle: Muscle) -> jax.Array:
+    """Inner volume V(l) including the dead volume (m³):
+    V = c_V V0 s (1 − cos²α0 s²) / sin²α0 · (1 + κ ε²) + V_dead, s = 1 − ε."""
+    _, s, ca2, scale, curv = _volume_factors(l, muscle)
+    return muscle.volume_scale * scale * s * (1.0 - ca2 * s**2) * curv + muscle.dead_volume
 
 
 def volume_and_slope(l: jax.Array, muscle: Muscle) -> tuple[jax.Array, jax.Array]:
-    """V(l) (m³) and ∂V/∂l (m²), elementwise, by forward-mode autodiff."""
-    return jax.jvp(lambda x: volume(x, muscle), (l,), (jnp.ones_like(l),))
+    """V(l) (m³) and ∂V/∂l (m²), elementwise.
+
+    The slope in closed form, dV/dε = c_V V0/sin²α0 [−(1 − 3 cos²α0 s²)(1 + κ ε²) + 2κε s (1 −
+    cos²α0 s²)], from the same factors as V: it is evaluated in every integration stage and in
+    the controller's linearized terms, where a ``jvp`` of :func:`volume` traced twice the ops
+    (the tests compare the two).
+    """
+    eps, s, ca2, scale, curv = _volume_factors(l, muscle)
+    body = s * (1.0 - ca2 * s**2)
+    vol = muscle.volume_scale * scale * body * curv + muscle.dead_volume
+    d_eps = muscle.volume_scale * scale * (2.0 * muscle.volume_curvature * eps * body - (1.0 - 3.0 * ca2 * s**2) * curv)
+    return vol, d_eps / muscle.rest_length
 
 
 def friction(l_dot: jax.Array, p: jax.Array, muscle: Muscle, coulomb_scale=None) -> jax.Array:

@@ -99,6 +99,17 @@ def test_volume_slope_matches_analytic_derivative(rig):
     np.testing.assert_allclose(dv, dv_np[0], rtol=TOL)
 
 
+def test_volume_slope_is_the_derivative_of_the_volume_with_curvature(rig):
+    """The closed-form slope against forward-mode autodiff of V(l), with the curvature, scale and
+    dead volume a fit can set (the numpy reference above has no curvature)."""
+    m = pj.with_overrides(rig, {"muscle.volume_curvature": 0.7, "muscle.volume_scale": 1.1}).muscle
+    l = jnp.linspace(0.0, 0.14, 7)
+    v, dv = muscle.volume_and_slope(l, m)
+    v_ad, dv_ad = jax.jvp(lambda x: muscle.volume(x, m), (l,), (jnp.ones_like(l),))
+    np.testing.assert_allclose(v, v_ad, rtol=1e-14)
+    np.testing.assert_allclose(dv, dv_ad, rtol=1e-12)
+
+
 def test_rigid_body_terms_equal_closed_form(rig):
     rng = np.random.default_rng(3)
     body = pj.with_overrides(rig, {"body.com_x": 0.01, "body.com_y": -0.02}).body
