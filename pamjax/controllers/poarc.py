@@ -24,8 +24,9 @@ n_a z2 z3 of V̇2, Eq. (27), and yields Eq. (32) (docs/controllers.md).
 v̇_dc, the calculable part of v̇_d (Eq. (28)), is the derivative of v_d along (θ̂̇, θ̂̈, ζ̇θ02,
 ζ̇θ1, ζ̇θ2, β̂̇2, ∂/∂t = 1): the filtered posture derivatives stand in for (x̂2, x̂̇2) through the
 kinematics (ẋ1 = J θ̂̇, ẋ2 = J θ̂̈ + J̇ θ̂̇). It is computed in two linearizations: the SISO terms
-in (θ, θ̇), whose tangent map also gives ∂ω/∂x1·x2, and v_d in (terms, ζθ02, ζθ1, ζθ2, β̂2, t). The differential filter runs on θ rather than on
-each x1, which keeps x̂2 = J θ̂̇ kinematically consistent across the three muscles.
+in (θ, θ̇), whose tangent map also gives ∂ω/∂x1·x2, and v_d in (terms, ζθ02, ζθ1, ζθ2, β̂2, t).
+The differential filter runs on θ rather than on each x1, which keeps x̂2 = J θ̂̇ kinematically
+consistent across the three muscles.
 
 Adaptation (Eq. (10)): β̂2 = [d̂x0, d̂p0] with σ2 = φ2 z2, β̂3 = d̂v0 with σ3 = −z3, through the
 discrete projection of :func:`.common.project`. d̂x0 starts at the nominal MIMO coupling
@@ -199,9 +200,8 @@ class POARC:
         for v̇_dc). Tracing the terms once plain, once in a jvp and once in a linearization, as
         a direct transcription does, triples the kinematics and rigid-body ops in the program,
         and those dominate what XLA compiles for a closed loop and for its gradient
-        (BENCHMARKS.md, compile time). The tangent map is applied once per direction, not
-        ``vmap``-ed over them: batching the directions put a (2, 3) axis under the rigs' batch
-        axis and cost a quarter of the closed loop's throughput at 1024 rigs.
+        (BENCHMARKS.md, "A smaller program"). The tangent map is applied once per direction:
+        ``vmap``-ed over the two it compiled no smaller and read slower at 64 and 1024 rigs.
         """
         terms, tangent = jax.linearize(lambda th, thd: siso_terms(model, th, thd, chi), theta, theta_dot)
         return terms, [tangent(*d) for d in directions]
