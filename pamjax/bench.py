@@ -219,7 +219,8 @@ def numpy_peer(batch: int, steps: int, seed: int = 0) -> float:
 def numba_peer(batch: int, plan: Plan, log) -> float | None:
     """Control steps per second of the Numba closed loop (:mod:`pamjax.numba_peer`) on the
     rigs the JAX rollout gets, parallel over the cores; None without numba. The first call
-    compiles (timed and logged separately); then the best of ``repeats``."""
+    compiles, or loads numba's on-disk cache from an earlier process (timed and logged
+    separately); then the best of ``repeats``."""
     try:
         from pamjax import numba_peer as nbp
     except ImportError:
@@ -627,5 +628,6 @@ def format_table(r: dict) -> str:
 
 
 if __name__ == "__main__":  # python -m pamjax.bench [--quick] OUT
+    jax.config.update("jax_enable_x64", True)  # the float64 rows are float64 only with x64 on, as in the CLI
     args = [a for a in sys.argv[1:] if a != "--quick"]
     run(Path(args[0] if args else "bench-out"), quick="--quick" in sys.argv)

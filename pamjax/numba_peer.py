@@ -188,7 +188,22 @@ def pack_gains(gains) -> tuple:
 
 # ---- kinematics, plant ---------------------------------------------------------------------
 
-_jit = numba.njit(cache=False, fastmath=True, error_model="numpy")
+
+def _njit(**options):
+    """``numba.njit`` with the machine code cached on disk: the peer takes ~30 s to compile, and a
+    second process (the benchmark after the tests, a user's next run) loads it in well under a
+    second. Where numba finds no writable place for its cache, it compiles in every process."""
+
+    def wrap(fn):
+        try:
+            return numba.njit(cache=True, **options)(fn)
+        except RuntimeError:  # numba: "cannot cache function …: no locator available"
+            return numba.njit(**options)(fn)
+
+    return wrap
+
+
+_jit = _njit(fastmath=True, error_model="numpy")
 
 
 @_jit
@@ -650,7 +665,7 @@ def _buffers(substeps):
     return pw, s, c
 
 
-@numba.njit(parallel=True, error_model="numpy")
+@_njit(parallel=True, error_model="numpy")
 def _rollouts(P, M, G, G2, filt, ref, chi, period, substeps, delay, noise, x0, out_theta, out_p, out_u, cost):
     batch, steps = P.shape[0], out_theta.shape[0]
     w_ref = 2 * np.pi / ref[2]

@@ -213,18 +213,20 @@ def test_scenario_gives_the_controller_the_base_rig_under_mismatch(rig):
 
 @pytest.mark.slow
 def test_checkpointing_changes_memory_not_numbers():
-    """remat none and periods: the same rollout and the same reverse-mode gradient."""
+    """remat none and periods: the same rollout and the same reverse-mode gradient. The PID's
+    program is a fraction of the POARC's, so the two reverse compiles stay short; the
+    checkpointing wraps the period whatever the controller."""
     rig = pj.nominal_rig()
     key = jax.random.PRNGKey(0)
 
-    def cost(log_k2, remat):
-        g = pj.default_poarc_gains()
-        g = g.__class__(**{**g.__dict__, "k2": jnp.exp(log_k2)})
+    def cost(log_kd, remat):
+        g = pj.default_pid_gains()
+        g = g.__class__(**{**g.__dict__, "kd": jnp.exp(log_kd)})
         config = pj.SimConfig(valve_mode="average", smooth=True, remat=remat, chunk=10)
-        tr = pj.simulate(pj.POARC(), g, rig, pj.paper_sine(), duration=0.15, model="nominal", config=config, key=key)
+        tr = pj.simulate(pj.PID(), g, rig, pj.paper_sine(), duration=0.15, model="nominal", config=config, key=key)
         return pj.metrics.tracking_cost(tr)
 
-    x = jnp.log(60.0)
+    x = jnp.log(8.0)
     values = {r: jax.jit(jax.value_and_grad(lambda v, r=r: cost(v, r)))(x) for r in ("none", "periods")}
     assert pj.SimConfig().remat == "auto" and pj.plant.REMAT_AUTO_MAX_PERIODS >= 30  # auto is "none" here
     for r in ("periods",):

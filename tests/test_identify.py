@@ -55,10 +55,14 @@ def test_round_trip_recovers_the_rig_from_posture_and_pressures():
 
 
 def check_round_trip(with_pressures, ratio):
-    """A 20 s log of a rig with the eight default parameters moved; held out on a second 10 s log."""
+    """A 12 s log of a rig with the eight default parameters moved; held out on a second 6 s log.
+
+    Measured margins (posture and pressures / posture alone): the largest |z| 1.9 / 1.25 against
+    3, the held-out error 0.06 / 0.10 of the starting rig's against 1/5 / 1/3, all eight
+    parameters determined."""
     true = _true_rig()
-    log = I.synthetic_rig_log(true, duration=20.0, key=jax.random.PRNGKey(0), with_pressures=with_pressures)
-    val = I.synthetic_rig_log(true, duration=10.0, key=jax.random.PRNGKey(1), with_pressures=with_pressures)
+    log = I.synthetic_rig_log(true, duration=12.0, key=jax.random.PRNGKey(0), with_pressures=with_pressures)
+    val = I.synthetic_rig_log(true, duration=6.0, key=jax.random.PRNGKey(1), with_pressures=with_pressures)
     res = I.identify(log, pj.nominal_rig(), validate=val, window_s=1.0, progress=False)
     held = res.report["heldout"]
     assert held["theta_deg"] <= ratio * held["start_theta_deg"], held
@@ -112,3 +116,30 @@ def test_standard_errors_are_the_schur_complement_and_unseen_directions_are_infi
     twin[:, 1] = twin[:, 0]  # parameters 0 and 1 act the same way: only their sum is seen
     _, unseen = I._covariance(*projected(twin), 2.0)
     assert unseen.tolist() == [True, True, False, False]
+
+
+def test_the_fit_jacobian_is_the_central_difference_of_its_residuals():
+    """Both blocks of the multiple-shooting Jacobian (rig parameters; window nuisance, one column
+    per nuisance kind for all windows at once) against central differences of the residuals in
+    float64."""
+    base = pj.nominal_rig()
+    log = I.synthetic_rig_log(_true_rig(), duration=0.3, key=jax.random.PRNGKey(2))
+    theta, u, p = (jax.numpy.asarray(a) for a in I.windows(log, 20))
+    free = ("muscle.alpha0", "muscle.volume_scale", "muscle.friction_viscous")
+    scale = np.array([float(pj.params.get_path(base, f)) for f in free])
+    prob = I._Problem(free, scale, base, pj.SimConfig(control_period=log.period), with_p=True)
+    kern = I._Kernels(prob, *I._sigmas(base), log.period)
+    x = np.array([1.1, 0.9, 1.2])
+    nu = I._initial_nuisance(np.asarray(theta), np.asarray(p), log.period)
+    nu[:, :2] = 3.0  # a θ0 offset away from zero
+    jx, jn = (np.asarray(a) for a in kern.jac(x, nu, theta, u, p))
+
+    def fd(move, h):
+        return (np.asarray(kern.residuals(*move(h), theta, u, p)) - np.asarray(kern.residuals(*move(-h), theta, u, p))) / (2 * h)
+
+    for j in range(x.size):
+        col = fd(lambda h: (x + h * np.eye(x.size)[j], nu), 1e-6)
+        np.testing.assert_allclose(jx[..., j], col, rtol=1e-5, atol=1e-5 * np.abs(col).max())
+    for c in range(nu.shape[1]):
+        col = fd(lambda h: (x, nu + h * np.eye(nu.shape[1])[c]), 1e-6)
+        np.testing.assert_allclose(jn[..., c], col, rtol=1e-5, atol=1e-5 * np.abs(col).max())

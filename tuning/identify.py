@@ -68,6 +68,11 @@ MIN_WINDOW_PERIODS = 5
 WARMUP_FRACTION = 0.2  # held-out windows: nuisance fitted on this first part, error on the rest
 DETERMINED_REL_STDERR = 0.1  # a parameter is "determined" when its relative standard error is below this
 POOR_SINGULAR_RATIO = 1e-3  # a direction is "poorly determined" below this fraction of the largest singular value
+# the rig-fixed nuisance fits that score a rig (the starting rig's "before", the held-out windows'
+# warm-up) stop when a step lowers the cost by less than this fraction: an RMS to 5e-6 relative;
+# measured on the posture-only round trip, the default 1e-8 spent half the evaluations (10 of 21,
+# 3 s each) on the last 1e-5 of the cost
+NUISANCE_FTOL = 1e-5
 
 
 class IdentifyError(InputError):
@@ -240,11 +245,16 @@ class _Kernels:
         self.prob = prob
         r = lambda x, nu, th, u, p: prob.residuals(x, nu, th, u, p, sig_theta, sig_p)  # (N, R)
         self.residuals = jax.jit(r)
+
+        # forward mode, one kernel per block: the k parameter columns, and the nn nuisance columns
+        # (each window's residuals depend on its own nuisance only, so column c moves every
+        # window's nuisance c at once); the tangents are batched, so the window prediction is
+        # traced once per kernel. Measured (19 windows × 200 periods): one kernel for both blocks
+        # runs in the same time (the tangents' work, ~1.5 primal passes each, dominates) and only
+        # saves a compile the rig-fixed fits need anyway (they use the nuisance block alone).
         self.jac_x = jax.jit(lambda x, nu, th, u, p: jax.jacfwd(lambda xx: r(xx, nu, th, u, p))(x))  # (N, R, k)
 
-        def jac_nu(x, nu, th, u, p):  # (N, R, nn): each window's residuals depend on its own nuisance only
-            # column c: every window's nuisance c moved at once; the tangents batched (vmap), so the
-            # window prediction is traced once, not once per column
+        def jac_nu(x, nu, th, u, p):  # (N, R, nn)
             basis = jnp.eye(nu.shape[1], dtype=nu.dtype)[:, None, :] * jnp.ones_like(nu)[None]  # (nn, N, nn)
             cols = jax.vmap(lambda t: jax.jvp(lambda v: r(x, v, th, u, p), (nu,), (t,))[1])(basis)  # (nn, N, R)
             return jnp.moveaxis(cols, 0, -1)
@@ -278,6 +288,10 @@ class _Kernels:
 
         self.open_loop = jax.jit(open_loop)
 
+    def jac(self, x, nu, th, u, p):
+        """Both blocks of the Jacobian: (N, R, k) and (N, R, nn)."""
+        return self.jac_x(x, nu, th, u, p), self.jac_nu(x, nu, th, u, p)
+
 
 def _fit_nuisance_only(kern: _Kernels, x, theta, u, p, period, warm):
     """Fit each window's nuisance on its first ``warm`` periods with the rig fixed (held-out scoring)."""
@@ -303,7 +317,9 @@ def _fit_nuisance_only(kern: _Kernels, x, theta, u, p, period, warm):
 
     nu0 = _initial_nuisance(np.asarray(theta), p, period, extended=prob.extended).reshape(-1)
     lo, hi = _nuisance_bounds(n, prob.extended)
-    sol = least_squares(res_fn, np.clip(nu0, lo, hi), jac=dense, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=50)
+    sol = least_squares(
+        res_fn, np.clip(nu0, lo, hi), jac=dense, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=50, ftol=NUISANCE_FTOL
+    )
     return sol.x.reshape(n, nn)
 
 
@@ -473,12 +489,8 @@ def identify(
         x, nu = split(jnp.asarray(z))
         return kern.residuals(x, nu, th_t, u_t, p_t).reshape(-1)
 
-    def jac_parts(z):
-        x, nu = split(jnp.asarray(z))
-        return kern.jac_x(x, nu, th_t, u_t, p_t), kern.jac_nu(x, nu, th_t, u_t, p_t)
-
     def dense_jac(z):
-        jp, jn = (np.asarray(a) for a in jac_parts(jnp.asarray(z)))
+        jp, jn = (np.asarray(a) for a in kern.jac(*split(jnp.asarray(z)), th_t, u_t, p_t))
         n, r = jp.shape[:2]
         out = np.zeros((n * r, k + n * nn))
         out[:, :k] = jp.reshape(n * r, k)
