@@ -13,10 +13,14 @@ def test_a_wrong_force_curve_is_flagged_and_the_flexible_model_predicts_better()
     """The plant's muscle force is not Tondu–Lopez (the datasheet's form error, 45 N RMS) and its
     three muscles differ by a few percent. The paper's curve cannot follow it: the adequacy
     verdict says so; the ε⁴ curve with per-muscle gains explains the log better and predicts
-    held-out windows open loop from their logged state better than the starting rig."""
+    held-out windows open loop from their logged state better than the starting rig.
+
+    A 5 s log, held out on 3 s. Measured margins: the flexible fit's worst channel 0.07 of the
+    plain fit's (limit 0.7), its open-loop error 0.11 of the starting rig's (limit 0.7), the
+    gains' differences 0.056 and 0.041 (limits 0.02 and 0.01); on 7 s + 4 s the same within 0.01."""
     true = pj.realistic_rig(["force_map"])
-    log = I.synthetic_rig_log(true, duration=10.0, key=jax.random.PRNGKey(4))
-    val = I.synthetic_rig_log(true, duration=5.0, key=jax.random.PRNGKey(5))
+    log = I.synthetic_rig_log(true, duration=5.0, key=jax.random.PRNGKey(4))
+    val = I.synthetic_rig_log(true, duration=3.0, key=jax.random.PRNGKey(5))
     force = ("muscle.alpha0", "muscle.k", "muscle.c1", "muscle.c2")
     plain = I.identify(log, pj.nominal_rig(), free=force, validate=val, window_s=1.0, progress=False)
     flexible = I.identify(

@@ -279,7 +279,9 @@ def test_ctrl_c_mid_tune_exits_130_keeps_a_checkpoint_and_resume_gives_the_unint
     import sys
     import time
 
-    args = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "300", "--duration", "0.1", "--batch", "2"]
+    # ~0.1 s a step (checkpointed each step): the 99 steps after the first checkpoint leave the
+    # signal, sent within 0.2 s of it, seconds to land mid-run
+    args = ["tune", "--controller", "pid", "--tune", "kp,kd", "--steps", "100", "--duration", "0.1", "--batch", "2"]
     args += ["--validate", "2", "--no-paper-check", "--checkpoint-every", "1", "--seed", "3", "--select-every", "0"]
     cut = tmp_path / "cut"
     code = "import sys; from pamjax.cli import main; sys.exit(main(sys.argv[1:]))"
