@@ -69,9 +69,9 @@ WARMUP_FRACTION = 0.2  # held-out windows: nuisance fitted on this first part, e
 DETERMINED_REL_STDERR = 0.1  # a parameter is "determined" when its relative standard error is below this
 POOR_SINGULAR_RATIO = 1e-3  # a direction is "poorly determined" below this fraction of the largest singular value
 # the rig-fixed nuisance fits that score a rig (the starting rig's "before", the held-out windows'
-# warm-up) stop when a step lowers the cost by less than this fraction: an RMS to 5e-6 relative;
-# measured on the posture-only round trip, the default 1e-8 spent half the evaluations (10 of 21,
-# 3 s each) on the last 1e-5 of the cost
+# warm-up) stop when a step lowers the cost by less than this fraction: an RMS to ~5e-6 relative;
+# measured on the posture-only round trip, the starting rig's fit took 13 evaluations (3 s each)
+# where the default 1e-8 took 21 for the last 1e-5 of the cost
 NUISANCE_FTOL = 1e-5
 
 
