@@ -595,6 +595,7 @@ def tune(
     best = min(((c, i) for i, c in enumerate(restored.selection) if np.isfinite(c)), default=(np.inf, None))
     # with a retreat the start counts as scored (scored here, before the budget's clock starts,
     # like the compilation): a retreat before any better iterate goes back to it
+    start_score = None  # the start's selection cost, computed once (a deterministic batch)
     if retreat:
         start_score = sel(x0)
         best = best if best[0] < start_score else (start_score, None)
@@ -648,7 +649,8 @@ def tune(
     record = History.from_rows(history, x0.size)
     if sel is not None:
         # candidates: the scored iterates, the final one and the starting gains
-        final_score, start_score = sel(x), sel(x0)
+        final_score = sel(x)
+        start_score = sel(x0) if start_score is None else start_score
         if best[1] is not None and best[0] < min(final_score, start_score):
             choice, selected_step = "scored", int(record.step[best[1]])
             x = jnp.asarray(record.log_gains[best[1]])
