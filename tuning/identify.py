@@ -13,7 +13,10 @@ Solver: ``scipy.optimize.least_squares`` (``trf``, box bounds from the parameter
 ranges, optional robust loss). The Jacobian comes from JAX in forward mode: one ``jvp`` per free
 parameter over the whole batch of windows, and one per nuisance *kind* (each window's nuisance
 touches only its own window, so a single all-ones tangent fills every window's column at once).
-Parameters are fitted in units of their starting value.
+Parameters are fitted in units of their starting value. The fit starts from the starting rig
+and each window's best nuisance for it (a fit of the nuisance alone, which the "before" score
+needs anyway): on a posture-only log the raw window starts leave the pressures at a guess, and
+from there the joint fit took five more Jacobians to reach the same optimum.
 
 Identifiability: the parameters' part of the Jacobian with the nuisance directions projected out
 (the information that is left about the rig once every window's initial state is free), scaled
@@ -73,6 +76,13 @@ POOR_SINGULAR_RATIO = 1e-3  # a direction is "poorly determined" below this frac
 # measured on the posture-only round trip, the starting rig's fit took 13 evaluations (3 s each)
 # where the default 1e-8 took 21 for the last 1e-5 of the cost
 NUISANCE_FTOL = 1e-5
+# the joint fit stops when a step lowers the cost ½χ² by less than this fraction of it. At a good
+# fit the cost is about half the number of residuals N, so the last step moved χ² by ≲ 1e-6 N
+# (0.004–0.01 on the round trips' 12 s logs): a hundredth of the Δχ² = 1 of one standard error.
+# Tighter only adds creeping along the worst-determined direction: on the wrong-form test's
+# flexible model 1e-10 ran to the 60-evaluation limit, its last 37 lowering the cost by 5e-6
+# of itself (1e-6: 23 evaluations, the same cost to six digits).
+FIT_FTOL = 1e-6
 
 
 class IdentifyError(InputError):
@@ -498,9 +508,7 @@ def identify(
             out[i * r : (i + 1) * r, k + i * nn : k + (i + 1) * nn] = jn[i]
         return out
 
-    nu0 = _initial_nuisance(theta_all[train], None if p_all is None else p_all[train], period, extended=extended).reshape(-1)
     lo_n, hi_n = _nuisance_bounds(nw, extended)
-    z0 = np.concatenate([x0, np.clip(nu0, lo_n, hi_n)])
     lo, hi = np.concatenate([lo_p, lo_n]), np.concatenate([hi_p, hi_n])
     evals = {"n": 0, "t0": time.perf_counter()}
 
@@ -523,10 +531,21 @@ def identify(
             file=sys.stderr,
             flush=True,
         )
-    # the starting rig's residuals, with its own best nuisance (a fair "before")
+    # the starting rig's residuals, with its own best nuisance (a fair "before"); the fit starts
+    # there, not from the raw window starts, whose pressures a posture-only log can only guess
     nominal_nu = _fit_nuisance_only(kern, x0, th_t, u_t, p_t, period, w)
+    z0 = np.concatenate([x0, np.clip(nominal_nu.reshape(-1), lo_n, hi_n)])
     sol = least_squares(
-        fun, z0, jac=dense_jac, bounds=(lo, hi), method="trf", x_scale="jac", loss=loss, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10
+        fun,
+        z0,
+        jac=dense_jac,
+        bounds=(lo, hi),
+        method="trf",
+        x_scale="jac",
+        loss=loss,
+        max_nfev=max_nfev,
+        xtol=1e-10,
+        ftol=FIT_FTOL,
     )
     if progress:
         print(file=sys.stderr)
