@@ -60,6 +60,7 @@ class Plan:
     grad_forward: bool = True  # the 64 × 30 s gradient also in forward mode (the tuner's stage always has both)
     tuner_batch: int = 8  # the gradient tuner's own function at its default size (pamjax tune)
     tuner_seconds: float = 10.0
+    tuner_reverse: bool = True  # the tuner's function also in reverse mode (--mode reverse; what 15 numbers get)
     breakdown_periods: int = 50  # the per-part timing, at the tuner's batch and on its path
     repeats: int = 3
 
@@ -77,6 +78,7 @@ QUICK = Plan(
     grad_forward=False,  # a 45 s compile; the tuner's stage below still times forward mode
     tuner_batch=2,
     tuner_seconds=0.5,
+    tuner_reverse=False,  # a 45 s compile; the 64 × 30 s stage above still times reverse mode
     breakdown_periods=5,
     repeats=1,
 )
@@ -357,16 +359,16 @@ def tuner_gradient_cost(plan: Plan, log, setup=None) -> dict:
     times = {}
     fns = (
         ("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))),
-        ("reverse", T._make_value_and_grad(dataclasses.replace(setup, mode="reverse"))),  # --mode reverse
         ("forward", T._make_value_and_grad(dataclasses.replace(setup, mode="forward"))),  # --mode forward
-    )
+    ) + ((("reverse", T._make_value_and_grad(dataclasses.replace(setup, mode="reverse"))),) if plan.tuner_reverse else ())
     for name, fn in fns:
         compiled, tc = _compile(fn, (x, rigs, keys))
         times[name] = _best_time(compiled, (x, rigs, keys), max(1, plan.repeats - 1))
         result[f"{name}_s"], result[f"{name}_compile_s"] = times[name], tc
         log(f"  tuner {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s)")
-    result["reverse_over_objective"] = times["reverse"] / times["objective"]
     result["forward_over_objective"] = times["forward"] / times["objective"]
+    if plan.tuner_reverse:
+        result["reverse_over_objective"] = times["reverse"] / times["objective"]
     return result
 
 
@@ -608,10 +610,13 @@ def format_table(r: dict) -> str:
             if "forward_s" in g
             else ""
         ),
-        f"- the tuner's gradient, batch {t['batch']} × {t['horizon_s']:g} s: cost {t['objective_s']:.2f} s, "
-        f"cost and gradient {t['reverse_s']:.2f} s in reverse mode ({t['reverse_over_objective']:.1f}×; compile "
-        f"{t['reverse_compile_s']:.0f} s), {t['forward_s']:.2f} s in forward mode ({t['forward_over_objective']:.1f}×; "
-        f"compile {t['forward_compile_s']:.0f} s)",
+        f"- the tuner's gradient, batch {t['batch']} × {t['horizon_s']:g} s: cost {t['objective_s']:.2f} s, cost and gradient "
+        + (
+            f"{t['reverse_s']:.2f} s in reverse mode ({t['reverse_over_objective']:.1f}×; compile {t['reverse_compile_s']:.0f} s), "
+            if "reverse_s" in t
+            else ""
+        )
+        + f"{t['forward_s']:.2f} s in forward mode ({t['forward_over_objective']:.1f}×; compile {t['forward_compile_s']:.0f} s)",
         f"- FLOPs per control step: {r['flops_per_step']:,.0f}; fraction of float64 peak at batch 1024: "
         + (f"{100 * r['peak_fraction']:.2f} %" if r["peak_fraction"] is not None else "unknown"),
         "",

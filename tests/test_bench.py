@@ -1,6 +1,7 @@
 """The benchmark's peers are the same closed loop, and the merged integration grid is exact."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +11,7 @@ import pytest
 import pamjax as pj
 from pamjax import numpy_closed_loop as ncl
 from pamjax import plant, valve_schedule
+from pamjax.bench import format_table
 from pamjax.cli import main
 from pamjax.controllers import POARC, default_poarc_gains
 from pamjax.params import set_path
@@ -125,12 +127,20 @@ def test_bench_quick_writes_the_report(tmp_path):
         assert row["speedup"] == pytest.approx(row["jax_steps_per_s"] / row["numpy_steps_per_s"])
     g = result["grad"]
     assert g["reverse_over_objective"] == pytest.approx(g["reverse_s"] / g["objective_s"])
-    t = result["tuner_grad"]
-    assert t["reverse_over_objective"] == pytest.approx(t["reverse_s"] / t["objective_s"])
-    assert t["forward_over_objective"] == pytest.approx(t["forward_s"] / t["objective_s"])
+    t = result["tuner_grad"]  # the quick plan times the tuner's function in forward mode only
+    assert t["forward_over_objective"] == pytest.approx(t["forward_s"] / t["objective_s"]) and "reverse_s" not in t
     parts = result["step_breakdown"]
     assert [b["part"].split(" (")[0] for b in parts] == ["plant period", "POARC step", "angle sensors"]
     for b in parts:
         assert b["forward_us"] > 0 and b["reverse_over_forward"] == pytest.approx(b["reverse_us"] / b["forward_us"])
     assert len(result["compile_vs_horizon"]) == 2
     assert "| batch |" in (out / "bench.md").read_text()
+
+
+def test_the_table_shows_the_tuners_reverse_mode_where_it_was_timed():
+    """docs/bench.json (a full run) has the tuner's function in both modes; the quick plan's
+    result has no reverse-mode row, and the table then leaves it out instead of failing."""
+    full = json.loads((Path(__file__).resolve().parents[1] / "docs" / "bench.json").read_text())
+    assert "in reverse mode" in format_table(full) and "in forward mode" in format_table(full)
+    quick = dict(full, tuner_grad={k: v for k, v in full["tuner_grad"].items() if not k.startswith("reverse")})
+    assert "in reverse mode" not in format_table(quick) and "in forward mode" in format_table(quick)
