@@ -26,6 +26,9 @@ def test_a_wrong_force_curve_is_flagged_and_the_flexible_model_predicts_better()
     flexible = I.identify(
         log, pj.nominal_rig(), free=force + I.FORCE_MODELS["tondu4"] + I.PER_MUSCLE, validate=val, window_s=1.0, progress=False
     )
+    # both fits end on their own criterion, not on the evaluation limit (the flexible one reached
+    # the limit, 60, while the joint fit's ftol was 1e-10; at 1e-6 it stops after 23)
+    assert plain.report["converged"] and flexible.report["converged"]
     assert not plain.report["adequacy"]["adequate"], plain.report["adequacy"]
     worst = lambda r: max(c["rms_sigma"] for c in r.report["adequacy"]["channels"].values())  # noqa: E731
     assert worst(flexible) < 0.7 * worst(plain), (worst(flexible), worst(plain))
