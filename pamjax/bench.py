@@ -325,10 +325,12 @@ def gradient_cost(plan: Plan, log) -> dict:
         result[f"{name}_compile_s"] = tc
         result[f"{name}_peak_mb"] = _peak_mb(compiled)
         log(f"  {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s, XLA peak {result[f'{name}_peak_mb']:.1f} MB)")
-    result["reverse_over_objective"] = times["reverse"] / times["objective"]
-    if plan.grad_forward:
-        result["forward_over_objective"] = times["forward"] / times["objective"]
-    return result
+    return result | _over_objective(times)
+
+
+def _over_objective(times: dict) -> dict:
+    """``{mode}_over_objective`` for every timed mode: its time over the objective's alone."""
+    return {f"{name}_over_objective": t / times["objective"] for name, t in times.items() if name != "objective"}
 
 
 def _tuner_setup(plan: Plan):
@@ -357,19 +359,16 @@ def tuner_gradient_cost(plan: Plan, log, setup=None) -> dict:
         "substeps": setup.grad_config.substeps,
     }
     times = {}
-    fns = (
-        ("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))),
-        ("forward", T._make_value_and_grad(dataclasses.replace(setup, mode="forward"))),  # --mode forward
-    ) + ((("reverse", T._make_value_and_grad(dataclasses.replace(setup, mode="reverse"))),) if plan.tuner_reverse else ())
+    modes = ("forward", "reverse") if plan.tuner_reverse else ("forward",)  # as --mode forward / reverse
+    fns = (("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))),) + tuple(
+        (mode, T._make_value_and_grad(dataclasses.replace(setup, mode=mode))) for mode in modes
+    )
     for name, fn in fns:
         compiled, tc = _compile(fn, (x, rigs, keys))
         times[name] = _best_time(compiled, (x, rigs, keys), max(1, plan.repeats - 1))
         result[f"{name}_s"], result[f"{name}_compile_s"] = times[name], tc
         log(f"  tuner {name:9s}: {times[name]:.2f} s (compile {tc:.1f} s)")
-    result["forward_over_objective"] = times["forward"] / times["objective"]
-    if plan.tuner_reverse:
-        result["reverse_over_objective"] = times["reverse"] / times["objective"]
-    return result
+    return result | _over_objective(times)
 
 
 # ---- where the time goes --------------------------------------------------------------------
