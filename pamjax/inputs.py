@@ -63,9 +63,12 @@ MAX_SEED = 2**63 - 1
 MUSCLES = 3
 MAX_DURATION_S = 3600.0
 TRACE_BYTES_PER_STEP = 8 * 64  # a Trace row with the controller's diagnostics, float64, rounded up
-# reverse mode's tape per rollout and control period: the whole tape (remat "none", about 3 MB per
-# rig-second at 5 ms) or, checkpointed, the carry per period and one chunk's recomputation
-TAPE_BYTES_PER_STEP = {"none": 16 * 1024, "periods": 2 * 1024}
+# reverse mode's tape per rollout and control period on the gradient tuner's path (POARC, 4
+# substeps): the whole tape (remat "none"; XLA's temporary buffers measured 112.6 MB for 4 rigs ×
+# 600 periods, 450 MB for 16 × 600, 750 MB for 8 × 2000: 47 KB per rig and period, about 9.4 MB
+# per rig-second at 5 ms) or, checkpointed, the carry per period and one chunk's recomputation
+# (2.5 MB for 8 × 2000, a bound well above it)
+TAPE_BYTES_PER_STEP = {"none": 48 * 1024, "periods": 2 * 1024}
 SAMPLE_BYTES = 8 * 64  # one sweep sample's drawn parameters and metrics, float64, rounded up
 
 

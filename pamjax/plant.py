@@ -76,8 +76,8 @@ class SimConfig:
     measurement_delay: control periods between sampling θ and the controller seeing it.
     chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
     remat: what reverse mode stores: ``"periods"`` (each chunk checkpointed, and each period
-      inside it: memory flat in the horizon), ``"none"`` (no checkpoint: the whole tape, a few
-      MB per rig and second, compiles several times faster), ``"auto"`` (default): ``"none"`` up
+      inside it: memory flat in the horizon), ``"none"`` (no checkpoint: the whole tape, about
+      9 MB per rig and second on the tuner's path, compiles several times faster), ``"auto"`` (default): ``"none"`` up
       to :data:`REMAT_AUTO_MAX_PERIODS` periods, ``"periods"`` beyond. Values are the same.
     gradient_window: control periods per truncated-gradient window (0: none). Values are
       unchanged; derivatives (reverse and forward mode) are cut at every window start, so a

@@ -42,10 +42,13 @@ DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off
 DEFAULT_RETREAT = 0.0  # the gradient's cliff retreat: selection cost above this × the best (0: off)
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
-# reverse beyond. Measured at the defaults (8 rigs × 10 s, BENCHMARKS.md): a step costs 2.09 s
-# forward against 2.64 s reverse at 7 numbers, 3.85 s against 2.87 s at 15; forward's cost
-# grows with the tangents (about 0.55 s + 0.22 s per number), reverse's does not, so they cross
-# near 10. Forward also compiles in 19–24 s where reverse takes 46–49 s.
+# reverse beyond. At the defaults (8 rigs × 10 s, BENCHMARKS.md, "Forward against reverse mode,
+# re-measured") forward costs about 0.85 s + 0.4 s per number and reverse a flat 2.0–2.4 s, so
+# per step reverse is the cheaper from 4 numbers on (2.2–2.4 s against 3.2–3.5 s at the six
+# gains' 7). The six gains stay in forward mode all the same: forward compiles in 20–25 s where
+# reverse takes 45–50 s, and the race showed that more steps in the same budget do not move
+# the six-gain end points (21 / 22 reverse steps and 23 / 27 forward ones ended on the same
+# held-out costs, docs/results.md). At 15 per-muscle numbers reverse is far the cheaper step.
 FORWARD_MODE_MAX_NUMBERS = 9
 
 
