@@ -77,8 +77,9 @@ class SimConfig:
     chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
     remat: what reverse mode stores: ``"periods"`` (each chunk checkpointed, and each period
       inside it: memory flat in the horizon), ``"none"`` (no checkpoint: the whole tape, about
-      9 MB per rig and second on the tuner's path, compiles several times faster), ``"auto"`` (default): ``"none"`` up
-      to :data:`REMAT_AUTO_MAX_PERIODS` periods, ``"periods"`` beyond. Values are the same.
+      9 MB per rig and second on the tuner's path; at 3 s it compiled several times faster, at
+      10 s it did not), ``"auto"`` (default): ``"none"`` up to :data:`REMAT_AUTO_MAX_PERIODS`
+      periods, ``"periods"`` beyond. Values are the same.
     gradient_window: control periods per truncated-gradient window (0: none). Values are
       unchanged; derivatives (reverse and forward mode) are cut at every window start, so a
       gradient sees only how a gain acts within a window, from the state the window starts in

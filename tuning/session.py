@@ -46,9 +46,10 @@ DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: 
 # re-measured") forward costs about 0.85 s + 0.4 s per number and reverse a flat 2.0–2.4 s, so
 # per step reverse is the cheaper from 4 numbers on (2.2–2.4 s against 3.2–3.5 s at the six
 # gains' 7). The six gains stay in forward mode all the same: forward compiles in 20–25 s where
-# reverse takes 45–50 s, and the race showed that more steps in the same budget do not move
-# the six-gain end points (21 / 22 reverse steps and 23 / 27 forward ones ended on the same
-# held-out costs, docs/results.md). At 15 per-muscle numbers reverse is far the cheaper step.
+# reverse takes 45–50 s, and the race showed that more steps in the same budget do not lower
+# the six-gain end points (seeds 3 / 4, docs/results.md: 21 / 22 reverse steps ended at
+# 0.00417 / 0.00500, 23 / 27 forward steps at 0.00417 / 0.00515). At 15 per-muscle numbers
+# reverse is far the cheaper step.
 FORWARD_MODE_MAX_NUMBERS = 9
 
 
