@@ -26,8 +26,8 @@ def test_a_wrong_force_curve_is_flagged_and_the_flexible_model_predicts_better()
     flexible = I.identify(
         log, pj.nominal_rig(), free=force + I.FORCE_MODELS["tondu4"] + I.PER_MUSCLE, validate=val, window_s=1.0, progress=False
     )
-    # both fits end on their own criterion, not on the evaluation limit (the flexible one reached
-    # the limit, 60, while the joint fit's ftol was 1e-10; at 1e-6 it stops after 23)
+    # both fits end on their own criterion, not on the evaluation limit: a tolerance tighter than
+    # identify.FIT_FTOL (1e-10) keeps the flexible model creeping to the limit of 60 evaluations
     assert plain.report["converged"] and flexible.report["converged"]
     assert not plain.report["adequacy"]["adequate"], plain.report["adequacy"]
     worst = lambda r: max(c["rms_sigma"] for c in r.report["adequacy"]["channels"].values())  # noqa: E731
