@@ -64,11 +64,12 @@ MUSCLES = 3
 MAX_DURATION_S = 3600.0
 TRACE_BYTES_PER_STEP = 8 * 64  # a Trace row with the controller's diagnostics, float64, rounded up
 # reverse mode's tape per rollout and control period on the gradient tuner's path (POARC, 4
-# substeps): the whole tape (remat "none"; XLA's temporary buffers measured 112.6 MB for 4 rigs ×
-# 600 periods, 450 MB for 16 × 600, 750 MB for 8 × 2000: 47 KB per rig and period, about 9.4 MB
-# per rig-second at 5 ms) or, checkpointed, the carry per period and one chunk's recomputation
-# (2.5 MB for 8 × 2000, a bound well above it)
-TAPE_BYTES_PER_STEP = {"none": 48 * 1024, "periods": 2 * 1024}
+# substeps): the whole tape (remat "none"; the plant's derivative and the controller's step are
+# checkpoints, so it holds their inputs: XLA's temporary buffers measured 18.8 MB for 8 rigs ×
+# 600 periods and 62.7 MB for 8 × 2000, 3.9 KB per rig and period, about 0.8 MB per rig-second at
+# 5 ms; 47 KB before those checkpoints) or, checkpointed by periods, the carry per period and one
+# chunk's recomputation (2.4 MB for 8 × 2000, a bound well above it)
+TAPE_BYTES_PER_STEP = {"none": 5 * 1024, "periods": 2 * 1024}
 SAMPLE_BYTES = 8 * 64  # one sweep sample's drawn parameters and metrics, float64, rounded up
 
 

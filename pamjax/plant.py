@@ -75,11 +75,12 @@ class SimConfig:
       the sensors' quantizers as their equivalent additive uniform noise (:mod:`pamjax.sensors`).
     measurement_delay: control periods between sampling θ and the controller seeing it.
     chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
-    remat: what reverse mode stores: ``"periods"`` (each chunk checkpointed, and each period
-      inside it: memory flat in the horizon), ``"none"`` (no checkpoint: the whole tape, about
-      9 MB per rig and second on the tuner's path; at 3 s it compiled several times faster, at
-      10 s it did not), ``"auto"`` (default): ``"none"`` up to :data:`REMAT_AUTO_MAX_PERIODS`
-      periods, ``"periods"`` beyond. Values are the same.
+    remat: what reverse mode stores across periods: ``"periods"`` (each chunk checkpointed, and
+      each period inside it: memory flat in the horizon), ``"none"`` (the whole tape, about 0.8 MB
+      per rig and second on the tuner's path; faster to run and to compile), ``"auto"``
+      (default): ``"none"`` up to :data:`REMAT_AUTO_MAX_PERIODS` periods, ``"periods"`` beyond.
+      Within a period every evaluation of ẋ and the controller's step are checkpoints whatever
+      this says (``_derivative_checkpointed``). Values are the same.
     gradient_window: control periods per truncated-gradient window (0: none). Values are
       unchanged; derivatives (reverse and forward mode) are cut at every window start, so a
       gradient sees only how a gain acts within a window, from the state the window starts in
@@ -120,9 +121,12 @@ class SimConfig:
             raise ValueError(f"gradient_window = {self.gradient_window} is outside the allowed range [0, 10000000]")
 
 
-# reverse mode without checkpoints up to this many control periods (5 s at 5 ms): measured at the
-# tuner's sizes, the checkpointed tape compiled 6–9× slower for the same run time (BENCHMARKS.md)
-REMAT_AUTO_MAX_PERIODS = 1000
+# reverse mode without checkpointed periods up to this many control periods (10 s at 5 ms, the
+# gradient tuner's default horizon): with the derivative's and the controller's own checkpoints
+# the whole tape is about 4 KB per rig and period, and at the tuner's 8 rigs × 2000 periods it ran
+# 1.75–2.07 s against 2.22–2.60 s checkpointed by periods and compiled in 44 s against 55 s
+# (BENCHMARKS.md, "Recomputed, not stored")
+REMAT_AUTO_MAX_PERIODS = 2000
 
 
 # ---- stages ---------------------------------------------------------------------------------
@@ -175,6 +179,18 @@ def _derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool, w
     return dx, friction_damping(rig, x.theta, jac, l_dot, x.p, scale)
 
 
+# Every evaluation of ẋ inside the integrator is its own checkpoint. Reverse mode then keeps only
+# the evaluation's inputs on the tape (the 7-number state, the openings) and recomputes its
+# intermediates in the backward pass, where XLA fuses them into the kernels that consume them.
+# Kept, each intermediate is one more kernel output (an XLA CPU fusion has one) and one more write
+# to the scan's tape. Measured with the controller's step checkpointed likewise (simulate.py), on
+# the tuner's gradient at 8 rigs × 3 s: 1,336 kernels instead of 2,931, the tape 3.9 KB per rig
+# and period instead of 47 KB, 0.42–0.47 s instead of 0.67–0.76 s, compile 34–39 s instead of
+# 52–63 s (BENCHMARKS.md, "Recomputed, not stored"). Forward mode compiles to the same program
+# with or without it: a checkpoint only changes what reverse mode stores.
+_derivative_checkpointed = jax.checkpoint(_derivative, static_argnums=(4, 5))
+
+
 def derivative(rig: Rig, x: PlantState, open_in, open_out, friction_on: bool = True) -> PlantState:
     """ẋ of the full MIMO plant for valve openings ``open_in``, ``open_out`` ∈ [0, 1], (3,) each."""
     return _derivative(rig, x, open_in, open_out, friction_on, False)
@@ -212,10 +228,10 @@ def _integrate_steps(rig: Rig, x: PlantState, steps, config: SimConfig, friction
     """
 
     def advance(y, dt, oi, oo):
-        f = lambda s: _derivative(rig, s, oi, oo, friction_on, False)
+        f = lambda s: _derivative_checkpointed(rig, s, oi, oo, friction_on, False)
         if config.integrator == "rk4":
             return rk4_step(f, y, dt)
-        return lawson_rk4_step(lambda s: _derivative(rig, s, oi, oo, friction_on, True), f, y, dt)
+        return lawson_rk4_step(lambda s: _derivative_checkpointed(rig, s, oi, oo, friction_on, True), f, y, dt)
 
     if spool is None:
         x, _ = jax.lax.scan(lambda y, inp: (advance(y, *inp), None), x, steps)

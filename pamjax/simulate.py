@@ -8,9 +8,12 @@ Divergence — a non-finite state, a pressure below vacuum or above 1.5 p_s, or 
 ``geometry.posture_limit`` — is *flagged*, never raised: from that period on the state is frozen
 and the command is zero, so a batch member that diverges leaves the others untouched.
 
-For reverse-mode memory over long horizons (``config.remat``: beyond
-:data:`pamjax.plant.REMAT_AUTO_MAX_PERIODS` periods by default; shorter rollouts keep the whole
-tape, which compiles several times faster) the scan runs over chunks of ``config.chunk`` periods,
+Reverse mode stores, for each period, the inputs of the controller's step and of every evaluation
+of the plant's derivative, each a ``jax.checkpoint`` whose intermediates the backward pass
+recomputes (about 4 KB per rig and period on the tuner's path instead of 47 KB, and the reverse
+pass 20–40 % faster: :data:`pamjax.plant._derivative_checkpointed`). For memory over long horizons
+(``config.remat``: beyond :data:`pamjax.plant.REMAT_AUTO_MAX_PERIODS` periods by default; shorter
+rollouts keep the whole tape, which runs and compiles faster) the scan runs over chunks of ``config.chunk`` periods,
 each wrapped in ``jax.checkpoint``, and each period inside a chunk is checkpointed again: the tape holds one
 state per chunk, the backward pass of a chunk one state per period plus one period's
 intermediates (measured at batch 16 × 5 s: XLA peak 158 MB → 2 MB, and 18 % faster, since the
@@ -182,7 +185,9 @@ def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, 
         sample = sensor_model.measure_angles(_sensed(c.x.theta, rig, config), t, ka, rig.sensors, config.smooth)
         buffer = jnp.concatenate([c.buffer[1:], sample[None]], axis=0)
         meas = Measurement(t, buffer[0], sensor_model.measure_pressures(c.x.p, kp, rig.sensors, config.smooth))
-        u, ctrl, diag = controller.step(gains, model, c.ctrl, meas, reference)
+        # a checkpoint for the same reason as the plant's derivative (plant._derivative_checkpointed):
+        # reverse mode stores the step's inputs, not its hundreds of intermediates
+        u, ctrl, diag = jax.checkpoint(controller.step)(gains, model, c.ctrl, meas, reference)
         u = jnp.where(c.diverged, 0.0, u)
         x_new = plant.step_period(rig, c.x, u, config, t=t)
         cause = divergence_cause(x_new, rig)

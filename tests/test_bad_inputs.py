@@ -293,7 +293,7 @@ CASES = [
     ("tune-memory", ["tune", "--steps", "1", "--batch", "5000000", "--duration", "3600"], "the traces would need"),
     (
         "tune-tape-memory",
-        ["tune", "--steps", "1", "--batch", "2000", "--validate", "2", "--duration", "5", "--mode", "reverse"],
+        ["tune", "--steps", "1", "--batch", "10000", "--validate", "2", "--duration", "5", "--mode", "reverse"],
         "the gradient's tape would need",
     ),
     (  # forward mode (what --mode auto takes for the six gains) keeps a tangent per tuned number instead

@@ -234,3 +234,25 @@ def test_checkpointing_changes_memory_not_numbers():
         np.testing.assert_allclose(values[r][1], values["none"][1], rtol=1e-10)
     with pytest.raises(ValueError, match="remat = 'all'"):
         pj.SimConfig(remat="all")
+
+
+def test_reverse_tape_holds_the_derivatives_inputs_not_their_intermediates():
+    """Every evaluation of ẋ in the integrator is a checkpoint, so the tape reverse mode keeps
+    per control period is the evaluations' inputs: XLA allocates 3.6 KB a period for 200 periods
+    of the gradient path (4 substeps), 38 KB with the intermediates kept. The tuner's memory
+    guard counts on it: ``inputs.TAPE_BYTES_PER_STEP`` (controller included) must bound it."""
+    from pamjax import inputs
+    from pamjax.simulate import initial_state
+
+    rig, periods = pj.nominal_rig(), 200
+    config = pj.SimConfig(valve_mode="average", smooth=True, substeps=4)
+
+    def end(x, u):
+        step = lambda y, k: (plant.step_period(rig, y, u * jnp.cos(0.02 * k), config), None)  # noqa: E731
+        y, _ = jax.lax.scan(step, x, jnp.arange(periods))
+        return jnp.sum(y.theta)
+
+    x = initial_state(rig, jnp.full(3, 3e5), jnp.zeros(2))
+    compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
+    per_period = compiled.memory_analysis().temp_size_in_bytes / periods
+    assert per_period < inputs.TAPE_BYTES_PER_STEP["none"]
