@@ -42,14 +42,13 @@ DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off
 DEFAULT_RETREAT = 0.0  # the gradient's cliff retreat: selection cost above this × the best (0: off)
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
-# reverse beyond. At the defaults (8 rigs × 10 s, BENCHMARKS.md, "Forward against reverse mode,
-# re-measured") forward costs about 0.85 s + 0.4 s per number and reverse a flat 2.0–2.4 s, so
-# per step reverse is the cheaper from 4 numbers on (2.2–2.4 s against 3.2–3.5 s at the six
-# gains' 7). The six gains stay in forward mode all the same: forward compiles in 20–25 s where
-# reverse takes 45–50 s, and the race showed that more steps in the same budget do not lower
-# the six-gain end points (seeds 3 / 4, docs/results.md: 21 / 22 reverse steps ended at
-# 0.00417 / 0.00500, 23 / 27 forward steps at 0.00417 / 0.00515). At 15 per-muscle numbers
-# reverse is far the cheaper step.
+# reverse beyond. At the defaults (8 rigs × 10 s, BENCHMARKS.md, "Recomputed, not stored") a
+# reverse step is the cheaper at the six gains' 7 numbers too (1.75–2.07 s against 2.33–2.91 s
+# forward), but forward compiles in 20–33 s where reverse takes 43–55 s, and the race showed that
+# more steps in the same budget do not lower the six-gain end points (seeds 3 / 4,
+# docs/results.md: 21 / 22 reverse steps ended at 0.00417 / 0.00500, 23 / 27 forward steps at
+# 0.00417 / 0.00515, and 28 / 28 reverse steps with the recomputed derivative at
+# 0.00417 / 0.00505). At 15 per-muscle numbers reverse is far the cheaper step.
 FORWARD_MODE_MAX_NUMBERS = 9
 
 
