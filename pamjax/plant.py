@@ -120,6 +120,12 @@ class SimConfig:
         if not 0 <= self.gradient_window <= 10**7:
             raise ValueError(f"gradient_window = {self.gradient_window} is outside the allowed range [0, 10000000]")
 
+    def remat_for(self, periods: int) -> str:
+        """``remat`` resolved for a rollout of ``periods`` control periods: "none" or "periods"."""
+        if self.remat != "auto":
+            return self.remat
+        return "none" if periods <= REMAT_AUTO_MAX_PERIODS else "periods"
+
 
 # reverse mode without checkpointed periods up to this many control periods (10 s at 5 ms, the
 # gradient tuner's default horizon): with the derivative's and the controller's own checkpoints

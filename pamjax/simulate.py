@@ -216,8 +216,7 @@ def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, 
         return new, out
 
     steps = ks.shape[0]
-    remat = config.remat if config.remat != "auto" else ("none" if steps <= plant.REMAT_AUTO_MAX_PERIODS else "periods")
-    if remat == "none":
+    if config.remat_for(steps) == "none":
         carry, out = jax.lax.scan(one_period, carry, ks)
         return carry, out
 

@@ -229,6 +229,9 @@ def test_checkpointing_changes_memory_not_numbers():
     x = jnp.log(8.0)
     values = {r: jax.jit(jax.value_and_grad(lambda v, r=r: cost(v, r)))(x) for r in ("none", "periods")}
     assert pj.SimConfig().remat == "auto" and pj.plant.REMAT_AUTO_MAX_PERIODS >= 30  # auto is "none" here
+    most = pj.plant.REMAT_AUTO_MAX_PERIODS
+    assert (pj.SimConfig().remat_for(most), pj.SimConfig().remat_for(most + 1)) == ("none", "periods")
+    assert pj.SimConfig(remat="periods").remat_for(30) == "periods"
     for r in ("periods",):
         np.testing.assert_allclose(values[r][0], values["none"][0], rtol=1e-13)
         np.testing.assert_allclose(values[r][1], values["none"][1], rtol=1e-10)
