@@ -67,8 +67,10 @@ TRACE_BYTES_PER_STEP = 8 * 64  # a Trace row with the controller's diagnostics, 
 # substeps): the whole tape (remat "none"; the plant's derivative and the controller's step are
 # checkpoints, so it holds their inputs: XLA's temporary buffers measured 18.8 MB for 8 rigs ×
 # 600 periods and 62.7 MB for 8 × 2000, 3.9 KB per rig and period, about 0.8 MB per rig-second at
-# 5 ms; 47 KB before those checkpoints) or, checkpointed by periods, the carry per period and one
-# chunk's recomputation (2.4 MB for 8 × 2000, a bound well above it)
+# 5 ms; 47 KB before those checkpoints) or, checkpointed by chunks (remat "periods"), one state
+# per chunk and one chunk's tape (11.5 MB for 8 rigs × 4000 periods, 0.4 KB per rig and period; a
+# chunk's 100 periods × 5 KB stay under the bound from 250 periods on, and "auto" takes this path
+# only beyond 2000)
 TAPE_BYTES_PER_STEP = {"none": 5 * 1024, "periods": 2 * 1024}
 SAMPLE_BYTES = 8 * 64  # one sweep sample's drawn parameters and metrics, float64, rounded up
 

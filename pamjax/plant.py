@@ -75,8 +75,9 @@ class SimConfig:
       the sensors' quantizers as their equivalent additive uniform noise (:mod:`pamjax.sensors`).
     measurement_delay: control periods between sampling θ and the controller seeing it.
     chunk: control periods per checkpointed chunk of the scan (reverse-mode memory).
-    remat: what reverse mode stores across periods: ``"periods"`` (each chunk checkpointed, and
-      each period inside it: memory flat in the horizon), ``"none"`` (the whole tape, about 0.8 MB
+    remat: what reverse mode stores across periods: ``"periods"`` (each chunk of ``chunk`` periods
+      checkpointed: one state per chunk plus one chunk's tape, about 0.4 MB per rig at the
+      default chunk, so memory is nearly flat in the horizon), ``"none"`` (the whole tape, about 0.8 MB
       per rig and second on the tuner's path; faster to run and to compile), ``"auto"``
       (default): ``"none"`` up to :data:`REMAT_AUTO_MAX_PERIODS` periods, ``"periods"`` beyond.
       Within a period every evaluation of ẋ and the controller's step are checkpoints whatever

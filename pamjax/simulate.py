@@ -14,10 +14,11 @@ recomputes (about 4 KB per rig and period on the tuner's path instead of 47 KB, 
 pass 20–40 % faster: :data:`pamjax.plant._derivative_checkpointed`). For memory over long horizons
 (``config.remat``: beyond :data:`pamjax.plant.REMAT_AUTO_MAX_PERIODS` periods by default; shorter
 rollouts keep the whole tape, which runs and compiles faster) the scan runs over chunks of ``config.chunk`` periods,
-each wrapped in ``jax.checkpoint``, and each period inside a chunk is checkpointed again: the tape holds one
-state per chunk, the backward pass of a chunk one state per period plus one period's
-intermediates (measured at batch 16 × 5 s: XLA peak 158 MB → 2 MB, and 18 % faster, since the
-residuals of a whole chunk no longer stream through memory; BENCHMARKS.md). With
+each wrapped in ``jax.checkpoint``: the tape holds one state per chunk, and the backward pass of a
+chunk recomputes it once, keeping that chunk's small per-period tape (100 periods × 4 KB per rig).
+The periods inside a chunk are not checkpointed again: that level paid when a period's tape was
+47 KB, and with the derivative's own checkpoints it is one more forward pass for nothing (64 rigs ×
+30 s: reverse 90 s against 105 s, XLA peak 94 MB against 25 MB; BENCHMARKS.md). With
 ``config.gradient_window`` the carry passes through ``stop_gradient`` at every window start.
 """
 
@@ -222,7 +223,7 @@ def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, 
 
     @jax.checkpoint
     def chunk(c, ks):
-        return jax.lax.scan(jax.checkpoint(one_period), c, ks)
+        return jax.lax.scan(one_period, c, ks)
 
     n_chunks, rest = divmod(steps, config.chunk)
     pieces = []
