@@ -213,7 +213,8 @@ def test_scenario_gives_the_controller_the_base_rig_under_mismatch(rig):
 
 @pytest.mark.slow
 def test_checkpointing_changes_memory_not_numbers():
-    """remat none and periods: the same rollout and the same reverse-mode gradient. The PID's
+    """remat none and periods: the same rollout and the same reverse-mode gradient, and by chunks
+    a smaller tape. The PID's
     program is a fraction of the POARC's, so the two reverse compiles stay short; the
     checkpointing wraps the period whatever the controller."""
     rig = pj.nominal_rig()
@@ -227,7 +228,11 @@ def test_checkpointing_changes_memory_not_numbers():
         return pj.metrics.tracking_cost(tr)
 
     x = jnp.log(8.0)
-    values = {r: jax.jit(jax.value_and_grad(lambda v, r=r: cost(v, r)))(x) for r in ("none", "periods")}
+    compiled = {r: jax.jit(jax.value_and_grad(lambda v, r=r: cost(v, r))).lower(x).compile() for r in ("none", "periods")}
+    values = {r: c(x) for r, c in compiled.items()}
+    # by chunks the tape is three chunk states and one chunk's 10 periods, not all 30 periods
+    temp = {r: c.memory_analysis().temp_size_in_bytes for r, c in compiled.items()}
+    assert temp["periods"] < 0.6 * temp["none"], temp
     assert pj.SimConfig().remat == "auto" and pj.plant.REMAT_AUTO_MAX_PERIODS >= 30  # auto is "none" here
     most = pj.plant.REMAT_AUTO_MAX_PERIODS
     assert (pj.SimConfig().remat_for(most), pj.SimConfig().remat_for(most + 1)) == ("none", "periods")
