@@ -214,9 +214,8 @@ def test_scenario_gives_the_controller_the_base_rig_under_mismatch(rig):
 @pytest.mark.slow
 def test_checkpointing_changes_memory_not_numbers():
     """remat none and periods: the same rollout and the same reverse-mode gradient, and by chunks
-    a smaller tape. The PID's
-    program is a fraction of the POARC's, so the two reverse compiles stay short; the
-    checkpointing wraps the period whatever the controller."""
+    a smaller tape. The PID's program is a fraction of the POARC's, so the two reverse compiles
+    stay short; the checkpointing wraps the chunks whatever the controller."""
     rig = pj.nominal_rig()
     key = jax.random.PRNGKey(0)
 
