@@ -263,3 +263,7 @@ def test_reverse_tape_holds_the_derivatives_inputs_not_their_intermediates():
     compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
     per_period = compiled.memory_analysis().temp_size_in_bytes / periods
     assert per_period < inputs.TAPE_BYTES_PER_STEP["none"]
+    # by chunks the backward pass holds one chunk's whole tape: a chunk as long as the horizon
+    # costs the guard what the whole tape does, the default chunk about the per-period bound
+    assert inputs.tape_bytes_per_step("periods", 4000, 4000) >= inputs.tape_bytes_per_step("none", 4000, 100)
+    assert inputs.tape_bytes_per_step("periods", 4000, 100) == inputs.TAPE_BYTES_PER_STEP["periods"] + 128

@@ -212,11 +212,11 @@ class TuneOptions:
         return inputs.names(self.tune, "--tune", "gain", "gain names")
 
 
-def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, remat: str) -> None:
+def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, config) -> None:
     """Refuse, before compiling, a tune whose rollouts at once (the gradient's tape in reverse
     mode or its tangents in forward mode, a CMA-ES generation, the validation batch) would not
-    fit in half of this machine's memory. ``remat``: what the gradient's reverse mode stores
-    across periods (``SimConfig.remat_for``)."""
+    fit in half of this machine's memory. ``config``: the gradient's :class:`SimConfig` (its
+    ``remat`` and ``chunk`` set what reverse mode stores)."""
     inputs.check_memory(
         steps,
         max(o.validate, o.batch * (o.popsize if o.method == "cmaes" else 1), o.select_batch if o.select_every else 0),
@@ -226,7 +226,8 @@ def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, remat: st
         return
     rigs = o.batch * T.rollouts_per_rig(o.margin)
     if mode == "reverse":
-        inputs.check_memory(steps, rigs, inputs.TAPE_BYTES_PER_STEP[remat], "the gradient's tape", "lower --batch or --duration")
+        tape = inputs.tape_bytes_per_step(config.remat_for(steps), steps, config.chunk)
+        inputs.check_memory(steps, rigs, tape, "the gradient's tape", "lower --batch or --duration")
     else:  # forward mode keeps no tape, but every trace row carries one tangent per tuned number
         inputs.check_memory(
             steps,
@@ -292,7 +293,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
     numbers = T.flat_gains(gains, names).size
     mode = gradient_mode(o.mode, numbers)
     steps = n_periods(o.duration, exact)
-    _check_memory(o, steps, mode, numbers, exact.remat_for(steps))  # the gradient's config keeps exact's remat
+    _check_memory(o, steps, mode, numbers, exact)  # the gradient's config keeps exact's remat and chunk
     window = 0 if o.window is None else n_periods(o.window, exact)
     setup = T.TuneSetup(
         ctrl,
