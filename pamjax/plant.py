@@ -78,7 +78,7 @@ class SimConfig:
     remat: what reverse mode stores across periods: ``"periods"`` (each chunk of ``chunk`` periods
       checkpointed: one state per chunk plus one chunk's tape, about 0.4 MB per rig at the
       default chunk, so memory is nearly flat in the horizon), ``"none"`` (the whole tape, about 0.8 MB
-      per rig and second on the tuner's path; faster to run and to compile), ``"auto"``
+      per rig and second on the tuner's path), ``"auto"``
       (default): ``"none"`` up to :data:`REMAT_AUTO_MAX_PERIODS` periods, ``"periods"`` beyond.
       Within a period every evaluation of ẋ and the controller's step are checkpoints whatever
       this says (``_derivative_checkpointed``). Values are the same.
@@ -131,8 +131,9 @@ class SimConfig:
 # reverse mode without checkpointed periods up to this many control periods (10 s at 5 ms, the
 # gradient tuner's default horizon): with the derivative's and the controller's own checkpoints
 # the whole tape is about 4 KB per rig and period, and at the tuner's 8 rigs × 2000 periods it ran
-# 1.75–2.07 s against 2.22–2.60 s checkpointed by periods and compiled in 44 s against 55 s
-# (BENCHMARKS.md, "Recomputed, not stored")
+# 1.75–2.07 s against 2.22–2.60 s and compiled in 44 s against 55 s with every period checkpointed
+# too (BENCHMARKS.md, "Recomputed, not stored"); against chunks alone, the "periods" mode since
+# ("Chunks only"), the boundary was not re-measured
 REMAT_AUTO_MAX_PERIODS = 2000
 
 
