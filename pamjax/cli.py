@@ -333,6 +333,12 @@ def main(argv=None) -> int:
         from .distributed import from_flags_and_env, join, use_all_cores
 
         use_all_cores()
+        from . import compile_cache
+
+        if args.command == "bench":
+            compile_cache.disable()  # the bench measures compilation
+        else:
+            compile_cache.enable()
         import matplotlib
 
         matplotlib.use("Agg")  # the command writes files; the library leaves the backend to its caller
