@@ -128,12 +128,13 @@ class SimConfig:
         return "none" if periods <= REMAT_AUTO_MAX_PERIODS else "periods"
 
 
-# reverse mode without checkpointed periods up to this many control periods (10 s at 5 ms, the
-# gradient tuner's default horizon): with the derivative's and the controller's own checkpoints
-# the whole tape is about 4 KB per rig and period, and at the tuner's 8 rigs × 2000 periods it ran
-# 1.75–2.07 s against 2.22–2.60 s and compiled in 44 s against 55 s with every period checkpointed
-# too (BENCHMARKS.md, "Recomputed, not stored"); against chunks alone, the "periods" mode since
-# ("Chunks only"), the boundary was not re-measured
+# reverse mode without checkpointed chunks up to this many control periods (10 s at 5 ms, the
+# gradient tuner's default horizon). The boundary is a memory bound, not a speed optimum: with the
+# derivative's and the controller's own checkpoints the whole tape is about 4 KB per rig and
+# period (0.75 MB per rig-second), and it is the faster mode at every horizon measured: the
+# tuner's reverse pass at 8 rigs × 10 s ran 1.44–2.20 s against 1.75–1.80 s by chunks, at 8 × 20 s
+# 2.86–2.91 s against 3.58–3.60 s (fastest of 6, two processes each; 60 / 120 MB of XLA
+# temporaries against 4 / 5 MB; BENCHMARKS.md, "The whole tape against chunks, re-measured")
 REMAT_AUTO_MAX_PERIODS = 2000
 
 
