@@ -63,26 +63,25 @@ MAX_SEED = 2**63 - 1
 MUSCLES = 3
 MAX_DURATION_S = 3600.0
 TRACE_BYTES_PER_STEP = 8 * 64  # a Trace row with the controller's diagnostics, float64, rounded up
-# reverse mode's tape per rollout and control period on the gradient tuner's path (POARC, 4
-# substeps): the whole tape (remat "none"; the plant's derivative and the controller's step are
-# checkpoints, so it holds their inputs: XLA's temporary buffers measured 18.8 MB for 8 rigs ×
-# 600 periods and 62.7 MB for 8 × 2000, 3.9 KB per rig and period, about 0.8 MB per rig-second at
-# 5 ms; 47 KB before those checkpoints) or, checkpointed by chunks (remat "periods"), a bound on
-# the state kept per period plus one chunk's whole tape (11.5 MB for 8 rigs × 4000 periods at
-# the default 100-period chunk, 0.4 KB per rig and period): :func:`tape_bytes_per_step`
-TAPE_BYTES_PER_STEP = {"none": 5 * 1024, "periods": 2 * 1024}
+# reverse mode's tape per rollout and control period checkpointed by chunks (remat "periods"): a
+# bound on the state kept per period (0.4 KB per rig and period measured on the tuner's path, the
+# default 100-period chunk: 11.5 MB for 8 rigs × 4000 periods), besides one chunk's whole tape;
+# the whole tape's own bound is :meth:`pamjax.plant.SimConfig.tape_bytes_per_period`
+TAPE_BYTES_PER_CHUNKED_STEP = 2 * 1024
 SAMPLE_BYTES = 8 * 64  # one sweep sample's drawn parameters and metrics, float64, rounded up
 
 
-def tape_bytes_per_step(remat: str, steps: int, chunk: int) -> int:
-    """Reverse mode's tape per rollout and period over ``steps`` periods, ``remat`` resolved
-    ("none" or "periods", :meth:`pamjax.plant.SimConfig.remat_for`). By chunks the backward pass
-    holds one chunk's whole tape at a time, so a chunk as long as the horizon costs what "none"
-    does; that chunk is spread over the horizon here."""
-    if remat == "none":
-        return TAPE_BYTES_PER_STEP["none"]
-    one_chunk = TAPE_BYTES_PER_STEP["none"] * min(steps, chunk)
-    return TAPE_BYTES_PER_STEP["periods"] + -(-one_chunk // max(steps, 1))
+def tape_bytes_per_step(config, steps: int, rollouts: int) -> int:
+    """Reverse mode's tape per rollout and period for ``rollouts`` rollouts of ``steps`` periods
+    under ``config`` (a :class:`pamjax.plant.SimConfig`, its ``remat`` resolved by
+    :meth:`~pamjax.plant.SimConfig.remat_for`). By chunks the backward pass holds one chunk's
+    whole tape at a time, so a chunk as long as the horizon costs what "none" does; that chunk is
+    spread over the horizon here."""
+    whole = config.tape_bytes_per_period()
+    if config.remat_for(steps, rollouts) == "none":
+        return whole
+    one_chunk = whole * min(steps, config.chunk)
+    return TAPE_BYTES_PER_CHUNKED_STEP + -(-one_chunk // max(steps, 1))
 
 
 def seed_arg(text: str) -> int:

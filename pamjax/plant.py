@@ -78,8 +78,11 @@ class SimConfig:
     remat: what reverse mode stores across periods: ``"periods"`` (each chunk of ``chunk`` periods
       checkpointed: one state per chunk plus one chunk's tape, about 0.4 MB per rig at the
       default chunk, so memory is nearly flat in the horizon), ``"none"`` (the whole tape, about 0.8 MB
-      per rig and second on the tuner's path), ``"auto"``
-      (default): ``"none"`` up to :data:`REMAT_AUTO_MAX_PERIODS` periods, ``"periods"`` beyond.
+      per rig and second on the tuner's path; :meth:`tape_bytes_per_period`), ``"auto"``
+      (default): ``"none"`` up to :data:`REMAT_AUTO_MAX_PERIODS` periods, and beyond while the
+      whole tape of the rollouts differentiated together stays under
+      :data:`REMAT_AUTO_MAX_TAPE_BYTES` where their number is known (:meth:`remat_for`;
+      :func:`pamjax.batched_rollout` and the tuner count their batch), ``"periods"`` otherwise.
       Within a period every evaluation of ẋ and the controller's step are checkpoints whatever
       this says (``_derivative_checkpointed``). Values are the same.
     gradient_window: control periods per truncated-gradient window (0: none). Values are
@@ -121,11 +124,26 @@ class SimConfig:
         if not 0 <= self.gradient_window <= 10**7:
             raise ValueError(f"gradient_window = {self.gradient_window} is outside the allowed range [0, 10000000]")
 
-    def remat_for(self, periods: int) -> str:
-        """``remat`` resolved for a rollout of ``periods`` control periods: "none" or "periods"."""
+    def remat_for(self, periods: int, rollouts: int | None = None) -> str:
+        """``remat`` resolved for ``rollouts`` rollouts of ``periods`` control periods differentiated
+        together: "none" or "periods". Without ``rollouts`` (a rollout that may run under a
+        caller's ``vmap`` of any size) only the horizon decides."""
         if self.remat != "auto":
             return self.remat
-        return "none" if periods <= REMAT_AUTO_MAX_PERIODS else "periods"
+        if periods <= REMAT_AUTO_MAX_PERIODS:
+            return "none"
+        if rollouts is not None and rollouts * periods * self.tape_bytes_per_period() <= REMAT_AUTO_MAX_TAPE_BYTES:
+            return "none"
+        return "periods"
+
+    def tape_bytes_per_period(self) -> int:
+        """A bound on reverse mode's whole tape (``remat = "none"``) per rollout and control
+        period, bytes: :data:`TAPE_BYTES_PER_PERIOD_BASE` plus :data:`TAPE_BYTES_PER_INTEGRATION_STEP`
+        for each integration step (``substeps``, and 4 more in ``pwm`` mode), and
+        :data:`TAPE_BYTES_UNMODELLED_PER_STEP` more a step for the unmodelled plant."""
+        steps = self.substeps + (4 if self.valve_mode == "pwm" else 0)
+        per_step = TAPE_BYTES_PER_INTEGRATION_STEP + (TAPE_BYTES_UNMODELLED_PER_STEP if self.unmodelled else 0)
+        return TAPE_BYTES_PER_PERIOD_BASE + per_step * steps
 
 
 # reverse mode without checkpointed chunks up to this many control periods (10 s at 5 ms, the
@@ -134,8 +152,21 @@ class SimConfig:
 # period (0.75 MB per rig-second), and it is the faster mode at every horizon measured: the
 # tuner's reverse pass at 8 rigs × 10 s ran 1.44–2.20 s against 1.75–1.80 s by chunks, at 8 × 20 s
 # 2.86–2.91 s against 3.58–3.60 s (fastest of 6, two processes each; 60 / 120 MB of XLA
-# temporaries against 4 / 5 MB; BENCHMARKS.md, "The whole tape against chunks, re-measured")
+# temporaries against 4 / 5 MB; BENCHMARKS.md, "... the whole tape against chunks, re-measured")
 REMAT_AUTO_MAX_PERIODS = 2000
+# beyond it, "none" still while the whole tape of the rollouts differentiated together stays
+# under this (bytes, by :meth:`SimConfig.tape_bytes_per_period`): measured up to 478 MB (the
+# tuner's 32 rigs × 20 s) the whole tape ran 13–25 % faster than by chunks
+REMAT_AUTO_MAX_TAPE_BYTES = 512 * 2**20
+# :meth:`SimConfig.tape_bytes_per_period`, bounds on XLA's temporary buffers of the closed loop's
+# reverse pass (POARC, the derivative's and the controller's checkpoints, float64), measured per
+# rig and period (tests/test_engine.py, test_tape_bound_holds_for_the_closed_loop): 3.8 KB with 4
+# integration steps a period (the tuner's path: `average` valves, 4 substeps), 13.7 KB with 12
+# (`pwm`, 8 substeps: the exact path, the bench's gradient), 4.7 KB for the realistic plant on the
+# tuner's path (its hysteresis, spool and line states)
+TAPE_BYTES_PER_PERIOD_BASE = 1024
+TAPE_BYTES_PER_INTEGRATION_STEP = 1280
+TAPE_BYTES_UNMODELLED_PER_STEP = 384
 
 
 # ---- stages ---------------------------------------------------------------------------------

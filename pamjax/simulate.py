@@ -12,8 +12,9 @@ Reverse mode stores, for each period, the inputs of the controller's step and of
 of the plant's derivative, each a ``jax.checkpoint`` whose intermediates the backward pass
 recomputes (about 4 KB per rig and period on the tuner's path instead of 47 KB, and the reverse
 pass 20–40 % faster: :data:`pamjax.plant._derivative_checkpointed`). For memory over long horizons
-(``config.remat``: beyond :data:`pamjax.plant.REMAT_AUTO_MAX_PERIODS` periods by default; shorter
-rollouts keep the whole tape, which runs and compiles faster) the scan runs over chunks of ``config.chunk`` periods,
+(``config.remat``: by default beyond :data:`pamjax.plant.REMAT_AUTO_MAX_PERIODS` periods where the
+rollouts differentiated together would store more than :data:`pamjax.plant.REMAT_AUTO_MAX_TAPE_BYTES`;
+smaller tapes are kept whole, which runs and compiles faster) the scan runs over chunks of ``config.chunk`` periods,
 each wrapped in ``jax.checkpoint``: the tape holds one state per chunk, and the backward pass of a
 chunk recomputes it once, keeping that chunk's small per-period tape (100 periods × 4 KB per rig).
 The periods inside a chunk are not checkpointed again: that level paid when a period's tape was
@@ -373,6 +374,16 @@ class Scenario:
         """The :class:`Trace` of the pieces' rows (in order) and the final carry."""
         return _trace(carry, _concat(pieces))
 
+    def at_once(self, rollouts: int, rig: Rig | None = None) -> Scenario:
+        """The scenario with ``config.remat`` resolved (:meth:`SimConfig.remat_for`) for
+        ``rollouts`` rollouts of its duration differentiated together (of ``rig``, batched or not,
+        whose unmodelled effects enlarge the tape); itself where ``remat`` is not ``"auto"``."""
+        if self.config.remat != "auto":
+            return self
+        config = self.config if rig is None else unmodelled.config_for(rig, self.config)
+        remat = config.remat_for(n_periods(self.duration, config), rollouts)
+        return dataclasses.replace(self, config=dataclasses.replace(self.config, remat=remat))
+
     def rollout(self, rig: Rig, key, gains=None) -> Trace:
         """The closed loop on plant ``rig`` with sensor-noise ``key`` (and ``gains`` instead of the scenario's)."""
         return simulate(
@@ -402,16 +413,21 @@ def batched_rollout(scenario: Scenario, measure=None, *, per_rig_gains: bool = F
 
     The Monte Carlo sweep, the gain tuner's objective and validation and ``pamjax bench`` all run
     their rollouts through this function. Rigs with an unmodelled effect on carry it in their
-    static structure (``Rig.unmodelled``), so the batch integrates the realistic plant.
+    static structure (``Rig.unmodelled``), so the batch integrates the realistic plant. A
+    ``config.remat`` of ``"auto"`` is resolved for the batch (:meth:`Scenario.at_once`); a caller
+    that maps this function over more rollouts resolves it for all of them first.
     """
     measure = (lambda trace, rig: trace) if measure is None else measure
-
-    def one(rig, key, gains):
-        return measure(scenario.rollout(rig, key, gains), rig)
 
     def run(rigs, keys, gains=None):
         if gains is None:
             gains = scenario.gains
+        # the batch is differentiated at once: its size decides what reverse mode stores
+        at_once = scenario.at_once(keys.shape[0], rigs)
+
+        def one(rig, key, gains):
+            return measure(at_once.rollout(rig, key, gains), rig)
+
         return jax.vmap(one, in_axes=(0, 0, 0 if per_rig_gains else None))(rigs, keys, gains)
 
     return jax.jit(run) if compile else run

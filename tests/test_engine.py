@@ -233,9 +233,6 @@ def test_checkpointing_changes_memory_not_numbers():
     temp = {r: c.memory_analysis().temp_size_in_bytes for r, c in compiled.items()}
     assert temp["periods"] < 0.6 * temp["none"], temp
     assert pj.SimConfig().remat == "auto" and pj.plant.REMAT_AUTO_MAX_PERIODS >= 30  # auto is "none" here
-    most = pj.plant.REMAT_AUTO_MAX_PERIODS
-    assert (pj.SimConfig().remat_for(most), pj.SimConfig().remat_for(most + 1)) == ("none", "periods")
-    assert pj.SimConfig(remat="periods").remat_for(30) == "periods"
     for r in ("periods",):
         np.testing.assert_allclose(values[r][0], values["none"][0], rtol=1e-13)
         np.testing.assert_allclose(values[r][1], values["none"][1], rtol=1e-10)
@@ -243,11 +240,101 @@ def test_checkpointing_changes_memory_not_numbers():
         pj.SimConfig(remat="all")
 
 
+def test_auto_remat_keeps_the_whole_tape_while_it_is_small():
+    """``remat = "auto"``: the whole tape up to REMAT_AUTO_MAX_PERIODS periods whatever the
+    batch, and beyond while the whole tape of the rollouts differentiated together (where their
+    number is known) fits REMAT_AUTO_MAX_TAPE_BYTES."""
+    from pamjax.plant import REMAT_AUTO_MAX_PERIODS as most
+    from pamjax.plant import REMAT_AUTO_MAX_TAPE_BYTES as budget
+
+    auto = pj.SimConfig()
+    assert auto.remat_for(most, 10**6) == "none"
+    long = 3 * most
+    fits = budget // (long * auto.tape_bytes_per_period())
+    assert fits >= 1
+    assert (auto.remat_for(long, fits), auto.remat_for(long, fits + 1)) == ("none", "periods")
+    # a rollout that may run under a caller's vmap of any size: the horizon alone decides
+    assert (auto.remat_for(most), auto.remat_for(most + 1)) == ("none", "periods")
+    assert pj.SimConfig(remat="periods").remat_for(30) == "periods"
+    assert pj.SimConfig(remat="none").remat_for(10**6, 10**6) == "none"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", ["tuner", "pwm", "realistic"])
+def test_tape_bound_holds_for_the_closed_loop(path):
+    """``SimConfig.tape_bytes_per_period``, what ``remat = "auto"`` and the tuner's memory guard
+    count on, bounds XLA's temporary buffers of the POARC closed loop's reverse pass per rig and
+    period, for the tuner's path (4 substeps, `average` valves), the exact path (8 substeps and
+    `pwm`'s switching instants) and the realistic plant on the tuner's path; and not by more than
+    2×, or the guard would refuse tunes that fit."""
+    from pamjax import uncertainty as unc
+
+    periods, batch = 400, 4
+    base = pj.realistic_rig() if path == "realistic" else pj.nominal_rig()
+    settings = {"pwm": {}}.get(path, {"valve_mode": "average", "substeps": 4})
+    uset = unc.load_set("default").free_on(base)[0]
+    config = unc.config_for_set(pj.SimConfig(smooth=True, remat="none", **settings), uset, base)
+    assert config.unmodelled == (path == "realistic")
+    rigs, _ = unc.sample(uset, jax.random.PRNGKey(0), batch, base)
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    gains = pj.default_poarc_gains()
+    scenario = pj.Scenario(pj.POARC(), gains, pj.paper_sine(), periods * config.control_period, config, base=base)
+    run = pj.batched_rollout(scenario, lambda tr, rig: pj.metrics.tracking_cost(tr), compile=False)
+
+    def cost(log_k):
+        return jnp.mean(run(rigs, keys, dataclasses.replace(gains, k=jnp.exp(log_k))))
+
+    compiled = jax.jit(jax.value_and_grad(cost)).lower(jnp.log(gains.k)).compile()
+    per_period = compiled.memory_analysis().temp_size_in_bytes / (batch * periods)
+    bound = config.tape_bytes_per_period()
+    print(f"{path}: {per_period / 1024:.2f} KB per rig and period, bound {bound / 1024:.2f} KB")
+    assert per_period < bound < 2 * per_period
+
+
+def test_batched_rollout_resolves_auto_remat_for_its_batch(monkeypatch):
+    """The batch decides: the same scenario scans its periods whole for a small batch and by
+    chunks for a large one (the scan lengths of the traced program say which), with the budget
+    set so that the boundary falls between the two batches."""
+    from jax.extend.core import jaxprs_in_params
+
+    from pamjax import plant as plant_mod
+    from pamjax import uncertainty as unc
+
+    periods, chunk = 60, 20
+    monkeypatch.setattr(plant_mod, "REMAT_AUTO_MAX_PERIODS", 10)
+    config = pj.SimConfig(valve_mode="average", substeps=1, chunk=chunk)
+    monkeypatch.setattr(plant_mod, "REMAT_AUTO_MAX_TAPE_BYTES", 3 * periods * config.tape_bytes_per_period())
+    scenario = pj.Scenario(pj.PID(), pj.default_pid_gains(), pj.paper_sine(), periods * config.control_period, config)
+    run = pj.batched_rollout(scenario, lambda tr, rig: pj.metrics.tracking_cost(tr), compile=False)
+
+    def scan_lengths(batch):
+        rigs, _ = unc.sample(unc.load_set("default"), jax.random.PRNGKey(0), batch, pj.nominal_rig())
+        keys = jax.random.split(jax.random.PRNGKey(1), batch)
+        jaxpr = jax.make_jaxpr(run)(rigs, keys)
+        found = set()
+
+        def walk(jx):
+            for eqn in jx.eqns:
+                if eqn.primitive.name == "scan":
+                    found.add(eqn.params["length"])
+                for sub in jaxprs_in_params(eqn.params):
+                    walk(sub)
+
+        walk(jaxpr.jaxpr)
+        return found
+
+    assert scenario.at_once(3).config.remat == "none" and scenario.at_once(4).config.remat == "periods"
+    small, large = scan_lengths(3), scan_lengths(4)
+    assert periods in small and periods // chunk not in small
+    assert periods // chunk in large and chunk in large and periods not in large
+
+
 def test_reverse_tape_holds_the_derivatives_inputs_not_their_intermediates():
     """Every evaluation of ẋ in the integrator is a checkpoint, so the tape reverse mode keeps
     per control period is the evaluations' inputs: XLA allocates 3.6 KB a period for 200 periods
     of the gradient path (4 substeps), 38 KB with the intermediates kept. The tuner's memory
-    guard counts on it: ``inputs.TAPE_BYTES_PER_STEP`` (controller included) must bound it."""
+    guard and ``remat = "auto"`` count on it: ``SimConfig.tape_bytes_per_period`` (controller
+    included) must bound it."""
     from pamjax import inputs
     from pamjax.simulate import initial_state
 
@@ -262,8 +349,12 @@ def test_reverse_tape_holds_the_derivatives_inputs_not_their_intermediates():
     x = initial_state(rig, jnp.full(3, 3e5), jnp.zeros(2))
     compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
     per_period = compiled.memory_analysis().temp_size_in_bytes / periods
-    assert per_period < inputs.TAPE_BYTES_PER_STEP["none"]
+    assert per_period < config.tape_bytes_per_period()
     # by chunks the backward pass holds one chunk's whole tape: a chunk as long as the horizon
     # costs the guard what the whole tape does, the default chunk about the per-period bound
-    assert inputs.tape_bytes_per_step("periods", 4000, 4000) >= inputs.tape_bytes_per_step("none", 4000, 100)
-    assert inputs.tape_bytes_per_step("periods", 4000, 100) == inputs.TAPE_BYTES_PER_STEP["periods"] + 128
+    whole = config.tape_bytes_per_period()
+    by_chunks = dataclasses.replace(config, remat="periods")
+    assert inputs.tape_bytes_per_step(dataclasses.replace(by_chunks, chunk=4000), 4000, 1) >= whole
+    assert inputs.tape_bytes_per_step(config, 4000, 10**6) == inputs.tape_bytes_per_step(by_chunks, 4000, 1)
+    assert inputs.tape_bytes_per_step(by_chunks, 4000, 1) == inputs.TAPE_BYTES_PER_CHUNKED_STEP + -(-whole * 100 // 4000)
+    assert inputs.tape_bytes_per_step(config, 4000, 1) == whole  # auto keeps one rollout's whole tape

@@ -215,8 +215,9 @@ class TuneOptions:
 def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, config) -> None:
     """Refuse, before compiling, a tune whose rollouts at once (the gradient's tape in reverse
     mode or its tangents in forward mode, a CMA-ES generation, the validation batch) would not
-    fit in half of this machine's memory. ``config``: the gradient's :class:`SimConfig` (its
-    ``remat`` and ``chunk`` set what reverse mode stores)."""
+    fit in half of this machine's memory. ``config``: the gradient's :class:`SimConfig`, its
+    ``unmodelled`` set for the uncertainty set (its integration steps, ``remat`` and ``chunk`` set
+    what reverse mode stores)."""
     inputs.check_memory(
         steps,
         max(o.validate, o.batch * (o.popsize if o.method == "cmaes" else 1), o.select_batch if o.select_every else 0),
@@ -226,7 +227,7 @@ def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, config) -
         return
     rigs = o.batch * T.rollouts_per_rig(o.margin)
     if mode == "reverse":
-        tape = inputs.tape_bytes_per_step(config.remat_for(steps), steps, config.chunk)
+        tape = inputs.tape_bytes_per_step(config, steps, rigs)
         inputs.check_memory(steps, rigs, tape, "the gradient's tape", "lower --batch or --duration")
     else:  # forward mode keeps no tape, but every trace row carries one tangent per tuned number
         inputs.check_memory(
@@ -293,8 +294,15 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
     numbers = T.flat_gains(gains, names).size
     mode = gradient_mode(o.mode, numbers)
     steps = n_periods(o.duration, exact)
-    _check_memory(o, steps, mode, numbers, exact)  # the gradient's config keeps exact's remat and chunk
     window = 0 if o.window is None else n_periods(o.window, exact)
+    grad_config = dataclasses.replace(
+        exact,
+        valve_mode="average",
+        smooth=True,
+        gradient_window=window,
+        substeps=exact.substeps if "substeps" in overrides.sim else GRADIENT_SUBSTEPS,
+    )
+    _check_memory(o, steps, mode, numbers, unc.config_for_set(grad_config, uset, base))
     setup = T.TuneSetup(
         ctrl,
         gains,
@@ -309,13 +317,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         margin=o.margin if o.method == "gradient" else 0.0,
         base_rig=base,
         model=cm.model,
-        grad_config=dataclasses.replace(
-            exact,
-            valve_mode="average",
-            smooth=True,
-            gradient_window=window,
-            substeps=exact.substeps if "substeps" in overrides.sim else GRADIENT_SUBSTEPS,
-        ),
+        grad_config=grad_config,
     )
     settings = {
         "method": o.method,

@@ -208,7 +208,12 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bo
     per_rig = sigma > 0 or margin > 0
 
     measure = _measure(setup)
-    rollouts = batched_rollout(scenario_of(setup, config), measure, per_rig_gains=per_rig, compile=False)
+    scenario = scenario_of(setup, config)
+    copies = rollouts_per_rig(margin)  # rollouts per rig differentiated together
+
+    def rollouts(rigs, keys, gains):
+        at_once = scenario.at_once(keys.shape[0] * copies, rigs)  # what reverse mode stores
+        return batched_rollout(at_once, measure, per_rig_gains=per_rig, compile=False)(rigs, keys, gains)
 
     def gains_of(log_gains, key, shift):
         if sigma > 0:
