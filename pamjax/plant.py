@@ -160,7 +160,7 @@ REMAT_AUTO_MAX_PERIODS = 2000
 REMAT_AUTO_MAX_TAPE_BYTES = 512 * 2**20
 # :meth:`SimConfig.tape_bytes_per_period`, bounds on XLA's temporary buffers of the closed loop's
 # reverse pass (POARC, the derivative's and the controller's checkpoints, float64), measured per
-# rig and period (tests/test_engine.py, test_tape_bound_holds_for_the_closed_loop): 3.8 KB with 4
+# rig and period (4 rigs × 400 periods; the tests hold the bounds against the plant alone): 3.8 KB with 4
 # integration steps a period (the tuner's path: `average` valves, 4 substeps), 13.7 KB with 12
 # (`pwm`, 8 substeps: the exact path, the bench's gradient), 4.7 KB for the realistic plant on the
 # tuner's path (its hysteresis, spool and line states)

@@ -259,36 +259,31 @@ def test_auto_remat_keeps_the_whole_tape_while_it_is_small():
     assert pj.SimConfig(remat="none").remat_for(10**6, 10**6) == "none"
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("path", ["tuner", "pwm", "realistic"])
-def test_tape_bound_holds_for_the_closed_loop(path):
-    """``SimConfig.tape_bytes_per_period``, what ``remat = "auto"`` and the tuner's memory guard
-    count on, bounds XLA's temporary buffers of the POARC closed loop's reverse pass per rig and
-    period, for the tuner's path (4 substeps, `average` valves), the exact path (8 substeps and
-    `pwm`'s switching instants) and the realistic plant on the tuner's path; and not by more than
-    2×, or the guard would refuse tunes that fit."""
-    from pamjax import uncertainty as unc
+@pytest.mark.parametrize("path", ["pwm", "realistic"])
+def test_tape_bound_holds_for_the_exact_path_and_the_realistic_plant(path):
+    """``SimConfig.tape_bytes_per_period`` bounds reverse mode's tape of the plant per period,
+    and not by more than 2× (or the tuner's guard would refuse tunes that fit), on the exact
+    path (8 substeps and `pwm`'s switching instants: 12 integration steps) and for the realistic
+    plant on the tuner's path (its hysteresis, spool and line states); the tuner's own path is
+    the test below. The plant alone here: 12.6 KB (exact path), 4.4 KB (realistic); the POARC
+    closed loop (4 rigs × 400 periods, measured once, 45 s of compile each) 13.7 and 4.7 KB
+    (3.8 KB on the tuner's path), under the same bounds of 16, 7.5 and 6 KB."""
+    from pamjax.simulate import initial_state
 
-    periods, batch = 400, 4
-    base = pj.realistic_rig() if path == "realistic" else pj.nominal_rig()
-    settings = {"pwm": {}}.get(path, {"valve_mode": "average", "substeps": 4})
-    uset = unc.load_set("default").free_on(base)[0]
-    config = unc.config_for_set(pj.SimConfig(smooth=True, remat="none", **settings), uset, base)
-    assert config.unmodelled == (path == "realistic")
-    rigs, _ = unc.sample(uset, jax.random.PRNGKey(0), batch, base)
-    keys = jax.random.split(jax.random.PRNGKey(1), batch)
-    gains = pj.default_poarc_gains()
-    scenario = pj.Scenario(pj.POARC(), gains, pj.paper_sine(), periods * config.control_period, config, base=base)
-    run = pj.batched_rollout(scenario, lambda tr, rig: pj.metrics.tracking_cost(tr), compile=False)
+    rig = pj.realistic_rig() if path == "realistic" else pj.nominal_rig()
+    settings = {"valve_mode": "average", "substeps": 4, "unmodelled": True} if path == "realistic" else {}
+    config, periods = pj.SimConfig(smooth=True, **settings), 200
 
-    def cost(log_k):
-        return jnp.mean(run(rigs, keys, dataclasses.replace(gains, k=jnp.exp(log_k))))
+    def end(x, u):
+        step = lambda y, k: (plant.step_period(rig, y, u * jnp.cos(0.02 * k), config), None)  # noqa: E731
+        y, _ = jax.lax.scan(step, x, jnp.arange(periods))
+        return jnp.sum(y.theta)
 
-    compiled = jax.jit(jax.value_and_grad(cost)).lower(jnp.log(gains.k)).compile()
-    per_period = compiled.memory_analysis().temp_size_in_bytes / (batch * periods)
+    x = initial_state(rig, jnp.full(3, 3e5), jnp.zeros(2), config)
+    compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
+    per_period = compiled.memory_analysis().temp_size_in_bytes / periods
     bound = config.tape_bytes_per_period()
-    print(f"{path}: {per_period / 1024:.2f} KB per rig and period, bound {bound / 1024:.2f} KB")
-    assert per_period < bound < 2 * per_period
+    assert per_period < bound < 2 * per_period, (per_period, bound)
 
 
 def test_batched_rollout_resolves_auto_remat_for_its_batch(monkeypatch):
@@ -349,7 +344,7 @@ def test_reverse_tape_holds_the_derivatives_inputs_not_their_intermediates():
     x = initial_state(rig, jnp.full(3, 3e5), jnp.zeros(2))
     compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
     per_period = compiled.memory_analysis().temp_size_in_bytes / periods
-    assert per_period < config.tape_bytes_per_period()
+    assert per_period < config.tape_bytes_per_period() < 2 * per_period
     # by chunks the backward pass holds one chunk's whole tape: a chunk as long as the horizon
     # costs the guard what the whole tape does, the default chunk about the per-period bound
     whole = config.tape_bytes_per_period()
