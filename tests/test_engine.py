@@ -259,6 +259,21 @@ def test_auto_remat_keeps_the_whole_tape_while_it_is_small():
     assert pj.SimConfig(remat="none").remat_for(10**6, 10**6) == "none"
 
 
+def _plant_tape_per_period(rig, config, periods: int = 200) -> float:
+    """XLA's temporary bytes per period of reverse mode through ``periods`` periods of the plant
+    alone (held commands varying by period), from rest at 300 kPa."""
+    from pamjax.simulate import initial_state
+
+    def end(x, u):
+        step = lambda y, k: (plant.step_period(rig, y, u * jnp.cos(0.02 * k), config), None)  # noqa: E731
+        y, _ = jax.lax.scan(step, x, jnp.arange(periods))
+        return jnp.sum(y.theta)
+
+    x = initial_state(rig, jnp.full(3, 3e5), jnp.zeros(2), config)
+    compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
+    return compiled.memory_analysis().temp_size_in_bytes / periods
+
+
 @pytest.mark.parametrize("path", ["pwm", "realistic"])
 def test_tape_bound_holds_for_the_exact_path_and_the_realistic_plant(path):
     """``SimConfig.tape_bytes_per_period`` bounds reverse mode's tape of the plant per period,
@@ -268,20 +283,10 @@ def test_tape_bound_holds_for_the_exact_path_and_the_realistic_plant(path):
     the test below. The plant alone here: 12.6 KB (exact path), 4.4 KB (realistic); the POARC
     closed loop (4 rigs × 400 periods, measured once, 45 s of compile each) 13.7 and 4.7 KB
     (3.8 KB on the tuner's path), under the same bounds of 16, 7.5 and 6 KB."""
-    from pamjax.simulate import initial_state
-
     rig = pj.realistic_rig() if path == "realistic" else pj.nominal_rig()
     settings = {"valve_mode": "average", "substeps": 4, "unmodelled": True} if path == "realistic" else {}
-    config, periods = pj.SimConfig(smooth=True, **settings), 200
-
-    def end(x, u):
-        step = lambda y, k: (plant.step_period(rig, y, u * jnp.cos(0.02 * k), config), None)  # noqa: E731
-        y, _ = jax.lax.scan(step, x, jnp.arange(periods))
-        return jnp.sum(y.theta)
-
-    x = initial_state(rig, jnp.full(3, 3e5), jnp.zeros(2), config)
-    compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
-    per_period = compiled.memory_analysis().temp_size_in_bytes / periods
+    config = pj.SimConfig(smooth=True, **settings)
+    per_period = _plant_tape_per_period(rig, config)
     bound = config.tape_bytes_per_period()
     assert per_period < bound < 2 * per_period, (per_period, bound)
 
@@ -331,19 +336,9 @@ def test_reverse_tape_holds_the_derivatives_inputs_not_their_intermediates():
     guard and ``remat = "auto"`` count on it: ``SimConfig.tape_bytes_per_period`` (controller
     included) must bound it."""
     from pamjax import inputs
-    from pamjax.simulate import initial_state
 
-    rig, periods = pj.nominal_rig(), 200
     config = pj.SimConfig(valve_mode="average", smooth=True, substeps=4)
-
-    def end(x, u):
-        step = lambda y, k: (plant.step_period(rig, y, u * jnp.cos(0.02 * k), config), None)  # noqa: E731
-        y, _ = jax.lax.scan(step, x, jnp.arange(periods))
-        return jnp.sum(y.theta)
-
-    x = initial_state(rig, jnp.full(3, 3e5), jnp.zeros(2))
-    compiled = jax.jit(jax.value_and_grad(end, argnums=(0, 1))).lower(x, jnp.array([0.6, -0.4, 0.25])).compile()
-    per_period = compiled.memory_analysis().temp_size_in_bytes / periods
+    per_period = _plant_tape_per_period(pj.nominal_rig(), config)
     assert per_period < config.tape_bytes_per_period() < 2 * per_period
     # by chunks the backward pass holds one chunk's whole tape: a chunk as long as the horizon
     # costs the guard what the whole tape does, the default chunk about the per-period bound
