@@ -90,6 +90,9 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
         "gains_after": T.gains_to_json(rep.gains, setup.names),
         "wall_s": wall,
         "options": {k: v for k, v in extra.items()},
+        # the mixed estimator's weight of the first order at each step (absent otherwise)
+        **({"mixed_alpha": r["mixed_alpha"]} if r.get("mixed_alpha") else {}),
+        "selected": r.get("selected"),
     }
 
 
@@ -149,6 +152,8 @@ def main(argv=None) -> int:
     ap.add_argument("--select-every", type=int, help="the gradient's --select-every (default: the tuner's)")
     ap.add_argument("--select-path", help="the gradient's --select-path (default: the tuner's)")
     ap.add_argument("--select-batch", type=int, help="the gradient's --select-batch (default: the tuner's)")
+    ap.add_argument("--estimator", help="the gradient's --estimator (default: the tuner's)")
+    ap.add_argument("--batch", type=int, help="the gradient's --batch (default: the tuner's)")
     ap.add_argument("--tag", default="", help="a label stored with each run (variants of one method)")
     ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json")
     a = ap.parse_args(argv)
@@ -180,6 +185,8 @@ def main(argv=None) -> int:
                         ("select_every", a.select_every),
                         ("select_path", a.select_path),
                         ("select_batch", a.select_batch),
+                        ("estimator", a.estimator),
+                        ("batch", a.batch),
                     )
                     if v is not None and method == "gradient"
                 }

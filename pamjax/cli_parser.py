@@ -197,6 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
         "the gradient can see (δ in log-gain units, default 0: off; twice the rollouts per step)",
     )
     t.add_argument(
+        "--estimator",
+        choices=("first", "mixed"),
+        help="gradient: the step's gradient estimate: first (exact gradients, default) or mixed (every rig runs an "
+        "antithetic pair at ±σ of --smoothing, default 0.1; their cost differences and exact gradients are blended "
+        "by their variances; twice the rollouts per step)",
+    )
+    t.add_argument(
         "--retreat",
         type=float,
         help="gradient: when a scored iterate's selection cost exceeds this factor × the best so far (a stability "

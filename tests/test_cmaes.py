@@ -115,12 +115,15 @@ def test_auto_method_takes_cmaes_for_a_time_budget_unless_a_gradient_option_is_g
         dict(lr=0.1),
         dict(mode="forward"),
         dict(margin=0.1),
+        dict(estimator="mixed"),
     )
     for gradient_only in gradient_options + (dict(schedule="constant"),):
         assert TuneOptions(budget_s=60, **gradient_only).method == "gradient", gradient_only
     assert TuneOptions(budget_s=60, method="gradient").method == "gradient"
     assert TuneOptions().lr == 0.05 and TuneOptions().mode == "auto" and TuneOptions().schedule == "constant"
-    assert TuneOptions().margin == 0.0
+    assert TuneOptions().margin == 0.0 and TuneOptions().estimator == "first"
+    # the mixed estimator's pairs need a σ: 0.1 unless --smoothing says otherwise
+    assert TuneOptions(estimator="mixed").smoothing == 0.1 and TuneOptions(estimator="mixed", smoothing=0.2).smoothing == 0.2
     for flag, option in (
         ("--lr", dict(lr=0.1)),
         ("--mode", dict(mode="forward")),

@@ -98,6 +98,43 @@ def test_margin_objective_is_the_mean_of_the_cost_at_the_gains_and_above_them(qu
     assert np.all(np.abs(np.asarray(want)) > 0)
 
 
+def test_mixed_estimator_runs_antithetic_pairs_and_blends_their_exact_gradients(quiet_rig):
+    """--estimator mixed: rig i runs at x + σεᵢ (the smoothed gradient's own rollout) and at
+    x − σεᵢ (the same rig and noise, evaluated here on its own); each rollout's exact gradient is
+    the central difference of its own cost; the tuner's step returns the mean of the 2B costs and
+    the blend of pamjax.tuning.estimator made of exactly these pairs, in both modes."""
+    import dataclasses
+
+    from pamjax.tuning import estimator as EST
+
+    sigma = 0.2
+    setup = dataclasses.replace(_setup(rig=quiet_rig, duration=0.2), smoothing=sigma, estimator="mixed")
+    assert T.rollouts_per_rig(setup.margin, setup.estimator) == 2
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(5), 0)
+    n = setup.batch
+    pairs = jax.jit(T.pair_costs_fn(setup))
+    f, eps = pairs(x, rigs, keys)
+    assert float(jnp.mean(f[:n])) == pytest.approx(float(jax.jit(T.batch_cost_fn(setup, perturb=True))(x, rigs, keys)), rel=1e-12)
+    plain = jax.jit(T.batch_cost_fn(setup))
+    for i in range(n):
+        alone = float(plain(x - sigma * eps[i], jax.tree.map(lambda a: a[i : i + 1], rigs), keys[i : i + 1]))
+        assert float(f[n + i]) == pytest.approx(alone, rel=1e-12)
+    assert abs(float(f[0] - f[n])) > 1e-6 * abs(float(f[0]))  # the pair's two gains differ in cost
+    f2, g, _ = jax.jit(T.pair_gradients_fn(setup))(x, rigs, keys)
+    np.testing.assert_array_equal(np.asarray(f2), np.asarray(f))
+    for j in range(x.size):
+        e = jnp.zeros_like(x).at[j].set(1e-4)
+        fd = (np.asarray(pairs(x + e, rigs, keys)[0]) - np.asarray(pairs(x - e, rigs, keys)[0])) / 2e-4
+        np.testing.assert_allclose(np.asarray(g[:, j]), fd, rtol=1e-5)
+    want = EST.mixed(f[:n], f[n:], g[:n], g[n:], eps, sigma)
+    for mode in ("forward", "reverse"):
+        cost, grad, alpha = T.value_and_grad_fn(dataclasses.replace(setup, mode=mode))(x, rigs, keys)
+        assert float(cost) == pytest.approx(float(jnp.mean(f)), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(grad), np.asarray(want.grad), rtol=1e-9)
+        assert float(alpha) == pytest.approx(float(want.alpha), rel=1e-9)
+
+
 def test_line_search_never_raises_the_cost_of_its_own_minibatch(quiet_rig):
     """With --line-search, every step moves to the best scored candidate of its own rigs and noise
     (c = 0, staying put, among them): on that minibatch the cost after the step is never higher

@@ -78,7 +78,8 @@ class TuneResult:
     excluded, ``compile_s`` apart). steps_done: steps or generations in total, a resumed run's
     earlier ones included. n_rollouts: closed-loop rollouts the optimiser ran (None: the caller
     counts them from its settings). line_search_choices: the multiplier taken at each step
-    (empty without ``line_search``).
+    (empty without ``line_search``). mixed_alpha: the mixed estimator's weight α of the first
+    order at each step of this call (empty with the first-order estimator).
     """
 
     gains: object
@@ -93,6 +94,7 @@ class TuneResult:
     steps_done: int
     n_rollouts: int | None = None
     line_search_choices: tuple = ()
+    mixed_alpha: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)

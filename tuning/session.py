@@ -41,6 +41,8 @@ DEFAULT_LINE_SEARCH = "off"
 DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off)
 DEFAULT_RETREAT = 0.0  # the gradient's cliff retreat: selection cost above this × the best (0: off)
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
+DEFAULT_ESTIMATOR = "first"  # the gradient step's estimate: first (exact gradients) or mixed
+MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smoothing is not given
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
 # reverse beyond. At the defaults (8 rigs × 10 s, BENCHMARKS.md, "Recomputed, not stored") a
 # reverse step is the cheaper at the six gains' 7 numbers too (1.75–2.07 s against 2.33–2.91 s
@@ -78,6 +80,7 @@ class TuneOptions:
     retreat: float | None = None  # gradient only: the cliff retreat's factor (default DEFAULT_RETREAT; 0: off)
     select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
     select_batch: int | None = None  # gradient only: rigs of the selection batch (default: --batch)
+    estimator: str | None = None  # gradient only: first or mixed (default DEFAULT_ESTIMATOR)
     window: float | None = None
     aggregate: str = "mean"
     alpha: float = 0.2
@@ -109,8 +112,11 @@ class TuneOptions:
             "--retreat": self.retreat,
             "--select-path": self.select_path,
             "--select-batch": self.select_batch,
+            "--estimator": self.estimator,
         }
         given = [flag for flag, v in gradient_only.items() if v is not None]
+        if self.smoothing is None and self.estimator == "mixed":
+            put("smoothing", MIXED_SMOOTHING)
         for name, default in (
             ("lr", 0.05),
             ("schedule", "constant"),
@@ -120,6 +126,7 @@ class TuneOptions:
             ("line_search", DEFAULT_LINE_SEARCH),
             ("retreat", DEFAULT_RETREAT),
             ("select_path", DEFAULT_SELECT_PATH),
+            ("estimator", DEFAULT_ESTIMATOR),
         ):
             if getattr(self, name) is None:
                 put(name, default)
@@ -170,6 +177,16 @@ class TuneOptions:
             raise UsageError(f"--margin {self.margin}: must lie in [0, 1] (log-gain units; 0: off)")
         if not (self.retreat == 0 or (math.isfinite(self.retreat) and 1 < self.retreat <= 100)):
             raise UsageError(f"--retreat {self.retreat}: must be 0 (off) or a factor in (1, 100]")
+        if self.estimator not in ("first", "mixed"):
+            raise UsageError(f"--estimator {self.estimator!r}: allowed: first, mixed")
+        if self.estimator == "mixed":
+            if not self.smoothing > 0:
+                raise UsageError("--estimator mixed: its antithetic pairs sit at ±σ, so --smoothing must be > 0 (default 0.1)")
+            if self.margin:
+                raise UsageError("--estimator mixed: not with --margin (both double the rollouts per rig; use one)")
+            if self.aggregate != "mean":
+                raise UsageError(f"--estimator mixed: needs --aggregate mean, not {self.aggregate!r}")
+            inputs.at_least("--batch", self.batch, 2, " (the mixed estimator's variances need two rigs)")
         if self.select_path not in ("smooth", "exact"):
             raise UsageError(f"--select-path {self.select_path!r}: allowed: smooth, exact")
         if self.mode not in ("auto", "reverse", "forward"):
@@ -225,7 +242,7 @@ def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, config) -
     )
     if o.method != "gradient":
         return
-    rigs = o.batch * T.rollouts_per_rig(o.margin)
+    rigs = o.batch * T.rollouts_per_rig(o.margin, o.estimator)
     if mode == "reverse":
         tape = inputs.tape_bytes_per_step(config, steps, rigs)
         inputs.check_memory(steps, rigs, tape, "the gradient's tape", "lower --batch or --duration")
@@ -259,6 +276,8 @@ class TuneProblem:
         )
         if o.per_muscle:
             how += f", per muscle: {T.flat_gains(self.gains, self.names).size} numbers"
+        if self.setup.estimator == "mixed":
+            how += f", mixed estimator: antithetic pairs at ±{self.setup.smoothing:g}"
         return (
             f"tuning {', '.join(self.names)} of {o.controller}: {length} × {o.batch} rigs × {o.duration:g} s ({how}), "
             f"model {self.model.label}"
@@ -315,6 +334,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         mode=mode,
         smoothing=o.smoothing if o.method == "gradient" else 0.0,
         margin=o.margin if o.method == "gradient" else 0.0,
+        estimator=o.estimator if o.method == "gradient" else "first",
         base_rig=base,
         model=cm.model,
         grad_config=grad_config,
@@ -335,6 +355,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
             {
                 "smoothing": o.smoothing,
                 "margin": o.margin,
+                "estimator": o.estimator,
                 "line_search": list(o.line_search_multipliers),
                 "retreat": o.retreat,
                 "select_path": o.select_path,
@@ -485,9 +506,9 @@ def run(
     n_rollouts = res.n_rollouts
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
         scored = res.history.scored() + 2 + bool(o.retreat)  # a retreat also scores the start before step 1
-        n_rollouts = len(res.history) * o.batch * T.rollouts_per_rig(setup.margin) + scored * o.select_batch * bool(
-            o.select_every
-        )
+        n_rollouts = len(res.history) * o.batch * T.rollouts_per_rig(
+            setup.margin, setup.estimator
+        ) + scored * o.select_batch * bool(o.select_every)
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
     report = {
@@ -515,6 +536,7 @@ def run(
         "tuned": list(names),
         "mode": setup.mode,
         "margin": setup.margin,
+        **({"estimator": setup.estimator, "mixed_alpha": [float(a) for a in res.mixed_alpha]} if o.method == "gradient" else {}),
         **(
             {"retreat": o.retreat, "select_path": o.select_path, "select_batch": o.select_batch} if o.method == "gradient" else {}
         ),

@@ -47,6 +47,7 @@ from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
 from pamjax.simulate import Scenario, batched_rollout
 
+from . import estimator as EST
 from .result import History, TuneResult, Validation
 
 
@@ -124,6 +125,10 @@ class TuneSetup:
     # δ of the gain margin in log-gain units (0: none): the gradient step's objective is the mean
     # of the cost at the gains and at every gain e^δ higher (see :func:`batch_cost_fn`)
     margin: float = 0.0
+    # the gradient step's estimate: "first" (exact gradients, smoothed if smoothing > 0) or
+    # "mixed" (first and zeroth order from antithetic pairs at ±σ, blended by their variances:
+    # pamjax.tuning.estimator; needs smoothing > 0 and the mean aggregate)
+    estimator: str = "first"
 
 
 def flat_gains(gains, names) -> np.ndarray:
@@ -179,10 +184,11 @@ def _measure(setup: TuneSetup) -> Callable:
 PERTURB_STREAM = 0x5E7  # fold_in tag of the gains' perturbation, apart from the sensor noise's stream
 
 
-def rollouts_per_rig(margin: float) -> int:
+def rollouts_per_rig(margin: float, estimator: str = "first") -> int:
     """Rollouts a gradient step runs per rig: two with a gain margin δ > 0 (at the gains and
-    e^δ higher, :func:`batch_cost_fn`), one otherwise."""
-    return 2 if margin > 0 else 1
+    e^δ higher, :func:`batch_cost_fn`) or the mixed estimator (an antithetic pair,
+    :func:`mixed_estimate_fn`), one otherwise."""
+    return 2 if margin > 0 or estimator == "mixed" else 1
 
 
 def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bool = False) -> Callable:
@@ -237,6 +243,88 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bo
     return f
 
 
+def _pairs(setup: TuneSetup) -> tuple[Callable, Callable]:
+    """(offsets(x, keys) → ((2B, P) log-gain offsets ±σεᵢ, ε (B, P)), costs_at(log-gains (2B, P),
+    rigs (B), keys (B,)) → (2B,)): the antithetic pairs' two parts (:func:`pair_costs_fn`)."""
+    sigma = setup.smoothing
+    if not sigma > 0:
+        raise InputError("the mixed estimator needs a smoothing σ > 0 (its antithetic pairs sit at ±σ)")
+    if setup.objective.aggregate != "mean":
+        raise InputError(f"the mixed estimator needs the mean aggregate, not {setup.objective.aggregate!r}")
+    base = nominal_rig() if setup.base_rig is None else setup.base_rig
+    config = unc.config_for_set(setup.grad_config, setup.uset, base)
+    measure = _measure(setup)
+    scenario = scenario_of(setup, config)
+    twice = lambda a: jnp.concatenate([a, a])  # noqa: E731  (pair i and B + i: rig i, its noise)
+
+    def offsets(x, keys):
+        eps = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, PERTURB_STREAM), x.shape, x.dtype))(keys)
+        return sigma * jnp.concatenate([eps, -eps]), eps
+
+    def costs_at(log_gains, rigs, keys):
+        gains = jax.vmap(lambda y: unflatten(setup.base_gains, setup.names, jnp.exp(y)))(log_gains)
+        rigs2 = jax.tree_util.tree_map(twice, rigs)
+        at_once = scenario.at_once(log_gains.shape[0], rigs2)
+        return batched_rollout(at_once, measure, per_rig_gains=True, compile=False)(rigs2, twice(keys), gains)
+
+    return offsets, costs_at
+
+
+def pair_costs_fn(setup: TuneSetup) -> Callable:
+    """(log-gains x (P,), rigs batch (B), keys (B,)) → (costs (2B,), ε (B, P)): the mixed
+    estimator's antithetic pairs, rollout i at x + σεᵢ and rollout B + i at x − σεᵢ on rig i with
+    its sensor noise (σ = ``setup.smoothing``; εᵢ drawn from the rig's key as in
+    :func:`batch_cost_fn`, so the first B are the smoothed gradient's own rollouts)."""
+    offsets, costs_at = _pairs(setup)
+
+    def costs(x, rigs, keys):
+        d, eps = offsets(x, keys)
+        return costs_at(x[None] + d, rigs, keys), eps
+
+    return costs
+
+
+def pair_gradients_fn(setup: TuneSetup) -> Callable:
+    """(x, rigs, keys) → (costs (2B,), exact gradients (2B, P) of each rollout's cost in x, ε (B, P))
+    for the pairs of :func:`pair_costs_fn`, in one pass: reverse mode differentiates the sum of the
+    costs in the (2B, P) per-rollout log-gains (each row reaches one cost only, so its cotangent
+    is that rollout's gradient), forward mode carries P tangents of x through all 2B rollouts."""
+    offsets, costs_at = _pairs(setup)
+    if setup.mode not in ("reverse", "forward"):
+        raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
+
+    def grads(x, rigs, keys):
+        d, eps = offsets(x, keys)
+        if setup.mode == "reverse":
+            f, pull = jax.vjp(lambda rows: costs_at(rows, rigs, keys), x[None] + d)
+            (g,) = pull(jnp.ones_like(f))
+        else:
+            g, f = jax.jacfwd(lambda y: (costs_at(y[None] + d, rigs, keys),) * 2, has_aux=True)(x)
+        return f, g, eps
+
+    return grads
+
+
+def mixed_estimate_fn(setup: TuneSetup) -> Callable:
+    """(log-gains x (P,), rigs batch (B), keys (B,)) → (cost, :class:`pamjax.tuning.estimator.MixedEstimate`).
+
+    Every rig runs an antithetic pair at x ± σεᵢ with the same sensor noise
+    (:func:`pair_costs_fn`); cost: the mean of the 2B rollouts' objectives; the estimate blends
+    the pairs' exact gradients (:func:`pair_gradients_fn`) and their cost differences by their
+    variances (pamjax.tuning.estimator). Why: the differences see what the exact gradients cannot
+    (a cost that jumps where the loop loses stability), and per-rollout gradients give both
+    estimates' variances, which set the blend.
+    """
+    pairs = pair_gradients_fn(setup)
+
+    def estimate(x, rigs, keys):
+        f, g, eps = pairs(x, rigs, keys)
+        n = keys.shape[0]
+        return jnp.mean(f), EST.mixed(f[:n], f[n:], g[:n], g[n:], eps, setup.smoothing)
+
+    return estimate
+
+
 def minibatch(setup: TuneSetup, key, step: int, n: int | None = None):
     k = jax.random.fold_in(key, step)
     k_rig, k_noise = jax.random.split(k)
@@ -272,7 +360,8 @@ def clear_compiled() -> None:
 
 
 def value_and_grad_fn(setup: TuneSetup):
-    """Jitted (cost, gradient) of the batch objective; cached per setup so resuming reuses it."""
+    """Jitted (cost, gradient) of the batch objective, and the blend's weight α with the mixed
+    estimator ((cost, gradient, α)); cached per setup so resuming reuses it."""
     return _cached(setup, "value_and_grad", lambda: _make_value_and_grad(setup))
 
 
@@ -289,6 +378,16 @@ def value_and_jacfwd(f: Callable) -> Callable:
 
 
 def _make_value_and_grad(setup: TuneSetup):
+    if setup.estimator == "mixed":  # (cost, ĝ, α)
+        est = mixed_estimate_fn(setup)
+
+        def vg(x, rigs, keys):
+            cost, e = est(x, rigs, keys)
+            return cost, e.grad, e.alpha
+
+        return jax.jit(vg)
+    if setup.estimator != "first":
+        raise ValueError(f"estimator = {setup.estimator!r}; allowed: first, mixed")
     f = batch_cost_fn(setup, perturb=True)
     if setup.mode == "reverse":
         return jax.jit(jax.value_and_grad(f))
@@ -605,9 +704,12 @@ def tune(
         start_score = sel(x0)
         best = best if best[0] < start_score else (start_score, None)
 
+    alphas = []
+
     def step(state, index, rigs, keys):
         x, opt_state, best = state
-        cost, grad = vg(x, rigs, keys)
+        cost, grad, *alpha = vg(x, rigs, keys)
+        alphas.extend(float(a) for a in alpha)
         gnorm = float(jnp.linalg.norm(grad))
         # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
         grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
@@ -632,7 +734,7 @@ def tune(
         if retreat and scored and not score <= retreat * best[0]:  # over a cliff (or diverged)
             x = x0 if best[1] is None else jnp.asarray(History.from_rows(history, x0.size).log_gains[best[1]])
             opt_state = retreated(opt, opt_state, x)
-        return (x, opt_state, best), f"cost {float(cost):.5g}, |grad| {gnorm:.3g}"
+        return (x, opt_state, best), f"cost {float(cost):.5g}, |grad| {gnorm:.3g}" + (f", α {alphas[-1]:.2f}" if alpha else "")
 
     def save(state, done):  # the iterate, optimiser state and history after ``done`` steps
         x, opt_state, _ = state
@@ -675,6 +777,7 @@ def tune(
         compile_s=compile_s,
         steps_done=step_count,
         line_search_choices=tuple(choices),
+        mixed_alpha=tuple(alphas),
     )
 
 
@@ -720,6 +823,9 @@ def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict
     rise above rounding, strongly sensitive ones a smaller one to keep the truncation error down.
     """
     rel = np.broadcast_to(np.asarray(rel, float), np.shape(gains_flat_log))
+    # the mixed estimator's first-order half is this gradient (of its + rollouts); its zeroth-order
+    # half is made of costs only, so the exact gradients are what can be checked
+    setup = dataclasses.replace(setup, estimator="first")
     rigs, keys = minibatch(setup, key, 0)
     f = jax.jit(batch_cost_fn(setup, perturb=True))  # the function the tuner differentiates
     _, g = value_and_grad_fn(setup)(gains_flat_log, rigs, keys)
