@@ -102,7 +102,8 @@ def test_mixed_estimator_runs_antithetic_pairs_and_blends_their_exact_gradients(
     """--estimator mixed: rig i runs at x + σεᵢ (the smoothed gradient's own rollout) and at
     x − σεᵢ (the same rig and noise, evaluated here on its own); each rollout's exact gradient is
     the central difference of its own cost; the tuner's step returns the mean of the 2B costs and
-    the blend of pamjax.tuning.estimator made of exactly these pairs, in both modes."""
+    the blend of pamjax.tuning.estimator made of exactly these pairs (forward mode; reverse mode
+    in the slow test below)."""
     import dataclasses
 
     from pamjax.tuning import estimator as EST
@@ -128,11 +129,27 @@ def test_mixed_estimator_runs_antithetic_pairs_and_blends_their_exact_gradients(
         fd = (np.asarray(pairs(x + e, rigs, keys)[0]) - np.asarray(pairs(x - e, rigs, keys)[0])) / 2e-4
         np.testing.assert_allclose(np.asarray(g[:, j]), fd, rtol=1e-5)
     want = EST.mixed(f[:n], f[n:], g[:n], g[n:], eps, sigma)
-    for mode in ("forward", "reverse"):
-        cost, grad, alpha = T.value_and_grad_fn(dataclasses.replace(setup, mode=mode))(x, rigs, keys)
-        assert float(cost) == pytest.approx(float(jnp.mean(f)), rel=1e-12)
-        np.testing.assert_allclose(np.asarray(grad), np.asarray(want.grad), rtol=1e-9)
-        assert float(alpha) == pytest.approx(float(want.alpha), rel=1e-9)
+    cost, grad, alpha = T.value_and_grad_fn(setup)(x, rigs, keys)
+    assert float(cost) == pytest.approx(float(jnp.mean(f)), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(want.grad), rtol=1e-12)
+    assert float(alpha) == pytest.approx(float(want.alpha), rel=1e-12)
+
+
+@pytest.mark.slow
+def test_mixed_estimator_is_the_same_in_reverse_mode(quiet_rig):
+    """Reverse mode takes each rollout's gradient as the cotangent of its own row of the (2B, P)
+    per-rollout log-gains; forward mode carries P tangents of x: the same per-rollout gradients,
+    so the same step (slow: reverse mode's compile)."""
+    import dataclasses
+
+    setup = dataclasses.replace(_setup(rig=quiet_rig, duration=0.2), smoothing=0.2, estimator="mixed")
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(5), 0)
+    fwd = jax.jit(T.pair_gradients_fn(setup))(x, rigs, keys)
+    rev = jax.jit(T.pair_gradients_fn(dataclasses.replace(setup, mode="reverse")))(x, rigs, keys)
+    np.testing.assert_allclose(np.asarray(rev[0]), np.asarray(fwd[0]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(rev[1]), np.asarray(fwd[1]), rtol=1e-9)
+    assert np.all(np.abs(np.asarray(fwd[1])) > 0)
 
 
 def test_line_search_never_raises_the_cost_of_its_own_minibatch(quiet_rig):
