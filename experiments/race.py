@@ -154,6 +154,7 @@ def main(argv=None) -> int:
     ap.add_argument("--select-batch", type=int, help="the gradient's --select-batch (default: the tuner's)")
     ap.add_argument("--estimator", help="the gradient's --estimator (default: the tuner's)")
     ap.add_argument("--batch", type=int, help="the gradient's --batch (default: the tuner's)")
+    ap.add_argument("--window", type=float, help="the gradient's --window in seconds (default: none)")
     ap.add_argument("--tag", default="", help="a label stored with each run (variants of one method)")
     ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json")
     a = ap.parse_args(argv)
@@ -187,6 +188,7 @@ def main(argv=None) -> int:
                         ("select_batch", a.select_batch),
                         ("estimator", a.estimator),
                         ("batch", a.batch),
+                        ("window", a.window),
                     )
                     if v is not None and method == "gradient"
                 }

@@ -145,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "gradient", "cmaes"],
         default="auto",
         help="gradient (adam on smooth-path gradients), cmaes (CMA-ES on the exact path, no gradients) or auto "
-        "(default): cmaes with --budget-s (at equal wall time it ends lower, README), gradient otherwise",
+        "(default): cmaes with --budget-s for shared gains (at equal wall time it ends lower there, README), "
+        "gradient with --per-muscle or without a budget",
     )
     t.add_argument(
         "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"
@@ -223,8 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--window",
         type=float,
-        help="truncated gradient windows of this many seconds (default: the whole "
-        "rollout): the cost is unchanged, derivatives are cut at each window start",
+        help="gradient: truncated gradient windows of this many seconds (default 2.5 when --duration is longer; 0: the "
+        "whole rollout): the cost is unchanged, derivatives are cut at each window start",
     )
     t.add_argument("--aggregate", choices=["mean", "cvar", "softmax"], default="mean")
     t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")

@@ -197,7 +197,7 @@ CASES = [
     ("tune-duplicate", T + ["--tune", "k,k"], "--tune 'k,k': a gain is listed twice"),
     ("tune-empty", T + ["--tune", ""], "--tune '': expected comma-separated gain names"),
     ("tune-unknown", T + ["--tune", "kk"], "unknown gain 'kk'"),
-    ("tune-window", T + ["--window", "5"], "--window 5.0: must lie in (0,"),
+    ("tune-window", T + ["--window", "5"], "--window 5.0: must be 0 (the whole rollout) or lie in (0,"),
     ("tune-select-every", T + ["--select-every", "-1"], "--select-every -1"),
     ("tune-resume-nothing", T + ["--resume"], "no checkpoint"),
     ("tune-resume-corrupt", T + ["--resume", "--out", "{root}/tune_corrupt"], "checkpoint.npz is unreadable"),

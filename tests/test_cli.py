@@ -219,7 +219,11 @@ def test_sweep_bad_input(tmp_path, capsys, extra, pattern):
 
 
 def test_tune_window_longer_than_the_rollout_is_refused(tmp_path, capsys):
-    _fails(capsys, ["tune", "--out", str(tmp_path / "t"), "--duration", "2", "--window", "5"], "--window 5.0: must lie in (0,")
+    _fails(
+        capsys,
+        ["tune", "--out", str(tmp_path / "t"), "--duration", "2", "--window", "5"],
+        "--window 5.0: must be 0 (the whole rollout) or lie in (0,",
+    )
     assert not (tmp_path / "t").exists()
 
 

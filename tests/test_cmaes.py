@@ -120,8 +120,14 @@ def test_auto_method_takes_cmaes_for_a_time_budget_unless_a_gradient_option_is_g
     for gradient_only in gradient_options + (dict(schedule="constant"),):
         assert TuneOptions(budget_s=60, **gradient_only).method == "gradient", gradient_only
     assert TuneOptions(budget_s=60, method="gradient").method == "gradient"
+    # per-muscle numbers: the gradient wins the race there, so a budget gets it unless CMA-ES is asked for
+    assert TuneOptions(budget_s=60, per_muscle=True).method == "gradient"
+    assert TuneOptions(budget_s=60, per_muscle=True, method="cmaes").method == "cmaes"
     assert TuneOptions().lr == 0.05 and TuneOptions().mode == "auto" and TuneOptions().schedule == "constant"
     assert TuneOptions().margin == 0.0 and TuneOptions().estimator == "first"
+    # the gradient's window: 2.5 s unless given, off (0) where the rollout is not longer, none for CMA-ES
+    assert TuneOptions().window == 2.5 and TuneOptions(window=0).window == 0 and TuneOptions(window=4).window == 4
+    assert TuneOptions(duration=2.0).window == 0.0 and TuneOptions(budget_s=60).window is None
     # the mixed estimator's pairs need a σ: 0.1 unless --smoothing says otherwise
     assert TuneOptions(estimator="mixed").smoothing == 0.1 and TuneOptions(estimator="mixed", smoothing=0.2).smoothing == 0.2
     for flag, option in (

@@ -41,6 +41,12 @@ DEFAULT_LINE_SEARCH = "off"
 DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off)
 DEFAULT_RETREAT = 0.0  # the gradient's cliff retreat: selection cost above this × the best (0: off)
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
+# the gradient's truncation window in seconds when --window is not given (0: the whole rollout; off
+# when --duration is not longer). Raced at the defaults (six gains, 60 s, seeds 3 / 4 / 5, and 15
+# per-muscle numbers, 90 s; docs/results.md, "Truncated windows"): 2.5 s ended below the whole
+# rollout's gradient on every run; 1 s above its start on every six-gain seed (too short to see
+# what the adaptation rates do); 5 s no better than the whole rollout (one seed over a cliff).
+DEFAULT_WINDOW = 2.5
 DEFAULT_ESTIMATOR = "first"  # the gradient step's estimate: first (exact gradients) or mixed
 MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smoothing is not given
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
@@ -58,7 +64,7 @@ FORWARD_MODE_MAX_NUMBERS = 9
 class TuneOptions:
     """Every setting of a tuning job (the ``pamjax tune`` flags of the same names)."""
 
-    method: str = "auto"  # gradient | cmaes | auto (cmaes with budget_s, gradient otherwise: see __post_init__)
+    method: str = "auto"  # gradient | cmaes | auto (cmaes with budget_s for shared gains, gradient otherwise: __post_init__)
     tune: str = "k,kc,k2,k3,gamma2,gamma3"  # gains, comma-separated
     controller: str = "poarc"
     steps: int | None = None  # gradient steps or CMA-ES generations (default 50, or unlimited with budget_s)
@@ -81,7 +87,7 @@ class TuneOptions:
     select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
     select_batch: int | None = None  # gradient only: rigs of the selection batch (default: --batch)
     estimator: str | None = None  # gradient only: first or mixed (default DEFAULT_ESTIMATOR)
-    window: float | None = None
+    window: float | None = None  # gradient only: seconds (default DEFAULT_WINDOW; 0: the whole rollout)
     aggregate: str = "mean"
     alpha: float = 0.2
     w_tv: float = 1e-4
@@ -115,6 +121,7 @@ class TuneOptions:
             "--estimator": self.estimator,
         }
         given = [flag for flag, v in gradient_only.items() if v is not None]
+        given_window = self.window is not None
         if self.smoothing is None and self.estimator == "mixed":
             put("smoothing", MIXED_SMOOTHING)
         for name, default in (
@@ -131,11 +138,12 @@ class TuneOptions:
             if getattr(self, name) is None:
                 put(name, default)
         if self.method == "auto":
-            # measured (docs/results.md, "The race"): at equal wall time CMA-ES ends lower than the
-            # gradient tuner at six shared gains and ties it at fifteen per-muscle ones, where the
-            # gradient also crossed a stability cliff mid-run; so a time budget gets CMA-ES, unless
-            # a gradient-only option asks otherwise
-            wants_gradient = self.check_grad or self.select_every is not None or self.window is not None or bool(given)
+            # measured (docs/results.md, "The race" and "Truncated windows"): at equal wall time,
+            # with its 2.5 s windows, the gradient tuner ends lower than CMA-ES at fifteen
+            # per-muscle numbers on every seed raced, and CMA-ES ends lower at six shared gains on
+            # two seeds of three; so a time budget gets the gradient with --per-muscle and CMA-ES
+            # otherwise, unless a gradient-only option asks for the gradient
+            wants_gradient = self.per_muscle or self.check_grad or self.select_every is not None or given_window or bool(given)
             put("method", "cmaes" if self.budget_s is not None and not wants_gradient else "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
@@ -158,7 +166,7 @@ class TuneOptions:
             for flag, asked in (
                 ("--check-grad", self.check_grad),
                 ("--select-every", given_select),
-                ("--window", self.window is not None),
+                ("--window", given_window),
                 *((f, True) for f in given),
             ):
                 if asked:
@@ -201,8 +209,12 @@ class TuneOptions:
         if not (self.w_tv >= 0 and math.isfinite(self.w_tv)):
             raise UsageError(f"--w-tv {self.w_tv}: a weight must be a finite number ≥ 0")
         inputs.check_duration(self.duration)
-        if self.window is not None and not (0 < self.window <= self.duration):
-            raise UsageError(f"--window {self.window}: must lie in (0, --duration = {self.duration:g}] s")
+        if self.window is None and self.method == "gradient":
+            put("window", DEFAULT_WINDOW if self.duration > DEFAULT_WINDOW else 0.0)
+        if self.window is not None and not (self.window == 0 or 0 < self.window <= self.duration):
+            raise UsageError(
+                f"--window {self.window}: must be 0 (the whole rollout) or lie in (0, --duration = {self.duration:g}] s"
+            )
 
     @property
     def line_search_multipliers(self) -> tuple[float, ...]:
@@ -313,7 +325,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
     numbers = T.flat_gains(gains, names).size
     mode = gradient_mode(o.mode, numbers)
     steps = n_periods(o.duration, exact)
-    window = 0 if o.window is None else n_periods(o.window, exact)
+    window = n_periods(o.window, exact) if o.window else 0
     grad_config = dataclasses.replace(
         exact,
         valve_mode="average",
@@ -540,7 +552,7 @@ def run(
         **(
             {"retreat": o.retreat, "select_path": o.select_path, "select_batch": o.select_batch} if o.method == "gradient" else {}
         ),
-        "gradient_window_s": o.window,
+        "gradient_window_s": o.window or None,
         "aggregate": o.aggregate,
         "box_factor": o.box,
     }
