@@ -68,7 +68,7 @@ def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradie
     opts = S.TuneOptions(method="cmaes", budget_s=60, seed=seed, no_paper_check=True)  # the race's problem
     problem = S.prepare(opts, nominal_rig(), inputs.Overrides.collect())
     setup = problem.setup
-    val_key = jax.random.fold_in(jax.random.PRNGKey(seed), 999_983)
+    val_key = S.heldout_key(seed)
     x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
 
     def flat(run):
@@ -96,14 +96,16 @@ def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradie
             cost[a, b] = score(t, s)
             bar.update(1)
     bar.close()
+    on_grid = np.flatnonzero(np.isclose(ts, 1.0))  # t = 1 (CMA-ES's point) is a grid column
+    at_cmaes_gamma3_start = float(cost[0, on_grid[0]]) if on_grid.size else score(1.0, 0.0)
     result = {
         "seed": seed,
         "t": ts.tolist(),
         "s_log_gamma3": ss.tolist(),
         "cost": cost.tolist(),
-        "start": {"t": 0.0, "s": 0.0, "cost": score(0.0, 0.0)},
+        "start": {"t": 0.0, "s": 0.0, "cost": float(cost[0, 0])},  # ts[0] = ss[0] = 0
         "cmaes": {"t": 1.0, "s": float(xc[j] - x0[j]), "cost": cm["after_cost"], "log_shift": (xc - x0).tolist()},
-        "cmaes_gamma3_at_start": score(1.0, 0.0),
+        "cmaes_gamma3_at_start": at_cmaes_gamma3_start,
         "gradient": {"t_projected": t_grad, "s": float(xg[j] - x0[j]), "cost": gr["after_cost"], "log_shift": (xg - x0).tolist()},
         "names": list(setup.names),
     }

@@ -104,7 +104,7 @@ def one_run(seed: int, budget_s: float, settings: dict) -> dict:
     problem = S.prepare(opts, nominal_rig(), inputs.Overrides.collect())
     setup, key = problem.setup, jax.random.PRNGKey(seed)
     held, times, compile_s = guided_es(problem, key, budget_s, **settings)
-    val_key = jax.random.fold_in(key, 999_983)  # pamjax tune's held-out rigs for this seed
+    val_key = S.heldout_key(seed)  # pamjax tune's held-out rigs for this seed
 
     def score(x):
         gains = T.unflatten(setup.base_gains, setup.names, jnp.exp(jnp.asarray(x)))

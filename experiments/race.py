@@ -60,8 +60,8 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
     # the iterate held at each fraction of the budget
     held = rep.history.log_gains
     times = np.asarray(r["step_times_s"], float)
-    setup, key = problem.setup, jax.random.PRNGKey(seed)
-    val_key = jax.random.fold_in(key, 999_983)
+    setup = problem.setup
+    val_key = S.heldout_key(seed)
     points = []
     for frac in FRACTIONS:
         if frac == 1.0:

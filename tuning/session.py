@@ -58,6 +58,13 @@ MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smo
 # 0.00417 / 0.00515, and 28 / 28 reverse steps with the recomputed derivative at
 # 0.00417 / 0.00505). At 15 per-muscle numbers reverse is far the cheaper step.
 FORWARD_MODE_MAX_NUMBERS = 9
+HELDOUT_STREAM = 999_983  # fold_in tag of the held-out validation rigs: a key the tuner never uses
+
+
+def heldout_key(seed: int):
+    """The key ``pamjax tune --seed seed`` draws its held-out validation rigs with (studies that
+    score iterates afterwards use it to see the same rigs)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), HELDOUT_STREAM)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -502,7 +509,7 @@ def run(
             **common,
         )
     exact = problem.exact
-    val_key = jax.random.fold_in(key, 999_983)  # held-out rigs: a key the tuner never uses
+    val_key = heldout_key(o.seed)
     before = T.validate(setup, gains, key=val_key, n=o.validate, config=exact)
     after = T.validate(setup, res.gains, key=val_key, n=o.validate, config=exact)
     from pamjax.reference import paper_sine, paper_step
@@ -541,7 +548,7 @@ def run(
         "compile_s": res.compile_s,
         "steps_done": res.steps_done,
         "step_times_s": [float(t) for t in res.times],  # optimisation seconds at the end of each step
-        "validation": {"n": o.validate, "mode": "exact (pwm valves, non-smoothed)", "key": "fold_in(seed, 999983)"},
+        "validation": {"n": o.validate, "mode": "exact (pwm valves, non-smoothed)", "key": f"fold_in(seed, {HELDOUT_STREAM})"},
         "paper_trajectories": paper,
         "selected_step": res.selected_step,
         "selected": res.selected,
