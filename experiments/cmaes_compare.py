@@ -35,6 +35,7 @@ import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
 from pamjax.tuning import cmaes as CM  # noqa: E402
+from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
 
 NAMES = ("k", "kc", "k2", "k3", "gamma2", "gamma3")
@@ -97,8 +98,7 @@ def main(argv=None):
     x0 = np.log(T.flat_gains(setup.base_gains, NAMES))
     results = {"settings": vars(a), "seeds": {}}
     for seed in map(int, a.seeds.split(",")):
-        key = jax.random.PRNGKey(seed)
-        val_key = jax.random.fold_in(key, 999_983)
+        val_key = S.heldout_key(seed)
         score = lambda x, vk=val_key: (
             T.validate(setup, T.unflatten(setup.base_gains, NAMES, jnp.exp(jnp.asarray(x))), key=vk, n=a.validate).cost_mean
         )

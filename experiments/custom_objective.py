@@ -22,6 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
+from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
 
 
@@ -51,7 +52,7 @@ def main(argv=None):
     )
     key = jax.random.PRNGKey(0)
     res = T.tune(setup, steps=a.steps, key=key, checkpoint=out / "checkpoint.npz")
-    val = jax.random.fold_in(key, 999_983)
+    val = S.heldout_key(0)
     before = T.validate(setup, setup.base_gains, key=val, n=8).cost_mean
     after = T.validate(setup, res.gains, key=val, n=8).cost_mean
     (out / "gains.json").write_text(json.dumps(T.gains_to_json(res.gains), indent=2))

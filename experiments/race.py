@@ -8,8 +8,9 @@ Two widths: the six shared POARC gains (``--budget-s 60``) and the fifteen per-m
 command line does (:func:`pamjax.tuning.session.run` with the options of those flags; the paper
 check is skipped, it does not change the result). Compilation is done before the clock starts
 and is reported apart. Afterwards the iterate each run held at five fractions of its budget is
-scored on the run's own held-out rigs on the exact path (16 rigs, the key ``tune`` validates
-with), so the curves are held-out cost against wall time.
+scored on the run's own held-out rigs on the exact path (``tune``'s default count and key), so
+the curves are held-out cost against wall time; every point keeps its log-gains, so
+``--rescore`` can score a stored run again with today's judge.
 
 Writes ``race.json`` (one entry per run, written after each run: ``--resume`` skips the runs
 already there) and ``race.png`` (docs/race.png is the README's copy).
@@ -74,13 +75,15 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
         x = jnp.asarray(held[i])
         gains = T.unflatten(setup.base_gains, setup.names, jnp.exp(x))
         v = T.validate(setup, gains, key=val_key, n=opts.validate, config=problem.exact)
-        points.append({"t_s": float(times[i]), "cost": v.cost_mean})
+        points.append({"t_s": float(times[i]), "cost": v.cost_mean, "log_gains": held[i].tolist()})
     return {
         "width": width,
         "method": method,
         "seed": seed,
         "start_cost": r["before"]["cost"],
         "after_cost": r["after"]["cost"],
+        "after_se": r["after"]["metrics"]["cost_se"],
+        "judge_rigs": opts.validate,  # held-out rigs of every cost here (runs without this field: 16)
         "optimisation_s": r["optimisation_s"],
         "compile_s": r["compile_s"],
         "steps_done": r["steps_done"],
@@ -96,16 +99,73 @@ def one_run(width: str, method: str, seed: int, extra: dict) -> dict:
     }
 
 
-def plot(runs: list, path: Path) -> None:
-    """Held-out cost of the iterate each run held against wall time: a colour per method and
-    variant (the defaults bold), a line style per seed."""
+def judge_rigs(run: dict) -> int:
+    """Held-out rigs that scored a stored run (runs stored before the field existed had 16)."""
+    return run.get("judge_rigs", 16)
+
+
+def rescore(runs: list, tags: set) -> list:
+    """The stored runs tagged ``tags`` (all: empty) scored again by today's judge (``tune``'s
+    default held-out count, its key): the end point from ``gains_after``, the start, and every
+    curve point that kept its log-gains; the costs they had go to ``judged_before``. A run
+    already scored by today's judge, or without its end point, is left as it is."""
+    n = S.DEFAULT_VALIDATE
+    todo = [r for r in runs if (not tags or r.get("tag", "") in tags) and "gains_after" in r and judge_rigs(r) != n]
+    problems = {}
+    for r in todo:
+        w = WIDTHS[r["width"]]
+        if r["width"] not in problems:
+            opts = S.TuneOptions(
+                method="cmaes", tune=w["tune"], per_muscle=w["per_muscle"], budget_s=w["budget_s"], no_paper_check=True
+            )
+            problems[r["width"]] = S.prepare(opts, nominal_rig(), inputs.Overrides.collect())
+        problem = problems[r["width"]]
+        setup = problem.setup
+
+        def score(gains):
+            return T.validate(setup, gains, key=S.heldout_key(r["seed"]), n=n, config=problem.exact)
+
+        after = score(T.unflatten(setup.base_gains, setup.names, jnp.asarray(_flat(r["gains_after"], setup.names))))
+        start = score(setup.base_gains)
+        r["judged_before"] = {
+            "judge_rigs": judge_rigs(r),
+            "start_cost": r["start_cost"],
+            "after_cost": r["after_cost"],
+            "curve": [{"t_s": p["t_s"], "cost": p["cost"]} for p in r["curve"]],
+        }
+        for p in r["curve"][1:-1]:
+            if "log_gains" in p:
+                p["cost"] = score(T.unflatten(setup.base_gains, setup.names, jnp.exp(jnp.asarray(p["log_gains"])))).cost_mean
+            else:
+                p["cost"] = None  # the held iterate was not kept: only its old judge's cost remains
+        r["curve"][0]["cost"], r["curve"][-1]["cost"] = start.cost_mean, after.cost_mean
+        r["curve"] = [p for p in r["curve"] if p["cost"] is not None]
+        r.update(start_cost=start.cost_mean, after_cost=after.cost_mean, after_se=after.cost_se, judge_rigs=n)
+        print(
+            f"{r['width']:10s} {r['method']:8s} seed {r['seed']} {r.get('tag', '')!r}: {r['judged_before']['after_cost']:.5f} "
+            f"({r['judged_before']['judge_rigs']} rigs) → {after.cost_mean:.5f} ± {after.cost_se:.5f} ({n} rigs)",
+            file=sys.stderr,
+            flush=True,
+        )
+    return runs
+
+
+def _flat(gains_json: dict, names) -> np.ndarray:
+    return np.concatenate([np.ravel(gains_json["gains"][name]) for name in names])
+
+
+def plot(runs: list, path: Path, tag: str = "") -> None:
+    """Held-out cost of the iterate each run held against wall time, for the runs scored by
+    today's judge (and tagged ``tag``, where given): a colour per method and variant (the
+    defaults bold), a line style per seed."""
+    runs = [r for r in runs if judge_rigs(r) == S.DEFAULT_VALIDATE and (not tag or r.get("tag", "") == tag)]
     widths = [w for w in WIDTHS if any(r["width"] == w for r in runs)]
     fig, axes = plt.subplots(1, len(widths), figsize=(7 * len(widths), 8.0), squeeze=False)
     variants = sorted({(r["method"], r.get("tag", "")) for r in runs}, key=lambda v: (v[1] != "", v))
     palette = ["C0", "C3", "C2", "C1", "C4", "C5", "C6", "C7", "C8", "C9", "k", "tab:olive"]
     colours = {v: palette[i % len(palette)] for i, v in enumerate(variants)}
     seeds = sorted({r["seed"] for r in runs})
-    styles = dict(zip(seeds, ["-", "--", ":", "-."]))
+    styles = dict(zip(seeds, ["-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 3)), (0, (8, 2))] * 4))
     for ax, width in zip(axes[0], widths):
         shown = set()
         for r in (r for r in runs if r["width"] == width):
@@ -127,7 +187,8 @@ def plot(runs: list, path: Path) -> None:
         ax.set_ylabel("held-out cost of the iterate held (exact path)")
         ax.set_yscale("log")  # a cliff crossing is 2–10× the cost; the differences that decide are %
         ax.set_title(
-            f"{width} gains, budget {WIDTHS[width]['budget_s']:g} s; seeds " + ", ".join(f"{s} {styles[s]!s}" for s in seeds)
+            f"{width} gains, budget {WIDTHS[width]['budget_s']:g} s, {S.DEFAULT_VALIDATE} held-out rigs; seeds "
+            + ", ".join(str(s) for s in seeds)
         )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=1)  # below: the curves stay visible
@@ -156,11 +217,23 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, help="the gradient's --batch (default: the tuner's)")
     ap.add_argument("--window", type=float, help="the gradient's --window in seconds (default: none)")
     ap.add_argument("--tag", default="", help="a label stored with each run (variants of one method)")
-    ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json")
+    ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json (the runs tagged --tag, or all)")
+    ap.add_argument(
+        "--rescore",
+        action="store_true",
+        help="score the stored runs (those tagged --tag, or all) again with today's judge, then redraw",
+    )
     a = ap.parse_args(argv)
     out = Path(a.out)
+    if a.rescore:
+        store = out / "race.json"
+        data = json.loads(store.read_text())
+        data["runs"] = rescore(data["runs"], {a.tag} if a.tag else set())
+        write_json(store, data)
+        plot(data["runs"], out / "race.png")
+        return 0
     if a.plot_only:
-        plot(json.loads((out / "race.json").read_text())["runs"], out / "race.png")
+        plot(json.loads((out / "race.json").read_text())["runs"], out / "race.png", a.tag)
         return 0
     out.mkdir(parents=True, exist_ok=True)
     store = out / "race.json"

@@ -33,6 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import pamjax as pj  # noqa: E402
 from pamjax import controllers as c  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
+from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
 
 # the final iterate of the README's tuning run (2026-12-13; its report.json)
@@ -57,7 +58,7 @@ def main(argv=None):
         tuned = apply_gain_overrides(c.default_poarc_gains(), json.loads(Path(a.gains).read_text())["gains"])
     else:
         tuned = tuned_gains()
-    key = jax.random.fold_in(jax.random.PRNGKey(0), 999_983)  # pamjax tune's held-out key at seed 0
+    key = S.heldout_key(0)  # pamjax tune's held-out key at seed 0
     results = {}
     for name, base in (("nominal", pj.nominal_rig()), ("realistic", pj.realistic_rig())):
         uset, _ = unc.load_set("default").free_on(base)

@@ -145,8 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "gradient", "cmaes"],
         default="auto",
         help="gradient (adam on smooth-path gradients), cmaes (CMA-ES on the exact path, no gradients) or auto "
-        "(default): cmaes with --budget-s for shared gains (at equal wall time it ends lower there, README), "
-        "gradient with --per-muscle or without a budget",
+        "(default): cmaes with --budget-s for --per-muscle numbers (the gradient crossed rare-rig stability cliffs "
+        "there, README), the gradient for shared gains or without a budget",
     )
     t.add_argument(
         "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"
@@ -230,7 +230,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--aggregate", choices=["mean", "cvar", "softmax"], default="mean")
     t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")
     t.add_argument("--w-tv", type=float, default=1e-4, help="weight of the command total variation (chattering)")
-    t.add_argument("--validate", type=int, default=16, help="held-out rigs for before/after (exact path)")
+    t.add_argument(
+        "--validate",
+        type=int,
+        help="held-out rigs for before/after (exact path; default 256: the score's standard error is printed)",
+    )
     t.add_argument("--checkpoint-every", type=int, default=5)
     t.add_argument(
         "--select-every",

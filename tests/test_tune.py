@@ -135,6 +135,38 @@ def test_mixed_estimator_runs_antithetic_pairs_and_blends_their_exact_gradients(
     assert float(alpha) == pytest.approx(float(want.alpha), rel=1e-12)
 
 
+def test_rollout_costs_are_each_rig_alone_at_its_own_gains(quiet_rig):
+    """rollout_costs_fn (what the mixed estimator's pairs and experiments.window_study
+    differentiate row by row): row i's cost is the plain batch cost of rig i with its noise,
+    evaluated on its own at row i's gains."""
+    setup = _setup(rig=quiet_rig, duration=0.2)
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(5), 0)
+    rows = jnp.stack([x, x + jnp.array([0.3, -0.2])])
+    costs = jax.jit(T.rollout_costs_fn(setup))(rows, rigs, keys)
+    plain = jax.jit(T.batch_cost_fn(setup))
+    for i in range(setup.batch):
+        alone = float(plain(rows[i], jax.tree.map(lambda a: a[i : i + 1], rigs), keys[i : i + 1]))
+        assert float(costs[i]) == pytest.approx(alone, rel=1e-12)
+    assert abs(float(costs[0] - plain(rows[1], jax.tree.map(lambda a: a[:1], rigs), keys[:1]))) > 1e-6 * float(costs[0])
+
+
+def test_validation_in_chunks_scores_the_same_rigs_and_reports_the_means_standard_error(quiet_rig, monkeypatch):
+    """validate() runs VALIDATE_CHUNK rigs per call: 5 rigs in chunks of 2 (two shapes, the last
+    odd) give every rollout's cost of one 5-rig call, and cost_se is the sample standard
+    deviation over √n."""
+    setup = _setup(rig=quiet_rig, duration=0.2)
+    key = jax.random.PRNGKey(11)
+    whole = T.validate(setup, setup.base_gains, key=key, n=5)
+    monkeypatch.setattr(T, "VALIDATE_CHUNK", 2)
+    chunked = T.validate(setup, setup.base_gains, key=key, n=5)
+    np.testing.assert_allclose(chunked.costs, whole.costs, rtol=1e-12)
+    assert np.ptp(whole.costs) > 0  # five different rigs
+    assert whole.cost_se == pytest.approx(np.std(whole.costs, ddof=1) / np.sqrt(5), rel=1e-12)
+    for name, value in whole.summary().items():
+        np.testing.assert_allclose(chunked.summary()[name], value, rtol=1e-12, err_msg=name)
+
+
 @pytest.mark.slow
 def test_mixed_estimator_is_the_same_in_reverse_mode(quiet_rig):
     """Reverse mode takes each rollout's gradient as the cotangent of its own row of the (2B, P)

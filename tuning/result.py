@@ -101,13 +101,15 @@ class TuneResult:
 class Validation:
     """A held-out score of one set of gains (:func:`pamjax.tuning.tune.validate`) over n rollouts.
 
-    cost_mean, cost_p95: the objective's mean and 95th percentile; L2_deg_mean, L2_deg_p95: the
+    cost_mean, cost_se, cost_p95: the objective's mean, the mean's standard error and the 95th
+    percentile; L2_deg_mean, L2_deg_p95: the
     same of L2[e] per axis (x, y), degrees; u_tv_per_s_mean: the command's mean total variation
     per second (chattering); n_diverged: rollouts that diverged; costs (n,): each rollout's
     objective (NaN where it diverged; the statistics skip those).
     """
 
     cost_mean: float
+    cost_se: float
     cost_p95: float
     L2_deg_mean: list
     L2_deg_p95: list
@@ -121,6 +123,10 @@ class Validation:
         l2 = np.asarray(metrics["L2_deg"])
         return cls(
             cost_mean=float(np.nanmean(costs)),
+            # NaN for one rollout: no spread to estimate
+            cost_se=float(np.nanstd(costs, ddof=1) / np.sqrt(np.isfinite(costs).sum()))
+            if np.isfinite(costs).sum() > 1
+            else float("nan"),
             cost_p95=float(np.nanpercentile(costs, 95)),
             L2_deg_mean=np.nanmean(l2, axis=0).tolist(),
             L2_deg_p95=np.nanpercentile(l2, 95, axis=0).tolist(),

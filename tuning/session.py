@@ -47,6 +47,10 @@ DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: 
 # rollout's gradient on every run; 1 s above its start on every six-gain seed (too short to see
 # what the adaptation rates do); 5 s no better than the whole rollout (one seed over a cliff).
 DEFAULT_WINDOW = 2.5
+# held-out rigs of the before / after score. With 16, one rig at 50× the others' cost decided a
+# race; scored again on 256, three of ten race verdicts turned (docs/results.md, "The judge").
+# Over 256 the mean's standard error is 2-3 % of it where no rig is near a stability cliff
+DEFAULT_VALIDATE = 256
 DEFAULT_ESTIMATOR = "first"  # the gradient step's estimate: first (exact gradients) or mixed
 MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smoothing is not given
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
@@ -98,7 +102,7 @@ class TuneOptions:
     aggregate: str = "mean"
     alpha: float = 0.2
     w_tv: float = 1e-4
-    validate: int = 16
+    validate: int | None = None  # held-out rigs (default DEFAULT_VALIDATE)
     checkpoint_every: int = 5
     select_every: int | None = None  # default 5 (gradient), 0 (CMA-ES)
     check_grad: bool = False
@@ -141,17 +145,20 @@ class TuneOptions:
             ("retreat", DEFAULT_RETREAT),
             ("select_path", DEFAULT_SELECT_PATH),
             ("estimator", DEFAULT_ESTIMATOR),
+            ("validate", DEFAULT_VALIDATE),
         ):
             if getattr(self, name) is None:
                 put(name, default)
         if self.method == "auto":
-            # measured (docs/results.md, "The race" and "Truncated windows"): at equal wall time,
-            # with its 2.5 s windows, the gradient tuner ends lower than CMA-ES at fifteen
-            # per-muscle numbers on every seed raced, and CMA-ES ends lower at six shared gains on
-            # two seeds of three; so a time budget gets the gradient with --per-muscle and CMA-ES
-            # otherwise, unless a gradient-only option asks for the gradient
-            wants_gradient = self.per_muscle or self.check_grad or self.select_every is not None or given_window or bool(given)
-            put("method", "cmaes" if self.budget_s is not None and not wants_gradient else "gradient")
+            # measured at equal wall time on 256 held-out rigs (docs/results.md, "The judge"),
+            # seeds 3-7: at six shared gains the gradient (2.5 s windows) ends lower than CMA-ES
+            # on four seeds and 0.9 % higher on the fifth (under one standard error); at fifteen
+            # per-muscle numbers it ends lower on three and, past a stability cliff of one rig in
+            # about 256, 15 % and 79 % higher on two, where CMA-ES never crossed one. So a time
+            # budget gets CMA-ES with --per-muscle and the gradient otherwise, unless a
+            # gradient-only option asks for the gradient
+            wants_gradient = self.check_grad or self.select_every is not None or given_window or bool(given)
+            put("method", "cmaes" if self.budget_s is not None and self.per_muscle and not wants_gradient else "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
             put("steps", DEFAULT_STEPS)
@@ -256,7 +263,11 @@ def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, config) -
     what reverse mode stores)."""
     inputs.check_memory(
         steps,
-        max(o.validate, o.batch * (o.popsize if o.method == "cmaes" else 1), o.select_batch if o.select_every else 0),
+        max(
+            min(o.validate, T.VALIDATE_CHUNK),
+            o.batch * (o.popsize if o.method == "cmaes" else 1),
+            o.select_batch if o.select_every else 0,
+        ),
         fix="lower --batch, --validate, --select-batch or --duration",
     )
     if o.method != "gradient":
@@ -451,10 +462,13 @@ class TuneReport:
         return ["gains.json", "history.csv", "report.json", "tuning.png"]
 
     def line(self) -> str:
-        b, a = self.report["before"]["cost"], self.report["after"]["cost"]
+        b, a = self.report["before"], self.report["after"]
         change = self.improvement or 0.0
+        shown = math.isfinite(a["metrics"]["cost_se"])  # not for one rig: no spread to estimate
+        se = lambda v: f" ± {v['metrics']['cost_se']:.2g}" if shown else ""  # noqa: E731
         return (
-            f"held-out exact-path mean cost {b:.5g} → {a:.5g} ({100 * abs(change):.1f} % {'lower' if change >= 0 else 'higher'})"
+            f"held-out exact-path mean cost {b['cost']:.5g}{se(b)} → {a['cost']:.5g}{se(a)} "
+            f"({100 * abs(change):.1f} % {'lower' if change >= 0 else 'higher'}{'; ± one standard error' if shown else ''})"
         )
 
 

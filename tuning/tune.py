@@ -243,6 +243,23 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bo
     return f
 
 
+def rollout_costs_fn(setup: TuneSetup, config: SimConfig | None = None) -> Callable:
+    """(log-gains (N, P), rigs (N), keys (N,)) → (N,) the cost of every rollout at its own gains,
+    on the gradient path (``setup.grad_config``) unless ``config`` is given. Not jitted: the
+    reverse pass of its sum in the rows is every rollout's own gradient in one pass."""
+    base = nominal_rig() if setup.base_rig is None else setup.base_rig
+    config = unc.config_for_set(setup.grad_config if config is None else config, setup.uset, base)
+    measure = _measure(setup)
+    scenario = scenario_of(setup, config)
+
+    def costs(log_gains, rigs, keys):
+        gains = jax.vmap(lambda y: unflatten(setup.base_gains, setup.names, jnp.exp(y)))(log_gains)
+        at_once = scenario.at_once(log_gains.shape[0], rigs)
+        return batched_rollout(at_once, measure, per_rig_gains=True, compile=False)(rigs, keys, gains)
+
+    return costs
+
+
 def _pairs(setup: TuneSetup) -> tuple[Callable, Callable]:
     """(offsets(x, keys) → ((2B, P) log-gain offsets ±σεᵢ, ε (B, P)), costs_at(log-gains (2B, P),
     rigs (B), keys (B,)) → (2B,)): the antithetic pairs' two parts (:func:`pair_costs_fn`)."""
@@ -251,10 +268,7 @@ def _pairs(setup: TuneSetup) -> tuple[Callable, Callable]:
         raise InputError("the mixed estimator needs a smoothing σ > 0 (its antithetic pairs sit at ±σ)")
     if setup.objective.aggregate != "mean":
         raise InputError(f"the mixed estimator needs the mean aggregate, not {setup.objective.aggregate!r}")
-    base = nominal_rig() if setup.base_rig is None else setup.base_rig
-    config = unc.config_for_set(setup.grad_config, setup.uset, base)
-    measure = _measure(setup)
-    scenario = scenario_of(setup, config)
+    costs = rollout_costs_fn(setup)
     twice = lambda a: jnp.concatenate([a, a])  # noqa: E731  (pair i and B + i: rig i, its noise)
 
     def offsets(x, keys):
@@ -262,10 +276,7 @@ def _pairs(setup: TuneSetup) -> tuple[Callable, Callable]:
         return sigma * jnp.concatenate([eps, -eps]), eps
 
     def costs_at(log_gains, rigs, keys):
-        gains = jax.vmap(lambda y: unflatten(setup.base_gains, setup.names, jnp.exp(y)))(log_gains)
-        rigs2 = jax.tree_util.tree_map(twice, rigs)
-        at_once = scenario.at_once(log_gains.shape[0], rigs2)
-        return batched_rollout(at_once, measure, per_rig_gains=True, compile=False)(rigs2, twice(keys), gains)
+        return costs(log_gains, jax.tree_util.tree_map(twice, rigs), twice(keys))
 
     return offsets, costs_at
 
@@ -798,10 +809,16 @@ def _make_validator(setup: TuneSetup, config: SimConfig):
     return batched_rollout(scenario_of(setup, config), both)
 
 
+# held-out rigs per validation call: bounds the traces held at once (the memory guard counts one
+# chunk), and every full chunk shares one compile
+VALIDATE_CHUNK = 64
+
+
 def validate(
     setup: TuneSetup, gains, *, key, n: int, config: SimConfig = SimConfig(valve_mode="pwm"), nominal: bool = False
-) -> dict:
-    """Metrics and objective of ``gains`` on ``n`` held-out rigs (or the nominal rig) on the exact path."""
+) -> Validation:
+    """Metrics and objective of ``gains`` on ``n`` held-out rigs (or the nominal rig) on the exact
+    path, :data:`VALIDATE_CHUNK` rigs per call."""
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
     if nominal:
         n = 1
@@ -809,9 +826,13 @@ def validate(
     else:
         rigs, _ = unc.sample(setup.uset, key, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
-    rigs, keys = sweep_mod.shard_batch((rigs, keys))
-    # sharded over every device (of every process, in a multi-process run): gather the results
-    costs, m = distributed.gather(_validator(setup, config)(rigs, keys, gains))
+    run = _validator(setup, config)
+    parts = []
+    for i in range(0, n, VALIDATE_CHUNK):  # every rig's draw depends on (key, n, i) only, not the chunk
+        part = sweep_mod.shard_batch((jax.tree.map(lambda a, i=i: a[i : i + VALIDATE_CHUNK], rigs), keys[i : i + VALIDATE_CHUNK]))
+        # sharded over every device (of every process, in a multi-process run): gather the results
+        parts.append(distributed.gather(run(*part, gains)))
+    costs, m = jax.tree.map(lambda *a: np.concatenate([np.asarray(x) for x in a]), *parts)
     return Validation.of(costs, m)
 
 
