@@ -80,7 +80,9 @@ def per_rig_gradients(setup: T.TuneSetup, x, rigs, keys, chunk: int) -> tuple[np
 
 def run(out: Path, *, quick: bool, windows: list[float], race: Path, seed: int) -> dict:
     duration, n_a, n_b, chunk = (3.0, 8, 4, 4) if quick else (10.0, 64, 32, CHUNK)
-    if max(windows) > duration:
+    if quick:  # the quick run's rollouts are 3 s: the longer windows would be the whole rollout
+        windows = [w for w in windows if w <= duration]
+    elif max(windows) > duration:
         raise SystemExit(f"--windows: {max(windows):g} s is longer than the rollouts ({duration:g} s)")
     mb = 4 if quick else MINIBATCH
     base, overrides = nominal_rig(), inputs.Overrides.collect()

@@ -152,9 +152,9 @@ class TuneOptions:
         if self.method == "auto":
             # measured at equal wall time on 256 held-out rigs (docs/results.md, "The judge"),
             # seeds 3-7: at six shared gains the gradient (2.5 s windows) ends lower than CMA-ES
-            # on four seeds and 0.9 % higher on the fifth (under one standard error); at fifteen
-            # per-muscle numbers it ends lower on three and, past a stability cliff of one rig in
-            # about 256, 15 % and 79 % higher on two, where CMA-ES never crossed one. So a time
+            # in 7 runs of 10 (two races), 2 % lower on average; at fifteen per-muscle numbers it
+            # ends lower on three seeds and, past a stability cliff of one rig in about 256, 15 %
+            # and 79 % higher on two, where CMA-ES's end points have no such tail. So a time
             # budget gets CMA-ES with --per-muscle and the gradient otherwise, unless a
             # gradient-only option asks for the gradient
             wants_gradient = self.check_grad or self.select_every is not None or given_window or bool(given)
