@@ -108,6 +108,7 @@ def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradie
         "cmaes_gamma3_at_start": at_cmaes_gamma3_start,
         "gradient": {"t_projected": t_grad, "s": float(xg[j] - x0[j]), "cost": gr["after_cost"], "log_shift": (xg - x0).tolist()},
         "names": list(setup.names),
+        "rigs": opts.validate,  # held-out rigs of every cost (maps stored before this field: 16)
     }
     write_json(out / "cliff_map.json", result)
     plot(result, out / "cliff_map.png")
@@ -121,7 +122,9 @@ def plot(r: dict, path: Path) -> None:
     # start is one colour, outlined, since its height (up to 100×) is not what decides
     top = 1.5 * r["start"]["cost"]
     mesh = ax.pcolormesh(ts, ss, np.minimum(cost, top), shading="nearest", cmap="viridis", vmin=np.nanmin(cost), vmax=top)
-    fig.colorbar(mesh, ax=ax, label="held-out cost (16 rigs, exact path), clipped at 1.5× the start", extend="max")
+    fig.colorbar(
+        mesh, ax=ax, label=f"held-out cost ({r.get('rigs', 16)} rigs, exact path), clipped at 1.5× the start", extend="max"
+    )
     ax.contour(ts, ss, cost, levels=[top], colors="w", linewidths=1.5)
     ax.plot(0.0, 0.0, "wo", ms=8, mec="k", label=f"start {r['start']['cost']:.5f}")
     ax.plot(1.0, r["cmaes"]["s"], "r*", ms=14, mec="k", label=f"CMA-ES end {r['cmaes']['cost']:.5f}")

@@ -15,7 +15,7 @@ step's minibatch (the rigs and noise of ``pamjax tune``'s step g):
 It runs in the tuners' own loop (:func:`pamjax.tuning.tune.optimise`) with the six shared gains
 and the defaults of ``pamjax tune`` (8 rigs × 10 s), compilation before the clock; the iterate
 held at five fractions of the budget is scored exactly as ``experiments/race.py`` scores its
-runs (16 held-out rigs, exact path), so its curves join the race's. Writes ``guided.json``.
+runs (``tune``'s held-out rigs and key, exact path), so its curves join the race's. Writes ``guided.json``.
 """
 
 from __future__ import annotations
