@@ -37,6 +37,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments.race import stored_gains  # noqa: E402
 from pamjax import inputs  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
@@ -72,7 +73,7 @@ def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradie
     x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
 
     def flat(run):
-        return np.log(np.concatenate([np.ravel(run["gains_after"]["gains"][n]) for n in setup.names]))
+        return np.log(stored_gains(run["gains_after"], setup.names))
 
     xc, xg = flat(cm), flat(gr)
     j = x0.size - 1  # log Γ3, the last tuned number

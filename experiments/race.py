@@ -125,7 +125,7 @@ def rescore(runs: list, tags: set) -> list:
         def score(gains):
             return T.validate(setup, gains, key=S.heldout_key(r["seed"]), n=n, config=problem.exact)
 
-        after = score(T.unflatten(setup.base_gains, setup.names, jnp.asarray(_flat(r["gains_after"], setup.names))))
+        after = score(T.unflatten(setup.base_gains, setup.names, jnp.asarray(stored_gains(r["gains_after"], setup.names))))
         start = score(setup.base_gains)
         r["judged_before"] = {
             "judge_rigs": judge_rigs(r),
@@ -150,7 +150,8 @@ def rescore(runs: list, tags: set) -> list:
     return runs
 
 
-def _flat(gains_json: dict, names) -> np.ndarray:
+def stored_gains(gains_json: dict, names) -> np.ndarray:
+    """The flat gains (not their logs) of a stored ``gains_after`` (``tune.gains_to_json``'s form)."""
     return np.concatenate([np.ravel(gains_json["gains"][name]) for name in names])
 
 

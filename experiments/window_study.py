@@ -44,6 +44,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments.cliff_map import CMAES_TAG, _end_point  # noqa: E402
+from experiments.race import stored_gains  # noqa: E402
 from pamjax import inputs  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
@@ -61,9 +62,10 @@ def cosine(a, b) -> float:
     return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
-def per_rig_gradients(setup: T.TuneSetup, x, rigs, keys, chunk: int) -> tuple[np.ndarray, np.ndarray]:
-    """(costs (R,), gradients (R, P)): every rig's cost on the gradient path and its own exact
-    gradient in the log-gains, ``chunk`` rigs per reverse pass (the rows' cotangents of the sum)."""
+def per_rig_gradients_fn(setup: T.TuneSetup, chunk: int):
+    """(x, rigs (R), keys (R,)) → (costs (R,), gradients (R, P)): every rig's cost on the gradient
+    path and its own exact gradient in the log-gains, ``chunk`` rigs per reverse pass (the rows'
+    cotangents of the sum); compiled once, for every point it is called at."""
     costs_of = T.rollout_costs_fn(setup)
 
     @jax.jit
@@ -72,13 +74,16 @@ def per_rig_gradients(setup: T.TuneSetup, x, rigs, keys, chunk: int) -> tuple[np
         f, pull = jax.vjp(lambda r: costs_of(r, rigs, keys), rows)
         return f, pull(jnp.ones_like(f))[0]
 
-    out = [
-        one(x, jax.tree.map(lambda a, i=i: a[i : i + chunk], rigs), keys[i : i + chunk]) for i in range(0, keys.shape[0], chunk)
-    ]
-    return np.concatenate([np.asarray(f) for f, _ in out]), np.concatenate([np.asarray(g) for _, g in out])
+    def gradients(x, rigs, keys):
+        n = keys.shape[0]
+        out = [one(x, jax.tree.map(lambda a, i=i: a[i : i + chunk], rigs), keys[i : i + chunk]) for i in range(0, n, chunk)]
+        return np.concatenate([np.asarray(f) for f, _ in out]), np.concatenate([np.asarray(g) for _, g in out])
+
+    return gradients
 
 
 def run(out: Path, *, quick: bool, windows: list[float], race: Path, seed: int) -> dict:
+    """The study; ``windows`` in seconds, 0 (the whole rollout, the reference) among them."""
     duration, n_a, n_b, chunk = (3.0, 8, 4, 4) if quick else (10.0, 64, 32, CHUNK)
     if quick:  # the quick run's rollouts are 3 s: the longer windows would be the whole rollout
         windows = [w for w in windows if w <= duration]
@@ -96,7 +101,7 @@ def run(out: Path, *, quick: bool, windows: list[float], race: Path, seed: int) 
     points = {"start": x0}
     if not quick:
         cm = _end_point(json.loads(race.read_text())["runs"], "cmaes", 3, CMAES_TAG)
-        xc = np.log(np.concatenate([np.ravel(cm["gains_after"]["gains"][n]) for n in judge.setup.names]))
+        xc = np.log(stored_gains(cm["gains_after"], judge.setup.names))
         points["half-way to CMA-ES (seed 3)"] = x0 + 0.5 * (xc - x0)
     rigs_a, keys_a = T.minibatch(judge.setup, jax.random.fold_in(jax.random.PRNGKey(seed), STUDY_STREAM), 0, n=n_a)
     key_b = jax.random.fold_in(S.heldout_key(seed), 1)  # like the held-out rigs, not the race's own
@@ -105,6 +110,7 @@ def run(out: Path, *, quick: bool, windows: list[float], race: Path, seed: int) 
         gains = T.unflatten(judge.setup.base_gains, judge.setup.names, jnp.exp(jnp.asarray(x)))
         return T.validate(judge.setup, gains, key=key_b, n=n_b, config=judge.exact).cost_mean
 
+    gradients = {w: per_rig_gradients_fn(problem(w).setup, chunk) for w in windows}
     groups = np.arange(n_a).reshape(-1, mb)
     bar = progress_mod.bar(len(points) * len(windows) * (1 + len(groups) + 1) + len(points), "window study", "passes")
     result = {"names": list(judge.setup.names), "duration_s": duration, "rigs_a": n_a, "rigs_b": n_b, "minibatch": mb}
@@ -115,10 +121,10 @@ def run(out: Path, *, quick: bool, windows: list[float], race: Path, seed: int) 
         grads, rows = {}, []
         for w in windows:
             t0 = time.perf_counter()
-            costs, g = per_rig_gradients(problem(w).setup, jnp.asarray(x), rigs_a, keys_a, chunk)
+            costs, g = gradients[w](jnp.asarray(x), rigs_a, keys_a)
             grads[w] = (costs, g, time.perf_counter() - t0)
             bar.update(1)
-        whole = grads[0.0][1].mean(axis=0) if 0.0 in grads else None
+        whole = grads[0.0][1].mean(axis=0)
         for w in windows:
             costs, g, took = grads[w]
             mean = g.mean(axis=0)
@@ -132,10 +138,10 @@ def run(out: Path, *, quick: bool, windows: list[float], race: Path, seed: int) 
                     "cost_a": float(costs.mean()),
                     "mean_gradient": mean.tolist(),
                     "norm_per_rig": np.linalg.norm(g, axis=1).tolist(),
-                    "bias_cosine": None if whole is None else cosine(mean, whole),
+                    "bias_cosine": cosine(mean, whole),
                     "minibatch_cosine_own": [cosine(m, mean) for m in mbs],
-                    "minibatch_cosine_whole": None if whole is None else [cosine(m, whole) for m in mbs],
-                    "sign_agreement": None if whole is None else float(np.mean(np.sign(mbs) == np.sign(whole))),
+                    "minibatch_cosine_whole": [cosine(m, whole) for m in mbs],
+                    "sign_agreement": float(np.mean(np.sign(mbs) == np.sign(whole))),
                     "descent_minibatch": steps[:-1],
                     "descent_mean": steps[-1],
                 }
@@ -160,9 +166,8 @@ def plot(r: dict, path: Path) -> None:
         a.set_title(f"{label}: each rig's gradient", fontsize=9)
         a = ax[1]
         for k, w in enumerate(rows):
-            if w["minibatch_cosine_whole"] is not None:
-                a.plot(np.full(len(w["minibatch_cosine_whole"]), k - 0.1), w["minibatch_cosine_whole"], "o", color="C0", ms=4)
-                a.plot(k, w["bias_cosine"], "k_", ms=18, mew=2)
+            a.plot(np.full(len(w["minibatch_cosine_whole"]), k - 0.1), w["minibatch_cosine_whole"], "o", color="C0", ms=4)
+            a.plot(k, w["bias_cosine"], "k_", ms=18, mew=2)
             a.plot(np.full(len(w["minibatch_cosine_own"]), k + 0.1), w["minibatch_cosine_own"], "s", color="C1", ms=4)
         a.plot([], [], "o", color="C0", label=f"minibatch of {r['minibatch']} to the whole rollout's mean")
         a.plot([], [], "s", color="C1", label="minibatch to its own window's mean")

@@ -121,12 +121,11 @@ class Validation:
     def of(cls, costs, metrics) -> Validation:
         """The score of per-rollout ``costs`` (n,) and metrics (``pamjax.metrics.metrics``, each (n, ...))."""
         l2 = np.asarray(metrics["L2_deg"])
+        finite = int(np.isfinite(costs).sum())
         return cls(
             cost_mean=float(np.nanmean(costs)),
             # NaN for one rollout: no spread to estimate
-            cost_se=float(np.nanstd(costs, ddof=1) / np.sqrt(np.isfinite(costs).sum()))
-            if np.isfinite(costs).sum() > 1
-            else float("nan"),
+            cost_se=float(np.nanstd(costs, ddof=1) / np.sqrt(finite)) if finite > 1 else float("nan"),
             cost_p95=float(np.nanpercentile(costs, 95)),
             L2_deg_mean=np.nanmean(l2, axis=0).tolist(),
             L2_deg_p95=np.nanpercentile(l2, 95, axis=0).tolist(),

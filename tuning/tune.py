@@ -161,13 +161,16 @@ def check_tunable(gains, names):
 
 
 def scenario_of(setup: TuneSetup, config: SimConfig) -> Scenario:
-    """The setup's closed loop (its base rig, controller model and horizon) under ``config``."""
+    """The setup's closed loop (its base rig, controller model and horizon) under ``config``, with
+    the unmodelled effects on where the set can draw a rig that has them
+    (:func:`pamjax.uncertainty.config_for_set`)."""
+    base = nominal_rig() if setup.base_rig is None else setup.base_rig
     return Scenario(
         setup.controller,
         setup.base_gains,
         setup.reference,
         setup.duration,
-        config,
+        unc.config_for_set(config, setup.uset, base),
         setup.base_rig,
         setup.uset.mismatch,
         setup.model,
@@ -207,14 +210,12 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bo
       cliff, docs/results.md); the second term meets it δ earlier, so its gradient pushes the
       iterate away from the cliff before the first term falls over it. Twice the rollouts.
     """
-    base = nominal_rig() if setup.base_rig is None else setup.base_rig
-    config = unc.config_for_set(setup.grad_config if config is None else config, setup.uset, base)
     sigma = setup.smoothing if perturb else 0.0
     margin = setup.margin if perturb else 0.0
     per_rig = sigma > 0 or margin > 0
 
     measure = _measure(setup)
-    scenario = scenario_of(setup, config)
+    scenario = scenario_of(setup, setup.grad_config if config is None else config)
     copies = rollouts_per_rig(margin)  # rollouts per rig differentiated together
 
     def rollouts(rigs, keys, gains):
@@ -243,14 +244,12 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bo
     return f
 
 
-def rollout_costs_fn(setup: TuneSetup, config: SimConfig | None = None) -> Callable:
+def rollout_costs_fn(setup: TuneSetup) -> Callable:
     """(log-gains (N, P), rigs (N), keys (N,)) → (N,) the cost of every rollout at its own gains,
-    on the gradient path (``setup.grad_config``) unless ``config`` is given. Not jitted: the
-    reverse pass of its sum in the rows is every rollout's own gradient in one pass."""
-    base = nominal_rig() if setup.base_rig is None else setup.base_rig
-    config = unc.config_for_set(setup.grad_config if config is None else config, setup.uset, base)
+    on the gradient path (``setup.grad_config``). Not jitted: the reverse pass of its sum in the
+    rows is every rollout's own gradient in one pass."""
     measure = _measure(setup)
-    scenario = scenario_of(setup, config)
+    scenario = scenario_of(setup, setup.grad_config)
 
     def costs(log_gains, rigs, keys):
         gains = jax.vmap(lambda y: unflatten(setup.base_gains, setup.names, jnp.exp(y)))(log_gains)
@@ -798,9 +797,6 @@ def _validator(setup: TuneSetup, config: SimConfig):
 
 
 def _make_validator(setup: TuneSetup, config: SimConfig):
-    base = nominal_rig() if setup.base_rig is None else setup.base_rig
-    config = unc.config_for_set(config, setup.uset, base)
-
     measure = _measure(setup)
 
     def both(tr, rig):
