@@ -155,17 +155,18 @@ def stored_gains(gains_json: dict, names) -> np.ndarray:
     return np.concatenate([np.ravel(gains_json["gains"][name]) for name in names])
 
 
-def plot(runs: list, path: Path, tag: str = "") -> None:
+def plot(runs: list, path: Path, tags: tuple = ()) -> None:
     """Held-out cost of the iterate each run held against wall time, for the runs scored by
-    today's judge (and tagged ``tag``, where given): a colour per method and variant (the
-    defaults bold), a line style per seed."""
-    runs = [r for r in runs if judge_rigs(r) == S.DEFAULT_VALIDATE and (not tag or r.get("tag", "") == tag)]
+    today's judge (and tagged one of ``tags``, where given): a colour per method and variant (the
+    defaults and the tags asked for bold), a line style per seed."""
+    runs = [r for r in runs if judge_rigs(r) == S.DEFAULT_VALIDATE and (not tags or r.get("tag", "") in tags)]
     widths = [w for w in WIDTHS if any(r["width"] == w for r in runs)]
     fig, axes = plt.subplots(1, len(widths), figsize=(7 * len(widths), 8.0), squeeze=False)
     variants = sorted({(r["method"], r.get("tag", "")) for r in runs}, key=lambda v: (v[1] != "", v))
     palette = ["C0", "C3", "C2", "C1", "C4", "C5", "C6", "C7", "C8", "C9", "k", "tab:olive"]
     colours = {v: palette[i % len(palette)] for i, v in enumerate(variants)}
     seeds = sorted({r["seed"] for r in runs})
+    bold = lambda v: not v[1] or v[1] in tags  # noqa: E731
     styles = dict(zip(seeds, ["-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 3)), (0, (8, 2))] * 4))
     for ax, width in zip(axes[0], widths):
         shown = set()
@@ -179,8 +180,8 @@ def plot(runs: list, path: Path, tag: str = "") -> None:
                 marker="o",
                 ms=3,
                 ls=styles[r["seed"]],
-                lw=2.0 if not v[1] else 1.0,
-                alpha=1.0 if not v[1] else 0.5,  # the defaults in front, the variants behind
+                lw=2.0 if bold(v) else 1.0,
+                alpha=1.0 if bold(v) else 0.5,  # the defaults in front, the variants behind
                 color=colours[v],
                 label=label,
             )
@@ -207,6 +208,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true", help="skip the runs already in race.json")
     ap.add_argument("--smoothing", type=float, help="the gradient's --smoothing (default: the tuner's)")
     ap.add_argument("--lr", type=float, help="the gradient's --lr (default: the tuner's)")
+    ap.add_argument("--schedule", help="the gradient's --schedule (default: the tuner's)")
     ap.add_argument("--line-search", help="the gradient's --line-search (default: the tuner's)")
     ap.add_argument("--margin", type=float, help="the gradient's --margin (default: the tuner's)")
     ap.add_argument("--mode", help="the gradient's --mode (default: the tuner's)")
@@ -217,7 +219,13 @@ def main(argv=None) -> int:
     ap.add_argument("--estimator", help="the gradient's --estimator (default: the tuner's)")
     ap.add_argument("--batch", type=int, help="the gradient's --batch (default: the tuner's)")
     ap.add_argument("--window", type=float, help="the gradient's --window in seconds (default: none)")
-    ap.add_argument("--tag", default="", help="a label stored with each run (variants of one method)")
+    ap.add_argument(
+        "--tag",
+        action="append",
+        default=[],
+        help="a label stored with each run (variants of one method); with --plot-only or --rescore, "
+        "the runs to take (repeat it for several)",
+    )
     ap.add_argument("--plot-only", action="store_true", help="redraw race.png from race.json (the runs tagged --tag, or all)")
     ap.add_argument(
         "--rescore",
@@ -229,13 +237,17 @@ def main(argv=None) -> int:
     if a.rescore:
         store = out / "race.json"
         data = json.loads(store.read_text())
-        data["runs"] = rescore(data["runs"], {a.tag} if a.tag else set())
+        data["runs"] = rescore(data["runs"], set(a.tag))
         write_json(store, data)
         plot(data["runs"], out / "race.png")
         return 0
     if a.plot_only:
-        plot(json.loads((out / "race.json").read_text())["runs"], out / "race.png", a.tag)
+        plot(json.loads((out / "race.json").read_text())["runs"], out / "race.png", tuple(a.tag))
         return 0
+    if len(a.tag) > 1:
+        print("--tag: one label for the runs made (several only with --plot-only or --rescore)", file=sys.stderr)
+        return 2
+    tag = a.tag[0] if a.tag else ""
     out.mkdir(parents=True, exist_ok=True)
     store = out / "race.json"
     runs = json.loads(store.read_text())["runs"] if a.resume and store.exists() else []
@@ -246,13 +258,14 @@ def main(argv=None) -> int:
             return 2
         for seed in (int(s) for s in a.seeds.split(",")):
             for method in a.methods.split(","):
-                if (width, method, seed, a.tag) in done:
+                if (width, method, seed, tag) in done:
                     continue
                 extra = {
                     k: v
                     for k, v in (
                         ("smoothing", a.smoothing),
                         ("lr", a.lr),
+                        ("schedule", a.schedule),
                         ("line_search", a.line_search),
                         ("margin", a.margin),
                         ("mode", a.mode),
@@ -266,7 +279,7 @@ def main(argv=None) -> int:
                     )
                     if v is not None and method == "gradient"
                 }
-                r = one_run(width, method, seed, extra) | {"tag": a.tag}
+                r = one_run(width, method, seed, extra) | {"tag": tag}
                 runs.append(r)
                 print(
                     f"{width:10s} {method:8s} seed {seed}: {r['start_cost']:.5f} → {r['after_cost']:.5f} "

@@ -145,8 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "gradient", "cmaes"],
         default="auto",
         help="gradient (adam on smooth-path gradients), cmaes (CMA-ES on the exact path, no gradients) or auto "
-        "(default): cmaes with --budget-s for --per-muscle numbers (the gradient crossed rare-rig stability cliffs "
-        "there, README), the gradient for shared gains or without a budget",
+        "(default): the gradient, which ended lower than CMA-ES at equal wall time on most seeds at both widths "
+        "(README, 'Gradient or CMA-ES?')",
     )
     t.add_argument(
         "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"
@@ -171,7 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--reference", default="sine")
     t.add_argument("--duration", type=float, default=10.0, help="rollout length in s (default 10)")
     t.add_argument("--lr", type=float, help="gradient: Adam step in log-gain units (default 0.05)")
-    t.add_argument("--schedule", choices=["constant", "cosine"], help="gradient: step schedule (default constant)")
+    t.add_argument(
+        "--schedule",
+        choices=["constant", "cosine"],
+        help="gradient: Adam's step length, cosine (default: decays to zero over --steps, or over --budget-s by the clock) or constant",
+    )
     t.add_argument("--box", type=float, default=10.0, help="gains stay within [g0/box, g0·box]")
     t.add_argument(
         "--mode",

@@ -241,11 +241,6 @@ CASES = [
     ("tune-cmaes-select-batch", T + ["--method", "cmaes", "--select-batch", "16"], "--select-batch: a gradient option"),
     ("tune-per-muscle-smc", T + ["--controller", "smc", "--per-muscle", "--tune", "k"], "--per-muscle: the smc controller"),
     ("tune-model-bad", T + ["--model", "{in}/model.toml"], "model.toml: muscle.alpha0 = 7.0 is outside"),
-    (
-        "tune-cosine-budget",
-        ["tune", "--budget-s", "5", "--schedule", "cosine", "--duration", "0.1"],
-        "--schedule cosine needs --steps",
-    ),
     ("tune-method", T + ["--method", "bfgs"], "invalid choice"),
     ("tune-cluster-partial", T + ["--coordinator", "127.0.0.1:9"], "missing from the flags"),
     ("sweep-cluster-port", W + ["--coordinator", "h:x", "--num-processes", "2", "--process-id", "0"], "must be HOST:PORT"),

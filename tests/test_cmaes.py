@@ -102,33 +102,23 @@ def test_tune_command_with_cmaes(tmp_path, capsys):
     assert rep["run"]["settings"]["method"] == "cmaes"
 
 
-def test_auto_method_takes_cmaes_for_per_muscle_numbers_with_a_budget_unless_a_gradient_option_is_given():
+def test_auto_method_is_the_gradient_at_both_widths_and_the_step_is_cosine():
+    from pamjax.errors import UsageError
     from pamjax.tuning.session import TuneOptions
 
-    # per-muscle numbers with a time budget: CMA-ES (the gradient crossed rare-rig cliffs there)
-    assert TuneOptions(budget_s=60, per_muscle=True).method == "cmaes"
-    assert TuneOptions(budget_s=60, per_muscle=True).checkpoint_name == "checkpoint-cmaes.npz"
-    assert TuneOptions().method == "gradient" and TuneOptions(steps=5, per_muscle=True).method == "gradient"
-    # shared gains: the gradient wins the race on 256 held-out rigs, with or without a budget
-    assert TuneOptions(budget_s=60).method == "gradient" and TuneOptions(budget_s=60).checkpoint_name == "checkpoint.npz"
-    assert TuneOptions(budget_s=60, method="cmaes").method == "cmaes"
-    gradient_options = (
-        dict(check_grad=True),
-        dict(select_every=3),
-        dict(window=1.0),
-        dict(lr=0.1),
-        dict(mode="forward"),
-        dict(margin=0.1),
-        dict(estimator="mixed"),
-    )
-    for gradient_only in gradient_options + (dict(schedule="constant"),):
-        assert TuneOptions(budget_s=60, per_muscle=True, **gradient_only).method == "gradient", gradient_only
-    assert TuneOptions(budget_s=60, per_muscle=True, method="gradient").method == "gradient"
-    assert TuneOptions().lr == 0.05 and TuneOptions().mode == "auto" and TuneOptions().schedule == "constant"
+    # the race on 256 held-out rigs: the gradient with the cosine step wins at both widths
+    for opts in (dict(), dict(budget_s=60), dict(budget_s=90, per_muscle=True), dict(steps=5, per_muscle=True)):
+        assert TuneOptions(**opts).method == "gradient" and TuneOptions(**opts).checkpoint_name == "checkpoint.npz", opts
+    assert TuneOptions(budget_s=60, per_muscle=True, method="cmaes").method == "cmaes"
+    assert TuneOptions(budget_s=60, method="cmaes").checkpoint_name == "checkpoint-cmaes.npz"
+    assert TuneOptions().lr == 0.05 and TuneOptions().mode == "auto" and TuneOptions().schedule == "cosine"
+    assert TuneOptions(schedule="constant").schedule == "constant"
+    with pytest.raises(UsageError, match="--schedule 'linear': allowed: constant, cosine"):
+        TuneOptions(schedule="linear")
     assert TuneOptions().margin == 0.0 and TuneOptions().estimator == "first"
     # the gradient's window: 2.5 s unless given, off (0) where the rollout is not longer, none for CMA-ES
     assert TuneOptions().window == 2.5 and TuneOptions(window=0).window == 0 and TuneOptions(window=4).window == 4
-    assert TuneOptions(duration=2.0).window == 0.0 and TuneOptions(budget_s=60, per_muscle=True).window is None
+    assert TuneOptions(duration=2.0).window == 0.0 and TuneOptions(method="cmaes", budget_s=60, per_muscle=True).window is None
     # the mixed estimator's pairs need a σ: 0.1 unless --smoothing says otherwise
     assert TuneOptions(estimator="mixed").smoothing == 0.1 and TuneOptions(estimator="mixed", smoothing=0.2).smoothing == 0.2
     for flag, option in (

@@ -217,6 +217,74 @@ def test_kill_and_resume_gives_the_same_gains(tmp_path):
         T.tune(setup, steps=20, key=jax.random.PRNGKey(8), checkpoint=ckpt, resume=True, progress=False)
 
 
+def test_step_factor_is_the_half_cosine_of_the_budget_spent():
+    assert T.step_factor(0.0, 90.0) == 1.0 and T.step_factor(90.0, 90.0) == pytest.approx(0.0, abs=1e-16)
+    assert T.step_factor(45.0, 90.0) == pytest.approx(0.5, rel=1e-15)
+    assert T.step_factor(30.0, 90.0) == pytest.approx(0.75, rel=1e-15)  # ½(1 + cos 60°)
+    assert T.step_factor(200.0, 90.0) == T.step_factor(90.0, 90.0)  # past the budget: no step
+
+
+class _Clock:
+    """A perf_counter that moves only when a fake step says so: one second per step."""
+
+    def __init__(self):
+        self.now = 100.0
+
+    def perf_counter(self):
+        return self.now
+
+
+def test_optimise_hands_each_step_the_seconds_spent_and_a_resumed_run_counts_the_earlier_ones(monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(T, "time", clock)
+    setup = _setup()
+
+    def run(spent_s, budget_s):
+        seen, saved = [], []
+
+        def step(state, index, rigs, keys, spent):
+            seen.append(spent)
+            clock.now += 1.0
+            return state + 1, ""
+
+        opt = T.Optimiser(step, lambda state, done, spent: saved.append((done, spent)), "t", "step")
+        state, times, done = T.optimise(
+            opt, 0, setup=setup, key=jax.random.PRNGKey(0), start=0, steps=None, budget_s=budget_s,
+            checkpoint=None, checkpoint_every=100, progress=False, spent_s=spent_s,
+        )  # fmt: skip
+        return seen, times, saved
+
+    assert run(0.0, 3.5) == ([0.0, 1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0], [(4, 4.0)])
+    # resumed after 2 s of a 3.5 s budget: two more steps, told the run's seconds, not the call's
+    assert run(2.0, 3.5) == ([2.0, 3.0], [3.0, 4.0], [(2, 4.0)])
+    assert run(4.0, 3.5) == ([], [], [])  # the budget was spent before the checkpoint: no step
+
+
+def test_the_cosine_schedule_with_a_budget_scales_each_step_by_the_budgets_factor(monkeypatch, tmp_path):
+    """With a budget and no step count the cosine schedule multiplies Adam's update by
+    step_factor(seconds spent, budget): a factor of ½ halves the first step of the constant
+    schedule, one of 0 leaves the gains where they are; the checkpoint keeps the seconds spent."""
+    setup = _setup(duration=0.2)
+    key = jax.random.PRNGKey(7)
+    x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
+    run = lambda schedule, **kw: T.tune(
+        setup, steps=None, budget_s=1e-9, key=key, lr=0.2, schedule=schedule, progress=False, **kw
+    )  # noqa: E731
+    constant = run("constant").history.log_gains[0] - x0
+    assert np.all(np.abs(constant) > 0.1)  # Adam's first step: lr along every coordinate
+    factors = []
+    monkeypatch.setattr(T, "step_factor", lambda spent, budget: factors.append((spent, budget)) or 0.5)
+    np.testing.assert_allclose(run("cosine").history.log_gains[0] - x0, 0.5 * constant, rtol=1e-12)
+    assert len(factors) == 1 and factors[0][1] == 1e-9 and 0 <= factors[0][0] < 60
+    monkeypatch.setattr(T, "step_factor", lambda spent, budget: 0.0)
+    ckpt = tmp_path / "checkpoint.npz"
+    still = run("cosine", checkpoint=ckpt)
+    np.testing.assert_array_equal(still.history.log_gains[0], x0)
+    assert float(np.load(ckpt)["spent_s"]) == pytest.approx(still.times[-1])
+    resumed = run("cosine", checkpoint=ckpt, resume=True)  # its budget was spent: nothing more
+    assert resumed.steps_done == 1 and len(resumed.history) == 1 and resumed.times == ()
+
+
 def test_gains_never_leave_their_box_even_with_a_huge_learning_rate():
     setup = _setup(duration=0.2)
     res = T.tune(setup, steps=6, key=jax.random.PRNGKey(1), lr=1e3, clip=1e6, box=3.0, progress=False)

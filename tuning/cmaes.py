@@ -93,7 +93,7 @@ def tune_cmaes(
     # the strategy's own generator (the one its seed would put into NumPy's global one): nothing
     # else drawing from NumPy's global generator can change its samples, so a replay reproduces them
     opts["randn"] = np.random.RandomState(seed + 1).randn
-    es, gen, history, told = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts), 0, [], []
+    es, gen, history, told, spent_s = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts), 0, [], [], 0.0
     if resume:
         if checkpoint is None or not checkpoint.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
@@ -109,6 +109,7 @@ def tune_cmaes(
         except ValueError:
             raise CheckpointError(f"--resume: checkpoint {checkpoint} holds another set of gains") from None
         gen, told = len(state["told"]), list(state["told"])
+        spent_s = float(state["spent_s"]) if "spent_s" in state else 0.0  # written since 2026-12-23
         if not (np.array_equal(es.mean, state["mean"]) and es.sigma == float(state["sigma"])):
             raise CheckpointError(
                 f"--resume: replaying checkpoint {checkpoint} does not reproduce its strategy "
@@ -119,7 +120,8 @@ def tune_cmaes(
         setup, config, _shard_population(np.tile(x0, (popsize, 1))), *minibatch(setup, key, gen)
     )
 
-    def step(es, index, rigs, keys):
+    def step(es, index, rigs, keys, spent):
+        del spent  # CMA-ES's generations do not depend on the clock
         xs = np.asarray(es.ask())
         fs = np.asarray(pop(_shard_population(xs), rigs, keys), float)
         # a diverged candidate (NaN/inf) ranks last instead of poisoning the update
@@ -130,7 +132,7 @@ def tune_cmaes(
         history.append(History.row(index, best, math.nan, es.result.xfavorite))
         return es, f"best {best:.5g}, σ {es.sigma:.3g}"
 
-    def save(es, done):
+    def save(es, done, spent):
         tmp = checkpoint.with_name(checkpoint.name + ".tmp.npz")
         record_run_state(checkpoint.parent, checkpoint.name, tmp.name)  # pamjax's own (outdir)
         np.savez(
@@ -141,6 +143,7 @@ def tune_cmaes(
             sigma=np.asarray(es.sigma, float),
             key=np.asarray(key),
             settings=np.asarray(json.dumps(settings or {}, sort_keys=True)),
+            spent_s=np.asarray(float(spent)),
         )
         os.replace(tmp, checkpoint)  # atomic
 
@@ -155,6 +158,7 @@ def tune_cmaes(
         checkpoint=checkpoint,
         checkpoint_every=checkpoint_every,
         progress=progress,
+        spent_s=spent_s,
     )
     x = np.clip(np.asarray(es.result.xfavorite), lo, hi)
     return TuneResult(

@@ -51,6 +51,12 @@ DEFAULT_WINDOW = 2.5
 # race; scored again on 256, three of ten race verdicts turned (docs/results.md, "The judge").
 # Over 256 the mean's standard error is 2-3 % of it where no rig is near a stability cliff
 DEFAULT_VALIDATE = 256
+# Adam's step length over the run: cosine (to zero over --steps, or over --budget-s by the clock)
+# or constant. Raced at fifteen per-muscle numbers, 90 s, seeds 3-7 on 256 held-out rigs
+# (docs/results.md, "A step that shrinks"): at a constant step two seeds walked past a stability
+# cliff of rare rigs late in the budget (0.00414, 0.00637); decayed, every seed ended at
+# 0.00345-0.00357, none with a tail (and six gains, 60 s: 0.00429-0.00446, constant up to 0.00492)
+DEFAULT_SCHEDULE = "cosine"
 DEFAULT_ESTIMATOR = "first"  # the gradient step's estimate: first (exact gradients) or mixed
 MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smoothing is not given
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
@@ -75,7 +81,7 @@ def heldout_key(seed: int):
 class TuneOptions:
     """Every setting of a tuning job (the ``pamjax tune`` flags of the same names)."""
 
-    method: str = "auto"  # gradient | cmaes | auto (cmaes with budget_s for shared gains, gradient otherwise: __post_init__)
+    method: str = "auto"  # gradient | cmaes | auto (the gradient, the race's winner: __post_init__)
     tune: str = "k,kc,k2,k3,gamma2,gamma3"  # gains, comma-separated
     controller: str = "poarc"
     steps: int | None = None  # gradient steps or CMA-ES generations (default 50, or unlimited with budget_s)
@@ -88,7 +94,7 @@ class TuneOptions:
     reference: str = "sine"
     duration: float = 10.0
     lr: float | None = None  # gradient only (default 0.05)
-    schedule: str | None = None  # gradient only (default constant)
+    schedule: str | None = None  # gradient only: constant or cosine (default DEFAULT_SCHEDULE)
     box: float = 10.0
     mode: str | None = None  # gradient only: auto (default), reverse or forward
     line_search: str | None = None  # gradient only: step multipliers scored each step ("off": none; default DEFAULT_LINE_SEARCH)
@@ -137,7 +143,7 @@ class TuneOptions:
             put("smoothing", MIXED_SMOOTHING)
         for name, default in (
             ("lr", 0.05),
-            ("schedule", "constant"),
+            ("schedule", DEFAULT_SCHEDULE),
             ("mode", "auto"),
             ("smoothing", DEFAULT_SMOOTHING),
             ("margin", DEFAULT_MARGIN),
@@ -150,15 +156,12 @@ class TuneOptions:
             if getattr(self, name) is None:
                 put(name, default)
         if self.method == "auto":
-            # measured at equal wall time on 256 held-out rigs (docs/results.md, "The judge"),
-            # seeds 3-7: at six shared gains the gradient (2.5 s windows) ends lower than CMA-ES
-            # in 7 runs of 10 (two races), 2 % lower on average; at fifteen per-muscle numbers it
-            # ends lower on three seeds and, past a stability cliff of one rig in about 256, 15 %
-            # and 79 % higher on two, where CMA-ES's end points have no such tail. So a time
-            # budget gets CMA-ES with --per-muscle and the gradient otherwise, unless a
-            # gradient-only option asks for the gradient
-            wants_gradient = self.check_grad or self.select_every is not None or given_window or bool(given)
-            put("method", "cmaes" if self.budget_s is not None and self.per_muscle and not wants_gradient else "gradient")
+            # measured at equal wall time on 256 held-out rigs (docs/results.md, "A step that
+            # shrinks"), seeds 3-7, the gradient with its defaults (2.5 s windows, the cosine step)
+            # against CMA-ES: at six shared gains lower in 9 runs of 10 (CMA-ES raced twice), at
+            # fifteen per-muscle numbers lower on 4 seeds of 5 (1.8 % higher on one), 1.4 % lower
+            # on average, and no end point of either width with a tail of unstable rigs
+            put("method", "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
             put("steps", DEFAULT_STEPS)
@@ -189,8 +192,8 @@ class TuneOptions:
                 import cma  # noqa: F401
             except ImportError:
                 raise UsageError("--method cmaes needs the cma package: pip install cma (or pip install -e '.[cmaes]')") from None
-        if self.schedule == "cosine" and self.steps is None:
-            raise UsageError("--schedule cosine needs --steps (its decay is spread over them)")
+        if self.schedule not in ("constant", "cosine"):
+            raise UsageError(f"--schedule {self.schedule!r}: allowed: constant, cosine")
         inputs.positive("--lr", self.lr)
         self.line_search_multipliers  # noqa: B018  (checked here, before any work)
         if not (math.isfinite(self.smoothing) and 0 <= self.smoothing <= 1):
@@ -369,6 +372,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         model=cm.model,
         grad_config=grad_config,
     )
+    cosine = o.method == "gradient" and o.schedule == "cosine"
     settings = {
         "method": o.method,
         **({"popsize": o.popsize, "sigma0": o.sigma0, "cmaes_path": o.cmaes_path} if o.method == "cmaes" else {}),
@@ -404,7 +408,9 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         "reference": o.reference,
         "overrides": repr(sorted(overrides.all.items())),
         "model": repr(cm.record()),
-        **({"steps": o.steps} if o.schedule == "cosine" else {}),  # the cosine schedule depends on it
+        # the cosine schedule decays over the steps, or over the budget's seconds without them
+        **({"steps": o.steps} if cosine and o.steps is not None else {}),
+        **({"budget_s": o.budget_s} if cosine and o.steps is None else {}),
     }
     return TuneProblem(o, setup, gains, names, exact, settings, cm)
 
@@ -558,7 +564,8 @@ def run(
         },
         "n_rollouts": n_rollouts,
         "method": o.method,
-        "optimisation_s": res.times[-1] if res.times else 0.0,  # this run's steps, compilation excluded
+        # the run's seconds (a resumed run's before its checkpoint included), compilation excluded
+        "optimisation_s": res.times[-1] if res.times else 0.0,
         "compile_s": res.compile_s,
         "steps_done": res.steps_done,
         "step_times_s": [float(t) for t in res.times],  # optimisation seconds at the end of each step

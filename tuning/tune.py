@@ -406,7 +406,7 @@ def _make_value_and_grad(setup: TuneSetup):
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
 
-def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}"):
+def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}", spent_s: float = 0.0):
     leaves = jax.tree_util.tree_leaves(opt_state)
     tmp = path.with_name(path.name + ".tmp.npz")
     record_run_state(path.parent, path.name, tmp.name)  # pamjax's own before it exists (outdir)
@@ -417,6 +417,7 @@ def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str
         key=np.asarray(key),
         history=History.from_rows(history, len(x)).to_array(),
         settings=np.asarray(settings),
+        spent_s=np.asarray(float(spent_s)),
         **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)},
     )
     os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
@@ -453,7 +454,8 @@ def _load_checkpoint(path: Path, opt_state_template):
         leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(n)]
         opt_state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(opt_state_template), leaves)
         history = History.from_array(z["history"], z["x"].size).rows()
-        return int(z["step"]), jnp.asarray(z["x"]), opt_state, history, jnp.asarray(z["key"])
+        spent = float(z["spent_s"]) if "spent_s" in z.files else 0.0  # written since 2026-12-23
+        return int(z["step"]), jnp.asarray(z["x"]), opt_state, history, jnp.asarray(z["key"]), spent
 
 
 def compile_cached(setup: TuneSetup, tag, make: Callable, *args):
@@ -498,9 +500,11 @@ def keep_going(done: int, steps: int | None, budget_s: float | None, times: list
 class Optimiser(NamedTuple):
     """What a tuner plugs into :func:`optimise`: how it makes one step and how it saves its state.
 
-    step(state, index, rigs, keys) → (state, postfix): one gradient step or CMA-ES generation on
-    minibatch ``index`` (its rigs and noise keys, :func:`minibatch`); postfix: the progress bar's
-    text. save(state, done) writes the checkpoint after ``done`` steps (None: no checkpoint).
+    step(state, index, rigs, keys, spent_s) → (state, postfix): one gradient step or CMA-ES
+    generation on minibatch ``index`` (its rigs and noise keys, :func:`minibatch`), ``spent_s``
+    seconds of optimisation spent before it (a resumed run's earlier seconds included); postfix:
+    the progress bar's text. save(state, done, spent_s) writes the checkpoint after ``done`` steps
+    and ``spent_s`` seconds (None: no checkpoint).
     label and unit name the bar and the interrupt message ("tune", "step").
     """
 
@@ -522,22 +526,26 @@ def optimise(
     checkpoint: Path | None,
     checkpoint_every: int,
     progress: bool | None,
+    spent_s: float = 0.0,
 ):
     """The loop both tuners run: from step ``start`` (a resumed run's) until ``steps`` are done or
-    ``budget_s`` seconds of optimisation are spent (checked after each step), with a progress bar,
-    the checkpoint written every ``checkpoint_every`` steps and after the last one, and a Ctrl-C
+    ``budget_s`` seconds of optimisation are spent (checked after each step; ``spent_s``: the
+    seconds a resumed run spent before its checkpoint, so the budget is the whole run's), with a
+    progress bar, the checkpoint written every ``checkpoint_every`` steps and after the last one, and a Ctrl-C
     deferred to the end of the step, where the checkpoint is written and
     :class:`pamjax.interrupts.Interrupted` raised (exit 130, naming what ``--resume`` continues).
 
     Returns (state, times, done): the final state, the seconds of optimisation at the end of each
-    step of this call, and the steps done in all (``start`` included).
+    step of this call (counted from the run's start, ``spent_s`` included), and the steps done in
+    all (``start`` included).
     """
     enabled = progress_mod.wanted() if progress is None else progress
     bar = progress_mod.bar(steps, opt.label, opt.unit + "s", enabled=enabled, initial=start)
-    times, t0, done = [], time.perf_counter(), start
+    times, t0, done = [], time.perf_counter() - spent_s, start
+    spent_before = budget_s is not None and spent_s >= budget_s  # a resumed run that had finished
     with interrupts.deferred() as stop:
-        while keep_going(done, steps, budget_s, times):
-            state, postfix = opt.step(state, done, *minibatch(setup, key, done))
+        while not spent_before and keep_going(done, steps, budget_s, times):
+            state, postfix = opt.step(state, done, *minibatch(setup, key, done), time.perf_counter() - t0)
             done += 1
             times.append(time.perf_counter() - t0)
             bar.set_postfix_str(postfix)
@@ -545,7 +553,7 @@ def optimise(
             interrupted = stop.requested()  # read once: the checkpoint written is the one named
             due = done % checkpoint_every == 0 or not keep_going(done, steps, budget_s, times)
             if opt.save is not None and (due or interrupted):
-                opt.save(state, done)
+                opt.save(state, done, times[-1])
             if interrupted:
                 bar.close()
                 if opt.save is None:
@@ -618,6 +626,20 @@ def retreated(opt: optax.GradientTransformation, opt_state, x):
     return (opt_state[0], *fresh[1:-1], StepScaleState(0.5 * scale))
 
 
+def step_factor(spent_s: float, budget_s: float) -> float:
+    """The cosine schedule's factor on a step made after ``spent_s`` of ``budget_s`` seconds:
+    ½ (1 + cos(π · spent/budget)), 1 at the start, 0 at the end of the budget.
+
+    Why by the clock: with a time budget the number of steps is not known in advance, and the
+    step must shrink as the budget runs out. Measured (15 per-muscle numbers, 90 s, seeds 6
+    and 7, docs/results.md "A step that shrinks"): at a constant step the iterate held CMA-ES's
+    final cost at half the budget, then walked past a stability cliff that one rig in about 256
+    falls off (0.00414 and 0.00637 on 256 held-out rigs; CMA-ES 0.00359, 0.00355); decayed by
+    the clock it ended at 0.00357 and 0.00351. The price: a budget run's iterates depend on how
+    fast its steps ran."""
+    return 0.5 * (1.0 + math.cos(math.pi * min(max(spent_s / budget_s, 0.0), 1.0)))
+
+
 def tune(
     setup: TuneSetup,
     *,
@@ -644,9 +666,11 @@ def tune(
     """Run the tuner; returns a :class:`pamjax.tuning.result.TuneResult`.
 
     ``steps``: gradient steps (None: until ``budget_s`` is spent). ``budget_s``: stop after that
-    many seconds of optimisation — compilation is done ahead of the loop and not counted; the
-    selection scoring is. ``times`` in the result: seconds of optimisation at the end of each
-    step, ``compile_s`` the compilation.
+    many seconds of optimisation (a resumed run's seconds before its checkpoint count) —
+    compilation is done ahead of the loop and not counted; the selection scoring is. ``times`` in the result: seconds of optimisation at the end of each
+    step, ``compile_s`` the compilation. ``schedule``: Adam's step length, constant or cosine —
+    decayed to zero over ``steps`` where they are given, else over ``budget_s`` by the clock
+    (:func:`step_factor`; a resumed run continues the clock of its checkpoint).
 
     Closed loops with saturations can have exploding sensitivities on some rigs (see
     ``experiments/gradient_horizon.py``): a minibatch gradient whose norm exceeds ``outlier_factor``
@@ -676,18 +700,20 @@ def tune(
     lo, hi = x0 - math.log(box), x0 + math.log(box)
     if steps is None and budget_s is None:
         raise ValueError("tune needs steps, budget_s or both")
-    if schedule == "cosine" and steps is None:
-        raise ValueError("the cosine schedule needs a number of steps")
-    sched = optax.cosine_decay_schedule(lr, max(steps, 1)) if schedule == "cosine" else optax.constant_schedule(lr)
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule {schedule!r}: allowed: constant, cosine")
+    # cosine over the steps where they are given, else over the budget's seconds (step_factor)
+    by_steps = schedule == "cosine" and steps is not None
+    sched = optax.cosine_decay_schedule(lr, max(steps, 1)) if by_steps else optax.constant_schedule(lr)
     # a divergent or exploding minibatch is skipped, the rest clipped; the box is a projection
     opt = optax.chain(skip_outliers(outlier_factor), optax.clip_by_global_norm(clip), optax.adam(sched), step_scale())
     if retreat and not select_every:
         raise ValueError("retreat needs select_every > 0 (it watches the selection costs)")
-    x, opt_state, history, start = x0, opt.init(x0), [], 0
+    x, opt_state, history, start, spent_s = x0, opt.init(x0), [], 0, 0.0
     if resume:
         if checkpoint is None or not checkpoint.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
-        start, x, opt_state, history, saved_key = _load_checkpoint(checkpoint, opt_state)
+        start, x, opt_state, history, saved_key, spent_s = _load_checkpoint(checkpoint, opt_state)
         if not np.array_equal(np.asarray(saved_key), np.asarray(key)):
             raise CheckpointError("--resume: the checkpoint was made with another --seed")
     t_compile = time.perf_counter()
@@ -716,7 +742,7 @@ def tune(
 
     alphas = []
 
-    def step(state, index, rigs, keys):
+    def step(state, index, rigs, keys, spent):
         x, opt_state, best = state
         cost, grad, *alpha = vg(x, rigs, keys)
         alphas.extend(float(a) for a in alpha)
@@ -724,6 +750,8 @@ def tune(
         # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
         grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
         updates, opt_state = opt.update(grad, opt_state, x)
+        if schedule == "cosine" and not by_steps:
+            updates = step_factor(spent, budget_s) * updates
         if mult is None:
             x = optax.projections.projection_box(optax.apply_updates(x, updates), lo, hi)
         else:
@@ -746,9 +774,9 @@ def tune(
             opt_state = retreated(opt, opt_state, x)
         return (x, opt_state, best), f"cost {float(cost):.5g}, |grad| {gnorm:.3g}" + (f", α {alphas[-1]:.2f}" if alpha else "")
 
-    def save(state, done):  # the iterate, optimiser state and history after ``done`` steps
+    def save(state, done, spent):  # the iterate, optimiser state and history after ``done`` steps
         x, opt_state, _ = state
-        _save_checkpoint(checkpoint, done, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True))
+        _save_checkpoint(checkpoint, done, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True), spent)
 
     (x, opt_state, best), times, step_count = optimise(
         Optimiser(step, save if checkpoint is not None and write_checkpoint else None, "tune", "step"),
@@ -761,6 +789,7 @@ def tune(
         checkpoint=checkpoint,
         checkpoint_every=checkpoint_every,
         progress=progress,
+        spent_s=spent_s,
     )
     choice, selected_step = "last", None
     record = History.from_rows(history, x0.size)
