@@ -50,7 +50,9 @@ CMAES_TAG = "rerun beside the mixed estimator (2026-12-22)"
 GRADIENT_TAG = "rerun 2026-12-21 (a slower VM), finals scored on 256 rigs"
 
 
-def _end_point(runs, method, seed, tag) -> dict:
+def end_point(runs, method, seed, tag) -> dict:
+    """The stored race run (race.json) of ``method`` at six shared gains, seed ``seed``, tagged
+    ``tag``, that kept its end point (``gains_after``); exits naming what is missing."""
     for r in runs:
         if (
             r["width"] == "shared"
@@ -65,7 +67,7 @@ def _end_point(runs, method, seed, tag) -> dict:
 
 def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradient_tag: str) -> dict:
     runs = json.loads(race.read_text())["runs"]
-    cm, gr = _end_point(runs, "cmaes", seed, cmaes_tag), _end_point(runs, "gradient", seed, gradient_tag)
+    cm, gr = end_point(runs, "cmaes", seed, cmaes_tag), end_point(runs, "gradient", seed, gradient_tag)
     opts = S.TuneOptions(method="cmaes", budget_s=60, seed=seed, no_paper_check=True)  # the race's problem
     problem = S.prepare(opts, nominal_rig(), inputs.Overrides.collect())
     setup = problem.setup

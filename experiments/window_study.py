@@ -43,7 +43,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments.cliff_map import CMAES_TAG, _end_point  # noqa: E402
+from experiments.cliff_map import CMAES_TAG, end_point  # noqa: E402
 from experiments.race import stored_gains  # noqa: E402
 from pamjax import inputs  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
@@ -100,7 +100,7 @@ def run(out: Path, *, quick: bool, windows: list[float], race: Path, seed: int) 
     x0 = np.log(T.flat_gains(judge.setup.base_gains, judge.setup.names))
     points = {"start": x0}
     if not quick:
-        cm = _end_point(json.loads(race.read_text())["runs"], "cmaes", 3, CMAES_TAG)
+        cm = end_point(json.loads(race.read_text())["runs"], "cmaes", 3, CMAES_TAG)
         xc = np.log(stored_gains(cm["gains_after"], judge.setup.names))
         points["half-way to CMA-ES (seed 3)"] = x0 + 0.5 * (xc - x0)
     rigs_a, keys_a = T.minibatch(judge.setup, jax.random.fold_in(jax.random.PRNGKey(seed), STUDY_STREAM), 0, n=n_a)
