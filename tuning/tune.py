@@ -619,8 +619,8 @@ def step_scale() -> optax.GradientTransformation:
 
 def retreated(opt: optax.GradientTransformation, opt_state, x):
     """The optimiser's state after a retreat to ``x``: Adam's moments (and its step count, so a
-    schedule starts again) as at a fresh start from ``x``, the step scale halved; the outlier
-    filter's record of gradient norms kept."""
+    schedule over the steps starts again; one over the budget's clock goes on) as at a fresh start
+    from ``x``, the step scale halved; the outlier filter's record of gradient norms kept."""
     fresh = opt.init(x)
     scale = opt_state[-1].scale
     return (opt_state[0], *fresh[1:-1], StepScaleState(0.5 * scale))
