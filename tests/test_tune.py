@@ -283,6 +283,7 @@ def test_the_cosine_schedule_with_a_budget_scales_each_step_by_the_budgets_facto
     assert float(np.load(ckpt)["spent_s"]) == pytest.approx(still.times[-1])
     resumed = run("cosine", checkpoint=ckpt, resume=True)  # its budget was spent: nothing more
     assert resumed.steps_done == 1 and len(resumed.history) == 1 and resumed.times == ()
+    assert resumed.optimisation_s == still.optimisation_s == still.times[-1]  # the run's seconds, kept
 
 
 def test_gains_never_leave_their_box_even_with_a_huge_learning_rate():

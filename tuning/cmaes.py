@@ -173,6 +173,7 @@ def tune_cmaes(
         compile_s=compile_s,
         steps_done=gen,
         n_rollouts=gen * popsize * setup.batch,
+        spent_s=spent_s,
     )
 
 

@@ -79,7 +79,8 @@ class TuneResult:
     earlier ones included. n_rollouts: closed-loop rollouts the optimiser ran (None: the caller
     counts them from its settings). line_search_choices: the multiplier taken at each step
     (empty without ``line_search``). mixed_alpha: the mixed estimator's weight α of the first
-    order at each step of this call (empty with the first-order estimator).
+    order at each step of this call (empty with the first-order estimator). spent_s: the seconds
+    of optimisation a resumed run had spent before this call (0 for a fresh one).
     """
 
     gains: object
@@ -95,6 +96,12 @@ class TuneResult:
     n_rollouts: int | None = None
     line_search_choices: tuple = ()
     mixed_alpha: tuple = ()
+    spent_s: float = 0.0
+
+    @property
+    def optimisation_s(self) -> float:
+        """Seconds of optimisation of the whole run, a resumed run's before its checkpoint included."""
+        return self.times[-1] if self.times else self.spent_s
 
 
 @dataclasses.dataclass(frozen=True)

@@ -564,8 +564,7 @@ def run(
         },
         "n_rollouts": n_rollouts,
         "method": o.method,
-        # the run's seconds (a resumed run's before its checkpoint included), compilation excluded
-        "optimisation_s": res.times[-1] if res.times else 0.0,
+        "optimisation_s": res.optimisation_s,  # a resumed run's earlier seconds included, compilation excluded
         "compile_s": res.compile_s,
         "steps_done": res.steps_done,
         "step_times_s": [float(t) for t in res.times],  # optimisation seconds at the end of each step

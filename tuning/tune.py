@@ -817,6 +817,7 @@ def tune(
         steps_done=step_count,
         line_search_choices=tuple(choices),
         mixed_alpha=tuple(alphas),
+        spent_s=spent_s,
     )
 
 
