@@ -491,10 +491,11 @@ def _shard_population(xs: np.ndarray):
     return jax.device_put(xs, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("pop")))
 
 
-def keep_going(done: int, steps: int | None, budget_s: float | None, times: list) -> bool:
+def keep_going(done: int, steps: int | None, budget_s: float | None, spent_s: float | None) -> bool:
     """Whether an optimiser loop makes another step or generation: fewer than ``steps`` done
-    (None: no limit) and the budget not spent (checked after each step, so at least one is made)."""
-    return (steps is None or done < steps) and not (budget_s is not None and times and times[-1] >= budget_s)
+    (None: no limit) and fewer than ``budget_s`` of the run's seconds spent (``spent_s``; None
+    before a fresh run's first step, so at least one is made)."""
+    return (steps is None or done < steps) and not (budget_s is not None and spent_s is not None and spent_s >= budget_s)
 
 
 class Optimiser(NamedTuple):
@@ -531,8 +532,8 @@ def optimise(
     """The loop both tuners run: from step ``start`` (a resumed run's) until ``steps`` are done or
     ``budget_s`` seconds of optimisation are spent (checked after each step; ``spent_s``: the
     seconds a resumed run spent before its checkpoint, so the budget is the whole run's), with a
-    progress bar, the checkpoint written every ``checkpoint_every`` steps and after the last one, and a Ctrl-C
-    deferred to the end of the step, where the checkpoint is written and
+    progress bar, the checkpoint written every ``checkpoint_every`` steps and after the last one,
+    and a Ctrl-C deferred to the end of the step, where the checkpoint is written and
     :class:`pamjax.interrupts.Interrupted` raised (exit 130, naming what ``--resume`` continues).
 
     Returns (state, times, done): the final state, the seconds of optimisation at the end of each
@@ -542,18 +543,19 @@ def optimise(
     enabled = progress_mod.wanted() if progress is None else progress
     bar = progress_mod.bar(steps, opt.label, opt.unit + "s", enabled=enabled, initial=start)
     times, t0, done = [], time.perf_counter() - spent_s, start
-    spent_before = budget_s is not None and spent_s >= budget_s  # a resumed run that had finished
+    spent = spent_s or None  # a resumed run's seconds (one whose budget was spent makes no step)
     with interrupts.deferred() as stop:
-        while not spent_before and keep_going(done, steps, budget_s, times):
+        while keep_going(done, steps, budget_s, spent):
             state, postfix = opt.step(state, done, *minibatch(setup, key, done), time.perf_counter() - t0)
             done += 1
-            times.append(time.perf_counter() - t0)
+            spent = time.perf_counter() - t0
+            times.append(spent)
             bar.set_postfix_str(postfix)
             bar.update(1)
             interrupted = stop.requested()  # read once: the checkpoint written is the one named
-            due = done % checkpoint_every == 0 or not keep_going(done, steps, budget_s, times)
+            due = done % checkpoint_every == 0 or not keep_going(done, steps, budget_s, spent)
             if opt.save is not None and (due or interrupted):
-                opt.save(state, done, times[-1])
+                opt.save(state, done, spent)
             if interrupted:
                 bar.close()
                 if opt.save is None:
@@ -667,8 +669,9 @@ def tune(
 
     ``steps``: gradient steps (None: until ``budget_s`` is spent). ``budget_s``: stop after that
     many seconds of optimisation (a resumed run's seconds before its checkpoint count) —
-    compilation is done ahead of the loop and not counted; the selection scoring is. ``times`` in the result: seconds of optimisation at the end of each
-    step, ``compile_s`` the compilation. ``schedule``: Adam's step length, constant or cosine —
+    compilation is done ahead of the loop and not counted; the selection scoring is. ``times``
+    in the result: seconds of optimisation at the end of each step, ``compile_s`` the
+    compilation. ``schedule``: Adam's step length, constant or cosine —
     decayed to zero over ``steps`` where they are given, else over ``budget_s`` by the clock
     (:func:`step_factor`; a resumed run continues the clock of its checkpoint).
 
