@@ -89,6 +89,14 @@ class SimConfig:
       unchanged; derivatives (reverse and forward mode) are cut at every window start, so a
       gradient sees only how a gain acts within a window, from the state the window starts in
       (truncated backpropagation through time, for horizons whose full gradient explodes).
+    parallel_windows: with ``gradient_window``, run the windows side by side instead of one after
+      another: a pass that carries no derivative finds the state at every window start, then the
+      windows run as one batch under ``vmap`` (:func:`pamjax.simulate._rollout`). The same values
+      and derivatives (each window's derivative starts at its own start anyway); what changes is
+      the shape of the work. Why: at the tuner's batch the reverse pass pays for kernel launches,
+      not arithmetic (BENCHMARKS.md), so four windows of 8 rigs side by side cost far less than
+      four in a row; the derivative-free pass costs one more forward rollout. Only for a
+      rollout that is differentiated: a value alone runs that pass for nothing.
     unmodelled: integrate the truth plant with the effects the controller's model leaves out
       (line, valve dynamics, hysteresis, stiction, sensor error, supply ripple: docs/model.md §9).
       Off, the plant compiles without their state and arithmetic; :func:`pamjax.simulate` and the
@@ -102,6 +110,7 @@ class SimConfig:
     measurement_delay: int = 1
     chunk: int = 100
     gradient_window: int = 0
+    parallel_windows: bool = False
     integrator: Literal["lawson", "rk4"] = "lawson"
     unmodelled: bool = False
     remat: Literal["auto", "periods", "none"] = "auto"

@@ -258,8 +258,44 @@ def _trace(carry: _Carry, rows) -> Trace:
 @functools.partial(jax.jit, static_argnames=("controller", "config", "steps"))
 def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: Rig, reference, key, p_init):
     carry = _start(controller, config, gains, rig, model, reference, key, p_init)
-    carry, rows = _advance(controller, config, carry, jnp.arange(steps), gains, rig, model, reference, key)
+    window = config.gradient_window
+    if config.parallel_windows and 0 < window < steps:
+        carry, rows = _advance_windows(controller, config, carry, steps, gains, rig, model, reference, key)
+    else:
+        carry, rows = _advance(controller, config, carry, jnp.arange(steps), gains, rig, model, reference, key)
     return _trace(carry, rows)
+
+
+def _advance_windows(controller, config: SimConfig, carry: _Carry, steps: int, gains, rig: Rig, model: Rig, reference, key):
+    """Periods 0 … ``steps`` − 1 from ``carry`` with the truncated-gradient windows side by side
+    (``config.parallel_windows``): the new carry and the trace rows, the numbers of
+    :func:`_advance` over all periods, and its derivatives.
+
+    A first pass, on inputs behind ``stop_gradient`` (so neither mode carries a derivative
+    through it), runs the windows one after another and keeps the carry at each window start.
+    Then every full window runs from its start at once, under ``vmap``: window 0 from ``carry``
+    itself (its derivative reaches the controller's init, as in one pass), the others from
+    the first pass's carries, where one pass would cut the derivative anyway. The last,
+    shorter window, if any, runs after them from the carry the full windows end in."""
+    window = config.gradient_window
+    full = steps // window
+    ks = jnp.arange(full * window).reshape(full, window)
+    frozen = jax.lax.stop_gradient((carry, gains, rig, model))
+
+    def plain(c, ks_w):
+        c, _ = _advance(controller, config, c, ks_w, *frozen[1:], reference, key)
+        return c, c
+
+    _, ends = jax.lax.scan(plain, frozen[0], ks[:-1])
+    starts = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), carry, ends)
+    run = lambda c, ks_w: _advance(controller, config, c, ks_w, gains, rig, model, reference, key)  # noqa: E731
+    finals, rows = jax.vmap(run)(starts, ks)
+    carry = jax.tree.map(lambda a: a[-1], finals)
+    rows = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), rows)
+    if steps > full * window:
+        carry, tail = _advance(controller, config, carry, jnp.arange(full * window, steps), gains, rig, model, reference, key)
+        rows = _concat([rows, tail])
+    return carry, rows
 
 
 def simulate(

@@ -297,9 +297,9 @@ CASES = [
         ["tune", "--steps", "1", "--batch", "10000", "--validate", "2", "--duration", "5", "--mode", "reverse"],
         "the gradient's tape would need",
     ),
-    (  # forward mode (what --mode auto takes for the six gains) keeps a tangent per tuned number instead
+    (  # forward mode keeps a tangent per tuned number instead
         "tune-tangent-memory",
-        ["tune", "--steps", "1", "--batch", "20000", "--validate", "2", "--duration", "2"],
+        ["tune", "--steps", "1", "--batch", "20000", "--validate", "2", "--duration", "2", "--mode", "forward"],
         "the gradient's forward-mode traces would need",
     ),
     ("sweep-memory", ["sweep", "--n", "1000000000", "--duration", "0.1"], "the samples' parameters and metrics would need"),

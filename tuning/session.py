@@ -60,14 +60,13 @@ DEFAULT_SCHEDULE = "cosine"
 DEFAULT_ESTIMATOR = "first"  # the gradient step's estimate: first (exact gradients) or mixed
 MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smoothing is not given
 # --mode auto: forward mode (jacfwd, one tangent per tuned number) up to this many numbers,
-# reverse beyond. At the defaults (8 rigs × 10 s, BENCHMARKS.md, "Recomputed, not stored") a
-# reverse step is the cheaper at the six gains' 7 numbers too (1.75–2.07 s against 2.33–2.91 s
-# forward), but forward compiles in 20–33 s where reverse takes 43–55 s, and the race showed that
-# more steps in the same budget do not lower the six-gain end points (seeds 3 / 4,
-# docs/results.md: 21 / 22 reverse steps ended at 0.00417 / 0.00500, 23 / 27 forward steps at
-# 0.00417 / 0.00515, and 28 / 28 reverse steps with the recomputed derivative at
-# 0.00417 / 0.00505). At 15 per-muscle numbers reverse is far the cheaper step.
-FORWARD_MODE_MAX_NUMBERS = 9
+# reverse beyond. At the defaults (8 rigs × 10 s) a forward step costs about 0.85 s + 0.4 s per
+# number and a reverse step a flat 1.2-2 s (BENCHMARKS.md, "Forward against reverse mode" and
+# "Windows side by side"), so they cross near 3 numbers. Raced at the six gains' 7 numbers
+# (docs/results.md, "Windows side by side"): reverse mode's 26-41 steps in 60 s ended below
+# forward mode's 23-29 with the cosine step on 4 seeds of 5 (the fifth the same), at the price
+# of a longer compile (about 55-70 s against 20-30 s, outside the budget).
+FORWARD_MODE_MAX_NUMBERS = 3
 HELDOUT_STREAM = 999_983  # fold_in tag of the held-out validation rigs: a key the tuner never uses
 
 

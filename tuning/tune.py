@@ -244,12 +244,12 @@ def batch_cost_fn(setup: TuneSetup, config: SimConfig | None = None, perturb: bo
     return f
 
 
-def rollout_costs_fn(setup: TuneSetup) -> Callable:
+def rollout_costs_fn(setup: TuneSetup, config: SimConfig | None = None) -> Callable:
     """(log-gains (N, P), rigs (N), keys (N,)) → (N,) the cost of every rollout at its own gains,
-    on the gradient path (``setup.grad_config``). Not jitted: the reverse pass of its sum in the
-    rows is every rollout's own gradient in one pass."""
+    on the gradient path (``config``, default ``setup.grad_config``). Not jitted: the reverse pass
+    of its sum in the rows is every rollout's own gradient in one pass."""
     measure = _measure(setup)
-    scenario = scenario_of(setup, setup.grad_config)
+    scenario = scenario_of(setup, setup.grad_config if config is None else config)
 
     def costs(log_gains, rigs, keys):
         gains = jax.vmap(lambda y: unflatten(setup.base_gains, setup.names, jnp.exp(y)))(log_gains)
@@ -259,15 +259,16 @@ def rollout_costs_fn(setup: TuneSetup) -> Callable:
     return costs
 
 
-def _pairs(setup: TuneSetup) -> tuple[Callable, Callable]:
+def _pairs(setup: TuneSetup, config: SimConfig | None = None) -> tuple[Callable, Callable]:
     """(offsets(x, keys) → ((2B, P) log-gain offsets ±σεᵢ, ε (B, P)), costs_at(log-gains (2B, P),
-    rigs (B), keys (B,)) → (2B,)): the antithetic pairs' two parts (:func:`pair_costs_fn`)."""
+    rigs (B), keys (B,)) → (2B,)): the antithetic pairs' two parts (:func:`pair_costs_fn`), on
+    the path ``config`` (default ``setup.grad_config``)."""
     sigma = setup.smoothing
     if not sigma > 0:
         raise InputError("the mixed estimator needs a smoothing σ > 0 (its antithetic pairs sit at ±σ)")
     if setup.objective.aggregate != "mean":
         raise InputError(f"the mixed estimator needs the mean aggregate, not {setup.objective.aggregate!r}")
-    costs = rollout_costs_fn(setup)
+    costs = rollout_costs_fn(setup, config)
     twice = lambda a: jnp.concatenate([a, a])  # noqa: E731  (pair i and B + i: rig i, its noise)
 
     def offsets(x, keys):
@@ -299,9 +300,9 @@ def pair_gradients_fn(setup: TuneSetup) -> Callable:
     for the pairs of :func:`pair_costs_fn`, in one pass: reverse mode differentiates the sum of the
     costs in the (2B, P) per-rollout log-gains (each row reaches one cost only, so its cotangent
     is that rollout's gradient), forward mode carries P tangents of x through all 2B rollouts."""
-    offsets, costs_at = _pairs(setup)
     if setup.mode not in ("reverse", "forward"):
         raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
+    offsets, costs_at = _pairs(setup, differentiated_config(setup))
 
     def grads(x, rigs, keys):
         d, eps = offsets(x, keys)
@@ -375,6 +376,18 @@ def value_and_grad_fn(setup: TuneSetup):
     return _cached(setup, "value_and_grad", lambda: _make_value_and_grad(setup))
 
 
+def differentiated_config(setup: TuneSetup) -> SimConfig:
+    """The gradient path as the gradient step runs it: in reverse mode with its truncated-gradient
+    windows side by side (:attr:`pamjax.plant.SimConfig.parallel_windows`; the same cost and
+    gradient). Why reverse only: measured at the defaults (8 rigs × 10 s, 2.5 s windows,
+    BENCHMARKS.md "Windows side by side"), the reverse step took about half the time, while
+    forward mode, whose tangents already make its work wide, ran no faster and compiled longer."""
+    config = setup.grad_config
+    if setup.mode == "reverse" and config.gradient_window:
+        return dataclasses.replace(config, parallel_windows=True)
+    return config
+
+
 def value_and_jacfwd(f: Callable) -> Callable:
     """(value, gradient) of a scalar ``f`` in its first argument by forward mode: one pass for
     the value and its P tangents (the value rides along as ``jax.jacfwd``'s aux, so ``f`` is
@@ -398,7 +411,7 @@ def _make_value_and_grad(setup: TuneSetup):
         return jax.jit(vg)
     if setup.estimator != "first":
         raise ValueError(f"estimator = {setup.estimator!r}; allowed: first, mixed")
-    f = batch_cost_fn(setup, perturb=True)
+    f = batch_cost_fn(setup, differentiated_config(setup), perturb=True)
     if setup.mode == "reverse":
         return jax.jit(jax.value_and_grad(f))
     if setup.mode == "forward":
