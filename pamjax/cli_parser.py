@@ -181,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--mode",
         choices=["auto", "reverse", "forward"],
         help="gradient: forward (jacfwd, one tangent per tuned number), reverse (checkpointed) or auto (default: "
-        "forward up to 9 tuned numbers, reverse beyond)",
+        "forward up to 3 tuned numbers, reverse beyond, its windows side by side)",
     )
     t.add_argument(
         "--line-search",
