@@ -93,10 +93,11 @@ class SimConfig:
       another: a pass that carries no derivative finds the state at every window start, then the
       windows run as one batch under ``vmap`` (:func:`pamjax.simulate._rollout`). The same values
       and derivatives (each window's derivative starts at its own start anyway); what changes is
-      the shape of the work. Why: at the tuner's batch the reverse pass pays for kernel launches,
-      not arithmetic (BENCHMARKS.md), so four windows of 8 rigs side by side cost far less than
-      four in a row; the derivative-free pass costs one more forward rollout. Only for a
-      rollout that is differentiated: a value alone runs that pass for nothing.
+      the shape of the work. Why: at the tuner's small batch much of the reverse pass's time is
+      per kernel, not per rig, so a batch four windows wide costs less than four windows in a
+      row (the tuner's reverse step 10-20 % less at its defaults, with the derivative-free pass,
+      about one more cost evaluation, included: BENCHMARKS.md, "Windows side by side"). Only
+      for a rollout that is differentiated: a value alone runs that pass for nothing.
     unmodelled: integrate the truth plant with the effects the controller's model leaves out
       (line, valve dynamics, hysteresis, stiction, sensor error, supply ripple: docs/model.md §9).
       Off, the plant compiles without their state and arithmetic; :func:`pamjax.simulate` and the

@@ -64,8 +64,8 @@ MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smo
 # number and a reverse step a flat 1.2-2 s (BENCHMARKS.md, "Forward against reverse mode" and
 # "Windows side by side"), so they cross near 3 numbers. Raced at the six gains' 7 numbers
 # (docs/results.md, "Windows side by side"): reverse mode's 26-41 steps in 60 s ended below
-# forward mode's 23-29 with the cosine step on 4 seeds of 5 (the fifth the same), at the price
-# of a longer compile (about 55-70 s against 20-30 s, outside the budget).
+# forward mode's 23-29 with the cosine step on 5 seeds of 6 (the sixth the same), at the price
+# of a longer compile (49-71 s against 20-30 s, outside the budget).
 FORWARD_MODE_MAX_NUMBERS = 3
 HELDOUT_STREAM = 999_983  # fold_in tag of the held-out validation rigs: a key the tuner never uses
 

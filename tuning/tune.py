@@ -380,7 +380,7 @@ def differentiated_config(setup: TuneSetup) -> SimConfig:
     """The gradient path as the gradient step runs it: in reverse mode with its truncated-gradient
     windows side by side (:attr:`pamjax.plant.SimConfig.parallel_windows`; the same cost and
     gradient). Why reverse only: measured at the defaults (8 rigs × 10 s, 2.5 s windows,
-    BENCHMARKS.md "Windows side by side"), the reverse step took about half the time, while
+    BENCHMARKS.md "Windows side by side"), the reverse step took 10-20 % less time, while
     forward mode, whose tangents already make its work wide, ran no faster and compiled longer."""
     config = setup.grad_config
     if setup.mode == "reverse" and config.gradient_window:
