@@ -201,31 +201,31 @@ def test_gradient_window_cuts_derivatives_at_window_starts_only(quiet_rig):
 
 def test_parallel_windows_give_the_numbers_and_derivatives_of_windows_in_a_row(quiet_rig):
     """``parallel_windows`` runs the truncated-gradient windows side by side: the trace and its
-    reverse- and forward-mode derivatives are those of the windows run one after another
-    (106 periods of 20-period windows: five whole windows and a shorter last one); a rollout
-    that a posture limit stops in its third window is flagged at the same time."""
+    reverse-mode derivative are those of the windows run one after another (106 periods of
+    20-period windows: five whole windows and a shorter last one); a rollout that a posture
+    limit stops in its third window is flagged at the same time, with the same cause."""
     in_row = dataclasses.replace(SMOOTH, gradient_window=20)
     side = dataclasses.replace(in_row, parallel_windows=True)
 
-    def cost(kp, config, rig=quiet_rig):  # samples in every window, posture and pressure
+    def cost(kp, rig, config):  # samples in every window, posture and pressure
         tr = pj.simulate(pj.PID(), _pid(kp=kp), rig, STEP, duration=0.53, config=config, model=rig, key=jax.random.PRNGKey(0))
         return jnp.sum((tr.theta - tr.theta_ref) ** 2) * 1e6 + jnp.sum(tr.p[::7]) * 1e-6, tr
 
+    # one compile per config; the rig is traced, so the stopped one reuses it
+    value_and_grad = jax.jit(jax.value_and_grad(cost, has_aux=True), static_argnums=2)
     kp = jnp.asarray(400.0)
-    (c_row, tr_row), g_row = jax.value_and_grad(cost, has_aux=True)(kp, in_row)
-    (c_side, tr_side), g_side = jax.value_and_grad(cost, has_aux=True)(kp, side)
-    for a, b in zip(jax.tree_util.tree_leaves(tr_row), jax.tree_util.tree_leaves(tr_side)):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
-    assert float(g_row) != 0.0
-    np.testing.assert_allclose(float(g_side), float(g_row), rtol=1e-10)
-    np.testing.assert_allclose(float(jax.jacfwd(lambda k: cost(k, side)[0])(kp)), float(g_row), rtol=1e-10)
     # a posture limit of 1° stops the step response at 0.255 s, in the third window
     stopped = pj.with_overrides(quiet_rig, {"geometry.posture_limit": float(np.deg2rad(1.0))})
-    row, side_run = cost(kp, in_row, stopped)[1], cost(kp, side, stopped)[1]
+    for rig in (quiet_rig, stopped):
+        (_, row), g_row = value_and_grad(kp, rig, in_row)
+        (_, side_run), g_side = value_and_grad(kp, rig, side)
+        for a, b in zip(jax.tree_util.tree_leaves(row), jax.tree_util.tree_leaves(side_run)):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+        assert float(g_row) != 0.0
+        np.testing.assert_allclose(float(g_side), float(g_row), rtol=1e-10)
     assert bool(row.diverged) and 0.2 < float(row.diverged_time) < 0.3
     assert float(side_run.diverged_time) == float(row.diverged_time)
     assert int(side_run.diverged_cause) == int(row.diverged_cause) == int(pj.Divergence.POSTURE)
-    np.testing.assert_allclose(side_run.theta, row.theta, rtol=1e-12, atol=1e-12)
 
 
 def test_scenario_gives_the_controller_the_base_rig_under_mismatch(rig):

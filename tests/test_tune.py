@@ -52,26 +52,27 @@ def test_objective_gradient_matches_finite_differences(quiet_rig, mode):
         assert abs(r["finite_difference"]) > 0
 
 
-def test_reverse_steps_run_the_windows_side_by_side_with_the_same_cost_and_gradient(quiet_rig):
-    """With a truncated-gradient window, the reverse-mode step runs its windows side by side
-    (``SimConfig.parallel_windows``); the cost and gradient are those of the windows in a row.
-    Forward mode, a whole-rollout gradient and the value alone (selection, validation) keep the
-    windows in a row."""
+def test_reverse_steps_run_the_windows_side_by_side(monkeypatch):
+    """With a truncated-gradient window the reverse-mode step builds its objective on the path
+    with the windows side by side (``SimConfig.parallel_windows``, whose values and derivatives
+    tests/test_engine.py checks against the windows in a row); forward mode, a whole-rollout
+    gradient and the value alone (selection, validation) keep the windows in a row."""
     import dataclasses
 
-    base = _setup("reverse", quiet_rig)
+    base = _setup("reverse")
     setup = dataclasses.replace(base, grad_config=dataclasses.replace(base.grad_config, gradient_window=20))
-    assert T.differentiated_config(setup).parallel_windows
+    assert T.differentiated_config(setup) == dataclasses.replace(setup.grad_config, parallel_windows=True)
     assert not T.differentiated_config(dataclasses.replace(setup, mode="forward")).parallel_windows
     assert not T.differentiated_config(base).parallel_windows
     assert not setup.grad_config.parallel_windows
-    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names))) + jnp.array([0.2, -0.1])
-    rigs, keys = T.minibatch(setup, jax.random.PRNGKey(2), 0)
-    cost, grad = T._make_value_and_grad(setup)(x, rigs, keys)
-    in_row_cost, in_row_grad = jax.jit(jax.value_and_grad(T.batch_cost_fn(setup, perturb=True)))(x, rigs, keys)
-    assert float(cost) == pytest.approx(float(in_row_cost), rel=1e-12)
-    np.testing.assert_allclose(grad, in_row_grad, rtol=1e-10)
-    assert np.all(np.asarray(grad) != 0.0)
+    built = []
+    real = T.batch_cost_fn
+    monkeypatch.setattr(
+        T, "batch_cost_fn", lambda s, config=None, perturb=False: built.append(config) or real(s, config, perturb)
+    )
+    for mode in ("reverse", "forward"):
+        T._make_value_and_grad(dataclasses.replace(setup, mode=mode))  # built, not compiled
+    assert [c.parallel_windows for c in built] == [True, False]
 
 
 def test_smoothed_gradient_is_the_gradient_of_the_cost_at_the_perturbed_gains(quiet_rig):
