@@ -92,7 +92,8 @@ class SimConfig:
     parallel_windows: with ``gradient_window``, run the windows side by side instead of one after
       another: a pass that carries no derivative finds the state at every window start, then the
       windows run as one batch under ``vmap`` (:func:`pamjax.simulate._rollout`). The same values
-      and derivatives (each window's derivative starts at its own start anyway); what changes is
+      and derivatives (each window's derivative starts at its own start anyway; tested in reverse
+      mode, forward mode measured equal to 3e-13); what changes is
       the shape of the work. Why: at the tuner's small batch much of the reverse pass's time is
       per kernel, not per rig, so a batch four windows wide costs less than four windows in a
       row (the tuner's reverse step 10-20 % less at its defaults, with the derivative-free pass,
