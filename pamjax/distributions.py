@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -84,23 +85,32 @@ def parse_entry(e: Mapping[str, Any], path: str, where: str) -> ParamSpec:
 
 def draw(spec: ParamSpec, nominal: float, key, n: int, dtype) -> jax.Array:
     """``n`` draws (n,) of one entry; draw i uses ``fold_in(key, i)`` alone."""
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
-    z = lambda fn: jax.vmap(fn)(keys)
+    keys, u, z = standard_draws(key, n, dtype)
     d = spec.dist
     if d == "uniform":
         lo, hi = spec.arg("lo"), spec.arg("hi")
-        return lo + (hi - lo) * z(lambda k: jax.random.uniform(k, (), dtype))
+        return lo + (hi - lo) * u
     if d == "uniform_rel":
-        r = spec.arg("rel")
-        return nominal * (1 + r * (2 * z(lambda k: jax.random.uniform(k, (), dtype)) - 1))
+        return nominal * (1 + spec.arg("rel") * (2 * u - 1))
     if d == "normal":
-        return spec.arg("mean", nominal) + spec.arg("sigma") * z(lambda k: jax.random.normal(k, (), dtype))
+        return spec.arg("mean", nominal) + spec.arg("sigma") * z
     if d == "normal_rel":
-        return nominal * (1 + spec.arg("sigma_rel") * z(lambda k: jax.random.normal(k, (), dtype)))
+        return nominal * (1 + spec.arg("sigma_rel") * z)
     if d == "lognormal":
-        return spec.arg("median", nominal) * jnp.exp(spec.arg("sigma") * z(lambda k: jax.random.normal(k, (), dtype)))
+        return spec.arg("median", nominal) * jnp.exp(spec.arg("sigma") * z)
     values = jnp.asarray(spec.arg("values"), dtype)
-    return values[z(lambda k: jax.random.randint(k, (), 0, values.shape[0]))]
+    return values[jax.vmap(lambda k: jax.random.randint(k, (), 0, values.shape[0]))(keys)]
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def standard_draws(key, n: int, dtype) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The keys ``fold_in(key, i)`` (n,) of an entry's draws and each key's standard uniform and
+    normal draw (n,), in one compiled call (one program per n and dtype). Why compiled: an
+    uncertainty set's draws are made for every minibatch the tuner takes, and run op by op (a
+    ``vmap`` per draw) the default set's 47 entries took 0.14 s for 8 rigs."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    u, z = jax.vmap(lambda k: (jax.random.uniform(k, (), dtype), jax.random.normal(k, (), dtype)))(keys)
+    return keys, u, z
 
 
 def support(spec: ParamSpec, nominal: float) -> tuple[float, float]:

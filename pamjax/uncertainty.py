@@ -20,6 +20,7 @@ a physical bound). The Monte Carlo sweep over a set is :mod:`pamjax.sweep`, its 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -130,11 +131,18 @@ def sample(uset: UncertaintySet, key, n: int, base: Rig | None = None) -> tuple[
         meta = specs[spec.path].metadata
         x = draw(spec, float(get_path(base, spec.path)), jax.random.fold_in(key, j), n, dtype)
         cols.append(jnp.clip(x, meta["lo"], meta["hi"]))
-    rigs = jax.tree.map(lambda leaf: jnp.broadcast_to(jnp.asarray(leaf, dtype), (n,)), base)
+    rigs = _broadcast(base, n, dtype)
     for spec, col in zip(uset.params, cols):
         rigs = set_path(rigs, spec.path, col)
     rigs = mark_effects(rigs, on=config_for_set(SimConfig(), uset, base).unmodelled)
     return rigs, np.column_stack([np.asarray(c) for c in cols])
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _broadcast(base: Rig, n: int, dtype) -> Rig:
+    """Every leaf of ``base`` as an (n,) array of ``dtype``, in one call (op by op, one per leaf,
+    it took a fifth of a minibatch's draws)."""
+    return jax.tree.map(lambda leaf: jnp.broadcast_to(jnp.asarray(leaf, dtype), (n,)), base)
 
 
 def config_for_set(config: SimConfig, uset: UncertaintySet, base: Rig | None = None) -> SimConfig:

@@ -176,53 +176,55 @@ def test_pwm_is_differentiable_in_u(rig):
     assert any(np.allclose(d, side, rtol=1e-4, atol=1e-3) for side in (right, left)), (d, right, left)
 
 
-def test_gradient_window_cuts_derivatives_at_window_starts_only(quiet_rig):
-    """With 20-period windows: a sample inside the first window has the full gradient, a sample at
-    a window start has none, later samples see only their own window; values are unchanged."""
-    full, cut = SMOOTH, dataclasses.replace(SMOOTH, gradient_window=20)
-
-    def theta_at(kp, config, k):
-        tr = pj.simulate(
-            pj.PID(), _pid(kp=kp), quiet_rig, STEP, duration=0.5, config=config, model=quiet_rig, key=jax.random.PRNGKey(0)
-        )
-        return jnp.sum(tr.theta[k]) * 1e3
-
-    kp = jnp.asarray(400.0)
-    grad = lambda config, k: float(jax.grad(theta_at)(kp, config, k))
-    assert float(theta_at(kp, cut, 55)) == float(theta_at(kp, full, 55))
-    np.testing.assert_allclose(grad(cut, 19), grad(full, 19), rtol=1e-12)
-    assert grad(full, 19) != 0.0
-    assert grad(cut, 40) == 0.0 and grad(full, 40) != 0.0
-    g_cut, g_full = grad(cut, 59), grad(full, 59)
-    assert g_cut != 0.0 and abs(g_cut - g_full) > 1e-3 * abs(g_full)
-    # forward mode truncates the same way
-    np.testing.assert_allclose(float(jax.jacfwd(theta_at)(kp, cut, 59)), g_cut, rtol=1e-10)
-
-
-def test_parallel_windows_give_the_numbers_and_derivatives_of_windows_in_a_row(quiet_rig):
-    """``parallel_windows`` runs the truncated-gradient windows side by side: the trace and its
-    reverse-mode derivative are those of the windows run one after another (106 periods of
-    20-period windows: five whole windows and a shorter last one); a rollout that a posture
-    limit stops in its third window is flagged at the same time, with the same cause."""
+def test_gradient_windows_cut_derivatives_at_window_starts_in_a_row_or_side_by_side(quiet_rig):
+    """20-period truncated-gradient windows over 106 periods (five whole windows and a shorter
+    last one). One after another: the values are those without windows; a sample in the first
+    window has its whole derivative, a sample at a window start has none, a later sample sees only
+    its own window, in reverse and forward mode alike. Side by side (``parallel_windows``): the
+    trace and the reverse-mode derivatives are those of the windows in a row, and a rollout that a
+    posture limit stops in its third window is flagged at the same time, with the same cause."""
+    full = SMOOTH
     in_row = dataclasses.replace(SMOOTH, gradient_window=20)
     side = dataclasses.replace(in_row, parallel_windows=True)
+    at = (19, 40, 59)  # inside the first window, at the third's start, inside the third
 
-    def cost(kp, rig, config):  # samples in every window, posture and pressure
+    def outputs(kp, rig, config):  # the samples, and a cost with samples in every window
         tr = pj.simulate(pj.PID(), _pid(kp=kp), rig, STEP, duration=0.53, config=config, model=rig, key=jax.random.PRNGKey(0))
-        return jnp.sum((tr.theta - tr.theta_ref) ** 2) * 1e6 + jnp.sum(tr.p[::7]) * 1e-6, tr
+        cost = jnp.sum((tr.theta - tr.theta_ref) ** 2) * 1e6 + jnp.sum(tr.p[::7]) * 1e-6
+        return jnp.append(jnp.stack([jnp.sum(tr.theta[k]) for k in at]) * 1e3, cost), tr
 
-    # one compile per config; the rig is traced, so the stopped one reuses it
-    value_and_grad = jax.jit(jax.value_and_grad(cost, has_aux=True), static_argnums=2)
+    def pulled(kp, rig, config, ct):  # the trace and ct · d outputs / d kp, by reverse mode
+        _, back, tr = jax.vjp(lambda k: outputs(k, rig, config), kp, has_aux=True)
+        return back(ct)[0], tr
+
+    # one compile per config and mode (the rig is traced, so the stopped rig reuses them); in
+    # reverse mode the outputs' derivatives one cotangent at a time (a Jacobian's vmap over the
+    # cotangents compiled longer), and without windows in forward mode only
+    pull = jax.jit(pulled, static_argnums=2)
+    reverse = lambda kp, rig, config: (  # noqa: E731
+        jnp.stack([pull(kp, rig, config, e)[0] for e in jnp.eye(len(at) + 1)]),
+        pull(kp, rig, config, jnp.zeros(len(at) + 1))[1],
+    )
+    forward = jax.jit(jax.jacfwd(outputs, has_aux=True), static_argnums=2)
     kp = jnp.asarray(400.0)
+    d_full, tr_full = forward(kp, quiet_rig, full)
+    d_row, tr_row = reverse(kp, quiet_rig, in_row)
+    np.testing.assert_allclose(tr_row.theta, tr_full.theta, rtol=1e-12, atol=1e-15)
+    assert float(d_full[0]) != 0.0
+    np.testing.assert_allclose(float(d_row[0]), float(d_full[0]), rtol=1e-12)
+    assert float(d_row[1]) == 0.0 and float(d_full[1]) != 0.0
+    assert float(d_row[2]) != 0.0 and abs(float(d_row[2] - d_full[2])) > 1e-3 * abs(float(d_full[2]))
+    np.testing.assert_allclose(forward(kp, quiet_rig, in_row)[0], d_row, rtol=1e-10, atol=1e-14)
+
     # a posture limit of 1° stops the step response at 0.255 s, in the third window
     stopped = pj.with_overrides(quiet_rig, {"geometry.posture_limit": float(np.deg2rad(1.0))})
     for rig in (quiet_rig, stopped):
-        (_, row), g_row = value_and_grad(kp, rig, in_row)
-        (_, side_run), g_side = value_and_grad(kp, rig, side)
+        d_row, row = reverse(kp, rig, in_row)
+        d_side, side_run = reverse(kp, rig, side)
         for a, b in zip(jax.tree_util.tree_leaves(row), jax.tree_util.tree_leaves(side_run)):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
-        assert float(g_row) != 0.0
-        np.testing.assert_allclose(float(g_side), float(g_row), rtol=1e-10)
+        assert float(d_row[3]) != 0.0
+        np.testing.assert_allclose(d_side, d_row, rtol=1e-10, atol=1e-14)
     assert bool(row.diverged) and 0.2 < float(row.diverged_time) < 0.3
     assert float(side_run.diverged_time) == float(row.diverged_time)
     assert int(side_run.diverged_cause) == int(row.diverged_cause) == int(pj.Divergence.POSTURE)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ import pamjax as pj
 from pamjax import statistics, worst_case
 from pamjax import sweep as sweep_mod
 from pamjax import uncertainty as unc
+from pamjax.distributions import standard_draws
 from pamjax.errors import CheckpointError
 from pamjax.params import ParameterError
 
@@ -80,6 +82,39 @@ def test_samples_follow_their_distributions(key):
     # adding a parameter does not change the draws of the others
     _, v2 = unc.sample(_set(*[{"path": p.path, "dist": p.dist, **dict(p.args)} for p in uset.params[:2]]), key, n)
     np.testing.assert_array_equal(v2, values[:, :2])
+
+
+def test_each_draw_is_made_from_its_own_key_and_sampling_compiles_once_per_size(key):
+    """Draw i of entry j is made from ``fold_in(fold_in(key, j), i)`` alone: it equals the
+    distribution's formula on plain ``jax.random`` calls with that key, and does not depend on how
+    many are drawn. The compiled pieces of the sampler are reused by another key and another
+    base rig of the same batch size."""
+    uset = unc.load_set("default")
+    heavy = pj.with_overrides(pj.nominal_rig(), {"body.mass": 9.0})
+    unc.sample(uset, key, 8)
+    sizes = (standard_draws._cache_size(), unc._broadcast._cache_size())
+    k_run = jax.random.fold_in(key, 1)
+    rigs, values = unc.sample(uset, k_run, 8, heavy)
+    assert (standard_draws._cache_size(), unc._broadcast._cache_size()) == sizes
+    specs = pj.params.field_specs(heavy)
+    for j, spec in enumerate(uset.params):
+        nom, arg, meta = float(pj.params.get_path(heavy, spec.path)), spec.arg, specs[spec.path].metadata
+        for i in range(3):
+            k = jax.random.fold_in(jax.random.fold_in(k_run, j), i)
+            u, z = float(jax.random.uniform(k, ())), float(jax.random.normal(k, ()))
+            formula = {
+                "uniform": lambda: arg("lo") + (arg("hi") - arg("lo")) * u,
+                "uniform_rel": lambda: nom * (1 + arg("rel") * (2 * u - 1)),
+                "normal": lambda: arg("mean", nom) + arg("sigma") * z,
+                "normal_rel": lambda: nom * (1 + arg("sigma_rel") * z),
+                "lognormal": lambda: arg("median", nom) * np.exp(arg("sigma") * z),
+                "choice": lambda: arg("values")[int(jax.random.randint(k, (), 0, len(arg("values"))))],
+            }[spec.dist]
+            expected = min(max(formula(), meta["lo"]), meta["hi"])
+            assert values[i, j] == pytest.approx(expected, rel=1e-14, abs=1e-300), (spec.path, i)
+        np.testing.assert_array_equal(np.asarray(pj.params.get_path(rigs, spec.path)), values[:, j])
+    for n in (1, 3, 65):
+        np.testing.assert_array_equal(unc.sample(uset, k_run, n, heavy)[1], unc.sample(uset, k_run, 100, heavy)[1][:n])
 
 
 def _small_sweep(key, n=6, chunk=4, uset=None, base=None, duration=0.3, checkpoint_dir=None):
