@@ -201,10 +201,11 @@ def test_gradient_windows_cut_derivatives_at_window_starts_in_a_row_or_side_by_s
     # reverse mode the outputs' derivatives one cotangent at a time (a Jacobian's vmap over the
     # cotangents compiled longer), and without windows in forward mode only
     pull = jax.jit(pulled, static_argnums=2)
-    reverse = lambda kp, rig, config: (  # noqa: E731
-        jnp.stack([pull(kp, rig, config, e)[0] for e in jnp.eye(len(at) + 1)]),
-        pull(kp, rig, config, jnp.zeros(len(at) + 1))[1],
-    )
+
+    def reverse(kp, rig, config):  # every output's derivative, and the trace
+        pulls = [pull(kp, rig, config, e) for e in jnp.eye(len(at) + 1)]
+        return jnp.stack([d for d, _ in pulls]), pulls[0][1]
+
     forward = jax.jit(jax.jacfwd(outputs, has_aux=True), static_argnums=2)
     kp = jnp.asarray(400.0)
     d_full, tr_full = forward(kp, quiet_rig, full)
