@@ -44,7 +44,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 import pamjax as pj  # noqa: E402
-from pamjax import inputs, logs  # noqa: E402
+from pamjax import compiler, inputs, logs  # noqa: E402
 from pamjax import sweep as sweep_mod  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
 from pamjax.cli import main as pamjax_main  # noqa: E402
@@ -100,7 +100,7 @@ def scorer(*, n: int, duration: float, key):
         tr = pj.simulate(pj.POARC(), gains, rig, pj.paper_sine(), duration=duration, model=model, config=config, key=k)
         return T.rollout_cost(tr, rig, objective), compute_metrics(tr, rig, config.control_period)
 
-    run = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+    run = compiler.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
 
     def score(gains, model) -> dict:
         v = Validation.of(*run(gains, model, rigs, keys))

@@ -39,6 +39,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import pamjax as pj  # noqa: E402
+from pamjax import compiler  # noqa: E402
 from pamjax import uncertainty as unc  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
 from pamjax.plant import SimConfig  # noqa: E402
@@ -58,10 +59,10 @@ def run(out: Path, *, quick: bool, seed: int) -> dict:
     setup = T.TuneSetup(pj.POARC(), gains, NAMES, uset, pj.paper_sine(), duration, batch=n, grad_config=smooth)
     rigs, keys = T.minibatch(setup, jax.random.PRNGKey(seed), 0)
     x0 = jnp.log(jnp.asarray(T.flat_gains(gains, NAMES)))
-    f_smooth = jax.jit(T.batch_cost_fn(setup, smooth))
-    f_exact = jax.jit(T.batch_cost_fn(setup, exact))
+    f_smooth = compiler.jit(T.batch_cost_fn(setup, smooth))
+    f_exact = compiler.jit(T.batch_cost_fn(setup, exact))
     t = time.perf_counter()
-    c0, g = jax.jit(jax.value_and_grad(T.batch_cost_fn(setup, smooth)))(x0, rigs, keys)
+    c0, g = compiler.jit(jax.value_and_grad(T.batch_cost_fn(setup, smooth)))(x0, rigs, keys)
     g = np.asarray(g)
     grad_s = time.perf_counter() - t
     print(f"cost {float(c0):.6g}, |grad| {np.linalg.norm(g):.3g} ({grad_s:.0f} s with compile)", file=sys.stderr)
@@ -84,7 +85,7 @@ def run(out: Path, *, quick: bool, seed: int) -> dict:
             curves[f"{name}|{path}"] = {"base": base, "rows": rows, "autodiff": float(g @ d)}
             print(f"{name:9s} {path:6s} done", file=sys.stderr)
     # the gradient of each rig alone
-    one = jax.jit(jax.grad(lambda x, r, k: T.batch_cost_fn(setup, smooth)(x, jax.tree.map(lambda a: a[None], r), k[None])))
+    one = compiler.jit(jax.grad(lambda x, r, k: T.batch_cost_fn(setup, smooth)(x, jax.tree.map(lambda a: a[None], r), k[None])))
     per_rig = np.stack([np.asarray(one(x0, jax.tree.map(lambda a: a[i], rigs), keys[i])) for i in range(n)])
     unit = g / np.linalg.norm(g)
     spread = {

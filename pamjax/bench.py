@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from pamjax import controllers, metrics, numpy_closed_loop, uncertainty
+from pamjax import compiler, controllers, metrics, numpy_closed_loop, uncertainty
 from pamjax import progress as progress_mod
 from pamjax.params import nominal_rig
 from pamjax.plant import SimConfig
@@ -312,9 +312,9 @@ def gradient_cost(plan: Plan, log) -> dict:
     from .tuning.tune import value_and_jacfwd
 
     objective, x0 = _objective(plan.grad_batch, plan.grad_seconds)
-    forward_only = jax.jit(objective)
-    reverse = jax.jit(jax.value_and_grad(objective))
-    fwd_mode = jax.jit(value_and_jacfwd(objective))
+    forward_only = compiler.jit(objective)
+    reverse = compiler.jit(jax.value_and_grad(objective), reverse=True)
+    fwd_mode = compiler.jit(value_and_jacfwd(objective))
     result = {"batch": plan.grad_batch, "horizon_s": plan.grad_seconds, "n_params": int(x0.size)}
     times = {}
     fns = (("objective", forward_only), ("reverse", reverse)) + ((("forward", fwd_mode),) if plan.grad_forward else ())
@@ -360,7 +360,7 @@ def tuner_gradient_cost(plan: Plan, log, setup=None) -> dict:
     }
     times = {}
     modes = ("forward", "reverse") if plan.tuner_reverse else ("forward",)  # as --mode forward / reverse
-    fns = (("objective", jax.jit(T.batch_cost_fn(setup, perturb=True))),) + tuple(
+    fns = (("objective", compiler.jit(T.batch_cost_fn(setup, perturb=True))),) + tuple(
         (mode, T._make_value_and_grad(dataclasses.replace(setup, mode=mode))) for mode in modes
     )
     for name, fn in fns:
@@ -423,8 +423,8 @@ def step_breakdown(batch: int, periods: int, config: SimConfig, repeats: int = 3
     )
     rows = []
     for name, fn, args, wrt in parts:
-        fwd, _ = _compile(jax.jit(fn), args)
-        rev, tc = _compile(jax.jit(jax.value_and_grad(fn, argnums=wrt)), args)
+        fwd, _ = _compile(compiler.jit(fn), args)
+        rev, tc = _compile(compiler.jit(jax.value_and_grad(fn, argnums=wrt), reverse=True), args)
         scale = 1e6 / (periods * batch)
         t_f, t_r = _best_time(fwd, args, repeats) * scale, _best_time(rev, args, repeats) * scale
         rows.append(
@@ -456,7 +456,7 @@ def flops_per_step(batch: int = 1024) -> dict:
     u = jnp.full((batch, 3), 0.3)
 
     def cost(fn, *args):
-        analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+        analysis = compiler.jit(fn).lower(*args).compile().cost_analysis()
         analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
         return float(analysis.get("flops", 0.0)) / batch
 

@@ -15,6 +15,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from . import compiler
 from .params import ParameterError
 
 DISTRIBUTIONS = {
@@ -102,7 +103,7 @@ def draw(spec: ParamSpec, nominal: float, key, n: int, dtype) -> jax.Array:
     return values[jax.vmap(lambda k: jax.random.randint(k, (), 0, values.shape[0]))(keys)]
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
+@functools.partial(compiler.jit, static_argnums=(1, 2))
 def standard_draws(key, n: int, dtype) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The keys ``fold_in(key, i)`` (n,) of an entry's draws and each key's standard uniform and
     normal draw (n,), in one compiled call (one program per n and dtype). Why compiled: an

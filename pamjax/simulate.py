@@ -32,7 +32,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import kinematics, plant, unmodelled
+from . import compiler, kinematics, plant, unmodelled
 from . import sensors as sensor_model
 from .controllers.common import Measurement
 from .divergence import Divergence
@@ -255,7 +255,7 @@ def _trace(carry: _Carry, rows) -> Trace:
     return Trace(**rows, diverged=carry.diverged, diverged_time=carry.diverged_time, diverged_cause=carry.cause)
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config", "steps"))
+@functools.partial(compiler.jit, static_argnames=("controller", "config", "steps"))
 def _rollout(controller, config: SimConfig, steps: int, gains, rig: Rig, model: Rig, reference, key, p_init):
     carry = _start(controller, config, gains, rig, model, reference, key, p_init)
     window = config.gradient_window
@@ -466,4 +466,4 @@ def batched_rollout(scenario: Scenario, measure=None, *, per_rig_gains: bool = F
 
         return jax.vmap(one, in_axes=(0, 0, 0 if per_rig_gains else None))(rigs, keys, gains)
 
-    return jax.jit(run) if compile else run
+    return compiler.jit(run) if compile else run

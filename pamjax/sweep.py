@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import distributed, interrupts, unmodelled
+from . import compiler, distributed, interrupts, unmodelled
 from . import metrics as metrics_mod
 from . import progress as progress_mod
 from .errors import CheckpointError
@@ -110,7 +110,7 @@ def sweep(
         return {**metrics_mod.metrics(tr, rig, period), "cost_deg2": tracking_cost(tr)}
 
     # sample i's sensor noise: its own stream, whatever chunk it falls in
-    noise_keys = jax.jit(jax.vmap(lambda i: jax.random.fold_in(key_noise, i)))
+    noise_keys = compiler.jit(jax.vmap(lambda i: jax.random.fold_in(key_noise, i)))
 
     out: list[dict] = []
     computed = 0
@@ -159,11 +159,11 @@ def sweep(
             rigs0, keys0 = inputs(todo[0])
             first0 = jax.device_put(np.zeros(chunk, int), sharding)
             sharded = dict(in_shardings=sharding, out_shardings=sharding)
-            run_begin = jax.jit(jax.vmap(begin), **sharded).lower(rigs0, keys0).compile()
+            run_begin = compiler.jit(jax.vmap(begin), **sharded).lower(rigs0, keys0).compile()
             carry0 = run_begin(rigs0, keys0)
-            run_cont = jax.jit(jax.vmap(cont), **sharded).lower(carry0, rigs0, keys0, first0).compile()
+            run_cont = compiler.jit(jax.vmap(cont), **sharded).lower(carry0, rigs0, keys0, first0).compile()
             rows0 = run_cont(carry0, rigs0, keys0, first0)[1]
-            run_finish = jax.jit(jax.vmap(finish), **sharded).lower(carry0, [rows0] * pieces, rigs0).compile()
+            run_finish = compiler.jit(jax.vmap(finish), **sharded).lower(carry0, [rows0] * pieces, rigs0).compile()
             del carry0, rows0
     compile_s = time.perf_counter() - t0
     # the bar moves per chunk, or per piece of the horizon within a chunk when the rollouts run in pieces

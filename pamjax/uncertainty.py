@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import unmodelled
+from . import compiler, unmodelled
 from .distributions import RELATIVE, ParamSpec, draw, parse_entry, support
 from .params import (
     ParameterError,
@@ -138,7 +138,7 @@ def sample(uset: UncertaintySet, key, n: int, base: Rig | None = None) -> tuple[
     return rigs, np.column_stack([np.asarray(c) for c in cols])
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
+@functools.partial(compiler.jit, static_argnums=(1, 2))
 def _broadcast(base: Rig, n: int, dtype) -> Rig:
     """Every leaf of ``base`` as an (n,) array of ``dtype``, in one call (op by op, one per leaf,
     it took a fifth of a minibatch's draws)."""

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import compiler
 from . import progress as progress_mod
 from .metrics import tracking_cost
 from .params import Rig, get_path, nominal_rig, set_path
@@ -42,7 +43,7 @@ def sensitivity(controller, gains, uset, reference, duration, config, base=None,
     base = nominal_rig() if base is None else base
     nominal = jnp.asarray([float(get_path(base, p)) for p in uset.paths])
     f = cost_of_values(controller, gains, uset, reference, duration, config, base, key=key, model=model)
-    cost, grad = jax.value_and_grad(f)(nominal)
+    cost, grad = compiler.jit(jax.value_and_grad(f), reverse=True)(nominal)
     lo, hi = box(uset, base)
     return {"cost": float(cost), "grad": np.asarray(grad), "scaled": np.asarray(grad) * (hi - lo) / 2}
 
@@ -72,7 +73,7 @@ def worst_case(
     base = nominal_rig() if base is None else base
     lo, hi = box(uset, base)
     f = cost_of_values(controller, gains, uset, reference, duration, config, base, key=jax.random.fold_in(key, 1), model=model)
-    g = jax.jit(jax.value_and_grad(lambda u: f(jnp.asarray(lo) + u * jnp.asarray(hi - lo))))
+    g = compiler.jit(jax.value_and_grad(lambda u: f(jnp.asarray(lo) + u * jnp.asarray(hi - lo))), reverse=True)
     u0 = np.array(jax.random.uniform(key, (starts, lo.size)))
     nominal = np.array([float(get_path(base, p)) for p in uset.paths])
     width = hi - lo  # zero for a parameter the set cannot move on this rig: its coordinate is moot

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
+from pamjax import compiler
 from pamjax import progress as progress_mod
 from pamjax.errors import InputError
 
@@ -149,7 +150,7 @@ def _force_functions(model: str):
     """(residual, Jacobian) of a force model, jitted once: (θ, ε, p, F, D0) → r = F̂ − F, ∂r/∂θ."""
     predict = MODELS[model].predict
     res = lambda th, e, q, f, d: predict(th, e, q, d) - f
-    return jax.jit(res), jax.jit(jax.jacfwd(res))
+    return compiler.jit(res), compiler.jit(jax.jacfwd(res))
 
 
 def fit_force(
@@ -461,7 +462,9 @@ def fit_volume(
         bar.set_description("fit volume", refresh=False)
         bar.update(1)
 
-    z, jm, ok = solve_least_squares(jax.jit(residual), jax.jit(jacobian), z0, lo, hi, max_nfev=max_nfev, on_jacobian=tick)
+    z, jm, ok = solve_least_squares(
+        compiler.jit(residual), compiler.jit(jacobian), z0, lo, hi, max_nfev=max_nfev, on_jacobian=tick
+    )
     bar.close()
     r = np.asarray(residual(z))
     n = r.size

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pamjax import plant, unmodelled
+from pamjax import compiler, plant, unmodelled
 from pamjax.controllers.dither import Dithered, DitheredGains, prbs
 from pamjax.errors import InputError
 from pamjax.logs import RigLog
@@ -254,7 +254,7 @@ class _Kernels:
     def __init__(self, prob: _Problem, sig_theta: float, sig_p: float, period: float):
         self.prob = prob
         r = lambda x, nu, th, u, p: prob.residuals(x, nu, th, u, p, sig_theta, sig_p)  # (N, R)
-        self.residuals = jax.jit(r)
+        self.residuals = compiler.jit(r)
 
         # forward mode, one kernel per block: the k parameter columns, and the nn nuisance columns
         # (each window's residuals depend on its own nuisance only, so column c moves every
@@ -262,14 +262,14 @@ class _Kernels:
         # traced once per kernel. Measured (19 windows × 200 periods): one kernel for both blocks
         # runs in the same time (the tangents' work, ~1.5 primal passes each, dominates) and only
         # saves a compile the rig-fixed fits need anyway (they use the nuisance block alone).
-        self.jac_x = jax.jit(lambda x, nu, th, u, p: jax.jacfwd(lambda xx: r(xx, nu, th, u, p))(x))  # (N, R, k)
+        self.jac_x = compiler.jit(lambda x, nu, th, u, p: jax.jacfwd(lambda xx: r(xx, nu, th, u, p))(x))  # (N, R, k)
 
         def jac_nu(x, nu, th, u, p):  # (N, R, nn)
             basis = jnp.eye(nu.shape[1], dtype=nu.dtype)[:, None, :] * jnp.ones_like(nu)[None]  # (nn, N, nn)
             cols = jax.vmap(lambda t: jax.jvp(lambda v: r(x, v, th, u, p), (nu,), (t,))[1])(basis)  # (nn, N, R)
             return jnp.moveaxis(cols, 0, -1)
 
-        self.jac_nu = jax.jit(jac_nu)
+        self.jac_nu = compiler.jit(jac_nu)
 
         def errors(x, nuis, theta, u, p):
             rig = prob.rig_of(x)
@@ -281,7 +281,7 @@ class _Kernels:
             p_arg = p if prob.with_p else jnp.zeros(theta.shape[:2] + (3,), theta.dtype)
             return jax.vmap(one)(nuis, theta, u, p_arg)
 
-        self.errors = jax.jit(errors)
+        self.errors = compiler.jit(errors)
 
         def open_loop(x, theta, u, p):
             rig = prob.rig_of(x)
@@ -296,7 +296,7 @@ class _Kernels:
 
             return jax.vmap(one)(theta, u, p)
 
-        self.open_loop = jax.jit(open_loop)
+        self.open_loop = compiler.jit(open_loop)
 
     def jac(self, x, nu, th, u, p):
         """Both blocks of the Jacobian: (N, R, k) and (N, R, nn)."""

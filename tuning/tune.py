@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from pamjax import distributed, interrupts
+from pamjax import compiler, distributed, interrupts
 from pamjax import progress as progress_mod
 from pamjax import sweep as sweep_mod
 from pamjax import uncertainty as unc
@@ -408,14 +408,14 @@ def _make_value_and_grad(setup: TuneSetup):
             cost, e = est(x, rigs, keys)
             return cost, e.grad, e.alpha
 
-        return jax.jit(vg)
+        return compiler.jit(vg, reverse=setup.mode == "reverse")
     if setup.estimator != "first":
         raise ValueError(f"estimator = {setup.estimator!r}; allowed: first, mixed")
     f = batch_cost_fn(setup, differentiated_config(setup), perturb=True)
     if setup.mode == "reverse":
-        return jax.jit(jax.value_and_grad(f))
+        return compiler.jit(jax.value_and_grad(f), reverse=True)
     if setup.mode == "forward":
-        return jax.jit(value_and_jacfwd(f))
+        return compiler.jit(value_and_jacfwd(f))
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
 
@@ -488,7 +488,7 @@ def compiled_value_and_grad(setup: TuneSetup, x, rigs, keys):
 
 def population_cost_fn(setup: TuneSetup, config: SimConfig):
     """Jitted (log-gains (K, P), rigs, keys) → (K,) objectives: one batched rollout per generation."""
-    return jax.jit(jax.vmap(batch_cost_fn(setup, config), in_axes=(0, None, None)))
+    return compiler.jit(jax.vmap(batch_cost_fn(setup, config), in_axes=(0, None, None)))
 
 
 def compiled_population_cost(setup: TuneSetup, config: SimConfig, xs, rigs, keys):
@@ -743,7 +743,7 @@ def tune(
     sel = None
     if select_every:
         sel_rigs, sel_keys = minibatch(setup, jax.random.fold_in(key, 424_242), 0, select_batch)
-        sel_cost = jax.jit(batch_cost_fn(setup, select_config)).lower(x, sel_rigs, sel_keys).compile()
+        sel_cost = compiler.jit(batch_cost_fn(setup, select_config)).lower(x, sel_rigs, sel_keys).compile()
         sel = lambda z: float(sel_cost(z, sel_rigs, sel_keys))
     compile_s = time.perf_counter() - t_compile
     # the best scored iterate so far (a resumed run's earlier rows included)
@@ -890,7 +890,7 @@ def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict
     # half is made of costs only, so the exact gradients are what can be checked
     setup = dataclasses.replace(setup, estimator="first")
     rigs, keys = minibatch(setup, key, 0)
-    f = jax.jit(batch_cost_fn(setup, perturb=True))  # the function the tuner differentiates
+    f = compiler.jit(batch_cost_fn(setup, perturb=True))  # the function the tuner differentiates
     _, g = value_and_grad_fn(setup)(gains_flat_log, rigs, keys)
     rows = []
     for j in range(gains_flat_log.size):
