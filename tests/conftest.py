@@ -1,11 +1,26 @@
 """Shared fixtures: float64 everywhere (gradient checks need it) and explicit PRNG keys."""
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
-import jax
-import matplotlib
-import pytest
+# The tests' own programs (their jax.jit, grad and vmap around pamjax's functions, compiled as the
+# caller's programs) get the code generator pamjax gives its own forward programs
+# (pamjax/compiler.py), for all of them through XLA_FLAGS, set before JAX starts its backend and
+# inherited by the workers and every subprocess: compiling is most of the suite's time, and this
+# generator takes about two thirds of it for the same numbers. XLA aborts on a flag it does not
+# know, so a child process asks this JAX first; the controller asks once, the workers inherit.
+_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+if _EMITTERS not in os.environ.get("XLA_FLAGS", "") and not os.environ.get("PAMJAX_XLA_DEFAULTS"):
+    _flags = f"{os.environ.get('XLA_FLAGS', '')} {_EMITTERS}".strip()
+    _probe = [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"]
+    if subprocess.run(_probe, env=dict(os.environ, XLA_FLAGS=_flags), capture_output=True).returncode == 0:
+        os.environ["XLA_FLAGS"] = _flags
+
+import jax  # noqa: E402
+import matplotlib  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # an implicit broadcast between arrays of different ranks ((3,) against (3, 1), the per-muscle
