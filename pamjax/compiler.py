@@ -1,4 +1,4 @@
-"""The XLA options every program pamjax compiles is compiled with, and :func:`jit`, which applies them.
+"""The XLA options pamjax's own programs are compiled with, and :func:`jit`, which applies them.
 
 XLA's CPU backend writes each fused loop with its MLIR "fusion emitters" by default. pamjax's
 programs are hundreds of small elementwise fusions over (batch, 3) arrays inside nested loops
@@ -7,19 +7,17 @@ programs are hundreds of small elementwise fusions over (batch, 3) arrays inside
 numbers to rounding (BENCHMARKS.md, "XLA's fusion emitters"; jax 0.10.2, 2-core CPU, compile
 with the default emitters → without them, ``experiments/xla_emitters.py``):
 
-==========================================  ===============  ===================
-program                                     compile, s       run
-==========================================  ===============  ===================
-closed-loop rollout, batch 1 / 64 / 1024    5.5 / 9.2 / 9.0  the same within the
-                                            → 3.9 / 6.1 / 6.2  machine's noise
-forward-mode gradient, 4 rigs × 0.5 s       16.1 → 11.8      the same
-reverse-mode gradient, 4 rigs × 0.5 s       29.2 → 23.9      5–40 % slower
-==========================================  ===============  ===================
+- the closed-loop rollout (POARC + plant, 1 s) at batch 1 / 64 / 1024: 5.5 / 9.2 / 9.0 s →
+  3.9 / 6.1 / 6.2 s, the same run time within the machine's noise;
+- a forward-mode gradient (4 rigs × 0.5 s, seven gains): 16.1 → 11.8 s, the same run time;
+- the reverse-mode gradient of the same: 29.2 → 23.9 s, but it ran 5–40 % slower.
 
 Compilation is most of a short run (a sweep, a fit, a test, ``pamjax reproduce``), so every
 program pamjax jits gets the option, except those holding a reverse-mode derivative
 (``jit(..., reverse=True)``): the tuner runs its gradient hundreds of times, where the run time
-counts. The option only steers the CPU code generator; other backends accept it and ignore it.
+counts. The option only steers the CPU code generator; XLA takes any of its options on any backend
+(a GPU option compiles on the CPU here; no GPU was at hand to check the converse), and the probe
+below would catch a backend that refused it.
 A jax whose XLA does not know it (older than the option, or newer, once the older emitters are
 retired) is detected on first use by compiling a one-line probe, and the programs then get XLA's
 defaults; so does every program where ``PAMJAX_XLA_DEFAULTS=1`` (for comparisons).
@@ -105,7 +103,7 @@ def jit(fun=None, *, reverse: bool = False, **kwargs):
     """:func:`jax.jit` with pamjax's compile options (:func:`options`); the same arguments, and
     usable as a decorator with or without them (``@jit``, ``@jit(static_argnames=...)``).
     ``reverse``: the program holds a reverse-mode derivative, and gets XLA's defaults (with the
-    options its compile was 70–95 % of the time, but it ran 5–40 % slower: a tuner runs it hundreds
+    options it compiled in 75–95 % of the time, but ran 5–40 % slower: a tuner runs it hundreds
     of times)."""
     make = (lambda f: jax.jit(f, **kwargs)) if reverse else (lambda f: _Jitted(f, kwargs))
     return make if fun is None else make(fun)
