@@ -11,8 +11,11 @@ from pathlib import Path
 # inherited by the workers and every subprocess: compiling is most of the suite's time, and this
 # generator takes about two thirds of it for the same numbers. XLA aborts on a flag it does not
 # know, so a child process asks this JAX first; the controller asks once, the workers inherit.
+# The flag is pamjax.compiler.CANDIDATE and PAMJAX_XLA_DEFAULTS is read as compiler.options reads
+# it, written out here because importing pamjax before x64 is switched on below would not do.
 _EMITTERS = "--xla_cpu_use_fusion_emitters=false"
-if _EMITTERS not in os.environ.get("XLA_FLAGS", "") and not os.environ.get("PAMJAX_XLA_DEFAULTS"):
+_DEFAULTS = os.environ.get("PAMJAX_XLA_DEFAULTS", "").strip().lower() in ("1", "true", "yes", "on")
+if _EMITTERS not in os.environ.get("XLA_FLAGS", "") and not _DEFAULTS:
     _flags = f"{os.environ.get('XLA_FLAGS', '')} {_EMITTERS}".strip()
     _probe = [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"]
     if subprocess.run(_probe, env=dict(os.environ, XLA_FLAGS=_flags), capture_output=True).returncode == 0:
