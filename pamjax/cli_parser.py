@@ -145,8 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "gradient", "cmaes"],
         default="auto",
         help="gradient (adam on smooth-path gradients), cmaes (CMA-ES on the exact path, no gradients) or auto "
-        "(default): the gradient, which ended lower than CMA-ES at equal wall time on most seeds at both widths "
-        "(README, 'Gradient or CMA-ES?')",
+        "(default): the gradient, level with CMA-ES at equal wall time for six shared gains and a little ahead "
+        "for per-muscle gains (README, 'Gradient or CMA-ES?')",
     )
     t.add_argument(
         "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"
@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--uncertainty", default="default")
     t.add_argument("--reference", default="sine")
     t.add_argument("--duration", type=float, default=10.0, help="rollout length in s (default 10)")
-    t.add_argument("--lr", type=float, help="gradient: Adam step in log-gain units (default 0.05)")
+    t.add_argument("--lr", type=float, help="gradient: Adam step in log-gain units (default 0.1)")
     t.add_argument(
         "--schedule",
         choices=["constant", "cosine"],
@@ -207,6 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="gradient: the step's gradient estimate: first (exact gradients, default) or mixed (every rig runs an "
         "antithetic pair at ±σ of --smoothing, default 0.1; their cost differences and exact gradients are blended "
         "by their variances; twice the rollouts per step)",
+    )
+    t.add_argument(
+        "--clip-median",
+        type=float,
+        help="gradient: scale a step's gradient whose norm exceeds this factor × the median of the earlier steps' "
+        "norms down to it, so one rig near a cliff does not take over Adam's moments (default 1; 0: off)",
     )
     t.add_argument(
         "--retreat",

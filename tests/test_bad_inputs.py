@@ -111,7 +111,7 @@ def _make_inputs(root):
 S, W, T, F = (
     ["simulate", "--duration", "0.1"],
     ["sweep", "--n", "2", "--duration", "0.1"],
-    ["tune", "--steps", "1", "--duration", "0.1"],
+    ["tune", "--method", "gradient", "--steps", "1", "--duration", "0.1"],
     ["fit", "force"],
 )
 
@@ -236,6 +236,9 @@ CASES = [
     ("tune-retreat-nan", T + ["--retreat", "nan"], "--retreat nan: must be 0 (off)"),
     ("tune-retreat-unwatched", T + ["--retreat", "1.2", "--select-every", "0"], "--retreat watches the selection costs"),
     ("tune-cmaes-retreat", T + ["--method", "cmaes", "--retreat", "1.2"], "--retreat: a gradient option"),
+    ("tune-clip-median-range", T + ["--clip-median", "0.05"], "--clip-median 0.05: must be 0 (off) or a factor in [0.1, 100]"),
+    ("tune-clip-median-nan", T + ["--clip-median", "nan"], "--clip-median nan: must be 0 (off)"),
+    ("tune-cmaes-clip-median", T + ["--method", "cmaes", "--clip-median", "1"], "--clip-median: a gradient option"),
     ("tune-select-path", T + ["--select-path", "rough"], "invalid choice"),
     ("tune-select-batch", T + ["--select-batch", "0"], "--select-batch 0"),
     ("tune-cmaes-select-batch", T + ["--method", "cmaes", "--select-batch", "16"], "--select-batch: a gradient option"),
@@ -291,7 +294,11 @@ CASES = [
     ("fit-rig-force-model", ["fit", "rig", "{in}/rig.csv", "--force-model", "spline"], "invalid choice"),
     # params and bench
     ("params-set", ["params", "--set", "muscle.alpha0=7"], "muscle.alpha0 = 7.0 is outside"),
-    ("tune-memory", ["tune", "--steps", "1", "--batch", "5000000", "--duration", "3600"], "the traces would need"),
+    (
+        "tune-memory",
+        ["tune", "--method", "gradient", "--steps", "1", "--batch", "5000000", "--duration", "3600"],
+        "the traces would need",
+    ),
     (
         "tune-tape-memory",
         ["tune", "--steps", "1", "--batch", "10000", "--validate", "2", "--duration", "5", "--mode", "reverse"],

@@ -104,21 +104,27 @@ def test_tune_command_with_cmaes(tmp_path, capsys):
 
 def test_auto_method_is_the_gradient_at_both_widths_and_the_step_is_cosine():
     from pamjax.errors import UsageError
-    from pamjax.tuning.session import TuneOptions
+    from pamjax.tuning.session import DEFAULT_CLIP_MEDIAN, DEFAULT_LR, TuneOptions
 
-    # the race on 256 held-out rigs: the gradient with the cosine step wins at both widths
+    # the race on 256 held-out rigs: level with CMA-ES at six gains, ahead at fifteen numbers
     for opts in (dict(), dict(budget_s=60), dict(budget_s=90, per_muscle=True), dict(steps=5, per_muscle=True)):
         assert TuneOptions(**opts).method == "gradient" and TuneOptions(**opts).checkpoint_name == "checkpoint.npz", opts
     assert TuneOptions(budget_s=60, per_muscle=True, method="cmaes").method == "cmaes"
     assert TuneOptions(budget_s=60, method="cmaes").checkpoint_name == "checkpoint-cmaes.npz"
-    assert TuneOptions().lr == 0.05 and TuneOptions().mode == "auto" and TuneOptions().schedule == "cosine"
+    g = TuneOptions(method="gradient")
+    assert g.lr == DEFAULT_LR == 0.1 and g.clip_median == DEFAULT_CLIP_MEDIAN == 1.0
+    assert TuneOptions().mode == "auto" and TuneOptions().schedule == "cosine"
     assert TuneOptions(schedule="constant").schedule == "constant"
     with pytest.raises(UsageError, match="--schedule 'linear': allowed: constant, cosine"):
         TuneOptions(schedule="linear")
     assert TuneOptions().margin == 0.0 and TuneOptions().estimator == "first"
     # the gradient's window: 2.5 s unless given, off (0) where the rollout is not longer, none for CMA-ES
-    assert TuneOptions().window == 2.5 and TuneOptions(window=0).window == 0 and TuneOptions(window=4).window == 4
-    assert TuneOptions(duration=2.0).window == 0.0 and TuneOptions(method="cmaes", budget_s=60, per_muscle=True).window is None
+    grad = dict(method="gradient")
+    assert TuneOptions(**grad).window == 2.5 and TuneOptions(window=0).window == 0 and TuneOptions(window=4).window == 4
+    assert (
+        TuneOptions(duration=2.0, **grad).window == 0.0
+        and TuneOptions(method="cmaes", budget_s=60, per_muscle=True).window is None
+    )
     # the mixed estimator's pairs need a σ: 0.1 unless --smoothing says otherwise
     assert TuneOptions(estimator="mixed").smoothing == 0.1 and TuneOptions(estimator="mixed", smoothing=0.2).smoothing == 0.2
     for flag, option in (
@@ -141,7 +147,8 @@ def test_auto_mode_is_forward_for_few_tuned_numbers_and_reverse_for_many(rig):
     assert S.gradient_mode("auto", S.FORWARD_MODE_MAX_NUMBERS + 1) == "reverse"
     assert S.gradient_mode("reverse", 1) == "reverse" and S.gradient_mode("forward", 99) == "forward"
     for per_muscle, numbers in ((False, 7), (True, 15)):
-        opts = S.TuneOptions(tune="k,kc,k2,k3,gamma2,gamma3" if not per_muscle else "k,kc,k2,k3,gamma3", per_muscle=per_muscle)
+        tuned = "k,kc,k2,k3,gamma2,gamma3" if not per_muscle else "k,kc,k2,k3,gamma3"
+        opts = S.TuneOptions(method="gradient", tune=tuned, per_muscle=per_muscle)
         problem = S.prepare(opts, rig, inputs.Overrides.collect())
         assert T.flat_gains(problem.gains, problem.names).size == numbers
         want = "forward" if numbers <= S.FORWARD_MODE_MAX_NUMBERS else "reverse"

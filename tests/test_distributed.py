@@ -196,6 +196,8 @@ def test_two_process_sweep_equals_one_process(tmp_path):
 def test_two_process_tune_validation_equals_one_process(tmp_path):
     argv = [
         "tune",
+        "--method",
+        "gradient",
         "--controller",
         "pid",
         "--tune",

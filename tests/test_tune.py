@@ -353,6 +353,8 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     out = tmp_path / "t"
     argv = [
         "tune",
+        "--method",
+        "gradient",
         "--controller",
         "pid",
         "--tune",
@@ -391,7 +393,7 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
         main(["simulate", "--controller", "pid", "--duration", "0.1", "--config", str(out / "gains.json"), "--out", str(sim)])
         == 0
     )
-    assert main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
+    assert main(["tune", "--method", "gradient", "--out", str(tmp_path / "empty"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
     # history.csv holds plain numbers, also after a resume restores rows from the checkpoint
     with open(out / "history.csv") as fh:
@@ -447,6 +449,32 @@ def test_skip_outliers_zeroes_non_finite_and_exploding_updates():
     assert seen[2] == [0.0, 0.0] and seen[3] == [0.0, 0.0]
     assert seen[4] == [30.0, 40.0] and seen[5] == [0.0, 0.0]
     assert int(state.count) == 5  # every finite norm counts, the skipped outliers' too
+
+
+def test_skip_outliers_clip_caps_a_kept_update_at_the_factor_times_the_median_norm():
+    import jax.numpy as jnp
+    import numpy as np
+
+    from pamjax.tuning.tune import skip_outliers
+
+    t = skip_outliers(100.0, window=8, clip_factor=2.0)
+    state = t.init(jnp.zeros(2))
+    seen = []
+    for g in ([30.0, 40.0], [0.6, 0.8], [3.0, 4.0], [0.3, 0.4], [6e3, 8e3], [jnp.nan, 1.0]):
+        out, state = t.update(jnp.asarray(g), state)
+        seen.append(np.asarray(out, float))
+    # |g| = 50 (no history: kept whole), 1 (< 2 × 50), 5 (< 2 × median(50, 1) = 51), 0.5, all
+    # kept whole; 1e4 (> 100 × median(50, 1, 5, 0.5) = 300: skipped), NaN (skipped)
+    np.testing.assert_allclose(seen[0], [30.0, 40.0])
+    np.testing.assert_allclose(seen[1], [0.6, 0.8])
+    np.testing.assert_allclose(seen[2], [3.0, 4.0])
+    np.testing.assert_allclose(seen[3], [0.3, 0.4])
+    assert not seen[4].any() and not seen[5].any()
+    # now the median of (50, 1, 5, 0.5, 1e4) is 5: a norm of 25 is cut to 2 × 5 = 10, direction kept
+    out, state = t.update(jnp.asarray([15.0, 20.0]), state)
+    np.testing.assert_allclose(np.asarray(out), [6.0, 8.0], rtol=1e-12)
+    out, state = t.update(jnp.asarray([4.8, 6.4]), state)  # 8 < 2 × median(…, 25) = 2 × 15 = 30: whole
+    np.testing.assert_allclose(np.asarray(out), [4.8, 6.4], rtol=1e-12)
 
 
 def test_ctrl_c_mid_tune_exits_130_keeps_a_checkpoint_and_resume_gives_the_uninterrupted_gains(tmp_path):

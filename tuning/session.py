@@ -40,6 +40,14 @@ GRADIENT_SUBSTEPS = 4
 DEFAULT_LINE_SEARCH = "off"
 DEFAULT_MARGIN = 0.0  # δ of the gradient's gain margin (log-gain units; 0: off)
 DEFAULT_RETREAT = 0.0  # the gradient's cliff retreat: selection cost above this × the best (0: off)
+# Adam's step (log-gain units) and the cap on a step's gradient norm, × the median of the earlier
+# steps' norms (0: off), chosen together on 256 held-out rigs (docs/results.md, "Adam's moments
+# and one rig"): 0.05 with no cap stopped short of a valley CMA-ES reached (seed 12); 0.1 with no
+# cap let one rig's gradient, 7-60x the others', take over Adam's moments (seed 4: 0.00480 against
+# 0.00444); 0.1 capped at the median, raced on seeds 3-8 and 11-15, ended lower than 0.05 uncapped
+# on 8 seeds of 11 at six gains (3.2 % on average) and on 6 of 6 at fifteen per-muscle numbers
+DEFAULT_LR = 0.1
+DEFAULT_CLIP_MEDIAN = 1.0
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
 # the gradient's truncation window in seconds when --window is not given (0: the whole rollout; off
 # when --duration is not longer). Raced at the defaults (six gains, 60 s, seeds 3 / 4 / 5, and 15
@@ -92,7 +100,7 @@ class TuneOptions:
     uncertainty: str = "default"
     reference: str = "sine"
     duration: float = 10.0
-    lr: float | None = None  # gradient only (default 0.05)
+    lr: float | None = None  # gradient only (default DEFAULT_LR)
     schedule: str | None = None  # gradient only: constant or cosine (default DEFAULT_SCHEDULE)
     box: float = 10.0
     mode: str | None = None  # gradient only: auto (default), reverse or forward
@@ -100,6 +108,7 @@ class TuneOptions:
     smoothing: float | None = None  # gradient only: σ of the per-rollout log-gain perturbation (default DEFAULT_SMOOTHING)
     margin: float | None = None  # gradient only: δ of the gain margin in log-gain units (default DEFAULT_MARGIN)
     retreat: float | None = None  # gradient only: the cliff retreat's factor (default DEFAULT_RETREAT; 0: off)
+    clip_median: float | None = None  # gradient only: the norm cap's factor (default DEFAULT_CLIP_MEDIAN; 0: off)
     select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
     select_batch: int | None = None  # gradient only: rigs of the selection batch (default: --batch)
     estimator: str | None = None  # gradient only: first or mixed (default DEFAULT_ESTIMATOR)
@@ -132,6 +141,7 @@ class TuneOptions:
             "--margin": self.margin,
             "--line-search": self.line_search,
             "--retreat": self.retreat,
+            "--clip-median": self.clip_median,
             "--select-path": self.select_path,
             "--select-batch": self.select_batch,
             "--estimator": self.estimator,
@@ -141,13 +151,14 @@ class TuneOptions:
         if self.smoothing is None and self.estimator == "mixed":
             put("smoothing", MIXED_SMOOTHING)
         for name, default in (
-            ("lr", 0.05),
+            ("lr", DEFAULT_LR),
             ("schedule", DEFAULT_SCHEDULE),
             ("mode", "auto"),
             ("smoothing", DEFAULT_SMOOTHING),
             ("margin", DEFAULT_MARGIN),
             ("line_search", DEFAULT_LINE_SEARCH),
             ("retreat", DEFAULT_RETREAT),
+            ("clip_median", DEFAULT_CLIP_MEDIAN),
             ("select_path", DEFAULT_SELECT_PATH),
             ("estimator", DEFAULT_ESTIMATOR),
             ("validate", DEFAULT_VALIDATE),
@@ -155,11 +166,11 @@ class TuneOptions:
             if getattr(self, name) is None:
                 put(name, default)
         if self.method == "auto":
-            # measured at equal wall time on 256 held-out rigs (docs/results.md, "A step that
-            # shrinks"), seeds 3-7, the gradient with its defaults (2.5 s windows, the cosine step)
-            # against CMA-ES: at six shared gains lower in 9 runs of 10 (CMA-ES raced twice), at
-            # fifteen per-muscle numbers lower on 4 seeds of 5 (1.8 % higher on one), 1.4 % lower
-            # on average, and no end point of either width with a tail of unstable rigs
+            # measured at equal wall time on 256 held-out rigs, both methods at their defaults and
+            # run the same day (docs/results.md, "Adam's moments and one rig"): at six shared gains
+            # a tie (the gradient lower on 6 seeds of 11, CMA-ES 0.8 % lower on average); at
+            # fifteen per-muscle numbers the gradient lower on 6 of 8 (2 of the 4 raced the same
+            # day, 1.6 % lower on average over those), so the gradient at both widths
             put("method", "gradient")
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
@@ -201,6 +212,8 @@ class TuneOptions:
             raise UsageError(f"--margin {self.margin}: must lie in [0, 1] (log-gain units; 0: off)")
         if not (self.retreat == 0 or (math.isfinite(self.retreat) and 1 < self.retreat <= 100)):
             raise UsageError(f"--retreat {self.retreat}: must be 0 (off) or a factor in (1, 100]")
+        if not (self.clip_median == 0 or (math.isfinite(self.clip_median) and 0.1 <= self.clip_median <= 100)):
+            raise UsageError(f"--clip-median {self.clip_median}: must be 0 (off) or a factor in [0.1, 100]")
         if self.estimator not in ("first", "mixed"):
             raise UsageError(f"--estimator {self.estimator!r}: allowed: first, mixed")
         if self.estimator == "mixed":
@@ -391,6 +404,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
                 "estimator": o.estimator,
                 "line_search": list(o.line_search_multipliers),
                 "retreat": o.retreat,
+                "clip_median": o.clip_median,
                 "select_path": o.select_path,
                 "select_batch": o.select_batch,
             }
@@ -524,6 +538,7 @@ def run(
             select_batch=o.select_batch,
             line_search=o.line_search_multipliers,
             retreat=o.retreat,
+            clip_median=o.clip_median,
             select_config=problem.exact if o.select_path == "exact" else None,
             **common,
         )

@@ -583,15 +583,25 @@ class SkipOutliersState(NamedTuple):
     count: jax.Array  # () int32, finite norms seen so far
 
 
-def skip_outliers(factor: float, window: int = 4096) -> optax.GradientTransformation:
+def skip_outliers(factor: float, window: int = 4096, clip_factor: float = 0.0) -> optax.GradientTransformation:
     """An optax transformation that zeroes an update that is not finite or whose global norm
-    exceeds ``factor`` × the median norm of the previous finite ones (the last ``window``).
+    exceeds ``factor`` × the median norm of the previous finite ones (the last ``window``), and
+    with ``clip_factor`` > 0 scales a kept update whose norm exceeds ``clip_factor`` × that median
+    down to it (the first update, with no history, is kept as it is).
 
     Why: closed loops with saturations can have exploding sensitivities on some rigs
     (``experiments/gradient_horizon.py``): one such minibatch (|∇| ≈ 1e31 where it is normally
     1e-3) would throw the gains out of their basin; clipping alone keeps its direction, which is
     meaningless. Zeroed, the optimiser's moments see a zero gradient for that step and go on.
     Every finite norm, outliers included, enters the median (as the tuner has always done).
+
+    Why the clip (adaptive clipping against the gradient's own history, as in AutoClip,
+    Seetharaman et al., MLSP 2020): a minibatch holding a rig near a stability cliff has a
+    gradient several times the others' (7× on seed 12 of the race, 50× on seed 4 at
+    ``--lr 0.1``), below any skip threshold. Adam gives it the weight of its size: it takes over
+    the first moment for about ten steps and the second for the rest of a short run, so the iterate
+    turns with that one rig and its later steps shrink (docs/results.md, "Adam's moments and one
+    rig"). Clipped to the median's scale it counts as one step's direction among the others.
     """
 
     def init(params):
@@ -604,7 +614,11 @@ def skip_outliers(factor: float, window: int = 4096) -> optax.GradientTransforma
         finite = jnp.isfinite(norm)
         outlier = (state.count > 0) & (norm > factor * jnp.nanmedian(state.norms))
         keep = finite & ~outlier
-        updates = jax.tree.map(lambda u: jnp.where(keep, u, jnp.zeros_like(u)), updates)
+        scale = jnp.where(keep, 1.0, 0.0)
+        if clip_factor > 0:
+            bound = clip_factor * jnp.nanmedian(state.norms)
+            scale = jnp.where(keep & (state.count > 0) & (norm > bound), bound / jnp.where(keep, norm, 1.0), scale)
+        updates = jax.tree.map(lambda u: jnp.where(keep, scale * u, jnp.zeros_like(u)), updates)
         norms = jnp.where(finite, state.norms.at[state.count % window].set(norm), state.norms)
         return updates, SkipOutliersState(norms, state.count + finite.astype(jnp.int32))
 
@@ -669,6 +683,7 @@ def tune(
     resume: bool = False,
     progress: bool | None = None,
     outlier_factor: float = 100.0,
+    clip_median: float = 0.0,
     select_every: int = 0,
     select_batch: int = 8,
     settings: dict | None = None,
@@ -690,7 +705,9 @@ def tune(
 
     Closed loops with saturations can have exploding sensitivities on some rigs (see
     ``experiments/gradient_horizon.py``): a minibatch gradient whose norm exceeds ``outlier_factor``
-    times the median of the previous norms is treated like a divergent minibatch and skipped.
+    times the median of the previous norms is treated like a divergent minibatch and skipped;
+    with ``clip_median`` > 0 one whose norm exceeds ``clip_median`` times that median is scaled
+    down to it (:func:`skip_outliers`).
     With ``select_every > 0`` the iterate is scored every that many steps on a fixed *selection*
     batch (its own key; not the held-out validation set) and the best one is returned (early
     stopping); the selection rollouts are counted in ``n_rollouts``. ``select_config``: the path
@@ -722,7 +739,9 @@ def tune(
     by_steps = schedule == "cosine" and steps is not None
     sched = optax.cosine_decay_schedule(lr, max(steps, 1)) if by_steps else optax.constant_schedule(lr)
     # a divergent or exploding minibatch is skipped, the rest clipped; the box is a projection
-    opt = optax.chain(skip_outliers(outlier_factor), optax.clip_by_global_norm(clip), optax.adam(sched), step_scale())
+    opt = optax.chain(
+        skip_outliers(outlier_factor, clip_factor=clip_median), optax.clip_by_global_norm(clip), optax.adam(sched), step_scale()
+    )
     if retreat and not select_every:
         raise ValueError("retreat needs select_every > 0 (it watches the selection costs)")
     x, opt_state, history, start, spent_s = x0, opt.init(x0), [], 0, 0.0
