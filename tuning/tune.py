@@ -612,12 +612,12 @@ def skip_outliers(factor: float, window: int = 4096, clip_factor: float = 0.0) -
         del params
         norm = optax.tree.norm(updates)
         finite = jnp.isfinite(norm)
-        outlier = (state.count > 0) & (norm > factor * jnp.nanmedian(state.norms))
-        keep = finite & ~outlier
-        scale = jnp.where(keep, 1.0, 0.0)
+        median, seen = jnp.nanmedian(state.norms), state.count > 0
+        keep = finite & ~(seen & (norm > factor * median))
+        scale = 1.0
         if clip_factor > 0:
-            bound = clip_factor * jnp.nanmedian(state.norms)
-            scale = jnp.where(keep & (state.count > 0) & (norm > bound), bound / jnp.where(keep, norm, 1.0), scale)
+            bound = clip_factor * median
+            scale = jnp.where(seen & (norm > bound), bound / norm, 1.0)  # a skipped update's is unused
         updates = jax.tree.map(lambda u: jnp.where(keep, scale * u, jnp.zeros_like(u)), updates)
         norms = jnp.where(finite, state.norms.at[state.count % window].set(norm), state.norms)
         return updates, SkipOutliersState(norms, state.count + finite.astype(jnp.int32))
