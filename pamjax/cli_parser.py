@@ -215,6 +215,18 @@ def build_parser() -> argparse.ArgumentParser:
         "norms down to it, so one rig near a cliff does not take over Adam's moments (default 1; 0: off)",
     )
     t.add_argument(
+        "--outlier-skip",
+        type=float,
+        help="gradient: skip a step whose gradient norm exceeds this factor × the median of the earlier steps' norms "
+        "(default 100; 0: never; a non-finite gradient always is)",
+    )
+    t.add_argument(
+        "--lr-factor",
+        metavar="NAME=F,...",
+        help="gradient: Adam's step for the named (tuned) gains' numbers is F × --lr, F in [0.1, 10] "
+        "(default off: every gain's step is --lr; e.g. gamma3=3, README 'Gradient or CMA-ES?')",
+    )
+    t.add_argument(
         "--retreat",
         type=float,
         help="gradient: when a scored iterate's selection cost exceeds this factor × the best so far (a stability "

@@ -113,6 +113,10 @@ def test_auto_method_is_the_gradient_at_both_widths_and_the_step_is_cosine():
     assert TuneOptions(budget_s=60, method="cmaes").checkpoint_name == "checkpoint-cmaes.npz"
     g = TuneOptions(method="gradient")
     assert g.lr == DEFAULT_LR == 0.1 and g.clip_median == DEFAULT_CLIP_MEDIAN == 1.0
+    # one step for every gain and the skip at 100× unless asked (their race: docs/results.md)
+    assert g.lr_factors == {} and g.outlier_skip == 100.0 and TuneOptions(outlier_skip=0).outlier_skip == 0
+    assert TuneOptions(lr_factor="k=2, gamma3=1").lr_factors == {"k": 2.0, "gamma3": 1.0}
+    assert TuneOptions(lr_factor="gamma3=3", tune="k,gamma3").lr_factors == {"gamma3": 3.0}
     assert TuneOptions().mode == "auto" and TuneOptions().schedule == "cosine"
     assert TuneOptions(schedule="constant").schedule == "constant"
     with pytest.raises(UsageError, match="--schedule 'linear': allowed: constant, cosine"):

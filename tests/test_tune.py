@@ -317,6 +317,23 @@ def test_gains_never_leave_their_box_even_with_a_huge_learning_rate():
     assert np.any(np.isclose(h, res.lo) | np.isclose(h, res.hi))  # it did hit the box
 
 
+def test_lr_factors_set_each_gains_step_and_leave_the_others_alone():
+    """Adam's first step is lr · g / (|g| + ε) in every coordinate, a step of lr whatever the
+    gradient's size: with lr_factors {kd: 3}, kd moves 3 lr and kp lr, the same way as without."""
+    setup = _setup(duration=0.2)
+    kw = dict(steps=1, key=jax.random.PRNGKey(2), lr=0.01, clip=1e6, progress=False)
+    x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
+    plain = T.tune(setup, **kw).history.log_gains[0] - x0
+    scaled = T.tune(setup, lr_factors={"kd": 3.0}, **kw).history.log_gains[0] - x0
+    np.testing.assert_allclose(np.abs(plain), [0.01, 0.01], rtol=1e-4)
+    np.testing.assert_allclose(scaled, plain * [1.0, 3.0], rtol=1e-9)
+    np.testing.assert_array_equal(
+        T.coordinate_factors(pj.default_poarc_gains(), ("k", "gamma2", "gamma3"), {"gamma3": 3}), [1, 1, 1, 3]
+    )
+    with pytest.raises(ValueError, match="step factors for ki: not among the tuned gains"):
+        T.tune(setup, lr_factors={"ki": 2.0}, **kw)
+
+
 def test_unknown_or_non_positive_gain_is_refused():
     with pytest.raises(ValueError, match="did you mean kp"):
         T.check_tunable(pj.default_pid_gains(), ("kpp",))
@@ -475,6 +492,27 @@ def test_skip_outliers_clip_caps_a_kept_update_at_the_factor_times_the_median_no
     np.testing.assert_allclose(np.asarray(out), [6.0, 8.0], rtol=1e-12)
     out, state = t.update(jnp.asarray([4.8, 6.4]), state)  # 8 < 2 × median(…, 25) = 2 × 15 = 30: whole
     np.testing.assert_allclose(np.asarray(out), [4.8, 6.4], rtol=1e-12)
+
+
+def test_skip_outliers_with_an_infinite_factor_clips_every_finite_gradient_and_skips_none():
+    """--outlier-skip 0 (the tuner's factor inf): a minibatch 200× the median is kept, scaled to
+    the cap, direction kept; only a non-finite one is zeroed."""
+    import math
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from pamjax.tuning.tune import skip_outliers
+
+    t = skip_outliers(math.inf, window=8, clip_factor=1.0)
+    state = t.init(jnp.zeros(2))
+    seen = []
+    for g in ([30.0, 40.0], [6e3, 8e3], [jnp.nan, 1.0]):
+        out, state = t.update(jnp.asarray(g), state)
+        seen.append(np.asarray(out, float))
+    np.testing.assert_allclose(seen[0], [30.0, 40.0])
+    np.testing.assert_allclose(seen[1], [30.0, 40.0], rtol=1e-12)  # |g| = 1e4 cut to 1 × median(50)
+    assert not seen[2].any()
 
 
 def test_ctrl_c_mid_tune_exits_130_keeps_a_checkpoint_and_resume_gives_the_uninterrupted_gains(tmp_path):

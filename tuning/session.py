@@ -48,6 +48,15 @@ DEFAULT_RETREAT = 0.0  # the gradient's cliff retreat: selection cost above this
 # on 8 seeds of 11 at six gains (3.2 % on average) and on 6 of 6 at fifteen per-muscle numbers
 DEFAULT_LR = 0.1
 DEFAULT_CLIP_MEDIAN = 1.0
+# Adam's step for a gain's numbers, × --lr (--lr-factor NAME=F,...; "off": every gain's step is
+# --lr), and the skip of a step whose gradient norm exceeds --outlier-skip × the median of the
+# earlier norms (0: never; a non-finite one always is). Raced together at six gains (docs/results.md,
+# "A longer step for Γ3"): gamma3=3 with no skip ended lower than these defaults on 11 seeds of 14
+# (median 0.00385 against 0.00396) but past a rare-rig stability cliff on 4 (seed 18: 0.0093
+# against 0.0040, one held-out rig of 256 at 350× the others' cost), so not the default
+DEFAULT_LR_FACTOR = "off"
+LR_FACTOR_RANGE = (0.1, 10.0)
+DEFAULT_OUTLIER_SKIP = 100.0
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
 # the gradient's truncation window in seconds when --window is not given (0: the whole rollout; off
 # when --duration is not longer). Raced at the defaults (six gains, 60 s, seeds 3 / 4 / 5, and 15
@@ -109,6 +118,8 @@ class TuneOptions:
     margin: float | None = None  # gradient only: δ of the gain margin in log-gain units (default DEFAULT_MARGIN)
     retreat: float | None = None  # gradient only: the cliff retreat's factor (default DEFAULT_RETREAT; 0: off)
     clip_median: float | None = None  # gradient only: the norm cap's factor (default DEFAULT_CLIP_MEDIAN; 0: off)
+    outlier_skip: float | None = None  # gradient only: the skip's factor (default DEFAULT_OUTLIER_SKIP; 0: never)
+    lr_factor: str | None = None  # gradient only: "NAME=F,...", Adam's step for those gains × F (default DEFAULT_LR_FACTOR)
     select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
     select_batch: int | None = None  # gradient only: rigs of the selection batch (default: --batch)
     estimator: str | None = None  # gradient only: first or mixed (default DEFAULT_ESTIMATOR)
@@ -142,6 +153,8 @@ class TuneOptions:
             "--line-search": self.line_search,
             "--retreat": self.retreat,
             "--clip-median": self.clip_median,
+            "--lr-factor": self.lr_factor,
+            "--outlier-skip": self.outlier_skip,
             "--select-path": self.select_path,
             "--select-batch": self.select_batch,
             "--estimator": self.estimator,
@@ -159,6 +172,7 @@ class TuneOptions:
             ("line_search", DEFAULT_LINE_SEARCH),
             ("retreat", DEFAULT_RETREAT),
             ("clip_median", DEFAULT_CLIP_MEDIAN),
+            ("outlier_skip", DEFAULT_OUTLIER_SKIP),
             ("select_path", DEFAULT_SELECT_PATH),
             ("estimator", DEFAULT_ESTIMATOR),
             ("validate", DEFAULT_VALIDATE),
@@ -206,6 +220,7 @@ class TuneOptions:
             raise UsageError(f"--schedule {self.schedule!r}: allowed: constant, cosine")
         inputs.positive("--lr", self.lr)
         self.line_search_multipliers  # noqa: B018  (checked here, before any work)
+        self.lr_factors  # noqa: B018
         if not (math.isfinite(self.smoothing) and 0 <= self.smoothing <= 1):
             raise UsageError(f"--smoothing {self.smoothing}: must lie in [0, 1] (log-gain units; 0: off)")
         if not (math.isfinite(self.margin) and 0 <= self.margin <= 1):
@@ -214,6 +229,8 @@ class TuneOptions:
             raise UsageError(f"--retreat {self.retreat}: must be 0 (off) or a factor in (1, 100]")
         if not (self.clip_median == 0 or (math.isfinite(self.clip_median) and 0.1 <= self.clip_median <= 100)):
             raise UsageError(f"--clip-median {self.clip_median}: must be 0 (off) or a factor in [0.1, 100]")
+        if not (self.outlier_skip == 0 or (math.isfinite(self.outlier_skip) and 1 <= self.outlier_skip <= 1e6)):
+            raise UsageError(f"--outlier-skip {self.outlier_skip}: must be 0 (never) or a factor in [1, 1e6]")
         if self.estimator not in ("first", "mixed"):
             raise UsageError(f"--estimator {self.estimator!r}: allowed: first, mixed")
         if self.estimator == "mixed":
@@ -260,6 +277,35 @@ class TuneOptions:
                 f"--line-search {self.line_search}: expected 'off' or up to 32 comma-separated multipliers in (0, 100]"
             )
         return values
+
+    @property
+    def lr_factors(self) -> dict[str, float]:
+        """``--lr-factor`` as {gain: factor} for the tuned gains (empty: off). A given one must name
+        tuned gains; the default's names that are not tuned (``--tune k,kc``) are left out."""
+        given = self.lr_factor is not None
+        text = (self.lr_factor if given else DEFAULT_LR_FACTOR).strip()
+        if text == "off":
+            return {}
+        lo, hi = LR_FACTOR_RANGE
+        expected = f"expected 'off' or comma-separated NAME=F with F in [{lo:g}, {hi:g}]"
+        out = {}
+        for item in text.split(","):
+            name, eq, value = (v.strip() for v in item.partition("="))
+            try:
+                f = float(value)
+            except ValueError:
+                f = math.nan
+            if not (eq and name and lo <= f <= hi):
+                raise UsageError(f"--lr-factor {self.lr_factor}: {expected}")
+            if name in out:
+                raise UsageError(f"--lr-factor {self.lr_factor}: {name} is listed twice")
+            out[name] = f
+        tuned = self.names
+        if given:
+            unknown = [n for n in out if n not in tuned]
+            if unknown:
+                raise UsageError(f"--lr-factor {self.lr_factor}: {', '.join(unknown)} not tuned (--tune: {', '.join(tuned)})")
+        return {n: f for n, f in out.items() if n in tuned}
 
     @property
     def checkpoint_name(self) -> str:
@@ -405,6 +451,8 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
                 "line_search": list(o.line_search_multipliers),
                 "retreat": o.retreat,
                 "clip_median": o.clip_median,
+                "lr_factor": o.lr_factors,
+                "outlier_skip": o.outlier_skip,
                 "select_path": o.select_path,
                 "select_batch": o.select_batch,
             }
@@ -539,6 +587,8 @@ def run(
             line_search=o.line_search_multipliers,
             retreat=o.retreat,
             clip_median=o.clip_median,
+            lr_factors=o.lr_factors,
+            outlier_factor=o.outlier_skip,
             select_config=problem.exact if o.select_path == "exact" else None,
             **common,
         )
@@ -591,7 +641,17 @@ def run(
         "margin": setup.margin,
         **({"estimator": setup.estimator, "mixed_alpha": [float(a) for a in res.mixed_alpha]} if o.method == "gradient" else {}),
         **(
-            {"retreat": o.retreat, "select_path": o.select_path, "select_batch": o.select_batch} if o.method == "gradient" else {}
+            {
+                "retreat": o.retreat,
+                "select_path": o.select_path,
+                "select_batch": o.select_batch,
+                "lr": o.lr,
+                "clip_median": o.clip_median,
+                "lr_factor": o.lr_factors,
+                "outlier_skip": o.outlier_skip,
+            }
+            if o.method == "gradient"
+            else {}
         ),
         "gradient_window_s": o.window or None,
         "aggregate": o.aggregate,

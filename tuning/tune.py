@@ -145,6 +145,15 @@ def unflatten(base, names, flat):
     return out
 
 
+def coordinate_factors(gains, names, factors: dict[str, float]) -> np.ndarray:
+    """The flat log-gain vector's per-number factor (the layout of :func:`flat_gains`): ``factors[n]``
+    for every number of gain ``n``, 1 for gains not named; ValueError for a name not in ``names``."""
+    unknown = sorted(set(factors) - set(names))
+    if unknown:
+        raise ValueError(f"step factors for {', '.join(unknown)}: not among the tuned gains ({', '.join(names)})")
+    return np.concatenate([np.full(max(1, np.asarray(getattr(gains, n)).size), float(factors.get(n, 1.0))) for n in names])
+
+
 def check_tunable(gains, names):
     fields = {f.name for f in dataclasses.fields(gains)}
     for n in names:
@@ -692,6 +701,7 @@ def tune(
     line_search: tuple[float, ...] = (),
     retreat: float = 0.0,
     select_config: SimConfig | None = None,
+    lr_factors: dict[str, float] | None = None,
 ) -> TuneResult:
     """Run the tuner; returns a :class:`pamjax.tuning.result.TuneResult`.
 
@@ -705,9 +715,12 @@ def tune(
 
     Closed loops with saturations can have exploding sensitivities on some rigs (see
     ``experiments/gradient_horizon.py``): a minibatch gradient whose norm exceeds ``outlier_factor``
-    times the median of the previous norms is treated like a divergent minibatch and skipped;
+    times the median of the previous norms is treated like a divergent minibatch and skipped
+    (``outlier_factor`` 0: never; a non-finite gradient always is);
     with ``clip_median`` > 0 one whose norm exceeds ``clip_median`` times that median is scaled
-    down to it (:func:`skip_outliers`).
+    down to it (:func:`skip_outliers`). Skipping has a price: the minibatch that holds a rig past
+    a stability cliff has the largest gradient of all, pointing back from the cliff; skipped, the
+    tuner never learns of the cliff (docs/results.md, "A longer step for Γ3").
     With ``select_every > 0`` the iterate is scored every that many steps on a fixed *selection*
     batch (its own key; not the held-out validation set) and the best one is returned (early
     stopping); the selection rollouts are counted in ``n_rollouts``. ``select_config``: the path
@@ -727,6 +740,13 @@ def tune(
     put when none beats x). Why: a forward rollout costs a fraction of a gradient, Adam's fixed
     step is too short far from the optimum and too long beside the stability cliffs, and the
     scored candidates see both. ``line_search_choices`` in the result: the c taken at each step.
+
+    ``lr_factors`` ({gain name: F}; absent names 1): Adam's step for every number of that gain
+    is F × ``lr`` (:func:`coordinate_factors`). Why: Adam moves each coordinate about ``lr`` a
+    step whatever its gradient's size, so a gain whose optimum lies far (the adaptation rate Γ3,
+    10× off its default where CMA-ES ends) needs several times the steps of one whose optimum
+    lies near a stability cliff (k3). Measured at six gains with ``gamma3``: 3 (docs/results.md,
+    "A longer step for Γ3"): lower on most seeds, and past a rare rig's cliff on some.
     """
     check_tunable(setup.base_gains, setup.names)
     x0 = jnp.log(jnp.asarray(flat_gains(setup.base_gains, setup.names)))
@@ -739,8 +759,13 @@ def tune(
     by_steps = schedule == "cosine" and steps is not None
     sched = optax.cosine_decay_schedule(lr, max(steps, 1)) if by_steps else optax.constant_schedule(lr)
     # a divergent or exploding minibatch is skipped, the rest clipped; the box is a projection
+    factors = jnp.asarray(coordinate_factors(setup.base_gains, setup.names, lr_factors or {}))
     opt = optax.chain(
-        skip_outliers(outlier_factor, clip_factor=clip_median), optax.clip_by_global_norm(clip), optax.adam(sched), step_scale()
+        skip_outliers(outlier_factor if outlier_factor > 0 else math.inf, clip_factor=clip_median),
+        optax.clip_by_global_norm(clip),
+        optax.adam(sched),
+        optax.stateless(lambda updates, params: jax.tree.map(lambda u: factors * u, updates)),
+        step_scale(),
     )
     if retreat and not select_every:
         raise ValueError("retreat needs select_every > 0 (it watches the selection costs)")
