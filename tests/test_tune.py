@@ -334,6 +334,35 @@ def test_lr_factors_set_each_gains_step_and_leave_the_others_alone():
         T.tune(setup, lr_factors={"ki": 2.0}, **kw)
 
 
+def test_worst_rigs_ranks_by_cost_and_names_the_draws_farthest_from_the_centre():
+    costs = np.array([1.0, 2.0, 1.0, 30.0, 1.5, np.nan])
+    draws = np.array([[0.0, 10.0], [1.0, 10.0], [0.0, 10.0], [0.0, 40.0], [1.0, 10.0], [0.0, 10.0]])
+    rows = T.worst_rigs(costs, draws, ["a", "b"], k=3, shown=1)
+    assert [r["rig"] for r in rows] == [5, 3, 1]  # the diverged rig first, then by cost
+    mean, sd = draws.mean(axis=0), draws.std(axis=0)
+    assert rows[1]["x_median"] == pytest.approx(30.0 / 1.5)
+    assert rows[1]["off_centre"] == [["b", round((40.0 - mean[1]) / sd[1], 2)]]
+    assert rows[2]["off_centre"] == [["a", round((1.0 - mean[0]) / sd[0], 2)]]
+    one = T.worst_rigs(np.array([2.0]), np.array([[3.0]]), ["a"])  # one rig: no spread, z = 0
+    assert one == [{"rig": 0, "cost": 2.0, "x_median": 1.0, "off_centre": [["a", 0.0]]}]
+
+
+def test_the_end_line_warns_of_a_rig_far_above_the_median_only():
+    from pamjax.tuning.session import TAIL_WARNING, TuneReport
+
+    def line(x_median):
+        worst = [{"rig": 7, "cost": 0.1, "x_median": x_median, "off_centre": [["body.com_z", 1.62], ["valve.conductance", -1.5]]}]
+        side = {"cost": 0.004, "metrics": {"cost_se": 1e-4}}
+        report = {"before": side, "after": {**side, "worst_rigs": worst}, "improvement": 0.0}
+        return TuneReport(None, report, None, (), np.zeros(2), np.zeros(2)).line()
+
+    assert line(25.0).endswith(
+        "\ntail: held-out rig 7 costs 25× the median (body.com_z +1.6 sd, valve.conductance -1.5 sd); "
+        "the tuned gains may not hold that corner of the set (report.json: after.worst_rigs)"
+    )
+    assert "tail" not in line(TAIL_WARNING) and "\n" not in line(1.9)
+
+
 def test_unknown_or_non_positive_gain_is_refused():
     with pytest.raises(ValueError, match="did you mean kp"):
         T.check_tunable(pj.default_pid_gains(), ("kpp",))
@@ -401,6 +430,10 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     assert rep["validation"]["n"] == 2 and "exact" in rep["validation"]["mode"]
     assert np.isfinite(rep["before"]["cost"]) and np.isfinite(rep["after"]["cost"])
     assert rep["gradient_window_s"] == 0.1
+    # the held-out rigs from worst to best, their costs those the mean is over
+    worst = rep["after"]["worst_rigs"]
+    assert sorted(r["rig"] for r in worst) == [0, 1] and worst[0]["cost"] >= worst[1]["cost"]
+    assert np.mean([r["cost"] for r in worst]) == pytest.approx(rep["after"]["cost"], rel=1e-12)
     for when in ("before", "after"):  # the breakdown adds up to the cost it explains
         parts = rep["breakdown"][when]
         assert parts["tracking_and_pressure"] + parts["chattering_penalty"] == pytest.approx(rep[when]["cost"], rel=1e-12)

@@ -84,6 +84,10 @@ MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smo
 # forward mode's 23-29 with the cosine step on 5 seeds of 6 (the sixth the same), at the price
 # of a longer compile (49-71 s against 20-30 s, outside the budget).
 FORWARD_MODE_MAX_NUMBERS = 3
+# the end-of-run line warns when the worst held-out rig's cost exceeds this × the median: the
+# limit cycles of docs/results.md ("A longer step for Γ3") cost 16-360× it, the worst of the other
+# rigs there under 2×
+TAIL_WARNING = 10.0
 HELDOUT_STREAM = 999_983  # fold_in tag of the held-out validation rigs: a key the tuner never uses
 
 
@@ -280,10 +284,8 @@ class TuneOptions:
 
     @property
     def lr_factors(self) -> dict[str, float]:
-        """``--lr-factor`` as {gain: factor} for the tuned gains (empty: off). A given one must name
-        tuned gains; the default's names that are not tuned (``--tune k,kc``) are left out."""
-        given = self.lr_factor is not None
-        text = (self.lr_factor if given else DEFAULT_LR_FACTOR).strip()
+        """``--lr-factor`` as {gain: factor} (empty: off); every name must be a tuned gain."""
+        text = (DEFAULT_LR_FACTOR if self.lr_factor is None else self.lr_factor).strip()
         if text == "off":
             return {}
         lo, hi = LR_FACTOR_RANGE
@@ -300,12 +302,10 @@ class TuneOptions:
             if name in out:
                 raise UsageError(f"--lr-factor {self.lr_factor}: {name} is listed twice")
             out[name] = f
-        tuned = self.names
-        if given:
-            unknown = [n for n in out if n not in tuned]
-            if unknown:
-                raise UsageError(f"--lr-factor {self.lr_factor}: {', '.join(unknown)} not tuned (--tune: {', '.join(tuned)})")
-        return {n: f for n, f in out.items() if n in tuned}
+        unknown = [n for n in out if n not in self.names]
+        if unknown:
+            raise UsageError(f"--lr-factor {self.lr_factor}: {', '.join(unknown)} not tuned (--tune: {', '.join(self.names)})")
+        return out
 
     @property
     def checkpoint_name(self) -> str:
@@ -449,12 +449,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
                 "margin": o.margin,
                 "estimator": o.estimator,
                 "line_search": list(o.line_search_multipliers),
-                "retreat": o.retreat,
-                "clip_median": o.clip_median,
-                "lr_factor": o.lr_factors,
-                "outlier_skip": o.outlier_skip,
-                "select_path": o.select_path,
-                "select_batch": o.select_batch,
+                **_step_settings(o),
             }
             if o.method == "gradient"
             else {}
@@ -474,6 +469,18 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         **({"budget_s": o.budget_s} if cosine and o.steps is None else {}),
     }
     return TuneProblem(o, setup, gains, names, exact, settings, cm)
+
+
+def _step_settings(o: TuneOptions) -> dict:
+    """The gradient step's settings that both the checkpoint's settings and ``report.json`` record."""
+    return {
+        "retreat": o.retreat,
+        "clip_median": o.clip_median,
+        "lr_factor": o.lr_factors,
+        "outlier_skip": o.outlier_skip,
+        "select_path": o.select_path,
+        "select_batch": o.select_batch,
+    }
 
 
 def prepare_checkpoint(problem: TuneProblem, checkpoint: Path, resume: bool) -> None:
@@ -533,10 +540,18 @@ class TuneReport:
         change = self.improvement or 0.0
         shown = math.isfinite(a["metrics"]["cost_se"])  # not for one rig: no spread to estimate
         se = lambda v: f" ± {v['metrics']['cost_se']:.2g}" if shown else ""  # noqa: E731
-        return (
+        text = (
             f"held-out exact-path mean cost {b['cost']:.5g}{se(b)} → {a['cost']:.5g}{se(a)} "
             f"({100 * abs(change):.1f} % {'lower' if change >= 0 else 'higher'}{'; ± one standard error' if shown else ''})"
         )
+        worst = (a.get("worst_rigs") or [None])[0]
+        if worst is not None and worst["x_median"] > TAIL_WARNING:
+            where = ", ".join(f"{path} {z:+.1f} sd" for path, z in worst["off_centre"])
+            text += (
+                f"\ntail: held-out rig {worst['rig']} costs {worst['x_median']:.0f}× the median ({where}); "
+                "the tuned gains may not hold that corner of the set (report.json: after.worst_rigs)"
+            )
+        return text
 
 
 def run(
@@ -614,9 +629,11 @@ def run(
         ) + scored * o.select_batch * bool(o.select_every)
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
+    _, draws = unc.sample(setup.uset, val_key, o.validate, setup.base_rig)  # validate's rigs, their draws
+    worst = T.worst_rigs(after.costs, draws, [p.path for p in setup.uset.params])
     report = {
         "before": {"cost": before.cost_mean, "metrics": before.summary()},
-        "after": {"cost": after.cost_mean, "metrics": after.summary()},
+        "after": {"cost": after.cost_mean, "metrics": after.summary(), "worst_rigs": worst},
         "improvement": 1 - after.cost_mean / before.cost_mean if before.cost_mean > 0 else None,
         # why the objective moved: its tracking part and its chattering part (default objective)
         "breakdown": {
@@ -640,19 +657,7 @@ def run(
         "mode": setup.mode,
         "margin": setup.margin,
         **({"estimator": setup.estimator, "mixed_alpha": [float(a) for a in res.mixed_alpha]} if o.method == "gradient" else {}),
-        **(
-            {
-                "retreat": o.retreat,
-                "select_path": o.select_path,
-                "select_batch": o.select_batch,
-                "lr": o.lr,
-                "clip_median": o.clip_median,
-                "lr_factor": o.lr_factors,
-                "outlier_skip": o.outlier_skip,
-            }
-            if o.method == "gradient"
-            else {}
-        ),
+        **({"lr": o.lr, **_step_settings(o)} if o.method == "gradient" else {}),
         "gradient_window_s": o.window or None,
         "aggregate": o.aggregate,
         "box_factor": o.box,

@@ -922,6 +922,37 @@ def validate(
     return Validation.of(costs, m)
 
 
+def worst_rigs(costs, draws, paths, k: int = 3, shown: int = 3) -> list[dict]:
+    """The ``k`` held-out rigs of highest cost (a diverged one, NaN, first) and where each lies in
+    the uncertainty set: ``rig`` (its index among the held-out rigs), ``cost``, ``x_median`` (its
+    cost over the median of all) and ``off_centre``, the ``shown`` parameters farthest from the
+    held-out rigs' mean as [path, z] with z in standard deviations of those rigs' draws.
+
+    Why: a tuned point that puts one rig in 100 into a limit cycle shows in the held-out mean
+    only as a standard error, and the corner of the set it lies in says what to check on the
+    rig (docs/results.md, "A longer step for Γ3"). ``draws`` (n, p): the uncertainty draws of
+    :func:`pamjax.uncertainty.sample`, one column per path of ``paths``.
+    """
+    costs = np.asarray(costs, float)
+    draws = np.asarray(draws, float).reshape(costs.size, -1)
+    sd = draws.std(axis=0)
+    z = np.where(sd > 0, (draws - draws.mean(axis=0)) / np.where(sd > 0, sd, 1.0), 0.0)
+    median = float(np.nanmedian(costs))
+    order = np.argsort(np.where(np.isnan(costs), -np.inf, -costs), kind="stable")[:k]
+    out = []
+    for i in order:
+        far = np.argsort(-np.abs(z[i]), kind="stable")[:shown]
+        out.append(
+            {
+                "rig": int(i),
+                "cost": float(costs[i]),
+                "x_median": float(costs[i] / median) if median > 0 else float("nan"),
+                "off_centre": [[paths[j], round(float(z[i, j]), 2)] for j in far],
+            }
+        )
+    return out
+
+
 def check_gradient(setup: TuneSetup, gains_flat_log, key, rel=1e-3) -> list[dict]:
     """Autodiff gradient vs Richardson central differences, per tuned coordinate, on one minibatch.
 
