@@ -38,5 +38,6 @@ def test_a_validation_skips_diverged_rollouts_and_reports_without_the_costs():
     assert v.cost_p95 == pytest.approx(np.percentile([1.0, 3.0, 2.0], 95))
     assert v.L2_deg_mean == pytest.approx([0.2, 0.3]) and v.u_tv_per_s_mean == pytest.approx(20.0)
     summary = v.summary()
-    assert "costs" not in summary and set(summary) == {f for f in Validation.__dataclass_fields__} - {"costs"}
+    # the per-rollout arrays (costs, and the rigs' draws where validate gives them) stay out
+    assert set(summary) == {f for f in Validation.__dataclass_fields__} - {"costs", "draws"} and v.draws is None
     json.dumps(summary)  # what report.json holds

@@ -112,7 +112,8 @@ class Validation:
     percentile; L2_deg_mean, L2_deg_p95: the
     same of L2[e] per axis (x, y), degrees; u_tv_per_s_mean: the command's mean total variation
     per second (chattering); n_diverged: rollouts that diverged; costs (n,): each rollout's
-    objective (NaN where it diverged; the statistics skip those).
+    objective (NaN where it diverged; the statistics skip those); draws (n, P): the held-out
+    rigs' uncertainty draws (:func:`pamjax.uncertainty.sample`; None for the nominal rig).
     """
 
     cost_mean: float
@@ -123,9 +124,10 @@ class Validation:
     u_tv_per_s_mean: float
     n_diverged: int
     costs: np.ndarray
+    draws: np.ndarray | None = None
 
     @classmethod
-    def of(cls, costs, metrics) -> Validation:
+    def of(cls, costs, metrics, draws=None) -> Validation:
         """The score of per-rollout ``costs`` (n,) and metrics (``pamjax.metrics.metrics``, each (n, ...))."""
         l2 = np.asarray(metrics["L2_deg"])
         finite = int(np.isfinite(costs).sum())
@@ -139,8 +141,9 @@ class Validation:
             u_tv_per_s_mean=float(np.nanmean(np.asarray(metrics["u_tv_per_s"]))),
             n_diverged=int(np.asarray(metrics["diverged"]).sum()),
             costs=np.asarray(costs),
+            draws=None if draws is None else np.asarray(draws),
         )
 
     def summary(self) -> dict:
-        """The statistics as ``report.json`` holds them (every field but the per-rollout costs)."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "costs"}
+        """The statistics as ``report.json`` holds them (every field but the per-rollout costs and draws)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("costs", "draws")}

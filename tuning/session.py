@@ -629,8 +629,7 @@ def run(
         ) + scored * o.select_batch * bool(o.select_every)
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
-    _, draws = unc.sample(setup.uset, val_key, o.validate, setup.base_rig)  # validate's rigs, their draws
-    worst = T.worst_rigs(after.costs, draws, [p.path for p in setup.uset.params])
+    worst = T.worst_rigs(after.costs, after.draws, [p.path for p in setup.uset.params])
     report = {
         "before": {"cost": before.cost_mean, "metrics": before.summary()},
         "after": {"cost": after.cost_mean, "metrics": after.summary(), "worst_rigs": worst},

@@ -906,11 +906,12 @@ def validate(
     """Metrics and objective of ``gains`` on ``n`` held-out rigs (or the nominal rig) on the exact
     path, :data:`VALIDATE_CHUNK` rigs per call."""
     base = nominal_rig() if setup.base_rig is None else setup.base_rig
+    draws = None
     if nominal:
         n = 1
         rigs = jax.tree.map(lambda x: jnp.asarray(x)[None], base)
     else:
-        rigs, _ = unc.sample(setup.uset, key, n, base)
+        rigs, draws = unc.sample(setup.uset, key, n, base)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, 10_000 + i))(jnp.arange(n))
     run = _validator(setup, config)
     parts = []
@@ -919,7 +920,7 @@ def validate(
         # sharded over every device (of every process, in a multi-process run): gather the results
         parts.append(distributed.gather(run(*part, gains)))
     costs, m = jax.tree.map(lambda *a: np.concatenate([np.asarray(x) for x in a]), *parts)
-    return Validation.of(costs, m)
+    return Validation.of(costs, m, draws)
 
 
 def worst_rigs(costs, draws, paths, k: int = 3, shown: int = 3) -> list[dict]:
