@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from pamjax.tuning.result import History, Validation
+from pamjax.tuning.result import TAIL_FACTOR, History, Validation, tail_rate_upper
 
 
 def test_history_columns_round_trip_through_the_checkpoint_array():
@@ -41,3 +41,23 @@ def test_a_validation_skips_diverged_rollouts_and_reports_without_the_costs():
     # the per-rollout arrays (costs, and the rigs' draws where validate gives them) stay out
     assert set(summary) == {f for f in Validation.__dataclass_fields__} - {"costs", "draws"} and v.draws is None
     json.dumps(summary)  # what report.json holds
+
+
+def test_the_tail_is_counted_against_the_median_and_its_rate_bounded_by_clopper_pearson():
+    """A rollout above TAIL_FACTOR × the median is a tail rig; the body's mean leaves it out; the
+    rate's upper bound is the binomial one by hand: with k tails of n, the rate p whose chance of
+    k or fewer is 5 %."""
+    from scipy import stats
+
+    costs = np.array([1.0, 1.2, 0.9, 1.1, 1.0, 12.0, 1.0, np.nan])  # median 1.0: 12 is a tail, 9.9 would not be
+    metrics = {"L2_deg": np.zeros((8, 2)), "u_tv_per_s": np.zeros(8), "diverged": np.isnan(costs)}
+    v = Validation.of(costs, metrics)
+    assert v.cost_median == 1.0 and v.n_tail == 1 and v.n_diverged == 1
+    assert v.cost_mean_body == pytest.approx(np.mean([1.0, 1.2, 0.9, 1.1, 1.0, 1.0]))
+    assert v.tail_rate_upper == pytest.approx(tail_rate_upper(1, 7))
+    assert Validation.of(np.where(costs == 12.0, TAIL_FACTOR, costs), metrics).n_tail == 0  # at the factor: not a tail
+    for k, n in ((0, 256), (1, 256), (6, 2048)):
+        p = tail_rate_upper(k, n)
+        assert stats.binom.cdf(k, n, p) == pytest.approx(0.05, rel=1e-6)
+    assert tail_rate_upper(0, 256) == pytest.approx(1 - 0.05 ** (1 / 256))  # k = 0: closed form
+    assert tail_rate_upper(3, 3) == 1.0 and math.isnan(tail_rate_upper(0, 0))

@@ -363,6 +363,15 @@ def test_the_end_line_warns_of_a_rig_far_above_the_median_only():
     assert "tail" not in line(TAIL_WARNING) and "\n" not in line(1.9)
 
 
+def test_the_end_line_counts_the_tail_rigs_and_bounds_their_rate():
+    from pamjax.tuning.session import TuneReport
+
+    side = lambda n_tail, upper: {"cost": 0.004, "metrics": {"cost_se": 1e-4, "n_tail": n_tail, "tail_rate_upper": upper}}  # noqa: E731
+    report = {"before": side(2, 0.024), "after": side(0, 0.0116), "improvement": 0.0, "validation": {"n": 256}}
+    line = TuneReport(None, report, None, (), np.zeros(2), np.zeros(2)).line()
+    assert line.endswith("\ntail rigs (over 10× the median): 2 → 0 of 256; the set's tail rate after ≤ 1.2 % (95 %)")
+
+
 def test_unknown_or_non_positive_gain_is_refused():
     with pytest.raises(ValueError, match="did you mean kp"):
         T.check_tunable(pj.default_pid_gains(), ("kpp",))

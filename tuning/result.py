@@ -12,6 +12,22 @@ import dataclasses
 import math
 
 import numpy as np
+from scipy import stats
+
+# a held-out rollout costing more than this × the median is a *tail* rig: the limit cycles of
+# docs/results.md ("The judge's tail") cost 16-360× the median, the worst of the other rigs under 2×
+TAIL_FACTOR = 10.0
+
+
+def tail_rate_upper(n_tail: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided upper confidence bound on the set's tail rate after ``n_tail`` tail rigs among
+    ``n`` (Clopper–Pearson, from the beta distribution). Why: a tail of one rig in a few hundred
+    decides the held-out mean, and 0 of 256 still allows 1.2 % at 95 %."""
+    if n <= 0:
+        return float("nan")
+    if n_tail >= n:
+        return 1.0
+    return float(stats.beta.ppf(confidence, n_tail + 1, n - n_tail))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +130,9 @@ class Validation:
     per second (chattering); n_diverged: rollouts that diverged; costs (n,): each rollout's
     objective (NaN where it diverged; the statistics skip those); draws (n, P): the held-out
     rigs' uncertainty draws (:func:`pamjax.uncertainty.sample`; None for the nominal rig).
+    The tail: cost_median; n_tail, the rollouts above :data:`TAIL_FACTOR` × the median (limit
+    cycles); tail_rate_upper, the 95 % upper bound on the set's tail rate (:func:`tail_rate_upper`);
+    cost_mean_body, the mean of the other rollouts.
     """
 
     cost_mean: float
@@ -125,12 +144,20 @@ class Validation:
     n_diverged: int
     costs: np.ndarray
     draws: np.ndarray | None = None
+    cost_median: float = float("nan")
+    n_tail: int = 0
+    tail_rate_upper: float = float("nan")
+    cost_mean_body: float = float("nan")
 
     @classmethod
     def of(cls, costs, metrics, draws=None) -> Validation:
         """The score of per-rollout ``costs`` (n,) and metrics (``pamjax.metrics.metrics``, each (n, ...))."""
         l2 = np.asarray(metrics["L2_deg"])
+        costs = np.asarray(costs, float)
         finite = int(np.isfinite(costs).sum())
+        median = float(np.nanmedian(costs)) if finite else float("nan")
+        tail = costs > TAIL_FACTOR * median  # NaN compares False: a diverged rollout is counted apart
+        body = costs[np.isfinite(costs) & ~tail]
         return cls(
             cost_mean=float(np.nanmean(costs)),
             # NaN for one rollout: no spread to estimate
@@ -140,8 +167,12 @@ class Validation:
             L2_deg_p95=np.nanpercentile(l2, 95, axis=0).tolist(),
             u_tv_per_s_mean=float(np.nanmean(np.asarray(metrics["u_tv_per_s"]))),
             n_diverged=int(np.asarray(metrics["diverged"]).sum()),
-            costs=np.asarray(costs),
+            costs=costs,
             draws=None if draws is None else np.asarray(draws),
+            cost_median=median,
+            n_tail=int(tail.sum()),
+            tail_rate_upper=tail_rate_upper(int(tail.sum()), finite),
+            cost_mean_body=float(body.mean()) if body.size else float("nan"),
         )
 
     def summary(self) -> dict:

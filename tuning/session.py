@@ -28,7 +28,7 @@ from pamjax.simulate import n_periods
 
 from . import cmaes as CM
 from . import tune as T
-from .result import History
+from .result import TAIL_FACTOR, History
 
 DEFAULT_STEPS = 50  # when neither a step count nor a time budget is given
 DEFAULT_SMOOTHING = 0.0  # σ of the gradient's log-gain perturbation
@@ -84,10 +84,8 @@ MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smo
 # forward mode's 23-29 with the cosine step on 5 seeds of 6 (the sixth the same), at the price
 # of a longer compile (49-71 s against 20-30 s, outside the budget).
 FORWARD_MODE_MAX_NUMBERS = 3
-# the end-of-run line warns when the worst held-out rig's cost exceeds this × the median: the
-# limit cycles of docs/results.md ("A longer step for Γ3") cost 16-360× it, the worst of the other
-# rigs there under 2×
-TAIL_WARNING = 10.0
+# the end-of-run line warns when the worst held-out rig's cost exceeds this × the median (a tail rig)
+TAIL_WARNING = TAIL_FACTOR
 HELDOUT_STREAM = 999_983  # fold_in tag of the held-out validation rigs: a key the tuner never uses
 
 
@@ -544,6 +542,13 @@ class TuneReport:
             f"held-out exact-path mean cost {b['cost']:.5g}{se(b)} → {a['cost']:.5g}{se(a)} "
             f"({100 * abs(change):.1f} % {'lower' if change >= 0 else 'higher'}{'; ± one standard error' if shown else ''})"
         )
+        m = a["metrics"]
+        if shown and "n_tail" in m:
+            n = self.report.get("validation", {}).get("n")
+            text += (
+                f"\ntail rigs (over {TAIL_WARNING:g}× the median): {b['metrics']['n_tail']} → {m['n_tail']}"
+                f"{f' of {n}' if n else ''}; the set's tail rate after ≤ {100 * m['tail_rate_upper']:.2g} % (95 %)"
+            )
         worst = (a.get("worst_rigs") or [None])[0]
         if worst is not None and worst["x_median"] > TAIL_WARNING:
             where = ", ".join(f"{path} {z:+.1f} sd" for path, z in worst["off_centre"])
