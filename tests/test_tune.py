@@ -348,7 +348,8 @@ def test_worst_rigs_ranks_by_cost_and_names_the_draws_farthest_from_the_centre()
 
 
 def test_the_end_line_warns_of_a_rig_far_above_the_median_only():
-    from pamjax.tuning.session import TAIL_WARNING, TuneReport
+    from pamjax.tuning.result import TAIL_FACTOR
+    from pamjax.tuning.session import TuneReport
 
     def line(x_median):
         worst = [{"rig": 7, "cost": 0.1, "x_median": x_median, "off_centre": [["body.com_z", 1.62], ["valve.conductance", -1.5]]}]
@@ -360,7 +361,7 @@ def test_the_end_line_warns_of_a_rig_far_above_the_median_only():
         "\ntail: held-out rig 7 costs 25× the median (body.com_z +1.6 sd, valve.conductance -1.5 sd); "
         "the tuned gains may not hold that corner of the set (report.json: after.worst_rigs)"
     )
-    assert "tail" not in line(TAIL_WARNING) and "\n" not in line(1.9)
+    assert "tail" not in line(TAIL_FACTOR) and "\n" not in line(1.9)
 
 
 def test_the_end_line_counts_the_tail_rigs_and_bounds_their_rate():

@@ -84,8 +84,6 @@ MIXED_SMOOTHING = 0.1  # σ of the mixed estimator's antithetic pairs when --smo
 # forward mode's 23-29 with the cosine step on 5 seeds of 6 (the sixth the same), at the price
 # of a longer compile (49-71 s against 20-30 s, outside the budget).
 FORWARD_MODE_MAX_NUMBERS = 3
-# the end-of-run line warns when the worst held-out rig's cost exceeds this × the median (a tail rig)
-TAIL_WARNING = TAIL_FACTOR
 HELDOUT_STREAM = 999_983  # fold_in tag of the held-out validation rigs: a key the tuner never uses
 
 
@@ -546,11 +544,11 @@ class TuneReport:
         if shown and "n_tail" in m:
             n = self.report.get("validation", {}).get("n")
             text += (
-                f"\ntail rigs (over {TAIL_WARNING:g}× the median): {b['metrics']['n_tail']} → {m['n_tail']}"
+                f"\ntail rigs (over {TAIL_FACTOR:g}× the median): {b['metrics']['n_tail']} → {m['n_tail']}"
                 f"{f' of {n}' if n else ''}; the set's tail rate after ≤ {100 * m['tail_rate_upper']:.2g} % (95 %)"
             )
         worst = (a.get("worst_rigs") or [None])[0]
-        if worst is not None and worst["x_median"] > TAIL_WARNING:
+        if worst is not None and worst["x_median"] > TAIL_FACTOR:
             where = ", ".join(f"{path} {z:+.1f} sd" for path, z in worst["off_centre"])
             text += (
                 f"\ntail: held-out rig {worst['rig']} costs {worst['x_median']:.0f}× the median ({where}); "
