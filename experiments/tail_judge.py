@@ -89,6 +89,12 @@ def main(argv=None) -> int:
     if a.rigs < 2:
         print(f"--rigs {a.rigs}: needs at least 2", file=sys.stderr)
         return 2
+    need = ("report.json", "history.csv" if a.iterate == "final" else "gains.json")
+    for run in a.runs:
+        missing = [name for name in need if not (Path(run) / name).is_file()]
+        if missing:
+            print(f"{run}: not a finished pamjax tune folder (no {', '.join(missing)})", file=sys.stderr)
+            return 2
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "tail_judge.json"
