@@ -79,14 +79,8 @@ def run_seed(seed: int, weight: float, budget_s: float) -> dict:
         steps=None,
         budget_s=budget_s,
         box=o.box,
-        lr=o.lr,
-        schedule=o.schedule,
-        select_every=o.select_every,
-        select_batch=o.select_batch,
-        clip_median=o.clip_median,
-        lr_factors=o.lr_factors,
-        outlier_factor=o.outlier_skip,
         progress=False,
+        **S.gradient_options(problem),
     )
     row = {"steps": res.steps_done, "selected": res.selected, "selected_step": res.selected_step}
     judge_key = jax.random.fold_in(S.heldout_key(seed), JUDGE_STREAM)

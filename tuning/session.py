@@ -557,6 +557,25 @@ class TuneReport:
         return text
 
 
+def gradient_options(problem: TuneProblem) -> dict:
+    """The gradient tuner's own keyword arguments of :func:`pamjax.tuning.tune.tune`, from the
+    problem's options (what ``pamjax tune --method gradient`` passes; studies that run the tuner
+    on a changed setup pass the same)."""
+    o = problem.options
+    return dict(
+        lr=o.lr,
+        schedule=o.schedule,
+        select_every=o.select_every,
+        select_batch=o.select_batch,
+        line_search=o.line_search_multipliers,
+        retreat=o.retreat,
+        clip_median=o.clip_median,
+        lr_factors=o.lr_factors,
+        outlier_factor=o.outlier_skip,
+        select_config=problem.exact if o.select_path == "exact" else None,
+    )
+
+
 def run(
     problem: TuneProblem,
     *,
@@ -596,20 +615,7 @@ def run(
     if o.method == "cmaes":
         res = CM.tune_cmaes(setup, popsize=o.popsize, sigma0=o.sigma0, exact=o.cmaes_path == "exact", seed=o.seed, **common)
     else:
-        res = T.tune(
-            setup,
-            lr=o.lr,
-            schedule=o.schedule,
-            select_every=o.select_every,
-            select_batch=o.select_batch,
-            line_search=o.line_search_multipliers,
-            retreat=o.retreat,
-            clip_median=o.clip_median,
-            lr_factors=o.lr_factors,
-            outlier_factor=o.outlier_skip,
-            select_config=problem.exact if o.select_path == "exact" else None,
-            **common,
-        )
+        res = T.tune(setup, **gradient_options(problem), **common)
     exact = problem.exact
     val_key = heldout_key(o.seed)
     before = T.validate(setup, gains, key=val_key, n=o.validate, config=exact)
