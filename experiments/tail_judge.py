@@ -1,6 +1,7 @@
 """Score finished ``pamjax tune`` runs again on many fresh held-out rigs, to see their tails.
 
     python -m experiments.tail_judge RUN_DIR [RUN_DIR ...] --rigs 2048 --out DIR [--iterate returned|final]
+        [--controller poarc|poarc-aw]
 
 Why: a tuned point can put a few rigs in a thousand into a limit cycle at 100-300× the median
 cost. The tune report's 256 held-out rigs meet such a rig or not by luck, and one such rig moves
@@ -10,6 +11,9 @@ returned point, or with ``--iterate final`` the last row of ``history.csv``, the
 optimiser ended on), rebuilds the run's problem from its ``report.json`` (the default nominal
 rig and overrides only), and scores the gains on ``--rigs`` rigs drawn with a key no tuner or
 report uses (the run's held-out key folded with :data:`JUDGE_STREAM`), on the exact path.
+``--controller`` scores the gains with another controller of the same gains as well as with the
+run's own, on the same rigs and noise, and compares the two rig by rig: ``poarc-aw``
+(conditional integration of β̂3, docs/controllers.md) against the ``poarc`` a run was tuned with.
 
 Writes ``tail_judge.json`` in ``--out``: per run, the seed, the held-out mean and its standard
 error, the median, the tail rigs (above ``TAIL_FACTOR`` × the median), the 95 % upper bound of
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import sys
@@ -37,12 +42,20 @@ import numpy as np  # noqa: E402
 
 from pamjax import inputs  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
+from pamjax.controllers import FEEDBACK  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
 from pamjax.params import nominal_rig  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
+from pamjax.tuning.result import TAIL_FACTOR  # noqa: E402
 
 JUDGE_STREAM = 777  # fold_in tag of the judge's rigs, on top of the run's held-out key
+
+
+def refuse(message: str):
+    """Bad input: the message on stderr and exit code 2, as the package's commands do."""
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
 
 
 def problem_of(run: Path) -> tuple[S.TuneProblem, int]:
@@ -51,7 +64,7 @@ def problem_of(run: Path) -> tuple[S.TuneProblem, int]:
     meta = report["run"]
     settings = dict(meta["settings"])
     if meta.get("overrides") or settings.get("rig", "nominal") != "nominal" or meta.get("model", "nominal") != "nominal":
-        raise SystemExit(f"{run}: only runs on the nominal rig without overrides or --model can be rebuilt here")
+        refuse(f"{run}: only runs on the nominal rig without overrides or --model can be rebuilt here")
     opts = S.TuneOptions.from_namespace(argparse.Namespace(**settings))
     return S.prepare(opts, nominal_rig(), inputs.Overrides.collect()), int(meta["seed"])
 
@@ -62,21 +75,54 @@ def log_gains(run: Path, setup: T.TuneSetup, iterate: str) -> np.ndarray:
         with open(run / "history.csv", newline="") as f:
             rows = list(csv.DictReader(f))
         if not rows:
-            raise SystemExit(f"{run}: history.csv has no rows")
+            refuse(f"{run}: history.csv has no rows")
         columns = [c for c in rows[0] if c not in ("step", "cost", "grad_norm", "selection_cost")]
         return np.log(np.array([float(rows[-1][c]) for c in columns]))
     stored = json.loads((run / "gains.json").read_text())["gains"]
     return np.log(np.concatenate([np.asarray(stored[n], float).reshape(-1) for n in setup.names]))
 
 
-def judge(run: Path, rigs: int, iterate: str) -> dict:
+def against(own: np.ndarray, other: np.ndarray) -> dict:
+    """Per-rig comparison of two score vectors on the same rigs: the quantiles of other / own
+    and the tail rigs (above ``TAIL_FACTOR`` × each one's median) of each and of both."""
+    ratio = other / own
+    tail = lambda c: c > TAIL_FACTOR * np.nanmedian(c)  # noqa: E731
+    q = [float(v) for v in np.nanpercentile(ratio, [0, 1, 50, 99, 100])]
+    return {
+        "ratio_min": q[0],
+        "ratio_p1": q[1],
+        "ratio_median": q[2],
+        "ratio_p99": q[3],
+        "ratio_max": q[4],
+        "tails_own": int(tail(own).sum()),
+        "tails_other": int(tail(other).sum()),
+        "tails_both": int((tail(own) & tail(other)).sum()),
+    }
+
+
+def judge(run: Path, rigs: int, iterate: str, controller: str | None = None) -> dict:
+    """The run's gains scored on ``rigs`` fresh rigs by the run's controller, or by ``controller``
+    (one with the same gains: poarc and poarc-aw differ in β̂3's update only), then also compared
+    rig by rig with the run's own controller on the same rigs and noise (``against_own``)."""
     problem, seed = problem_of(run)
     setup = problem.setup
     x = log_gains(run, setup, iterate)
     gains = T.unflatten(setup.base_gains, setup.names, jnp.exp(jnp.asarray(x)))
     key = jax.random.fold_in(S.heldout_key(seed), JUDGE_STREAM)
-    v = T.validate(setup, gains, key=key, n=rigs, config=problem.exact)
-    return {"seed": seed, "iterate": iterate, "rigs": rigs, **v.summary()}
+    score = lambda su: T.validate(su, gains, key=key, n=rigs, config=problem.exact)  # noqa: E731
+    extra = {}
+    if controller is not None and controller != setup.controller.name:
+        other, defaults = FEEDBACK[controller]
+        if type(defaults()) is not type(setup.base_gains):
+            refuse(f"--controller {controller}: its gains are not those of the run's {setup.controller.name}")
+        own = score(setup)
+        setup = dataclasses.replace(setup, controller=other)
+        v = score(setup)
+        extra = {"own_controller": own.summary() | {"controller": problem.setup.controller.name}}
+        extra["against_own"] = against(np.asarray(own.costs), np.asarray(v.costs))
+    else:
+        v = score(setup)
+    return {"seed": seed, "iterate": iterate, "rigs": rigs, "controller": setup.controller.name, **v.summary(), **extra}
 
 
 def main(argv=None) -> int:
@@ -84,6 +130,11 @@ def main(argv=None) -> int:
     ap.add_argument("runs", nargs="+", help="pamjax tune output folders")
     ap.add_argument("--rigs", type=int, default=2048, help="fresh held-out rigs per run (default 2048)")
     ap.add_argument("--iterate", choices=("returned", "final"), default="returned")
+    ap.add_argument(
+        "--controller",
+        choices=list(FEEDBACK),
+        help="score the run's gains with this controller instead of the run's own (same gains: poarc, poarc-aw)",
+    )
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     if a.rigs < 2:
@@ -101,15 +152,23 @@ def main(argv=None) -> int:
     done = json.loads(path.read_text()) if path.exists() else {}
     bar = progress_mod.bar(len(a.runs), "tail judge", "runs")
     for run in a.runs:
-        name = f"{Path(run).resolve()}:{a.iterate}:{a.rigs}"
+        name = f"{Path(run).resolve()}:{a.iterate}:{a.rigs}" + (f":{a.controller}" if a.controller else "")
         if name not in done:
-            done[name] = judge(Path(run), a.rigs, a.iterate)
+            done[name] = judge(Path(run), a.rigs, a.iterate, a.controller)
             tmp = path.with_suffix(".json.partial")
             write_json(tmp, done)
             os.replace(tmp, path)  # after every run, atomically: an interrupted judge keeps what it scored
         r = done[name]
+        if "against_own" in r:
+            c = r["against_own"]
+            bar.write(
+                f"{run} ({a.iterate}): {r['own_controller']['controller']} {r['own_controller']['cost_mean']:.5f} "
+                f"with {c['tails_own']} tail rigs, {r['controller']} {r['cost_mean']:.5f} with {c['tails_other']}; "
+                f"per rig {r['controller']}/{r['own_controller']['controller']}: median {c['ratio_median']:.4f}, "
+                f"range {c['ratio_min']:.3g}-{c['ratio_max']:.3g}"
+            )
         bar.write(
-            f"{run} ({a.iterate}): {r['cost_mean']:.5f} ± {r['cost_se']:.2g}, median {r['cost_median']:.5f}, "
+            f"{run} ({a.iterate}, {r.get('controller', 'its own controller')}): {r['cost_mean']:.5f} ± {r['cost_se']:.2g}, median {r['cost_median']:.5f}, "
             f"{r['n_tail']} tail rigs of {a.rigs} (rate ≤ {100 * r['tail_rate_upper']:.2g} %), body {r['cost_mean_body']:.5f}"
         )
         bar.update(1)

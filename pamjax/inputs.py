@@ -350,7 +350,7 @@ def default_open_loop_commands(steps: int, period: float):
 
 
 FEEDBACK_CONTROLLERS = tuple(FEEDBACK)  # every controller with gains (open-loop plays commands)
-PER_MUSCLE_CONTROLLERS = ("poarc", "arc")  # their equations are three SISO loops, elementwise in the gains
+PER_MUSCLE_CONTROLLERS = ("poarc", "poarc-aw", "arc")  # their equations are three SISO loops, elementwise in the gains
 
 
 def per_muscle_gains(gains, names, defaults, controller: str = "poarc"):
@@ -371,7 +371,7 @@ def per_muscle_gains(gains, names, defaults, controller: str = "poarc"):
 
 
 def controller_and_gains(name: str, steps: int, period: float, commands_file: str | None = None, overrides=None):
-    """The controller named ``name`` (poarc, arc, smc, pid, open-loop) and its default gains with
+    """The controller named ``name`` (poarc, poarc-aw, arc, smc, pid, open-loop) and its default gains with
     ``overrides`` applied; open-loop plays ``commands_file`` (u1..u3 per period) or a default pattern."""
     import jax.numpy as jnp
     import numpy as np

@@ -102,6 +102,16 @@ def test_simulate_writes_trace_metrics_and_plot(tmp_path, capsys):
     assert m["run"]["overrides"]["body.mass"] == 9.0
 
 
+def test_simulate_runs_the_conditional_integration_variant(tmp_path, capsys):
+    """--controller poarc-aw takes the POARC's gains (the same config keys) and is recorded."""
+    out = tmp_path / "aw"
+    code = main(["simulate", "--out", str(out), "--controller", "poarc-aw", "--duration", "0.3", "--set", "gains.k3=40"])
+    assert code == 0, capsys.readouterr().err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["run"]["settings"]["controller"] == "poarc-aw" and m["diverged"] is False
+    assert all(v < 0.5 for v in m["L2_deg"]), m["L2_deg"]
+
+
 def test_reference_file_is_read(tmp_path, capsys):
     ref = tmp_path / "ref.csv"
     ref.write_text("# my trajectory\nt_s,theta_x_deg,theta_y_deg\n0,0,0\n0.2,0.5,-0.5\n0.4,1,0\n")

@@ -125,6 +125,127 @@ def test_robust_terms_satisfy_conditions_26_and_31():
         assert z3 * u_ds2 <= 0
 
 
+# ---- conditional integration of β̂3 (poarc-aw) ------------------------------------------------
+
+
+def _random_steps(rig, n=40, seed=0):
+    """(gains, state, measurement) triples spread over unsaturated and saturated commands: the
+    state's ζθ01 (the observer's flow term) displaced so that z3 and u take both signs."""
+    rng = np.random.default_rng(seed)
+    g = c.default_poarc_gains()
+    out = []
+    for _ in range(n):
+        theta = jnp.asarray(rng.uniform(-0.03, 0.03, 2))
+        state = c.POARC().init(g, rig, Measurement(jnp.asarray(0.0), theta, jnp.full(3, 3e5)))
+        state = dataclasses.replace(
+            state,
+            zeta01=jnp.asarray(rng.uniform(-2e4, 2e4, 3)),
+            beta3=jnp.asarray(rng.uniform(-1e6, 1e6, 3)),
+        )
+        meas = Measurement(jnp.asarray(0.005), theta + jnp.asarray(rng.uniform(-1e-4, 1e-4, 2)), jnp.full(3, 3e5))
+        out.append((g, state, meas))
+    return out
+
+
+def test_conditional_integration_holds_only_the_update_that_winds_a_saturated_command(rig):
+    """poarc-aw against the paper's law, step by step: the command and every state but β̂3 are
+    the same; β̂3 keeps its value exactly where u sits at a stop and the paper's update
+    −Γ3 z3 would drive u (through β̂3/g_a, g_a > 0) further past it, and takes the paper's step
+    everywhere else. All three cases occur, so the test can tell the laws apart."""
+    paper, aw = c.POARC(), c.FEEDBACK["poarc-aw"][0]
+    assert aw.antiwindup and not paper.antiwindup
+    seen = {"held": 0, "saturated, unwinding": 0, "free": 0}
+    step0, step1 = jax.jit(paper.step), jax.jit(aw.step)
+    for g, state, meas in _random_steps(rig):
+        u0, s0, d0 = step0(g, rig, state, meas, pj.paper_sine())
+        u1, s1, _ = step1(g, rig, state, meas, pj.paper_sine())
+        # two compiled programs: equal to rounding
+        np.testing.assert_allclose(u1, u0, rtol=1e-12, atol=1e-15)
+        for name in ("zeta01", "zeta02", "zeta1", "zeta2", "beta2"):
+            np.testing.assert_allclose(getattr(s1, name), getattr(s0, name), rtol=1e-12)
+        g_a = c.siso_terms(rig, meas.theta, jnp.zeros(2), c.flow_gain(rig, g.p_ref)).g_a
+        assert np.all(np.asarray(g_a) > 0)
+        push = -np.asarray(d0.z3)  # the sign of β̂3's update, and (g_a > 0) of its effect on u
+        for i in range(3):
+            winding = (u0[i] == 1.0 and push[i] > 0) or (u0[i] == -1.0 and push[i] < 0)
+            if winding:
+                seen["held"] += 1
+                assert s1.beta3[i] == state.beta3[i]
+                assert abs(s0.beta3[i] - state.beta3[i]) > 1.0  # Pa/s: the paper's law moves it
+            else:
+                seen["saturated, unwinding" if abs(u0[i]) == 1.0 else "free"] += 1
+                np.testing.assert_allclose(s1.beta3[i], s0.beta3[i], rtol=1e-12)
+    assert all(v > 0 for v in seen.values()), seen
+
+
+def test_windup_hold_smooth_form_tends_to_the_exact_one_off_the_corner():
+    """The smooth hold is a sigmoid at the stops: within 1e-4 of the exact 0/1 hold wherever u is
+    0.2 or more from a stop, 1/2 at the stop itself, and the same on both sides of push = 0."""
+    u = jnp.concatenate([jnp.linspace(-3.0, -1.2, 7), jnp.linspace(-0.8, 0.8, 9), jnp.linspace(1.2, 3.0, 7)])
+    for push in (-5.0, 5.0):
+        exact = P.windup_hold(u, jnp.full_like(u, push), smooth=False)
+        smooth = P.windup_hold(u, jnp.full_like(u, push), smooth=True)
+        np.testing.assert_allclose(smooth, exact, atol=1e-4)
+        assert set(np.asarray(exact).tolist()) == {0.0, 1.0}
+    np.testing.assert_allclose(P.windup_hold(jnp.array([1.0, -1.0]), jnp.array([1.0, -1.0]), smooth=True), 0.5)
+
+
+# A rig of the default uncertainty set on which the paper's law, at gains CMA-ES tuned
+# (`pamjax tune --method cmaes --budget-s 60 --seed 16`), falls into the β̂3 limit cycle: rig 1172 of
+# the tail judge's 2048 (experiments/tail_judge.py), its draw written out.
+WINDUP_RIG = {
+    "body.mass": 8.17833,
+    "body.inertia_xx": 0.0748118,
+    "body.inertia_yy": 0.0914455,
+    "body.com_z": 0.00994952,
+    "muscle.alpha0": 0.425434,
+    "muscle.k": 1.02678,
+    "muscle.c1": -5624.52,
+    "muscle.c2": 19144.4,
+    "muscle.volume_scale": 0.919364,
+    "muscle.dead_volume": 2.88094e-05,
+    "muscle.friction_coulomb": 7.8338,
+    "muscle.friction_viscous": 225.196,
+    "valve.conductance": 4.22844e-09,
+    "valve.critical_ratio": 0.367155,
+    "valve.t_on": 0.000707189,
+    "valve.t_off": 0.00170008,
+    "gas.supply": 552964,
+    "gas.lambda_a": 1.0582,
+    "gas.lambda_b_charge": 1.35668,
+    "geometry.r_base": 0.118248,
+    "geometry.pole_height": 0.698863,
+    "sensors.angle_noise": 3.07203e-06,
+}
+WINDUP_GAINS = {"k": 135.794, "kc": 50.7369, "k2": 58.3404, "k3": 35.4578, "gamma2": [27.2694, 7.80972e6], "gamma3": 4424.33}
+
+
+@pytest.mark.slow
+def test_conditional_integration_breaks_the_windup_limit_cycle():
+    """On the windup rig the paper's law keeps two valves at a stop a third of the time or more
+    and tracks θy more than 3× worse; with β̂3 held while a valve is at a stop, its excursion
+    in those two muscles is under 0.6 of the paper's and the valves sit at a stop in at most
+    1 period in 10."""
+    rig = pj.with_overrides(pj.nominal_rig(), WINDUP_RIG)
+    gains = dataclasses.replace(c.default_poarc_gains(), **{n: jnp.asarray(v, float) for n, v in WINDUP_GAINS.items()})
+    out = {}
+    for name in ("poarc", "poarc-aw"):
+        tr = pj.simulate(
+            c.FEEDBACK[name][0], gains, rig, pj.paper_sine(), duration=10.0, model="nominal", key=jax.random.PRNGKey(0)
+        )
+        m = pj.compute_metrics(tr, rig, 5e-3)
+        assert not bool(m["diverged"])
+        out[name] = (
+            np.mean(np.abs(np.asarray(tr.u)) >= 0.999, axis=0),
+            np.asarray(m["L2_deg"]),
+            np.abs(np.asarray(tr.diagnostics.d_hat_v)).max(0),
+        )
+    (sat0, l2_0, b0), (sat1, l2_1, b1) = out["poarc"], out["poarc-aw"]
+    assert np.all(sat0[1:] > 0.3) and np.all(sat1 <= 0.1), (sat0, sat1)
+    assert l2_0[1] > 3 * l2_1[1], (l2_0, l2_1)
+    assert np.all(b1[1:] < 0.6 * b0[1:]), (b0, b1)
+
+
 # ---- v̇_dc ----------------------------------------------------------------------------------
 
 
@@ -274,6 +395,32 @@ def test_poarc_gradients_match_finite_differences(quiet_rig):
             d = lambda s: (at(x0 + s) - at(x0 - s)) / (2 * s)
             fd = (4 * d(h / 2) - d(h)) / 3
             assert abs(grad[j] - fd) <= 1e-4 * abs(fd), (name, j, grad[j], fd)
+
+
+@pytest.mark.slow
+def test_conditional_integration_gradients_match_finite_differences():
+    """poarc-aw on the smooth path where its hold acts (the windup rig and gains, the paper's
+    step, which puts the valves at a stop): d cost / d (k3, Γ3) against Richardson central
+    differences, float64. The path is stiff in Γ3 (a relative step of 1e-3 is 80 % off, 1e-4
+    half a percent), so the step is 1e-5 of the gain."""
+    rig = pj.with_overrides(pj.nominal_rig(), WINDUP_RIG | {"sensors.angle_noise": 0.0, "sensors.angle_quantum": 0.0})
+    cfg = pj.SimConfig(valve_mode="average", smooth=True)
+    base = dataclasses.replace(c.default_poarc_gains(), **{n: jnp.asarray(v, float) for n, v in WINDUP_GAINS.items()})
+
+    def cost(gains, ctrl=c.FEEDBACK["poarc-aw"][0]):
+        tr = pj.simulate(ctrl, gains, rig, pj.paper_step(), duration=2.0, config=cfg, model="nominal", key=jax.random.PRNGKey(0))
+        return jnp.mean(jnp.sum(jnp.rad2deg(tr.theta - tr.theta_ref) ** 2, -1))
+
+    # the hold is at work on this path: the paper's law gives another cost (1.3 % higher)
+    assert abs(float(cost(base)) / float(cost(base, c.POARC())) - 1) > 5e-3
+    grads = jax.grad(cost)(base)
+    for name in ("k3", "gamma3"):
+        x0 = float(getattr(base, name))
+        at = lambda x, name=name: float(cost(dataclasses.replace(base, **{name: jnp.asarray(x)})))  # noqa: E731
+        h = 1e-5 * abs(x0)
+        d = lambda s, at=at, x0=x0: (at(x0 + s) - at(x0 - s)) / (2 * s)  # noqa: E731
+        fd = (4 * d(h / 2) - d(h)) / 3
+        assert abs(float(getattr(grads, name)) - fd) <= 1e-5 * abs(fd), (name, float(getattr(grads, name)), fd)
 
 
 def test_every_controller_meets_the_protocol_and_reports_typed_diagnostics(rig):

@@ -362,6 +362,13 @@ def test_the_end_line_warns_of_a_rig_far_above_the_median_only():
         "the tuned gains may not hold that corner of the set (report.json: after.worst_rigs)"
     )
     assert "tail" not in line(TAIL_FACTOR) and "\n" not in line(1.9)
+    # under the paper's β̂3 law the line points at the variant that holds it at a valve's stop
+    side = {"cost": 0.004, "metrics": {"cost_se": 1e-4}}
+    worst = [{"rig": 7, "cost": 0.1, "x_median": 25.0, "off_centre": [["body.com_z", 1.62]]}]
+    for controller, hint in (("poarc", True), ("poarc-aw", False), ("arc", False)):
+        report = {"before": side, "after": {**side, "worst_rigs": worst}, "improvement": 0.0, "controller": controller}
+        text = TuneReport(None, report, None, (), np.zeros(2), np.zeros(2)).line()
+        assert text.endswith("--controller poarc-aw holds it") == hint, (controller, text)
 
 
 def test_the_end_line_counts_the_tail_rigs_and_bounds_their_rate():

@@ -554,6 +554,9 @@ class TuneReport:
                 f"\ntail: held-out rig {worst['rig']} costs {worst['x_median']:.0f}× the median ({where}); "
                 "the tuned gains may not hold that corner of the set (report.json: after.worst_rigs)"
             )
+            if self.report.get("controller") == "poarc":
+                # the paper's β̂3 law is where the measured tails come from (docs/controllers.md)
+                text += "; if it is β̂3 winding up at a valve's stop, --controller poarc-aw holds it"
         return text
 
 
@@ -653,6 +656,7 @@ def run(
         },
         "n_rollouts": n_rollouts,
         "method": o.method,
+        "controller": setup.controller.name,
         "optimisation_s": res.optimisation_s,  # a resumed run's earlier seconds included, compilation excluded
         "compile_s": res.compile_s,
         "steps_done": res.steps_done,

@@ -33,6 +33,7 @@ FEEDBACK = {
     c.name: (c, defaults)
     for c, defaults in (
         (POARC(), default_poarc_gains),
+        (POARC(name="poarc-aw", antiwindup=True), default_poarc_gains),
         (ARC(), default_arc_gains),
         (SMC(), default_smc_gains),
         (PID(), default_pid_gains),

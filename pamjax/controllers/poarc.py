@@ -30,7 +30,9 @@ consistent across the three muscles.
 
 Adaptation (Eq. (10)): β̂2 = [d̂x0, d̂p0] with σ2 = φ2 z2, β̂3 = d̂v0 with σ3 = −z3, through the
 discrete projection of :func:`.common.project`. d̂x0 starts at the nominal MIMO coupling
-Σ_{j≠i}(H_a)_ij A_j p_ref (a legitimate prior, docs/controllers.md).
+Σ_{j≠i}(H_a)_ij A_j p_ref (a legitimate prior, docs/controllers.md). ``antiwindup=True`` (the
+``poarc-aw`` controller, not in the paper) holds β̂3's update while it would drive a saturated
+valve command further past its stop (:func:`windup_hold`).
 
 Redundancy: the three lengths have only two degrees of freedom, so the common mode of the
 pressures is set by no tracking error and can drift. Measured on the nominal rig: 300 → 337 kPa
@@ -182,6 +184,24 @@ def robust_gain(h, eps):
     return h**2 / (4.0 * eps)
 
 
+def windup_hold(u_free, push, smooth: bool, width: float = 0.02):
+    """The fraction (0 or 1; a sigmoid over ``width`` in the smooth form) of β̂3's update that
+    conditional integration holds back: all of it while the unsaturated command ``u_free`` is
+    past a stop (|u| ≥ 1) and the update's effect on the command, ``push`` = β̂3̇/g_a (β̂3 enters
+    Eq. (29) as β̂3/g_a), would drive it further past; none otherwise.
+
+    Why: while a valve is end to end, z3 measures the valve's limit, not the estimate's error;
+    integrating it winds β̂3 up, and the wound-up estimate throws the valve to its other stop, a
+    limit cycle the paper's law falls into on a few rigs in a thousand at tuned gains
+    (docs/controllers.md, "Conditional integration of β̂3"). The smooth form's
+    corner matches :func:`.common.saturate`'s, and at push = 0 the update is zero on both sides,
+    so the held rate is continuous there too.
+    """
+    if smooth:
+        return jnp.where(push > 0, jax.nn.sigmoid((u_free - 1.0) / width), jax.nn.sigmoid((-1.0 - u_free) / width))
+    return (((u_free >= 1.0) & (push > 0)) | ((u_free <= -1.0) & (push < 0))).astype(u_free.dtype)
+
+
 @dataclasses.dataclass(frozen=True)
 class POARC:
     """The paper's controller, Eqs. (12)–(31) with the Eq. (29) erratum."""
@@ -189,6 +209,9 @@ class POARC:
     period: float = 5e-3
     smooth: bool = False
     name: str = "poarc"
+    # β̂3's update held while it would drive a saturated command further (:func:`windup_hold`);
+    # False is the paper's law, Eq. (10)
+    antiwindup: bool = False
 
     # -- pieces ------------------------------------------------------------------------------
 
@@ -303,8 +326,12 @@ class POARC:
         h3 = h3_bound(gains)
         u_da = (gains.k * zeta01 + vdot_dc - terms.n_a * z2 + state.beta3) / terms.g_a
         u_ds = -(gains.k3 + robust_gain(h3, gains.eps3)) * z3 / terms.g_a
-        u = saturate(u_da + u_ds, self.smooth)
-        beta3 = project(state.beta3, -gains.gamma3 * z3, gains.beta3_min, gains.beta3_max, dt, self.smooth)
+        u_free = u_da + u_ds
+        u = saturate(u_free, self.smooth)
+        rate3 = -gains.gamma3 * z3
+        if self.antiwindup:
+            rate3 = rate3 * (1.0 - windup_hold(u_free, rate3 / terms.g_a, self.smooth))
+        beta3 = project(state.beta3, rate3, gains.beta3_min, gains.beta3_max, dt, self.smooth)
 
         new = POARCState(filt, zeta01, zeta02, zeta1, zeta2, terms.g_a * u, eta02, eta1, beta2, beta3)
         diag = POARCDiagnostics(p_hat, state.beta2[:, 0], state.beta2[:, 1], state.beta3, z2, z3, v_d, vdot_dc)

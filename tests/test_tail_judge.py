@@ -1,0 +1,22 @@
+"""experiments/tail_judge.py's pieces that need no tuning run: the rig-by-rig comparison and the
+refusal of a folder that is not a finished run."""
+
+import numpy as np
+import pytest
+
+from experiments import tail_judge as J
+
+
+def test_against_compares_rig_by_rig_and_counts_each_ones_tails():
+    own = np.array([1.0, 1.0, 2.0, 1.0, 50.0, 1.0, 1.0, 1.0, 1.0, 1.0, 30.0])
+    other = np.array([1.0, 1.0, 2.0, 1.0, 1.5, 1.0, 1.0, 1.0, 1.0, 20.0, 40.0])
+    c = J.against(own, other)
+    assert c["ratio_median"] == 1.0 and c["ratio_min"] == pytest.approx(0.03) and c["ratio_max"] == pytest.approx(20.0)
+    # the median of both is 1.0, so a tail is a rig above 10: own has rigs 4 and 10, other 9 and 10
+    assert (c["tails_own"], c["tails_other"], c["tails_both"]) == (2, 2, 1)
+
+
+def test_a_folder_that_is_not_a_finished_run_is_refused_with_exit_code_2(tmp_path, capsys):
+    assert J.main([str(tmp_path), "--out", str(tmp_path / "j")]) == 2
+    assert "not a finished pamjax tune folder (no report.json, gains.json)" in capsys.readouterr().err
+    assert J.main([str(tmp_path), "--rigs", "1", "--out", str(tmp_path / "j")]) == 2
