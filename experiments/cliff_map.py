@@ -1,7 +1,7 @@
 """Why the gradient loses a six-gain race that CMA-ES wins: a map of the held-out cost between the
 start and CMA-ES's end point, against the adaptation rate Γ3.
 
-    python -m experiments.cliff_map --race docs/race.json --seed 3 --out DIR [--quick]
+    python -m experiments.cliff_map --race docs/race.json --seed 3 --out DIR [--quick] [--controller poarc-aw]
 
 Reads the race's end points for one seed (``experiments.race``'s ``race.json``: the CMA-ES run
 and the gradient run with the given tags; by default docs/race.json's latest runs of both
@@ -13,12 +13,14 @@ held-out rigs (16, exact path, the key ``pamjax tune`` validates with), the gain
 t from 0 (the start) to past 1 (CMA-ES's point, in every gain but Γ3), s the log-shift of Γ3
 alone. Writes ``cliff_map.json`` and ``cliff_map.png`` (docs/cliff_map.png is results.md's copy):
 the cost over (t, s), with the start, CMA-ES's end point and the gradient's end point (projected
-on the line) marked.
+on the line) marked. ``--controller`` scores the same gains with another controller of the same
+gains (``poarc-aw``: is the cliff β̂3 winding up at a valve's stop?); the map records which.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -40,6 +42,7 @@ import numpy as np  # noqa: E402
 from experiments.race import stored_gains  # noqa: E402
 from pamjax import inputs  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
+from pamjax.controllers import FEEDBACK  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
 from pamjax.params import nominal_rig  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
@@ -65,12 +68,18 @@ def end_point(runs, method, seed, tag) -> dict:
     raise SystemExit(f"--race: no shared-gain {method} run of seed {seed} tagged {tag!r} with its end point (gains_after)")
 
 
-def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradient_tag: str) -> dict:
+def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradient_tag: str, controller: str = "poarc") -> dict:
     runs = json.loads(race.read_text())["runs"]
     cm, gr = end_point(runs, "cmaes", seed, cmaes_tag), end_point(runs, "gradient", seed, gradient_tag)
     opts = S.TuneOptions(method="cmaes", budget_s=60, seed=seed, no_paper_check=True)  # the race's problem
     problem = S.prepare(opts, nominal_rig(), inputs.Overrides.collect())
     setup = problem.setup
+    if controller != setup.controller.name:
+        other, defaults = FEEDBACK[controller]
+        if type(defaults()) is not type(setup.base_gains):
+            print(f"--controller {controller}: its gains are not the race's {setup.controller.name} gains", file=sys.stderr)
+            raise SystemExit(2)
+        setup = dataclasses.replace(setup, controller=other)
     val_key = S.heldout_key(seed)
     x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
 
@@ -103,6 +112,7 @@ def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradie
     at_cmaes_gamma3_start = float(cost[0, on_grid[0]]) if on_grid.size else score(1.0, 0.0)
     result = {
         "seed": seed,
+        "controller": setup.controller.name,
         "t": ts.tolist(),
         "s_log_gamma3": ss.tolist(),
         "cost": cost.tolist(),
@@ -136,7 +146,9 @@ def plot(r: dict, path: Path) -> None:
     ax.plot(g["t_projected"], g["s"], "s", color="orange", ms=8, mec="k", label=f"gradient end (projected) {g['cost']:.5f}")
     ax.set_xlabel("t: fraction of the way from the start to CMA-ES's end point (every gain but Γ3)")
     ax.set_ylabel("s: log-shift of Γ3 from its start")
-    ax.set_title(f"Six shared gains, seed {r['seed']}: raising Γ3 moves the cliff (white line) away")
+    ax.set_title(
+        f"Six shared gains, seed {r['seed']}, {r.get('controller', 'poarc')}: raising Γ3 moves the cliff (white line) away"
+    )
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -149,6 +161,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--cmaes-tag", default=CMAES_TAG, help="the CMA-ES run's tag in race.json")
     ap.add_argument("--gradient-tag", default=GRADIENT_TAG, help="the gradient run's tag in race.json")
+    ap.add_argument("--controller", choices=list(FEEDBACK), default="poarc", help="score the gains with this controller")
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="a 6 × 4 grid instead of 11 × 10")
     ap.add_argument("--plot-only", action="store_true", help="redraw cliff_map.png from the --out folder's cliff_map.json")
@@ -158,7 +171,7 @@ def main(argv=None) -> int:
         plot(json.loads((out / "cliff_map.json").read_text()), out / "cliff_map.png")
         return 0
     out.mkdir(parents=True, exist_ok=True)
-    r = run(Path(a.race), a.seed, out, quick=a.quick, cmaes_tag=a.cmaes_tag, gradient_tag=a.gradient_tag)
+    r = run(Path(a.race), a.seed, out, quick=a.quick, cmaes_tag=a.cmaes_tag, gradient_tag=a.gradient_tag, controller=a.controller)
     print(
         f"seed {a.seed}: start {r['start']['cost']:.5f}, CMA-ES {r['cmaes']['cost']:.5f}, "
         f"CMA-ES with Γ3 at its start {r['cmaes_gamma3_at_start']:.5f}",
