@@ -145,8 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "gradient", "cmaes"],
         default="auto",
         help="gradient (adam on smooth-path gradients), cmaes (CMA-ES on the exact path, no gradients) or auto "
-        "(default): the gradient, level with CMA-ES at equal wall time for six shared gains and a little ahead "
-        "for per-muscle gains (README, 'Gradient or CMA-ES?')",
+        "(default): the race's winner at equal wall time, the gradient (level with CMA-ES at six shared gains, "
+        "a little ahead at per-muscle gains) except CMA-ES for six shared gains under poarc-aw; a gradient "
+        "option on the command line makes it the gradient (README, 'Gradient or CMA-ES?')",
     )
     t.add_argument(
         "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"

@@ -102,6 +102,26 @@ def test_tune_command_with_cmaes(tmp_path, capsys):
     assert rep["run"]["settings"]["method"] == "cmaes"
 
 
+def test_auto_method_runs_cmaes_for_the_held_beta3_at_shared_gains_unless_a_gradient_option_is_given():
+    from pamjax.tuning.session import TuneOptions
+
+    # under poarc-aw CMA-ES won the six-gain race (docs/results.md, "Conditional integration")
+    aw = TuneOptions(budget_s=60, controller="poarc-aw")
+    assert aw.method == "cmaes" and aw.checkpoint_name == "checkpoint-cmaes.npz" and aw.select_every == 0
+    # a gradient option asks for the gradient, which auto then runs rather than refuses
+    for asked in (
+        dict(lr_factor="gamma3=3"),
+        dict(outlier_skip=0),
+        dict(window=2.5),
+        dict(check_grad=True),
+        dict(select_every=5),
+    ):
+        assert TuneOptions(budget_s=60, controller="poarc-aw", **asked).method == "gradient", asked
+    assert TuneOptions(budget_s=60, controller="poarc").method == "gradient"
+    assert TuneOptions(budget_s=60, controller="poarc-aw", method="gradient").method == "gradient"
+    assert TuneOptions(budget_s=90, controller="poarc-aw", per_muscle=True).method == "gradient"
+
+
 def test_auto_method_is_the_gradient_at_both_widths_and_the_step_is_cosine():
     from pamjax.errors import UsageError
     from pamjax.tuning.session import DEFAULT_CLIP_MEDIAN, DEFAULT_LR, TuneOptions

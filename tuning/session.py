@@ -93,6 +93,27 @@ def heldout_key(seed: int):
     return jax.random.fold_in(jax.random.PRNGKey(seed), HELDOUT_STREAM)
 
 
+# controllers whose six-gain race CMA-ES wins, so ``--method auto`` runs CMA-ES for them
+AUTO_CMAES_CONTROLLERS = ("poarc-aw",)
+
+
+def auto_method(controller: str, per_muscle: bool, gradient_asked: bool) -> str:
+    """What ``--method auto`` runs: the method that won the race for this case, or the gradient
+    where the command line asked for a gradient option.
+
+    Measured at equal wall time on the 2-core VM (docs/results.md): under the paper's ``poarc``
+    at six shared gains (60 s) a tie, the gradient lower on 6 seeds of 11 on 256 held-out rigs
+    ("Adam's moments and one rig"), and at fifteen per-muscle numbers (90 s) the gradient lower on
+    6 of 8: the gradient. Under ``poarc-aw`` at six shared gains CMA-ES lower on 6 of 8 seeds on
+    2048 fresh rigs against the gradient's best recipe and on 2 of 2 against its defaults
+    ("Conditional integration of β̂3"): CMA-ES; per-muscle under ``poarc-aw`` level (3 seeds:
+    the gradient lower on 2, by 0.1 % on one): the gradient.
+    """
+    if controller in AUTO_CMAES_CONTROLLERS and not per_muscle and not gradient_asked:
+        return "cmaes"
+    return "gradient"
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneOptions:
     """Every setting of a tuning job (the ``pamjax tune`` flags of the same names)."""
@@ -180,12 +201,9 @@ class TuneOptions:
             if getattr(self, name) is None:
                 put(name, default)
         if self.method == "auto":
-            # measured at equal wall time on 256 held-out rigs, both methods at their defaults and
-            # run the same day (docs/results.md, "Adam's moments and one rig"): at six shared gains
-            # a tie (the gradient lower on 6 seeds of 11, CMA-ES 0.8 % lower on average); at
-            # fifteen per-muscle numbers the gradient lower on 6 of 8 (2 of the 4 raced the same
-            # day, 1.6 % lower on average over those), so the gradient at both widths
-            put("method", "gradient")
+            # a gradient option on the command line (those CMA-ES refuses below) asks for the gradient
+            asked = bool(given) or given_window or self.check_grad or self.select_every is not None
+            put("method", auto_method(self.controller, self.per_muscle, asked))
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
             put("steps", DEFAULT_STEPS)
