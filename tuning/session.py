@@ -118,7 +118,7 @@ def auto_method(controller: str, per_muscle: bool, gradient_asked: bool) -> str:
 class TuneOptions:
     """Every setting of a tuning job (the ``pamjax tune`` flags of the same names)."""
 
-    method: str = "auto"  # gradient | cmaes | auto (the gradient, the race's winner: __post_init__)
+    method: str = "auto"  # gradient | cmaes | auto (the race's winner for the case: auto_method)
     tune: str = "k,kc,k2,k3,gamma2,gamma3"  # gains, comma-separated
     controller: str = "poarc"
     steps: int | None = None  # gradient steps or CMA-ES generations (default 50, or unlimited with budget_s)
