@@ -20,7 +20,6 @@ gains (``poarc-aw``: is the cliff β̂3 winding up at a valve's stop?); the map 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -40,6 +39,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments.race import stored_gains  # noqa: E402
+from experiments.tail_judge import with_controller  # noqa: E402
 from pamjax import inputs  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
 from pamjax.controllers import FEEDBACK  # noqa: E402
@@ -75,11 +75,7 @@ def run(race: Path, seed: int, out: Path, *, quick: bool, cmaes_tag: str, gradie
     problem = S.prepare(opts, nominal_rig(), inputs.Overrides.collect())
     setup = problem.setup
     if controller != setup.controller.name:
-        other, defaults = FEEDBACK[controller]
-        if type(defaults()) is not type(setup.base_gains):
-            print(f"--controller {controller}: its gains are not the race's {setup.controller.name} gains", file=sys.stderr)
-            raise SystemExit(2)
-        setup = dataclasses.replace(setup, controller=other)
+        setup = with_controller(setup, controller)
     val_key = S.heldout_key(seed)
     x0 = np.log(T.flat_gains(setup.base_gains, setup.names))
 

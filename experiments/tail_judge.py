@@ -82,6 +82,15 @@ def log_gains(run: Path, setup: T.TuneSetup, iterate: str) -> np.ndarray:
     return np.log(np.concatenate([np.asarray(stored[n], float).reshape(-1) for n in setup.names]))
 
 
+def with_controller(setup: T.TuneSetup, name: str) -> T.TuneSetup:
+    """``setup`` with its controller replaced by ``name``'s, which must take the same gains
+    (poarc and poarc-aw); refused with exit code 2 otherwise."""
+    other, defaults = FEEDBACK[name]
+    if type(defaults()) is not type(setup.base_gains):
+        refuse(f"--controller {name}: its gains are not those of the run's {setup.controller.name}")
+    return dataclasses.replace(setup, controller=other)
+
+
 def against(own: np.ndarray, other: np.ndarray) -> dict:
     """Per-rig comparison of two score vectors on the same rigs: the quantiles of other / own
     and the tail rigs (above ``TAIL_FACTOR`` × each one's median) of each and of both."""
@@ -112,11 +121,8 @@ def judge(run: Path, rigs: int, iterate: str, controller: str | None = None) -> 
     score = lambda su: T.validate(su, gains, key=key, n=rigs, config=problem.exact)  # noqa: E731
     extra = {}
     if controller is not None and controller != setup.controller.name:
-        other, defaults = FEEDBACK[controller]
-        if type(defaults()) is not type(setup.base_gains):
-            refuse(f"--controller {controller}: its gains are not those of the run's {setup.controller.name}")
         own = score(setup)
-        setup = dataclasses.replace(setup, controller=other)
+        setup = with_controller(setup, controller)
         v = score(setup)
         extra = {"own_controller": own.summary() | {"controller": problem.setup.controller.name}}
         extra["against_own"] = against(np.asarray(own.costs), np.asarray(v.costs))

@@ -13,5 +13,5 @@ def test_a_controller_with_other_gains_is_refused_with_exit_code_2(tmp_path, cap
     with pytest.raises(SystemExit) as e:
         M.main(["--race", str(RACE), "--controller", "pid", "--out", str(tmp_path)])
     assert e.value.code == 2
-    assert "--controller pid: its gains are not the race's poarc gains" in capsys.readouterr().err
+    assert "--controller pid: its gains are not those of the run's poarc" in capsys.readouterr().err
     assert not (tmp_path / "cliff_map.json").exists()
