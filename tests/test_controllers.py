@@ -220,6 +220,11 @@ WINDUP_RIG = {
 WINDUP_GAINS = {"k": 135.794, "kc": 50.7369, "k2": 58.3404, "k3": 35.4578, "gamma2": [27.2694, 7.80972e6], "gamma3": 4424.33}
 
 
+def _windup_gains():
+    """The POARC's default gains with :data:`WINDUP_GAINS` in place."""
+    return dataclasses.replace(c.default_poarc_gains(), **{n: jnp.asarray(v, float) for n, v in WINDUP_GAINS.items()})
+
+
 @pytest.mark.slow
 def test_conditional_integration_breaks_the_windup_limit_cycle():
     """On the windup rig the paper's law keeps two valves at a stop a third of the time or more
@@ -227,7 +232,7 @@ def test_conditional_integration_breaks_the_windup_limit_cycle():
     in those two muscles is under 0.6 of the paper's and the valves sit at a stop in at most
     1 period in 10."""
     rig = pj.with_overrides(pj.nominal_rig(), WINDUP_RIG)
-    gains = dataclasses.replace(c.default_poarc_gains(), **{n: jnp.asarray(v, float) for n, v in WINDUP_GAINS.items()})
+    gains = _windup_gains()
     out = {}
     for name in ("poarc", "poarc-aw"):
         tr = pj.simulate(
@@ -405,7 +410,7 @@ def test_conditional_integration_gradients_match_finite_differences():
     half a percent), so the step is 1e-5 of the gain."""
     rig = pj.with_overrides(pj.nominal_rig(), WINDUP_RIG | {"sensors.angle_noise": 0.0, "sensors.angle_quantum": 0.0})
     cfg = pj.SimConfig(valve_mode="average", smooth=True)
-    base = dataclasses.replace(c.default_poarc_gains(), **{n: jnp.asarray(v, float) for n, v in WINDUP_GAINS.items()})
+    base = _windup_gains()
 
     def cost(gains, ctrl=c.FEEDBACK["poarc-aw"][0]):
         tr = pj.simulate(ctrl, gains, rig, pj.paper_step(), duration=2.0, config=cfg, model="nominal", key=jax.random.PRNGKey(0))

@@ -107,7 +107,7 @@ def auto_method(controller: str, per_muscle: bool, gradient_asked: bool) -> str:
     6 of 8: the gradient. Under ``poarc-aw`` at six shared gains CMA-ES lower on 6 of 8 seeds on
     2048 fresh rigs against the gradient's best recipe and on 2 of 2 against its defaults
     ("Conditional integration of β̂3"): CMA-ES; per-muscle under ``poarc-aw`` level (3 seeds:
-    the gradient lower on 2, by 0.1 % on one): the gradient.
+    the gradient lower on 1 of 3 on 2048 rigs, on 2 of 3 on 256, without tail rigs): the gradient.
     """
     if controller in AUTO_CMAES_CONTROLLERS and not per_muscle and not gradient_asked:
         return "cmaes"
@@ -180,8 +180,11 @@ class TuneOptions:
             "--select-batch": self.select_batch,
             "--estimator": self.estimator,
         }
-        given = [flag for flag, v in gradient_only.items() if v is not None]
-        given_window = self.window is not None
+        # every gradient option on the command line, --check-grad, --select-every and --window first
+        # (the first is the one a CMA-ES run names when it refuses them)
+        flags = (("--check-grad", self.check_grad), ("--select-every", self.select_every is not None))
+        given = [f for f, on in (*flags, ("--window", self.window is not None)) if on]
+        given += [flag for flag, v in gradient_only.items() if v is not None]
         if self.smoothing is None and self.estimator == "mixed":
             put("smoothing", MIXED_SMOOTHING)
         for name, default in (
@@ -201,13 +204,11 @@ class TuneOptions:
             if getattr(self, name) is None:
                 put(name, default)
         if self.method == "auto":
-            # a gradient option on the command line (those CMA-ES refuses below) asks for the gradient
-            asked = bool(given) or given_window or self.check_grad or self.select_every is not None
-            put("method", auto_method(self.controller, self.per_muscle, asked))
+            # a gradient option on the command line asks for the gradient
+            put("method", auto_method(self.controller, self.per_muscle, bool(given)))
         inputs.positive("--budget-s", self.budget_s, "a positive number of seconds")
         if self.steps is None and self.budget_s is None:
             put("steps", DEFAULT_STEPS)
-        given_select = self.select_every is not None
         if self.select_every is None:
             put("select_every", 0 if self.method == "cmaes" else 5)
         if self.select_batch is None:
@@ -222,14 +223,8 @@ class TuneOptions:
         inputs.at_least("--popsize", self.popsize, 2)
         inputs.positive("--sigma0", self.sigma0, "a positive step in log-gain units")
         if self.method == "cmaes":
-            for flag, asked in (
-                ("--check-grad", self.check_grad),
-                ("--select-every", given_select),
-                ("--window", given_window),
-                *((f, True) for f in given),
-            ):
-                if asked:
-                    raise UsageError(f"{flag}: a gradient option; --method cmaes does not use gradients")
+            if given:
+                raise UsageError(f"{given[0]}: a gradient option; --method cmaes does not use gradients")
             try:
                 import cma  # noqa: F401
             except ImportError:
