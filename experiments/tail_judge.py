@@ -8,9 +8,10 @@ cost. The tune report's 256 held-out rigs meet such a rig or not by luck, and on
 the mean by a third, so two runs compared on 256 rigs can trade places on more
 (docs/results.md, "The judge's tail"). This script takes each run's gains (``gains.json``, the
 returned point, or with ``--iterate final`` the last row of ``history.csv``, the iterate the
-optimiser ended on), rebuilds the run's problem from its ``report.json`` (the default nominal
-rig and overrides only), and scores the gains on ``--rigs`` rigs drawn with a key no tuner or
-report uses (the run's held-out key folded with :data:`JUDGE_STREAM`), on the exact path.
+optimiser ended on), rebuilds the run's problem from its ``report.json`` (runs on the default
+nominal rig, whose only overrides are gains, e.g. a start from ``--config gains.json``), and
+scores the gains on ``--rigs`` rigs drawn with a key no tuner or report uses (the run's
+held-out key folded with :data:`JUDGE_STREAM`), on the exact path.
 ``--controller`` scores the gains with another controller of the same gains as well as with the
 run's own, on the same rigs and noise, and compares the two rig by rig: ``poarc-aw``
 (conditional integration of β̂3, docs/controllers.md) against the ``poarc`` a run was tuned with.
@@ -63,10 +64,18 @@ def problem_of(run: Path) -> tuple[S.TuneProblem, int]:
     report = json.loads((run / "report.json").read_text())
     meta = report["run"]
     settings = dict(meta["settings"])
-    if meta.get("overrides") or settings.get("rig", "nominal") != "nominal" or meta.get("model", "nominal") != "nominal":
-        refuse(f"{run}: only runs on the nominal rig without overrides or --model can be rebuilt here")
+    overrides = meta.get("overrides") or {}
+    # a start from other gains (``--config gains.json``) leaves the rigs as they are; anything else does not
+    if (
+        any(not k.startswith("gains.") for k in overrides)
+        or settings.get("rig", "nominal") != "nominal"
+        or meta.get("model", "nominal") != "nominal"
+    ):
+        refuse(f"{run}: only runs on the nominal rig without rig or sim overrides or --model can be rebuilt here")
     opts = S.TuneOptions.from_namespace(argparse.Namespace(**settings))
-    return S.prepare(opts, nominal_rig(), inputs.Overrides.collect()), int(meta["seed"])
+    # the record keeps an array as its repr ("[a, b]"); --set takes it comma-separated
+    sets = [f"{k}={str(v).strip('[]')}" for k, v in overrides.items()]
+    return S.prepare(opts, nominal_rig(), inputs.Overrides.collect(sets=sets)), int(meta["seed"])
 
 
 def log_gains(run: Path, setup: T.TuneSetup, iterate: str) -> np.ndarray:

@@ -20,3 +20,25 @@ def test_a_folder_that_is_not_a_finished_run_is_refused_with_exit_code_2(tmp_pat
     assert J.main([str(tmp_path), "--out", str(tmp_path / "j")]) == 2
     assert "not a finished pamjax tune folder (no report.json, gains.json)" in capsys.readouterr().err
     assert J.main([str(tmp_path), "--rigs", "1", "--out", str(tmp_path / "j")]) == 2
+
+
+def _report(tmp_path, overrides):
+    from pamjax.cli_parser import build_parser
+
+    settings = vars(build_parser().parse_args(["tune", "--out", str(tmp_path), "--seed", "7"]))
+    run = tmp_path / "run"
+    run.mkdir(parents=True)
+    meta = {"seed": 7, "settings": settings, "overrides": overrides, "model": "nominal"}
+    (run / "report.json").write_text(__import__("json").dumps({"run": meta}))
+    return run
+
+
+def test_a_run_started_from_other_gains_is_rebuilt_with_them_and_a_rig_override_refused(tmp_path, capsys):
+    # the record keeps arrays as their repr, "[a, b]"
+    run = _report(tmp_path, {"gains.k": 120.0, "gains.gamma2": "[20.0, 3000000.0]"})
+    problem, seed = J.problem_of(run)
+    gains = problem.setup.base_gains
+    assert seed == 7 and float(gains.k) == 120.0 and np.allclose(gains.gamma2, [20.0, 3e6])
+    with pytest.raises(SystemExit) as e:
+        J.problem_of(_report(tmp_path / "b", {"muscle.k": 1.1}))
+    assert e.value.code == 2 and "without rig or sim overrides" in capsys.readouterr().err
