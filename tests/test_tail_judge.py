@@ -1,5 +1,7 @@
-"""experiments/tail_judge.py's pieces that need no tuning run: the rig-by-rig comparison and the
-refusal of a folder that is not a finished run."""
+"""experiments/tail_judge.py's pieces that need no tuning run: the rig-by-rig comparison, the
+refusal of a folder that is not a finished run, and a run's problem rebuilt from its report."""
+
+import json
 
 import numpy as np
 import pytest
@@ -29,7 +31,7 @@ def _report(tmp_path, overrides):
     run = tmp_path / "run"
     run.mkdir(parents=True)
     meta = {"seed": 7, "settings": settings, "overrides": overrides, "model": "nominal"}
-    (run / "report.json").write_text(__import__("json").dumps({"run": meta}))
+    (run / "report.json").write_text(json.dumps({"run": meta}))
     return run
 
 
