@@ -37,6 +37,7 @@ def test_a_validation_skips_diverged_rollouts_and_reports_without_the_costs():
     assert v.cost_mean == pytest.approx(2.0) and v.n_diverged == 1
     assert v.cost_p95 == pytest.approx(np.percentile([1.0, 3.0, 2.0], 95))
     assert v.L2_deg_mean == pytest.approx([0.2, 0.3]) and v.u_tv_per_s_mean == pytest.approx(20.0)
+    assert v.tracking_mean == pytest.approx(np.mean([0.1**2 + 0.2**2, 0.3**2 + 0.4**2, 0.2**2 + 0.3**2]))
     summary = v.summary()
     # the per-rollout arrays (costs, and the rigs' draws where validate gives them) stay out
     assert set(summary) == {f for f in Validation.__dataclass_fields__} - {"costs", "draws"} and v.draws is None

@@ -454,6 +454,9 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     for when in ("before", "after"):  # the breakdown adds up to the cost it explains
         parts = rep["breakdown"][when]
         assert parts["tracking_and_pressure"] + parts["chattering_penalty"] == pytest.approx(rep[when]["cost"], rel=1e-12)
+        # the tracking term from the per-axis L2 errors: with the pressures inside [0, supply] the
+        # pressure penalty is zero, so it is all of tracking_and_pressure
+        assert parts["tracking"] == pytest.approx(parts["tracking_and_pressure"], rel=1e-9) and parts["tracking"] > 0
     assert rep["run"]["seed"] == 0 and rep["run"]["settings"]["steps"] == 2 and "goal" not in rep
     sim = tmp_path / "sim"
     assert (

@@ -132,7 +132,9 @@ class Validation:
     rigs' uncertainty draws (:func:`pamjax.uncertainty.sample`; None for the nominal rig).
     The tail: cost_median; n_tail, the rollouts above :data:`TAIL_FACTOR` × the median (limit
     cycles); tail_rate_upper, the 95 % upper bound on the set's tail rate (:func:`tail_rate_upper`);
-    cost_mean_body, the mean of the other rollouts.
+    cost_mean_body, the mean of the other rollouts. tracking_mean: the mean over the rollouts of
+    Σ over the axes of L2[e]² (deg²), the default objective's tracking term
+    (:func:`pamjax.metrics.tracking_cost`).
     """
 
     cost_mean: float
@@ -148,6 +150,7 @@ class Validation:
     n_tail: int = 0
     tail_rate_upper: float = float("nan")
     cost_mean_body: float = float("nan")
+    tracking_mean: float = float("nan")
 
     @classmethod
     def of(cls, costs, metrics, draws=None) -> Validation:
@@ -173,6 +176,7 @@ class Validation:
             n_tail=int(tail.sum()),
             tail_rate_upper=tail_rate_upper(int(tail.sum()), finite),
             cost_mean_body=float(body.mean()) if body.size else float("nan"),
+            tracking_mean=float(np.nanmean(np.sum(l2**2, axis=-1))),
         )
 
     def summary(self) -> dict:

@@ -664,6 +664,7 @@ def run(
             when: {
                 "tracking_and_pressure": v.cost_mean - w_tv * v.u_tv_per_s_mean,
                 "chattering_penalty": w_tv * v.u_tv_per_s_mean,
+                "tracking": v.tracking_mean,  # the mean squared posture error alone, deg²
             }
             for when, v in (("before", before), ("after", after))
         },
