@@ -121,7 +121,7 @@ def plot(result: dict, path: Path):
             )
     ax.set_xlabel(f"t (0: the line's start, 1: {Path(result['to']).name})")
     ax.set_ylabel(f"objective, {result['rigs']} rigs")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower left")
     bx.set_xlabel("t")
     bx.set_ylabel("chattering penalty / objective")
     fig.suptitle(f"seed {result['seed']}, {result['controller']}: the cost along straight lines in log-gain space", fontsize=10)
