@@ -46,6 +46,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import tail_judge as TJ  # noqa: E402
+from pamjax import progress as progress_mod  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
@@ -88,8 +89,9 @@ def start_point(run_b: Path, setup: T.TuneSetup, source: str) -> np.ndarray:
     return x
 
 
-def scan(problem, seed: int, xa: np.ndarray, xb: np.ndarray, ts, paths, rigs: int) -> list[dict]:
-    """Every point x(t) = (1 − t) xa + t xb scored on the same ``rigs`` rigs and noise per path."""
+def scan(problem, seed: int, xa: np.ndarray, xb: np.ndarray, ts, paths, rigs: int, bar=None) -> list[dict]:
+    """Every point x(t) = (1 − t) xa + t xb scored on the same ``rigs`` rigs and noise per path
+    (``bar``: a progress bar advanced by one per point)."""
     setup = problem.setup
     key = jax.random.fold_in(S.heldout_key(seed), LINE_STREAM)
     configs = {"smooth": setup.grad_config, "exact": problem.exact}
@@ -102,6 +104,8 @@ def scan(problem, seed: int, xa: np.ndarray, xb: np.ndarray, ts, paths, rigs: in
             row[p] = {"mean": v.cost_mean, "se": v.cost_se, "median": v.cost_median, "n_tail": v.n_tail}
             row[p] |= parts(v, setup.objective.w_tv)
         rows.append(row)
+        if bar is not None:
+            bar.update(1)
     return rows
 
 
@@ -170,20 +174,26 @@ def _main(argv) -> int:
     if {k: result.get(k) for k in settings} != settings:
         result = settings | {"names": list(setup.names), "lines": {}}
     ts = np.linspace(0.0, 1.0, a.points)
-    for source, xa in starts.items():
-        name = source if source == "start" else str(Path(source).resolve())
+    names = {s: s if s == "start" else str(Path(s).resolve()) for s in starts}
+
+    def finished(name):
         done = result["lines"].get(name)
-        if done and done["paths"] == list(paths) and len(done["rows"]) == a.points:
-            continue
-        rows = scan(problem, seed, xa, xb, ts, paths, a.rigs)
+        return bool(done) and done["paths"] == list(paths) and len(done["rows"]) == a.points
+
+    todo = [s for s in starts if not finished(names[s])]
+    bar = progress_mod.bar(len(todo) * a.points, "line scan", "points")
+    for source in todo:
+        name, xa = names[source], starts[source]
+        rows = scan(problem, seed, xa, xb, ts, paths, a.rigs, bar)
         result["lines"][name] = {"x_from": xa.tolist(), "x_to": xb.tolist(), "paths": list(paths), "rows": rows}
         tmp = path.with_suffix(".json.partial")
         write_json(tmp, result)
         os.replace(tmp, path)  # after every line: an interrupted scan keeps what it scored
         for r in rows:
-            print(
+            bar.write(
                 f"{name} t = {r['t']:.2f}: " + ", ".join(f"{p} {r[p]['mean']:.5f} (median {r[p]['median']:.5f})" for p in paths)
             )
+    bar.close()
     plot(result, out / "line_scan.png")
     print(f"wrote {path} and {out / 'line_scan.png'}")
     return 0

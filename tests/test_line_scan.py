@@ -67,7 +67,7 @@ def test_runs_of_other_gains_are_refused_and_a_finished_line_is_not_scored_again
 
     calls = []
 
-    def fake_scan(problem, seed, xa, xb, ts, paths, rigs):
+    def fake_scan(problem, seed, xa, xb, ts, paths, rigs, bar=None):
         calls.append(len(ts))
         part = {"mean": 2.0, "se": 0.1, "median": 1.9, "n_tail": 0, "tracking": 1.0, "chattering": 1.0, "rest": 0.0}
         return [{"t": float(t), **{p: part for p in paths}} for t in ts]
