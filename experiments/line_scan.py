@@ -17,7 +17,7 @@ scores the log-gains x(t) = (1 − t) x_A + t x_B at ``--points`` values of t on
 with :data:`LINE_STREAM`), on each path of ``--paths``: ``smooth`` (the gradient tuner's path,
 ``setup.grad_config``) and ``exact`` (pwm valves, the validation's). Every point records the
 mean and median cost and the objective's parts, the mean squared posture error (deg²) and the
-chattering penalty w_tv · Σ|Δu|/s (:func:`parts`).
+chattering penalty w_tv · Σ|Δu|/s (:meth:`pamjax.tuning.result.Validation.breakdown`).
 
 Writes ``line_scan.json`` (after every line, atomically: an interrupted scan resumes with the
 lines it has) and ``line_scan.png``: the mean cost along each line (solid: smooth, dotted:
@@ -55,18 +55,6 @@ LINE_STREAM = 4343  # fold_in tag of the scan's rigs, on top of the run's held-o
 PATHS = ("smooth", "exact")
 
 
-def parts(v, w_tv: float) -> dict:
-    """The objective's parts at one point, from its :class:`pamjax.tuning.result.Validation`
-    ``v``: ``tracking`` the mean squared posture error (deg², Σ over the axes of L2[e]², the
-    default objective's tracking term), ``chattering`` w_tv times the command's total variation
-    per second, ``rest`` what is left of the mean (the pressure penalty, a user's terms)."""
-    return {
-        "tracking": v.tracking_mean,
-        "chattering": w_tv * v.u_tv_per_s_mean,
-        "rest": v.cost_mean - v.tracking_mean - w_tv * v.u_tv_per_s_mean,
-    }
-
-
 def start_point(run_b: Path, setup: T.TuneSetup, source: str) -> np.ndarray:
     """The line's first end: ``start`` (the run's starting gains) or another run's returned gains,
     which must be of the same controller and tuned gains (exit code 2 otherwise)."""
@@ -102,7 +90,7 @@ def scan(problem, seed: int, xa: np.ndarray, xb: np.ndarray, ts, paths, rigs: in
         for p in paths:
             v = T.validate(setup, gains, key=key, n=rigs, config=configs[p])
             row[p] = {"mean": v.cost_mean, "se": v.cost_se, "median": v.cost_median, "n_tail": v.n_tail}
-            row[p] |= parts(v, setup.objective.w_tv)
+            row[p] |= v.breakdown(setup.objective.w_tv)
         rows.append(row)
         if bar is not None:
             bar.update(1)
@@ -118,7 +106,7 @@ def plot(result: dict, path: Path):
         for p, style in (("smooth", "-"), ("exact", ":")):
             if p in line["rows"][0]:
                 ax.plot(t, [r[p]["mean"] for r in line["rows"]], style, color=c, label=f"from {label}, {p}")
-                bx.plot(t, [r[p]["chattering"] / r[p]["mean"] for r in line["rows"]], style, color=c)
+                bx.plot(t, [r[p]["chattering_penalty"] / r[p]["mean"] for r in line["rows"]], style, color=c)
         if "smooth" in line["rows"][0]:
             ax.plot(
                 t, [r["smooth"]["median"] for r in line["rows"]], "--", color=c, alpha=0.6, label=f"from {label}, smooth median"

@@ -48,9 +48,10 @@ def test_the_scan_is_straight_in_log_gains_and_its_parts_add_up(tmp_path):
         v = T.validate(setup, gains, key=key, n=2, config=setup.grad_config)
         assert row["smooth"]["mean"] == pytest.approx(v.cost_mean, rel=1e-12)
         p = row["smooth"]
-        assert p["tracking"] + p["chattering"] + p["rest"] == pytest.approx(p["mean"], rel=1e-12)
+        assert p["tracking_and_pressure"] + p["chattering_penalty"] == pytest.approx(p["mean"], rel=1e-12)
         # pressures stay inside [0, supply] on this short step: no pressure penalty is left over
-        assert p["tracking"] > 0 and p["chattering"] > 0 and abs(p["rest"]) < 1e-9 * p["mean"]
+        assert p["tracking"] > 0 and p["chattering_penalty"] > 0
+        assert p["tracking"] == pytest.approx(p["tracking_and_pressure"], rel=1e-9)
     assert rows[0]["smooth"]["mean"] != rows[1]["smooth"]["mean"]
     assert np.allclose(np.exp(0.5 * (xa + xb)), T.flat_gains(mid, setup.names), rtol=1e-12)
 
@@ -69,7 +70,15 @@ def test_runs_of_other_gains_are_refused_and_a_finished_line_is_not_scored_again
 
     def fake_scan(problem, seed, xa, xb, ts, paths, rigs, bar=None):
         calls.append(len(ts))
-        part = {"mean": 2.0, "se": 0.1, "median": 1.9, "n_tail": 0, "tracking": 1.0, "chattering": 1.0, "rest": 0.0}
+        part = {
+            "mean": 2.0,
+            "se": 0.1,
+            "median": 1.9,
+            "n_tail": 0,
+            "tracking": 1.0,
+            "chattering_penalty": 1.0,
+            "tracking_and_pressure": 1.0,
+        }
         return [{"t": float(t), **{p: part for p in paths}} for t in ts]
 
     monkeypatch.setattr(LS, "scan", fake_scan)

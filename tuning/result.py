@@ -179,6 +179,17 @@ class Validation:
             tracking_mean=float(np.nanmean(np.sum(l2**2, axis=-1))),
         )
 
+    def breakdown(self, w_tv: float) -> dict:
+        """The default objective's mean split into its terms (``report.json``'s ``breakdown``):
+        ``chattering_penalty`` w_tv times the command's mean total variation per second,
+        ``tracking_and_pressure`` the rest of the mean, and ``tracking`` the mean squared posture
+        error alone (deg²; the pressure penalty and a user's terms are the difference)."""
+        return {
+            "tracking_and_pressure": self.cost_mean - w_tv * self.u_tv_per_s_mean,
+            "chattering_penalty": w_tv * self.u_tv_per_s_mean,
+            "tracking": self.tracking_mean,
+        }
+
     def summary(self) -> dict:
         """The statistics as ``report.json`` holds them (every field but the per-rollout costs and draws)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("costs", "draws")}

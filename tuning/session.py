@@ -660,14 +660,7 @@ def run(
         "after": {"cost": after.cost_mean, "metrics": after.summary(), "worst_rigs": worst},
         "improvement": 1 - after.cost_mean / before.cost_mean if before.cost_mean > 0 else None,
         # why the objective moved: its tracking part and its chattering part (default objective)
-        "breakdown": {
-            when: {
-                "tracking_and_pressure": v.cost_mean - w_tv * v.u_tv_per_s_mean,
-                "chattering_penalty": w_tv * v.u_tv_per_s_mean,
-                "tracking": v.tracking_mean,  # the mean squared posture error alone, deg²
-            }
-            for when, v in (("before", before), ("after", after))
-        },
+        "breakdown": {when: v.breakdown(w_tv) for when, v in (("before", before), ("after", after))},
         "n_rollouts": n_rollouts,
         "method": o.method,
         "controller": setup.controller.name,
