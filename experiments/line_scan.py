@@ -55,14 +55,21 @@ LINE_STREAM = 4343  # fold_in tag of the scan's rigs, on top of the run's held-o
 PATHS = ("smooth", "exact")
 
 
+def finished_run(folder: str, flag: str) -> Path:
+    """``folder`` as a path, refused with exit code 2 unless it holds a finished run's
+    ``report.json`` and ``gains.json``."""
+    run = Path(folder)
+    if not (run / "report.json").is_file() or not (run / "gains.json").is_file():
+        TJ.refuse(f"{flag} {folder}: not a finished pamjax tune folder (no report.json or gains.json)")
+    return run
+
+
 def start_point(run_b: Path, setup: T.TuneSetup, source: str) -> np.ndarray:
     """The line's first end: ``start`` (the run's starting gains) or another run's returned gains,
     which must be of the same controller and tuned gains (exit code 2 otherwise)."""
     if source == "start":
         return np.log(T.flat_gains(setup.base_gains, setup.names))
-    run_a = Path(source)
-    if not (run_a / "report.json").is_file() or not (run_a / "gains.json").is_file():
-        TJ.refuse(f"--from {source}: not a finished pamjax tune folder (no report.json or gains.json)")
+    run_a = finished_run(source, "--from")
     other, _ = TJ.problem_of(run_a)
     if other.setup.names != setup.names or other.setup.controller.name != setup.controller.name:
         TJ.refuse(
@@ -70,10 +77,9 @@ def start_point(run_b: Path, setup: T.TuneSetup, source: str) -> np.ndarray:
             f"{run_b} tunes {', '.join(setup.names)} of {setup.controller.name}: the line needs the same gains"
         )
     x = TJ.log_gains(run_a, setup, "returned")
-    if x.shape != (T.flat_gains(setup.base_gains, setup.names).size,):
-        TJ.refuse(
-            f"--from {source}: its gains have {x.size} numbers, {run_b}'s {T.flat_gains(setup.base_gains, setup.names).size}"
-        )
+    size = T.flat_gains(setup.base_gains, setup.names).size  # differs where one run is per-muscle
+    if x.shape != (size,):
+        TJ.refuse(f"--from {source}: its gains have {x.size} numbers, {run_b}'s {size}")
     return x
 
 
@@ -146,9 +152,7 @@ def _main(argv) -> int:
         TJ.refuse(f"--rigs {a.rigs}: needs at least 2")
     if not 2 <= a.points <= 101:
         TJ.refuse(f"--points {a.points}: allowed range [2, 101]")
-    run_b = Path(a.to)
-    if not (run_b / "report.json").is_file() or not (run_b / "gains.json").is_file():
-        TJ.refuse(f"--to {a.to}: not a finished pamjax tune folder (no report.json or gains.json)")
+    run_b = finished_run(a.to, "--to")
     problem, seed = TJ.problem_of(run_b)
     setup = problem.setup
     xb = TJ.log_gains(run_b, setup, "returned")
