@@ -216,6 +216,12 @@ def build_parser() -> argparse.ArgumentParser:
         "norms down to it, so one rig near a cliff does not take over Adam's moments (default 1; 0: off)",
     )
     t.add_argument(
+        "--rig-clip",
+        type=float,
+        help="gradient: scale each rig's own gradient longer than this factor × the batch's median per-rig norm down "
+        "to it before the mean, so a rig at a cliff or in a limit cycle cannot set the step's direction (default 0: off)",
+    )
+    t.add_argument(
         "--outlier-skip",
         type=float,
         help="gradient: skip a step whose gradient norm exceeds this factor × the median of the earlier steps' norms "
@@ -249,6 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="gradient: truncated gradient windows of this many seconds (default 2.5 when --duration is longer; 0: the "
         "whole rollout): the cost is unchanged, derivatives are cut at each window start",
+    )
+    t.add_argument(
+        "--window-cut",
+        choices=("all", "plant"),
+        help="gradient: what a window start cuts: all (the plant's and the controller's state) or plant (the "
+        "plant's only, so the adaptive estimates and observers carry the gains' derivative across windows)",
     )
     t.add_argument("--aggregate", choices=["mean", "cvar", "softmax"], default="mean")
     t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")

@@ -89,6 +89,16 @@ class SimConfig:
       unchanged; derivatives (reverse and forward mode) are cut at every window start, so a
       gradient sees only how a gain acts within a window, from the state the window starts in
       (truncated backpropagation through time, for horizons whose full gradient explodes).
+    window_cut: what a window start cuts: ``"all"`` (default: the whole carry, the plant's state,
+      the controller's and the angle buffer) or ``"plant"`` (the plant's state and the angle
+      buffer only). With ``"plant"`` the controller's state (the POARC's observer and adaptive
+      estimates, a PID's integral) keeps its derivative across window starts, so a gain's effect
+      on those integrators over the whole rollout stays in the gradient, while the plant's own
+      sensitivity, the part that grows where the loop is chaotic, still restarts at every
+      window. Measured at tuned points of the POARC (10 s, 2.5 s windows, 64 rigs): the plant cut's
+      gradient at cosine 0.9998-1.0000 with the whole rollout's, the full cut's at 0.66-0.88,
+      its k component 3-10× too small (docs/results.md, "What a window cuts"). Needs
+      the windows one after another (not ``parallel_windows``).
     parallel_windows: with ``gradient_window``, run the windows side by side instead of one after
       another: a pass that carries no derivative finds the state at every window start, then the
       windows run as one batch under ``vmap`` (:func:`pamjax.simulate._rollout`). The same values
@@ -113,6 +123,7 @@ class SimConfig:
     chunk: int = 100
     gradient_window: int = 0
     parallel_windows: bool = False
+    window_cut: Literal["all", "plant"] = "all"
     integrator: Literal["lawson", "rk4"] = "lawson"
     unmodelled: bool = False
     remat: Literal["auto", "periods", "none"] = "auto"
@@ -132,6 +143,12 @@ class SimConfig:
             raise ValueError(f"measurement_delay = {self.measurement_delay} is outside the allowed range [0, 100]")
         if not 1 <= self.chunk <= 100000:
             raise ValueError(f"chunk = {self.chunk} is outside the allowed range [1, 100000]")
+        if self.window_cut not in ("all", "plant"):
+            raise ValueError(f"window_cut = {self.window_cut!r}; allowed: 'all', 'plant'")
+        if self.parallel_windows and self.window_cut != "all":
+            raise ValueError(
+                "parallel_windows needs window_cut = 'all': with 'plant' a window's derivative starts in the one before"
+            )
         if not 0 <= self.gradient_window <= 10**7:
             raise ValueError(f"gradient_window = {self.gradient_window} is outside the allowed range [0, 10000000]")
 

@@ -181,7 +181,11 @@ def _advance(controller, config: SimConfig, carry: _Carry, ks, gains, rig: Rig, 
     def one_period(c: _Carry, k):
         if config.gradient_window:
             cut = (k % config.gradient_window == 0) & (k > 0)
-            c = _where(cut, jax.lax.stop_gradient(c), c)
+            if config.window_cut == "plant":
+                cut_c = dataclasses.replace(c, x=jax.lax.stop_gradient(c.x), buffer=jax.lax.stop_gradient(c.buffer))
+            else:
+                cut_c = jax.lax.stop_gradient(c)
+            c = _where(cut, cut_c, c)
         t = k.astype(dtype) * period
         ka, kp = jax.random.split(jax.random.fold_in(key_run, k))
         sample = sensor_model.measure_angles(_sensed(c.x.theta, rig, config), t, ka, rig.sensors, config.smooth)

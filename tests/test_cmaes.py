@@ -149,6 +149,10 @@ def test_auto_method_is_the_gradient_at_both_widths_and_the_step_is_cosine():
         TuneOptions(duration=2.0, **grad).window == 0.0
         and TuneOptions(method="cmaes", budget_s=60, per_muscle=True).window is None
     )
+    # the window cuts the whole carry unless asked; only the plant's state with --window-cut plant
+    assert TuneOptions(**grad).window_cut == "all" and TuneOptions(window_cut="plant").window_cut == "plant"
+    with pytest.raises(UsageError, match="--window-cut 'state': allowed: all, plant"):
+        TuneOptions(window_cut="state")
     # the mixed estimator's pairs need a σ: 0.1 unless --smoothing says otherwise
     assert TuneOptions(estimator="mixed").smoothing == 0.1 and TuneOptions(estimator="mixed", smoothing=0.2).smoothing == 0.2
     for flag, option in (
@@ -156,6 +160,7 @@ def test_auto_method_is_the_gradient_at_both_widths_and_the_step_is_cosine():
         ("--mode", dict(mode="forward")),
         ("--schedule", dict(schedule="cosine")),
         ("--margin", dict(margin=0.1)),
+        ("--window-cut", dict(window_cut="plant")),
     ):
         with pytest.raises(pj.InputError, match=f"{flag}: a gradient option; --method cmaes does not use gradients"):
             TuneOptions(method="cmaes", budget_s=60, **option)

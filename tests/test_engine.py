@@ -231,6 +231,60 @@ def test_gradient_windows_cut_derivatives_at_window_starts_in_a_row_or_side_by_s
     assert int(side_run.diverged_cause) == int(row.diverged_cause) == int(pj.Divergence.POSTURE)
 
 
+def test_a_plant_cut_keeps_the_controllers_derivative_across_windows(quiet_rig):
+    """``window_cut = "plant"``: the values are those without windows; the plant's state has no
+    derivative at a window start under either cut; the controller's state (the PID's integral
+    and filter) carries one across it, so a later sample's derivative differs from the full
+    cut's, the same in forward and reverse mode. For a controller whose state carries no
+    derivative (the open loop's period counter) the two cuts give the same derivatives."""
+    all_cut = dataclasses.replace(SMOOTH, gradient_window=20)
+    plant_cut = dataclasses.replace(all_cut, window_cut="plant")
+    at = (19, 40, 59)  # inside the first window, at the third's start, inside the third
+
+    def samples(kp, config):
+        tr = pj.simulate(
+            pj.PID(), _pid(kp=kp), quiet_rig, STEP, duration=0.33, config=config, model=quiet_rig, key=jax.random.PRNGKey(0)
+        )
+        return jnp.stack([jnp.sum(tr.theta[k]) for k in at] + [jnp.sum(tr.u[40])]) * 1e3, tr
+
+    kp = jnp.asarray(400.0)
+    forward = jax.jit(jax.jacfwd(samples, has_aux=True), static_argnums=1)
+    (d_all, tr_all), (d_plant, tr_plant), (d_full, tr_full) = (forward(kp, c) for c in (all_cut, plant_cut, SMOOTH))
+    np.testing.assert_allclose(tr_plant.theta, tr_full.theta, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(tr_plant.u, tr_all.u, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(float(d_plant[0]), float(d_full[0]), rtol=1e-12)
+    assert float(d_plant[1]) == float(d_all[1]) == 0.0 and float(d_full[1]) != 0.0
+    assert abs(float(d_plant[2] - d_all[2])) > 1e-3 * abs(float(d_all[2]))
+    # u at the window start: under the full cut only its direct dependence on kp (−e_dm at the
+    # measured posture); under the plant cut also what the integral and the filter carry
+    assert abs(float(d_plant[3] - d_all[3])) > 1e-3 * abs(float(d_all[3]))
+    _, back = jax.vjp(lambda k: samples(k, plant_cut)[0], kp)
+    reverse = jnp.stack([back(e)[0] for e in jnp.eye(len(at) + 1)])
+    np.testing.assert_allclose(reverse, d_plant, rtol=1e-10, atol=1e-14)
+
+    def open_loop(commands, config):
+        tr = pj.simulate(
+            pj.OpenLoop(),
+            pj.OpenLoopGains(commands),
+            quiet_rig,
+            STEP,
+            duration=0.33,
+            config=config,
+            model=quiet_rig,
+            key=jax.random.PRNGKey(0),
+        )
+        return jnp.sum(tr.theta[59]) * 1e3
+
+    commands = jnp.tile(jnp.array([0.3, -0.2, 0.1]), (66, 1))
+    g_all, g_plant = (jax.grad(open_loop)(commands, c) for c in (all_cut, plant_cut))
+    assert float(jnp.abs(g_all).max()) > 0.0
+    np.testing.assert_array_equal(g_plant, g_all)
+    with pytest.raises(ValueError, match="window_cut = 'state'; allowed: 'all', 'plant'"):
+        pj.SimConfig(window_cut="state")
+    with pytest.raises(ValueError, match="parallel_windows needs window_cut = 'all'"):
+        dataclasses.replace(plant_cut, parallel_windows=True)
+
+
 def test_scenario_gives_the_controller_the_base_rig_under_mismatch(rig):
     from pamjax.params import to_table
 

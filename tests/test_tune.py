@@ -446,7 +446,7 @@ def test_tune_command_writes_its_files_and_gains_load_as_config(tmp_path, capsys
     assert {"before", "after", "n_rollouts", "validation"} <= set(rep) and rep["n_rollouts"] == 4
     assert rep["validation"]["n"] == 2 and "exact" in rep["validation"]["mode"]
     assert np.isfinite(rep["before"]["cost"]) and np.isfinite(rep["after"]["cost"])
-    assert rep["gradient_window_s"] == 0.1
+    assert rep["gradient_window_s"] == 0.1 and rep["gradient_window_cut"] == "all"
     # the held-out rigs from worst to best, their costs those the mean is over
     worst = rep["after"]["worst_rigs"]
     assert sorted(r["rig"] for r in worst) == [0, 1] and worst[0]["cost"] >= worst[1]["cost"]
@@ -639,3 +639,67 @@ def test_retreat_goes_back_to_the_best_iterate_with_half_the_step(tmp_path):
     np.testing.assert_allclose(resumed.log_gains, res.log_gains, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="select_every"):
         T.tune(setup, steps=1, key=key, retreat=1.5, progress=False)
+
+
+def test_the_window_cut_reaches_the_gradient_path_and_a_plant_cut_keeps_the_windows_in_a_row(rig):
+    """``--window-cut plant`` sets the gradient path's cut, is a setting a checkpoint records, and
+    turns the reverse pass's windows side by side off (each window's derivative then starts in
+    the one before); the default cuts everything and keeps them side by side."""
+    from pamjax import inputs
+    from pamjax.tuning import session as S
+
+    for cut, side_by_side in (("all", True), ("plant", False)):
+        opts = S.TuneOptions(method="gradient", mode="reverse", **({} if cut == "all" else {"window_cut": cut}))
+        problem = S.prepare(opts, rig, inputs.Overrides.collect())
+        assert problem.setup.grad_config.window_cut == cut and problem.settings["window_cut"] == cut
+        assert T.differentiated_config(problem.setup).parallel_windows is side_by_side
+    # without windows there is nothing to cut
+    problem = S.prepare(S.TuneOptions(method="gradient", window=0, window_cut="plant"), rig, inputs.Overrides.collect())
+    assert problem.setup.grad_config.window_cut == "all" and problem.setup.grad_config.gradient_window == 0
+
+
+def test_the_per_rig_cap_is_the_mean_of_each_rigs_own_capped_gradient(rig):
+    """``--rig-clip F``: the step's gradient is the mean of the rigs' own gradients, each scaled
+    down to F × their median norm where longer, in reverse and forward mode alike; the rigs' own
+    gradients come from one rollout each (batches of one), the cap applied by hand; with a
+    factor above every ratio it is the plain batch gradient (reverse mode)."""
+    from pamjax import inputs
+    from pamjax.tuning import session as S
+
+    def setup_for(factor, mode):
+        opts = S.TuneOptions(
+            method="gradient",
+            controller="pid",
+            tune="kp,kd,ki",
+            duration=0.3,
+            reference="sine",
+            batch=3,
+            window=0.1,
+            rig_clip=factor,
+            mode=mode,
+        )
+        return S.prepare(opts, rig, inputs.Overrides.collect()).setup
+
+    plain = setup_for(0, "reverse")
+    rigs, keys = T.minibatch(plain, jax.random.PRNGKey(3), 0)
+    x = jnp.log(jnp.asarray(T.flat_gains(plain.base_gains, plain.names))) + jnp.array([0.3, -0.2, 0.1])
+    one = jax.jit(jax.value_and_grad(T.batch_cost_fn(plain, T.differentiated_config(plain), perturb=True)))
+    own = [one(x, jax.tree.map(lambda a: a[i : i + 1], rigs), keys[i : i + 1]) for i in range(3)]
+    values = np.array([float(v) for v, _ in own])
+    grads = np.stack([np.asarray(g) for _, g in own])
+    norms = np.linalg.norm(grads, axis=1)
+    assert norms.max() > 1.05 * np.median(norms)  # the cap at 1 × the median has something to cut
+    capped = grads * np.minimum(1.0, np.median(norms) / norms)[:, None]
+    batch_value, batch_grad = jax.jit(jax.value_and_grad(T.batch_cost_fn(plain, T.differentiated_config(plain), perturb=True)))(
+        x, rigs, keys
+    )
+    for mode in ("reverse", "forward"):
+        v, g = T.value_and_grad_fn(setup_for(1, mode))(x, rigs, keys)
+        assert float(v) == pytest.approx(values.mean(), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(g), capped.mean(axis=0), rtol=1e-9)
+        assert np.linalg.norm(capped.mean(axis=0) - grads.mean(axis=0)) > 1e-3 * np.linalg.norm(grads.mean(axis=0))
+    v, g = T.value_and_grad_fn(setup_for(100, "reverse"))(x, rigs, keys)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(batch_grad), rtol=1e-9)
+    assert float(v) == pytest.approx(float(batch_value), rel=1e-12)
+    with pytest.raises(pj.InputError, match="does not combine with --margin"):
+        S.TuneOptions(method="gradient", rig_clip=3, margin=0.1)

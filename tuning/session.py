@@ -57,6 +57,7 @@ DEFAULT_CLIP_MEDIAN = 1.0
 DEFAULT_LR_FACTOR = "off"
 LR_FACTOR_RANGE = (0.1, 10.0)
 DEFAULT_OUTLIER_SKIP = 100.0
+DEFAULT_RIG_CLIP = 0.0  # the per-rig gradient cap (tune.rig_clipped_value_and_grad): off
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
 # the gradient's truncation window in seconds when --window is not given (0: the whole rollout; off
 # when --duration is not longer). Raced at the defaults (six gains, 60 s, seeds 3 / 4 / 5, and 15
@@ -64,6 +65,10 @@ DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: 
 # rollout's gradient on every run; 1 s above its start on every six-gain seed (too short to see
 # what the adaptation rates do); 5 s no better than the whole rollout (one seed over a cliff).
 DEFAULT_WINDOW = 2.5
+# what a window start cuts (SimConfig.window_cut): "all" (the plant's and the controller's state)
+# or "plant" (the plant's only: the adaptive estimates and observers carry the gains' derivative
+# across windows)
+DEFAULT_WINDOW_CUT = "all"
 # held-out rigs of the before / after score. With 16, one rig at 50× the others' cost decided a
 # race; scored again on 256, three of ten race verdicts turned (docs/results.md, "The judge").
 # Over 256 the mean's standard error is 2-3 % of it where no rig is near a stability cliff
@@ -139,12 +144,14 @@ class TuneOptions:
     margin: float | None = None  # gradient only: δ of the gain margin in log-gain units (default DEFAULT_MARGIN)
     retreat: float | None = None  # gradient only: the cliff retreat's factor (default DEFAULT_RETREAT; 0: off)
     clip_median: float | None = None  # gradient only: the norm cap's factor (default DEFAULT_CLIP_MEDIAN; 0: off)
+    rig_clip: float | None = None  # gradient only: the per-rig gradient cap's factor (default DEFAULT_RIG_CLIP; 0: off)
     outlier_skip: float | None = None  # gradient only: the skip's factor (default DEFAULT_OUTLIER_SKIP; 0: never)
     lr_factor: str | None = None  # gradient only: "NAME=F,...", Adam's step for those gains × F (default DEFAULT_LR_FACTOR)
     select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
     select_batch: int | None = None  # gradient only: rigs of the selection batch (default: --batch)
     estimator: str | None = None  # gradient only: first or mixed (default DEFAULT_ESTIMATOR)
     window: float | None = None  # gradient only: seconds (default DEFAULT_WINDOW; 0: the whole rollout)
+    window_cut: str | None = None  # gradient only: all or plant (default DEFAULT_WINDOW_CUT)
     aggregate: str = "mean"
     alpha: float = 0.2
     w_tv: float = 1e-4
@@ -174,11 +181,13 @@ class TuneOptions:
             "--line-search": self.line_search,
             "--retreat": self.retreat,
             "--clip-median": self.clip_median,
+            "--rig-clip": self.rig_clip,
             "--lr-factor": self.lr_factor,
             "--outlier-skip": self.outlier_skip,
             "--select-path": self.select_path,
             "--select-batch": self.select_batch,
             "--estimator": self.estimator,
+            "--window-cut": self.window_cut,
         }
         # every gradient option on the command line, --check-grad, --select-every and --window first
         # (the first is the one a CMA-ES run names when it refuses them)
@@ -196,9 +205,11 @@ class TuneOptions:
             ("line_search", DEFAULT_LINE_SEARCH),
             ("retreat", DEFAULT_RETREAT),
             ("clip_median", DEFAULT_CLIP_MEDIAN),
+            ("rig_clip", DEFAULT_RIG_CLIP),
             ("outlier_skip", DEFAULT_OUTLIER_SKIP),
             ("select_path", DEFAULT_SELECT_PATH),
             ("estimator", DEFAULT_ESTIMATOR),
+            ("window_cut", DEFAULT_WINDOW_CUT),
             ("validate", DEFAULT_VALIDATE),
         ):
             if getattr(self, name) is None:
@@ -242,10 +253,23 @@ class TuneOptions:
             raise UsageError(f"--retreat {self.retreat}: must be 0 (off) or a factor in (1, 100]")
         if not (self.clip_median == 0 or (math.isfinite(self.clip_median) and 0.1 <= self.clip_median <= 100)):
             raise UsageError(f"--clip-median {self.clip_median}: must be 0 (off) or a factor in [0.1, 100]")
+        if not (self.rig_clip == 0 or (math.isfinite(self.rig_clip) and 1 <= self.rig_clip <= 100)):
+            raise UsageError(f"--rig-clip {self.rig_clip}: must be 0 (off) or a factor in [1, 100]")
+        if self.rig_clip:
+            for what, on in (
+                ("--margin", self.margin > 0),
+                ("--smoothing", self.smoothing > 0),
+                ("--estimator mixed", self.estimator != "first"),
+                (f"--aggregate {self.aggregate}", self.aggregate != "mean"),
+            ):
+                if on:
+                    raise UsageError(f"--rig-clip takes each rig's own gradient of the mean: it does not combine with {what}")
         if not (self.outlier_skip == 0 or (math.isfinite(self.outlier_skip) and 1 <= self.outlier_skip <= 1e6)):
             raise UsageError(f"--outlier-skip {self.outlier_skip}: must be 0 (never) or a factor in [1, 1e6]")
         if self.estimator not in ("first", "mixed"):
             raise UsageError(f"--estimator {self.estimator!r}: allowed: first, mixed")
+        if self.window_cut not in ("all", "plant"):
+            raise UsageError(f"--window-cut {self.window_cut!r}: allowed: all, plant")
         if self.estimator == "mixed":
             if not self.smoothing > 0:
                 raise UsageError("--estimator mixed: its antithetic pairs sit at ±σ, so --smoothing must be > 0 (default 0.1)")
@@ -419,6 +443,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         valve_mode="average",
         smooth=True,
         gradient_window=window,
+        window_cut=o.window_cut if window else "all",
         substeps=exact.substeps if "substeps" in overrides.sim else GRADIENT_SUBSTEPS,
     )
     _check_memory(o, steps, mode, numbers, unc.config_for_set(grad_config, uset, base))
@@ -433,6 +458,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         objective=objective,
         mode=mode,
         smoothing=o.smoothing if o.method == "gradient" else 0.0,
+        rig_clip=o.rig_clip if o.method == "gradient" else 0.0,
         margin=o.margin if o.method == "gradient" else 0.0,
         estimator=o.estimator if o.method == "gradient" else "first",
         base_rig=base,
@@ -464,6 +490,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
             else {}
         ),
         "window": o.window,
+        **({"window_cut": o.window_cut} if o.method == "gradient" else {}),
         "aggregate": o.aggregate,
         "alpha": o.alpha,
         "w_tv": o.w_tv,
@@ -485,6 +512,7 @@ def _step_settings(o: TuneOptions) -> dict:
     return {
         "retreat": o.retreat,
         "clip_median": o.clip_median,
+        "rig_clip": o.rig_clip,
         "lr_factor": o.lr_factors,
         "outlier_skip": o.outlier_skip,
         "select_path": o.select_path,
@@ -678,12 +706,8 @@ def run(
         **({"estimator": setup.estimator, "mixed_alpha": [float(a) for a in res.mixed_alpha]} if o.method == "gradient" else {}),
         **({"lr": o.lr, **_step_settings(o)} if o.method == "gradient" else {}),
         "gradient_window_s": o.window or None,
+        **({"gradient_window_cut": o.window_cut} if o.method == "gradient" and o.window else {}),
         "aggregate": o.aggregate,
         "box_factor": o.box,
     }
-    flat_names = tuple(
-        f"{n}[{i}]" if np.asarray(getattr(gains, n)).size > 1 else n
-        for n in names
-        for i in range(np.asarray(getattr(gains, n)).size)
-    )
-    return TuneReport(res.gains, report, res.history, flat_names, before.costs, after.costs, rows)
+    return TuneReport(res.gains, report, res.history, T.flat_names(gains, names), before.costs, after.costs, rows)

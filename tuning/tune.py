@@ -129,10 +129,19 @@ class TuneSetup:
     # "mixed" (first and zeroth order from antithetic pairs at ±σ, blended by their variances:
     # pamjax.tuning.estimator; needs smoothing > 0 and the mean aggregate)
     estimator: str = "first"
+    # per-rig gradient cap (0: off): each rig's gradient is scaled down to this factor × the
+    # batch's median per-rig norm before the mean (:func:`rig_clipped_value_and_grad`)
+    rig_clip: float = 0.0
 
 
 def flat_gains(gains, names) -> np.ndarray:
     return np.concatenate([np.asarray(getattr(gains, n), float).reshape(-1) for n in names])
+
+
+def flat_names(gains, names) -> tuple[str, ...]:
+    """The labels of :func:`flat_gains`'s numbers: a gain's name, with ``[i]`` where it has several."""
+    sizes = {n: np.asarray(getattr(gains, n)).size for n in names}
+    return tuple(f"{n}[{i}]" if sizes[n] > 1 else n for n in names for i in range(sizes[n]))
 
 
 def unflatten(base, names, flat):
@@ -392,7 +401,7 @@ def differentiated_config(setup: TuneSetup) -> SimConfig:
     BENCHMARKS.md "Windows side by side"), the reverse step took 10-20 % less time, while
     forward mode, whose tangents already make its work wide, ran no faster and compiled longer."""
     config = setup.grad_config
-    if setup.mode == "reverse" and config.gradient_window:
+    if setup.mode == "reverse" and config.gradient_window and config.window_cut == "all":
         return dataclasses.replace(config, parallel_windows=True)
     return config
 
@@ -420,12 +429,54 @@ def _make_value_and_grad(setup: TuneSetup):
         return compiler.jit(vg, reverse=setup.mode == "reverse")
     if setup.estimator != "first":
         raise ValueError(f"estimator = {setup.estimator!r}; allowed: first, mixed")
+    if setup.rig_clip > 0:
+        return compiler.jit(rig_clipped_value_and_grad(setup), reverse=setup.mode == "reverse")
     f = batch_cost_fn(setup, differentiated_config(setup), perturb=True)
     if setup.mode == "reverse":
         return compiler.jit(jax.value_and_grad(f), reverse=True)
     if setup.mode == "forward":
         return compiler.jit(value_and_jacfwd(f))
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
+
+
+def rig_clipped_value_and_grad(setup: TuneSetup) -> Callable:
+    """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient): the mean of the
+    rigs' own gradients, each scaled down to ``setup.rig_clip`` × the batch's median per-rig norm
+    where it is longer; a rig whose gradient is not finite counts zero.
+
+    Why: a rig near a stability cliff or in a limit cycle has a gradient 10²-10⁶ times the others'
+    (docs/results.md, "What a window cuts"), and in the plain mean it alone sets the step's
+    direction; the cap keeps its sign and its say bounded. The per-rig gradients cost no more
+    than the batch's: the rollouts are independent, so one reverse pass over the rows of
+    :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of them. Needs the
+    mean aggregate and one rollout per rig (no margin, smoothing or mixed estimator)."""
+    for what, on in (
+        ("--margin", setup.margin > 0),
+        ("--smoothing", setup.smoothing > 0),
+        ("--estimator mixed", setup.estimator != "first"),
+    ):
+        if on:
+            raise InputError(f"--rig-clip takes each rig's own gradient: it does not combine with {what}")
+    if setup.objective.aggregate != "mean":
+        raise InputError(f"--rig-clip needs the mean aggregate, not {setup.objective.aggregate!r}")
+    costs = rollout_costs_fn(setup, differentiated_config(setup))
+    factor = setup.rig_clip
+
+    def per_rig(x, rigs, keys):
+        rows = lambda y: jnp.broadcast_to(y, (keys.shape[0],) + y.shape)  # noqa: E731
+        if setup.mode == "reverse":
+            summed = lambda xs: (lambda v: (jnp.sum(v), v))(costs(xs, rigs, keys))  # noqa: E731
+            (_, values), grads = jax.value_and_grad(summed, has_aux=True)(rows(x))
+        else:
+            grads, values = jax.jacfwd(lambda y: (costs(rows(y), rigs, keys),) * 2, has_aux=True)(x)
+        norms = jnp.linalg.norm(grads, axis=1)
+        finite = jnp.isfinite(norms) & jnp.all(jnp.isfinite(grads), axis=1)
+        cap = factor * jnp.nanmedian(jnp.where(finite, norms, jnp.nan))
+        scale = jnp.where(finite, jnp.minimum(1.0, cap / jnp.where(norms > 0, norms, 1.0)), 0.0)
+        grads = jnp.where(finite[:, None], grads, 0.0) * scale[:, None]
+        return jnp.mean(values), jnp.mean(grads, axis=0)
+
+    return per_rig
 
 
 def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}", spent_s: float = 0.0):
