@@ -144,6 +144,12 @@ def plot(result: dict, path: Path):
     ax.axhline(0.0, color="k", lw=0.5)
     ax.legend(fontsize=8)
     bx.set_xscale("log")
+    # a cliff's slope is hundreds of times the gradient's: linear near zero, logarithmic beyond
+    scale = max((abs(result["cuts"][c]["slopes"][0]["predicted"]) for c in cuts if result["cuts"][c]["slopes"]), default=0.0)
+    if scale > 0:
+        bx.set_yscale("symlog", linthresh=scale / 10)
+        bx.set_yticks([t for t in bx.get_yticks() if t == 0 or abs(t) >= scale])
+    bx.axhline(0.0, color="k", lw=0.5)
     bx.set_xlabel("h (log gain)")
     bx.set_ylabel("slope of the cost along −g/|g|")
     bx.legend(fontsize=7)

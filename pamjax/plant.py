@@ -97,7 +97,7 @@ class SimConfig:
       sensitivity, the part that grows where the loop is chaotic, still restarts at every
       window. Measured at tuned points of the POARC (10 s, 2.5 s windows, 64 rigs): the plant cut's
       gradient at cosine 0.9998-1.0000 with the whole rollout's, the full cut's at 0.66-0.88,
-      its k component 3-10× too small (docs/results.md, "What a window cuts"). Needs
+      its k component 3-11× too small (docs/results.md, "What a window cuts"). Needs
       the windows one after another (not ``parallel_windows``).
     parallel_windows: with ``gradient_window``, run the windows side by side instead of one after
       another: a pass that carries no derivative finds the state at every window start, then the
