@@ -444,9 +444,10 @@ def rig_clipped_value_and_grad(setup: TuneSetup) -> Callable:
     rigs' own gradients, each scaled down to ``setup.rig_clip`` × the batch's median per-rig norm
     where it is longer; a rig whose gradient is not finite counts zero.
 
-    Why: a rig near a stability cliff or in a limit cycle has a gradient 10²-10⁶ times the others'
-    (docs/results.md, "What a window cuts"), and in the plain mean it alone sets the step's
-    direction; the cap keeps its sign and its say bounded. The per-rig gradients cost no more
+    Why: a rig near a stability cliff or in a limit cycle can have a gradient hundreds of times
+    the others' (docs/results.md, "What a window cuts"), and in the plain mean it alone sets the
+    step's direction; the cap keeps its sign and its say bounded. Measured with the plant cut on
+    three seeds it did not close the tails (same section), so it is off by default. The per-rig gradients cost no more
     than the batch's: the rollouts are independent, so one reverse pass over the rows of
     :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of them. Needs the
     mean aggregate and one rollout per rig (no margin, smoothing or mixed estimator)."""
