@@ -662,7 +662,7 @@ def test_the_per_rig_cap_is_the_mean_of_each_rigs_own_capped_gradient(rig):
     """``--rig-clip F``: the step's gradient is the mean of the rigs' own gradients, each scaled
     down to F × their median norm where longer, in reverse and forward mode alike; the rigs' own
     gradients come from one rollout each (batches of one), the cap applied by hand; with a
-    factor above every ratio it is the plain batch gradient (reverse mode)."""
+    factor above every ratio it is the plain mean of the rigs' gradients (reverse mode)."""
     from pamjax import inputs
     from pamjax.tuning import session as S
 
@@ -690,16 +690,14 @@ def test_the_per_rig_cap_is_the_mean_of_each_rigs_own_capped_gradient(rig):
     norms = np.linalg.norm(grads, axis=1)
     assert norms.max() > 1.05 * np.median(norms)  # the cap at 1 × the median has something to cut
     capped = grads * np.minimum(1.0, np.median(norms) / norms)[:, None]
-    batch_value, batch_grad = jax.jit(jax.value_and_grad(T.batch_cost_fn(plain, T.differentiated_config(plain), perturb=True)))(
-        x, rigs, keys
-    )
     for mode in ("reverse", "forward"):
         v, g = T.value_and_grad_fn(setup_for(1, mode))(x, rigs, keys)
         assert float(v) == pytest.approx(values.mean(), rel=1e-12)
         np.testing.assert_allclose(np.asarray(g), capped.mean(axis=0), rtol=1e-9)
         assert np.linalg.norm(capped.mean(axis=0) - grads.mean(axis=0)) > 1e-3 * np.linalg.norm(grads.mean(axis=0))
+    # the batch's gradient of the mean cost is the mean of the rigs' own (the rollouts are independent)
     v, g = T.value_and_grad_fn(setup_for(100, "reverse"))(x, rigs, keys)
-    np.testing.assert_allclose(np.asarray(g), np.asarray(batch_grad), rtol=1e-9)
-    assert float(v) == pytest.approx(float(batch_value), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g), grads.mean(axis=0), rtol=1e-9)
+    assert float(v) == pytest.approx(values.mean(), rel=1e-12)
     with pytest.raises(pj.InputError, match="does not combine with --margin"):
         S.TuneOptions(method="gradient", rig_clip=3, margin=0.1)
