@@ -128,12 +128,18 @@ def plot(result: dict, path: Path):
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    """The command; bad input (a refusal or argparse's) returns exit code 2 instead of raising."""
+def exit_code(command, argv) -> int:
+    """Run an experiment's ``command(argv)``; bad input (a refusal or argparse's) returns its
+    exit code (2) instead of raising ``SystemExit``, so tests and scripts can call it."""
     try:
-        return _main(argv)
+        return command(argv)
     except SystemExit as e:
         return int(e.code or 0)
+
+
+def main(argv=None) -> int:
+    """The command; bad input returns exit code 2 (:func:`exit_code`)."""
+    return exit_code(_main, argv)
 
 
 def _main(argv) -> int:

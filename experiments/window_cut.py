@@ -53,7 +53,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import tail_judge as TJ  # noqa: E402
-from experiments.line_scan import finished_run  # noqa: E402
+from experiments.line_scan import exit_code, finished_run  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
 from pamjax.outdir import write_json  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
@@ -160,11 +160,8 @@ def plot(result: dict, path: Path):
 
 
 def main(argv=None) -> int:
-    """The command; bad input (a refusal or argparse's) returns exit code 2 instead of raising."""
-    try:
-        return _main(argv)
-    except SystemExit as e:
-        return int(e.code or 0)
+    """The command; bad input returns exit code 2 (:func:`experiments.line_scan.exit_code`)."""
+    return exit_code(_main, argv)
 
 
 def _main(argv) -> int:
