@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 
 from experiments.tail_judge import JUDGE_STREAM  # noqa: E402
 from pamjax import inputs  # noqa: E402
-from pamjax.outdir import write_json  # noqa: E402
+from pamjax.outdir import write_json_atomic  # noqa: E402
 from pamjax.params import nominal_rig  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
@@ -121,9 +121,7 @@ def main(argv=None) -> int:
     for seed in [int(s) for s in a.seeds.split(",")]:
         if str(seed) not in done["seeds"]:
             done["seeds"][str(seed)] = run_seed(seed, a.weight, a.budget_s)
-            tmp = path.with_suffix(".json.partial")
-            write_json(tmp, done)
-            os.replace(tmp, path)
+            write_json_atomic(path, done)
         print(seed, json.dumps(done["seeds"][str(seed)]), file=sys.stderr)
     return 0
 

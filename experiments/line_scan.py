@@ -47,7 +47,7 @@ import numpy as np  # noqa: E402
 
 from experiments import tail_judge as TJ  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
-from pamjax.outdir import write_json  # noqa: E402
+from pamjax.outdir import write_json_atomic  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
 
@@ -184,9 +184,7 @@ def _main(argv) -> int:
         name, xa = names[source], starts[source]
         rows = scan(problem, seed, xa, xb, ts, paths, a.rigs, bar)
         result["lines"][name] = {"x_from": xa.tolist(), "x_to": xb.tolist(), "paths": list(paths), "rows": rows}
-        tmp = path.with_suffix(".json.partial")
-        write_json(tmp, result)
-        os.replace(tmp, path)  # after every line: an interrupted scan keeps what it scored
+        write_json_atomic(path, result)  # after every line: an interrupted scan keeps what it scored
         for r in rows:
             bar.write(
                 f"{name} t = {r['t']:.2f}: " + ", ".join(f"{p} {r[p]['mean']:.5f} (median {r[p]['median']:.5f})" for p in paths)

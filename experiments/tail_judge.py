@@ -44,7 +44,7 @@ import numpy as np  # noqa: E402
 from pamjax import inputs  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
 from pamjax.controllers import FEEDBACK  # noqa: E402
-from pamjax.outdir import write_json  # noqa: E402
+from pamjax.outdir import write_json_atomic  # noqa: E402
 from pamjax.params import nominal_rig  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
@@ -78,15 +78,23 @@ def problem_of(run: Path) -> tuple[S.TuneProblem, int]:
     return S.prepare(opts, nominal_rig(), inputs.Overrides.collect(sets=sets)), int(meta["seed"])
 
 
+def history_log_gains(run: Path, step: int | None = None, flag: str = "--iterate final") -> np.ndarray:
+    """The log-gains of ``history.csv``'s row for ``step`` (None: its last row); refused with
+    exit code 2, naming ``flag``, where there is no such row."""
+    with open(run / "history.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    if step is not None:
+        rows = [r for r in rows if int(r["step"]) == step]
+    if not rows:
+        refuse(f"{flag}: {run}/history.csv has " + ("no rows" if step is None else f"no step {step}"))
+    columns = [c for c in rows[0] if c not in ("step", "cost", "grad_norm", "selection_cost")]
+    return np.log(np.array([float(rows[-1][c]) for c in columns]))
+
+
 def log_gains(run: Path, setup: T.TuneSetup, iterate: str) -> np.ndarray:
     """The run's returned gains (``returned``) or its last iterate (``final``), as log-gains."""
     if iterate == "final":
-        with open(run / "history.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
-        if not rows:
-            refuse(f"{run}: history.csv has no rows")
-        columns = [c for c in rows[0] if c not in ("step", "cost", "grad_norm", "selection_cost")]
-        return np.log(np.array([float(rows[-1][c]) for c in columns]))
+        return history_log_gains(run)
     stored = json.loads((run / "gains.json").read_text())["gains"]
     return np.log(np.concatenate([np.asarray(stored[n], float).reshape(-1) for n in setup.names]))
 
@@ -170,9 +178,7 @@ def main(argv=None) -> int:
         name = f"{Path(run).resolve()}:{a.iterate}:{a.rigs}" + (f":{a.controller}" if a.controller else "")
         if name not in done:
             done[name] = judge(Path(run), a.rigs, a.iterate, a.controller)
-            tmp = path.with_suffix(".json.partial")
-            write_json(tmp, done)
-            os.replace(tmp, path)  # after every run, atomically: an interrupted judge keeps what it scored
+            write_json_atomic(path, done)  # after every run, atomically: an interrupted judge keeps what it scored
         r = done[name]
         if "against_own" in r:
             c = r["against_own"]

@@ -32,7 +32,6 @@ direction.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import json
 import os
@@ -55,7 +54,7 @@ import numpy as np  # noqa: E402
 from experiments import tail_judge as TJ  # noqa: E402
 from experiments.line_scan import exit_code, finished_run  # noqa: E402
 from pamjax import progress as progress_mod  # noqa: E402
-from pamjax.outdir import write_json  # noqa: E402
+from pamjax.outdir import write_json, write_json_atomic  # noqa: E402
 from pamjax.tuning import session as S  # noqa: E402
 from pamjax.tuning import tune as T  # noqa: E402
 
@@ -71,12 +70,7 @@ def iterate_of(run: Path, setup: T.TuneSetup, which: str) -> np.ndarray:
         step = int(which)
     except ValueError:
         TJ.refuse(f"--iterate {which}: allowed: returned, final or a step number of history.csv")
-    with open(run / "history.csv", newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["step"]) == step]
-    if not rows:
-        TJ.refuse(f"--iterate {which}: {run}/history.csv has no step {step}")
-    columns = [c for c in rows[0] if c not in ("step", "cost", "grad_norm", "selection_cost")]
-    return np.log(np.array([float(rows[0][c]) for c in columns]))
+    return TJ.history_log_gains(run, step, f"--iterate {which}")
 
 
 def cut_config(setup: T.TuneSetup, cut: str):
@@ -209,9 +203,7 @@ def _main(argv) -> int:
         r = gradient(setup, c, x, draws, bar)
         r["slopes"] = slopes(setup, x, np.asarray(r["g"]), hs, draws, bar)
         result["cuts"][c] = r
-        tmp = path.with_suffix(".json.partial")
-        write_json(tmp, result)
-        os.replace(tmp, path)  # after every cut: an interrupted study keeps what it computed
+        write_json_atomic(path, result)  # after every cut: an interrupted study keeps what it computed
         bar.write(
             f"{c}: |g| {np.linalg.norm(r['g']):.3g}, slope along −g/|g| predicted {r['slopes'][0]['predicted']:.3g}, "
             + ", ".join(f"h {s['h']:g}: {s['slope']:.3g}" for s in r["slopes"])

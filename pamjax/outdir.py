@@ -340,3 +340,12 @@ def write_json(path: Path, obj) -> None:
     with open(path, "w") as fh:
         json.dump(json_clean(obj), fh, indent=2, allow_nan=False)
         fh.write("\n")
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """:func:`write_json` to a ``.json.partial`` beside ``path``, then renamed over it: a study
+    interrupted mid-write keeps its previous file whole."""
+    path = Path(path)
+    tmp = path.with_suffix(".json.partial")
+    write_json(tmp, obj)
+    os.replace(tmp, path)

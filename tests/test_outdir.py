@@ -184,3 +184,16 @@ def test_a_refused_nested_out_creates_no_folder_and_its_early_lock_still_counts(
     finally:
         sleeper.kill()
         sleeper.wait()
+
+
+def test_an_atomic_json_write_replaces_the_file_whole_or_not_at_all(tmp_path):
+    path = tmp_path / "study.json"
+    outdir.write_json_atomic(path, {"cuts": {"all": [1.0, float("nan")]}})
+    assert json.loads(path.read_text()) == {"cuts": {"all": [1.0, None]}}
+    before = path.read_bytes()
+    with pytest.raises(TypeError):
+        outdir.write_json_atomic(path, {"cuts": {"plant": object()}})  # fails mid-write
+    assert path.read_bytes() == before
+    outdir.write_json_atomic(path, {"cuts": {}})
+    assert json.loads(path.read_text()) == {"cuts": {}}
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".json") == ["study.json"]

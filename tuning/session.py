@@ -255,15 +255,9 @@ class TuneOptions:
             raise UsageError(f"--clip-median {self.clip_median}: must be 0 (off) or a factor in [0.1, 100]")
         if not (self.rig_clip == 0 or (math.isfinite(self.rig_clip) and 1 <= self.rig_clip <= 100)):
             raise UsageError(f"--rig-clip {self.rig_clip}: must be 0 (off) or a factor in [1, 100]")
-        if self.rig_clip:
-            for what, on in (
-                ("--margin", self.margin > 0),
-                ("--smoothing", self.smoothing > 0),
-                ("--estimator mixed", self.estimator != "first"),
-                (f"--aggregate {self.aggregate}", self.aggregate != "mean"),
-            ):
-                if on:
-                    raise UsageError(f"--rig-clip takes each rig's own gradient of the mean: it does not combine with {what}")
+        conflict = self.rig_clip and T.rig_clip_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
+        if conflict:
+            raise UsageError(f"--rig-clip takes each rig's own gradient of the mean: it does not combine with {conflict}")
         if not (self.outlier_skip == 0 or (math.isfinite(self.outlier_skip) and 1 <= self.outlier_skip <= 1e6)):
             raise UsageError(f"--outlier-skip {self.outlier_skip}: must be 0 (never) or a factor in [1, 1e6]")
         if self.estimator not in ("first", "mixed"):

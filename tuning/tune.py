@@ -439,6 +439,20 @@ def _make_value_and_grad(setup: TuneSetup):
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
 
+def rig_clip_conflict(margin: float, smoothing: float, estimator: str, aggregate: str) -> str | None:
+    """The first option the per-rig cap (:func:`rig_clipped_value_and_grad`) does not combine
+    with, as its flag, or None: it needs one rollout per rig and the mean of their costs."""
+    for what, on in (
+        ("--margin", margin > 0),
+        ("--smoothing", smoothing > 0),
+        ("--estimator mixed", estimator != "first"),
+        (f"--aggregate {aggregate}", aggregate != "mean"),
+    ):
+        if on:
+            return what
+    return None
+
+
 def rig_clipped_value_and_grad(setup: TuneSetup) -> Callable:
     """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient): the mean of the
     rigs' own gradients, each scaled down to ``setup.rig_clip`` × the batch's median per-rig norm
@@ -451,15 +465,9 @@ def rig_clipped_value_and_grad(setup: TuneSetup) -> Callable:
     than the batch's: the rollouts are independent, so one reverse pass over the rows of
     :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of them. Needs the
     mean aggregate and one rollout per rig (no margin, smoothing or mixed estimator)."""
-    for what, on in (
-        ("--margin", setup.margin > 0),
-        ("--smoothing", setup.smoothing > 0),
-        ("--estimator mixed", setup.estimator != "first"),
-    ):
-        if on:
-            raise InputError(f"--rig-clip takes each rig's own gradient: it does not combine with {what}")
-    if setup.objective.aggregate != "mean":
-        raise InputError(f"--rig-clip needs the mean aggregate, not {setup.objective.aggregate!r}")
+    conflict = rig_clip_conflict(setup.margin, setup.smoothing, setup.estimator, setup.objective.aggregate)
+    if conflict:
+        raise InputError(f"--rig-clip takes each rig's own gradient of the mean: it does not combine with {conflict}")
     costs = rollout_costs_fn(setup, differentiated_config(setup))
     factor = setup.rig_clip
 
