@@ -222,6 +222,13 @@ def build_parser() -> argparse.ArgumentParser:
         "to it before the mean, so a rig at a cliff or in a limit cycle cannot set the step's direction (default 0: off)",
     )
     t.add_argument(
+        "--hard-rigs",
+        type=int,
+        help="gradient: every step also runs this many rigs of a memory that keeps the costliest rigs met so far "
+        "(re-scored each step at the current gains), so a rare rig near a stability cliff stays in the objective "
+        "(default 0: off)",
+    )
+    t.add_argument(
         "--outlier-skip",
         type=float,
         help="gradient: skip a step whose gradient norm exceeds this factor × the median of the earlier steps' norms "

@@ -13,6 +13,7 @@ import pamjax as pj
 from pamjax import plotting
 from pamjax import uncertainty as unc
 from pamjax.cli import main
+from pamjax.errors import CheckpointError
 from pamjax.tuning import tune as T
 
 STEP = pj.SmoothStep(jnp.zeros(2), jnp.deg2rad(jnp.array([1.5, -2.0])), 0.05, 0.2)
@@ -691,13 +692,78 @@ def test_the_per_rig_cap_is_the_mean_of_each_rigs_own_capped_gradient(rig):
     assert norms.max() > 1.05 * np.median(norms)  # the cap at 1 × the median has something to cut
     capped = grads * np.minimum(1.0, np.median(norms) / norms)[:, None]
     for mode in ("reverse", "forward"):
-        v, g = T.value_and_grad_fn(setup_for(1, mode))(x, rigs, keys)
+        v, g, each = T.value_and_grad_fn(setup_for(1, mode))(x, rigs, keys)
         assert float(v) == pytest.approx(values.mean(), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(each), values, rtol=1e-12)
         np.testing.assert_allclose(np.asarray(g), capped.mean(axis=0), rtol=1e-9)
         assert np.linalg.norm(capped.mean(axis=0) - grads.mean(axis=0)) > 1e-3 * np.linalg.norm(grads.mean(axis=0))
     # the batch's gradient of the mean cost is the mean of the rigs' own (the rollouts are independent)
-    v, g = T.value_and_grad_fn(setup_for(100, "reverse"))(x, rigs, keys)
+    v, g, _ = T.value_and_grad_fn(setup_for(100, "reverse"))(x, rigs, keys)
     np.testing.assert_allclose(np.asarray(g), grads.mean(axis=0), rtol=1e-9)
     assert float(v) == pytest.approx(values.mean(), rel=1e-12)
     with pytest.raises(pj.InputError, match="does not combine with --margin"):
         S.TuneOptions(method="gradient", rig_clip=3, margin=0.1)
+
+
+def test_hardest_rigs_keeps_the_costliest_rows_first_and_ranks_a_diverged_rig_last():
+    rigs = {"a": jnp.arange(5.0), "b": jnp.arange(10.0).reshape(5, 2)}
+    keys = jnp.arange(10, dtype=jnp.uint32).reshape(5, 2)
+    costs = np.array([0.2, np.nan, 0.5, 0.2, np.inf])
+    kept, kept_keys = T.hardest_rigs(rigs, keys, costs, 3)
+    np.testing.assert_array_equal(kept["a"], [2.0, 0.0, 3.0])  # 0.5, then the tie in row order
+    np.testing.assert_array_equal(kept["b"], np.asarray(rigs["b"])[[2, 0, 3]])
+    np.testing.assert_array_equal(kept_keys, np.asarray(keys)[[2, 0, 3]])
+
+
+def test_hard_rig_memory_runs_the_kept_rigs_beside_each_minibatch_and_resumes_exactly(tmp_path):
+    """``hard_rigs`` M: step i's cost is the mean over its fresh minibatch and the memory's M
+    rigs (the first M from their own draw), and the memory after it holds the M of those rows
+    costliest at the step's starting gains; recomputed here by hand from each rig's own cost.
+    Its gradient is the batch's (a cost of the mean over all rows). Cut and resumed from a
+    checkpoint, the run makes the same steps as one that ran through."""
+    import dataclasses
+
+    setup = dataclasses.replace(_setup(duration=0.2), hard_rigs=2)
+    key = jax.random.PRNGKey(7)
+    kw = dict(key=key, lr=0.2, select_every=0, progress=False)
+    res = T.tune(setup, steps=4, **kw)
+    costs = jax.jit(T.rollout_costs_fn(setup, T.differentiated_config(setup)))
+    hard = T.minibatch(setup, jax.random.fold_in(key, T.HARD_STREAM), 0, 2)
+    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+    plain = jax.jit(jax.value_and_grad(T.batch_cost_fn(setup, T.differentiated_config(setup), perturb=True)))
+    for i in range(4):
+        rigs, keys = T.joined(T.minibatch(setup, key, i), hard)
+        each = np.asarray(costs(jnp.broadcast_to(x, (4, x.size)), rigs, keys))
+        assert res.history.cost[i] == pytest.approx(each.mean(), rel=1e-10)
+        if i == 0:  # the per-rig step's gradient is the plain batch objective's
+            v, g, _ = T.value_and_grad_fn(setup)(x, rigs, keys)
+            v2, g2 = plain(x, rigs, keys)
+            assert float(v) == pytest.approx(float(v2), rel=1e-12)
+            np.testing.assert_allclose(np.asarray(g), np.asarray(g2), rtol=1e-9)
+        rows = np.argsort(-each, kind="stable")[:2]
+        hard = jax.tree.map(lambda a: a[rows], rigs), keys[rows]
+        x = jnp.asarray(res.history.log_gains[i])
+    assert np.ptp(res.history.log_gains[:, 0]) > 0  # it really moved
+    ckpt = tmp_path / "checkpoint.npz"
+    T.tune(setup, steps=2, checkpoint=ckpt, checkpoint_every=2, **kw)
+    resumed = T.tune(setup, steps=4, checkpoint=ckpt, resume=True, **kw)
+    np.testing.assert_allclose(resumed.history.to_array(), res.history.to_array(), rtol=0, atol=1e-12)
+    T.tune(_setup(duration=0.2), steps=2, checkpoint=ckpt, checkpoint_every=2, **kw)
+    with pytest.raises(CheckpointError, match="no hard-rig memory"):
+        T.tune(setup, steps=4, checkpoint=ckpt, resume=True, **kw)
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--hard-rigs", "-1"], "--hard-rigs -1: must be a whole number of rigs in [0, 256]"),
+        (
+            ["--hard-rigs", "8", "--margin", "0.1"],
+            "--hard-rigs ranks each rig's own cost of the mean: it does not combine with --margin",
+        ),
+        (["--method", "cmaes", "--hard-rigs", "8"], "--hard-rigs: a gradient option"),
+    ],
+)
+def test_hard_rigs_refusals_name_the_flag_and_exit_2(tmp_path, capsys, flags, message):
+    assert main(["tune", *flags, "--out", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err

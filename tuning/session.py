@@ -57,7 +57,9 @@ DEFAULT_CLIP_MEDIAN = 1.0
 DEFAULT_LR_FACTOR = "off"
 LR_FACTOR_RANGE = (0.1, 10.0)
 DEFAULT_OUTLIER_SKIP = 100.0
-DEFAULT_RIG_CLIP = 0.0  # the per-rig gradient cap (tune.rig_clipped_value_and_grad): off
+DEFAULT_RIG_CLIP = 0.0  # the per-rig gradient cap (tune.per_rig_value_and_grad): off
+DEFAULT_HARD_RIGS = 0  # rigs of the gradient's hard-rig memory (tune.tune): none
+HARD_RIGS_MAX = 256
 DEFAULT_SELECT_PATH = "smooth"  # the path the gradient's selection batch runs: smooth or exact
 # the gradient's truncation window in seconds when --window is not given (0: the whole rollout; off
 # when --duration is not longer). Raced at the defaults (six gains, 60 s, seeds 3 / 4 / 5, and 15
@@ -145,6 +147,7 @@ class TuneOptions:
     retreat: float | None = None  # gradient only: the cliff retreat's factor (default DEFAULT_RETREAT; 0: off)
     clip_median: float | None = None  # gradient only: the norm cap's factor (default DEFAULT_CLIP_MEDIAN; 0: off)
     rig_clip: float | None = None  # gradient only: the per-rig gradient cap's factor (default DEFAULT_RIG_CLIP; 0: off)
+    hard_rigs: int | None = None  # gradient only: rigs of the hard-rig memory each step also runs (default DEFAULT_HARD_RIGS)
     outlier_skip: float | None = None  # gradient only: the skip's factor (default DEFAULT_OUTLIER_SKIP; 0: never)
     lr_factor: str | None = None  # gradient only: "NAME=F,...", Adam's step for those gains × F (default DEFAULT_LR_FACTOR)
     select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
@@ -182,6 +185,7 @@ class TuneOptions:
             "--retreat": self.retreat,
             "--clip-median": self.clip_median,
             "--rig-clip": self.rig_clip,
+            "--hard-rigs": self.hard_rigs,
             "--lr-factor": self.lr_factor,
             "--outlier-skip": self.outlier_skip,
             "--select-path": self.select_path,
@@ -206,6 +210,7 @@ class TuneOptions:
             ("retreat", DEFAULT_RETREAT),
             ("clip_median", DEFAULT_CLIP_MEDIAN),
             ("rig_clip", DEFAULT_RIG_CLIP),
+            ("hard_rigs", DEFAULT_HARD_RIGS),
             ("outlier_skip", DEFAULT_OUTLIER_SKIP),
             ("select_path", DEFAULT_SELECT_PATH),
             ("estimator", DEFAULT_ESTIMATOR),
@@ -255,9 +260,14 @@ class TuneOptions:
             raise UsageError(f"--clip-median {self.clip_median}: must be 0 (off) or a factor in [0.1, 100]")
         if not (self.rig_clip == 0 or (math.isfinite(self.rig_clip) and 1 <= self.rig_clip <= 100)):
             raise UsageError(f"--rig-clip {self.rig_clip}: must be 0 (off) or a factor in [1, 100]")
-        conflict = self.rig_clip and T.rig_clip_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
+        conflict = self.rig_clip and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
         if conflict:
             raise UsageError(f"--rig-clip takes each rig's own gradient of the mean: it does not combine with {conflict}")
+        if not (isinstance(self.hard_rigs, int) and 0 <= self.hard_rigs <= HARD_RIGS_MAX):
+            raise UsageError(f"--hard-rigs {self.hard_rigs}: must be a whole number of rigs in [0, {HARD_RIGS_MAX}] (0: off)")
+        conflict = self.hard_rigs and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
+        if conflict:
+            raise UsageError(f"--hard-rigs ranks each rig's own cost of the mean: it does not combine with {conflict}")
         if not (self.outlier_skip == 0 or (math.isfinite(self.outlier_skip) and 1 <= self.outlier_skip <= 1e6)):
             raise UsageError(f"--outlier-skip {self.outlier_skip}: must be 0 (never) or a factor in [1, 1e6]")
         if self.estimator not in ("first", "mixed"):
@@ -360,7 +370,7 @@ def _check_memory(o: TuneOptions, steps: int, mode: str, numbers: int, config) -
     )
     if o.method != "gradient":
         return
-    rigs = o.batch * T.rollouts_per_rig(o.margin, o.estimator)
+    rigs = (o.batch + o.hard_rigs) * T.rollouts_per_rig(o.margin, o.estimator)
     if mode == "reverse":
         tape = inputs.tape_bytes_per_step(config, steps, rigs)
         inputs.check_memory(steps, rigs, tape, "the gradient's tape", "lower --batch or --duration")
@@ -396,6 +406,8 @@ class TuneProblem:
             how += f", per muscle: {T.flat_gains(self.gains, self.names).size} numbers"
         if self.setup.estimator == "mixed":
             how += f", mixed estimator: antithetic pairs at ±{self.setup.smoothing:g}"
+        if self.setup.hard_rigs:
+            how += f", + {self.setup.hard_rigs} hard rigs a step"
         return (
             f"tuning {', '.join(self.names)} of {o.controller}: {length} × {o.batch} rigs × {o.duration:g} s ({how}), "
             f"model {self.model.label}"
@@ -453,6 +465,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         mode=mode,
         smoothing=o.smoothing if o.method == "gradient" else 0.0,
         rig_clip=o.rig_clip if o.method == "gradient" else 0.0,
+        hard_rigs=o.hard_rigs if o.method == "gradient" else 0,
         margin=o.margin if o.method == "gradient" else 0.0,
         estimator=o.estimator if o.method == "gradient" else "first",
         base_rig=base,
@@ -507,6 +520,7 @@ def _step_settings(o: TuneOptions) -> dict:
         "retreat": o.retreat,
         "clip_median": o.clip_median,
         "rig_clip": o.rig_clip,
+        "hard_rigs": o.hard_rigs,
         "lr_factor": o.lr_factors,
         "outlier_skip": o.outlier_skip,
         "select_path": o.select_path,
@@ -671,11 +685,12 @@ def run(
     n_rollouts = res.n_rollouts
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
         scored = res.history.scored() + 2 + bool(o.retreat)  # a retreat also scores the start before step 1
-        n_rollouts = len(res.history) * o.batch * T.rollouts_per_rig(
-            setup.margin, setup.estimator
-        ) + scored * o.select_batch * bool(o.select_every)
+        rows = o.batch + setup.hard_rigs  # a step's fresh rigs and the hard-rig memory's
+        n_rollouts = len(res.history) * rows * T.rollouts_per_rig(setup.margin, setup.estimator) + scored * o.select_batch * bool(
+            o.select_every
+        )
         if o.line_search_multipliers:  # each step's candidates, staying put among them
-            n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * o.batch
+            n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * rows
     worst = T.worst_rigs(after.costs, after.draws, [p.path for p in setup.uset.params])
     report = {
         "before": {"cost": before.cost_mean, "metrics": before.summary()},

@@ -130,8 +130,11 @@ class TuneSetup:
     # pamjax.tuning.estimator; needs smoothing > 0 and the mean aggregate)
     estimator: str = "first"
     # per-rig gradient cap (0: off): each rig's gradient is scaled down to this factor × the
-    # batch's median per-rig norm before the mean (:func:`rig_clipped_value_and_grad`)
+    # batch's median per-rig norm before the mean (:func:`per_rig_value_and_grad`)
     rig_clip: float = 0.0
+    # rigs of the hard-rig memory (0: none): every gradient step also runs the costliest rigs the
+    # tuner has met, re-scored at the current gains (:func:`tune`, :func:`hardest_rigs`)
+    hard_rigs: int = 0
 
 
 def flat_gains(gains, names) -> np.ndarray:
@@ -429,8 +432,8 @@ def _make_value_and_grad(setup: TuneSetup):
         return compiler.jit(vg, reverse=setup.mode == "reverse")
     if setup.estimator != "first":
         raise ValueError(f"estimator = {setup.estimator!r}; allowed: first, mixed")
-    if setup.rig_clip > 0:
-        return compiler.jit(rig_clipped_value_and_grad(setup), reverse=setup.mode == "reverse")
+    if setup.rig_clip > 0 or setup.hard_rigs > 0:  # (cost, gradient, every rig's cost)
+        return compiler.jit(per_rig_value_and_grad(setup), reverse=setup.mode == "reverse")
     f = batch_cost_fn(setup, differentiated_config(setup), perturb=True)
     if setup.mode == "reverse":
         return compiler.jit(jax.value_and_grad(f), reverse=True)
@@ -439,9 +442,10 @@ def _make_value_and_grad(setup: TuneSetup):
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
 
-def rig_clip_conflict(margin: float, smoothing: float, estimator: str, aggregate: str) -> str | None:
-    """The first option the per-rig cap (:func:`rig_clipped_value_and_grad`) does not combine
-    with, as its flag, or None: it needs one rollout per rig and the mean of their costs."""
+def per_rig_conflict(margin: float, smoothing: float, estimator: str, aggregate: str) -> str | None:
+    """The first option the per-rig step (:func:`per_rig_value_and_grad`: ``--rig-clip``,
+    ``--hard-rigs``) does not combine with, as its flag, or None: it needs one rollout per rig and
+    the mean of their costs."""
     for what, on in (
         ("--margin", margin > 0),
         ("--smoothing", smoothing > 0),
@@ -453,26 +457,37 @@ def rig_clip_conflict(margin: float, smoothing: float, estimator: str, aggregate
     return None
 
 
-def rig_clipped_value_and_grad(setup: TuneSetup) -> Callable:
-    """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient): the mean of the
-    rigs' own gradients, each scaled down to ``setup.rig_clip`` × the batch's median per-rig norm
-    where it is longer; a rig whose gradient is not finite counts zero.
+def per_rig_value_and_grad(setup: TuneSetup) -> Callable:
+    """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient, every rig's cost (B,)).
 
-    Why: a rig near a stability cliff or in a limit cycle can have a gradient hundreds of times
+    With ``setup.rig_clip`` = F > 0 the gradient is the mean of the rigs' own gradients, each
+    scaled down to F × the batch's median per-rig norm where it is longer; a rig whose gradient
+    is not finite counts zero. Without, it is the gradient of the mean cost.
+
+    Why the cap: a rig near a stability cliff or in a limit cycle can have a gradient hundreds of times
     the others' (docs/results.md, "What a window cuts"), and in the plain mean it alone sets the
     step's direction; the cap keeps its sign and its say bounded. Measured with the plant cut on
-    three seeds it did not close the tails (same section), so it is off by default. The per-rig gradients cost no more
+    three seeds it did not close the tails (same section), so it is off by default. The per-rig
+    costs are what the hard-rig memory ranks (:func:`tune`). Per-rig gradients cost no more
     than the batch's: the rollouts are independent, so one reverse pass over the rows of
     :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of them. Needs the
     mean aggregate and one rollout per rig (no margin, smoothing or mixed estimator)."""
-    conflict = rig_clip_conflict(setup.margin, setup.smoothing, setup.estimator, setup.objective.aggregate)
+    conflict = per_rig_conflict(setup.margin, setup.smoothing, setup.estimator, setup.objective.aggregate)
     if conflict:
-        raise InputError(f"--rig-clip takes each rig's own gradient of the mean: it does not combine with {conflict}")
+        flag = "--rig-clip takes each rig's own gradient" if setup.rig_clip > 0 else "--hard-rigs ranks each rig's own cost"
+        raise InputError(f"{flag} of the mean: it does not combine with {conflict}")
     costs = rollout_costs_fn(setup, differentiated_config(setup))
     factor = setup.rig_clip
 
     def per_rig(x, rigs, keys):
         rows = lambda y: jnp.broadcast_to(y, (keys.shape[0],) + y.shape)  # noqa: E731
+        if factor <= 0:
+            mean = lambda y: (lambda v: (jnp.mean(v), v))(costs(rows(y), rigs, keys))  # noqa: E731
+            if setup.mode == "reverse":
+                (value, values), grad = jax.value_and_grad(mean, has_aux=True)(x)
+            else:
+                grad, (value, values) = jax.jacfwd(lambda y: (lambda m: (m[0], m))(mean(y)), has_aux=True)(x)
+            return value, grad, values
         if setup.mode == "reverse":
             summed = lambda xs: (lambda v: (jnp.sum(v), v))(costs(xs, rigs, keys))  # noqa: E731
             (_, values), grads = jax.value_and_grad(summed, has_aux=True)(rows(x))
@@ -483,13 +498,34 @@ def rig_clipped_value_and_grad(setup: TuneSetup) -> Callable:
         cap = factor * jnp.nanmedian(jnp.where(finite, norms, jnp.nan))
         scale = jnp.where(finite, jnp.minimum(1.0, cap / jnp.where(norms > 0, norms, 1.0)), 0.0)
         grads = jnp.where(finite[:, None], grads, 0.0) * scale[:, None]
-        return jnp.mean(values), jnp.mean(grads, axis=0)
+        return jnp.mean(values), jnp.mean(grads, axis=0), values
 
     return per_rig
 
 
-def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}", spent_s: float = 0.0):
+HARD_STREAM = 0x4A2D  # fold_in tag of the hard-rig memory's first rigs, apart from the steps' draws
+
+
+def joined(batch, other):
+    """Two (rigs, keys) batches as one, ``batch``'s rows first."""
+    cat = lambda a, b: jnp.concatenate([a, b])  # noqa: E731
+    return jax.tree.map(cat, batch[0], other[0]), cat(batch[1], other[1])
+
+
+def hardest_rigs(rigs, keys, costs, m: int):
+    """The ``m`` rows of (rigs, keys) whose ``costs`` are highest, costliest first (ties: the
+    earlier row). A rig whose cost is not finite ranks last: its gradient is not finite, so kept
+    it would make the tuner skip every later step (:func:`skip_outliers`)."""
+    c = np.asarray(costs, float)
+    order = np.argsort(-np.where(np.isfinite(c), c, -np.inf), kind="stable")[:m]
+    return jax.tree.map(lambda a: a[order], rigs), keys[order]
+
+
+def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}", spent_s: float = 0.0, hard=None):
     leaves = jax.tree_util.tree_leaves(opt_state)
+    # the hard-rig memory (rigs, keys): its rigs' leaves as hard_0 … and their noise keys
+    kept = {} if hard is None else {f"hard_{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(hard[0]))}
+    kept.update({} if hard is None else {"hard_keys": np.asarray(hard[1])})
     tmp = path.with_name(path.name + ".tmp.npz")
     record_run_state(path.parent, path.name, tmp.name)  # pamjax's own before it exists (outdir)
     np.savez(
@@ -501,6 +537,7 @@ def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str
         settings=np.asarray(settings),
         spent_s=np.asarray(float(spent_s)),
         **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)},
+        **kept,
     )
     os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
 
@@ -538,6 +575,16 @@ def _load_checkpoint(path: Path, opt_state_template):
         history = History.from_array(z["history"], z["x"].size).rows()
         spent = float(z["spent_s"]) if "spent_s" in z.files else 0.0  # written since 2026-12-23
         return int(z["step"]), jnp.asarray(z["x"]), opt_state, history, jnp.asarray(z["key"]), spent
+
+
+def _load_hard(path: Path, template):
+    """The hard-rig memory a checkpoint holds, shaped like ``template`` ((rigs, keys))."""
+    structure = jax.tree_util.tree_structure(template[0])
+    with np.load(path) as z:
+        if "hard_keys" not in z.files:
+            raise CheckpointError(f"--resume: checkpoint {path} holds no hard-rig memory; start again without --resume")
+        leaves = [jnp.asarray(z[f"hard_{i}"]) for i in range(structure.num_leaves)]
+        return jax.tree_util.tree_unflatten(structure, leaves), jnp.asarray(z["hard_keys"])
 
 
 def compile_cached(setup: TuneSetup, tag, make: Callable, *args):
@@ -801,6 +848,15 @@ def tune(
     step is too short far from the optimum and too long beside the stability cliffs, and the
     scored candidates see both. ``line_search_choices`` in the result: the c taken at each step.
 
+    With ``setup.hard_rigs`` = M > 0 each step runs its fresh minibatch and the M rigs of a
+    *hard-rig memory* (with their noise keys), and its cost and gradient are the mean over all of
+    them; after the step the memory keeps the M of those rigs whose costs were highest at the
+    step's gains (:func:`hardest_rigs`). It starts with M rigs of its own draw. Why: the tails
+    the 2048-rig judge finds come from rare rigs near a stability cliff, which the 8 fresh rigs
+    of a step meet now and then and forget at once (docs/results.md, "What a window cuts"); the
+    memory keeps them in every step until other rigs cost more. The objective is tilted toward
+    the costliest rigs met (mean of fresh and kept rows). The memory is checkpointed.
+
     ``lr_factors`` ({gain name: F}; absent names 1): Adam's step for every number of that gain
     is F × ``lr`` (:func:`coordinate_factors`). Why: Adam moves each coordinate about ``lr`` a
     step whatever its gradient's size, so a gain whose optimum lies far (the adaptation rate Γ3,
@@ -830,18 +886,25 @@ def tune(
     if retreat and not select_every:
         raise ValueError("retreat needs select_every > 0 (it watches the selection costs)")
     x, opt_state, history, start, spent_s = x0, opt.init(x0), [], 0, 0.0
+    hard = minibatch(setup, jax.random.fold_in(key, HARD_STREAM), 0, setup.hard_rigs) if setup.hard_rigs > 0 else None
     if resume:
         if checkpoint is None or not checkpoint.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
         start, x, opt_state, history, saved_key, spent_s = _load_checkpoint(checkpoint, opt_state)
         if not np.array_equal(np.asarray(saved_key), np.asarray(key)):
             raise CheckpointError("--resume: the checkpoint was made with another --seed")
+        hard = None if hard is None else _load_hard(checkpoint, hard)
+    # the rows a step runs: its fresh minibatch, then the hard-rig memory's
+    with_hard = lambda batch, hard: batch if hard is None else joined(batch, hard)  # noqa: E731
     t_compile = time.perf_counter()
-    vg, _ = compiled_value_and_grad(setup, x, *minibatch(setup, key, start))
+    vg, _ = compiled_value_and_grad(setup, x, *with_hard(minibatch(setup, key, start), hard))
     mult = np.concatenate([[0.0], np.asarray(line_search, float)]) if len(line_search) else None
     if mult is not None:
         pop, _ = compiled_population_cost(
-            setup, setup.grad_config, _shard_population(np.tile(np.asarray(x), (mult.size, 1))), *minibatch(setup, key, start)
+            setup,
+            setup.grad_config,
+            _shard_population(np.tile(np.asarray(x), (mult.size, 1))),
+            *with_hard(minibatch(setup, key, start), hard),
         )
     choices = []
     sel = None
@@ -863,9 +926,13 @@ def tune(
     alphas = []
 
     def step(state, index, rigs, keys, spent):
-        x, opt_state, best = state
-        cost, grad, *alpha = vg(x, rigs, keys)
+        x, opt_state, best, hard = state
+        rigs, keys = with_hard((rigs, keys), hard)
+        cost, grad, *extra = vg(x, rigs, keys)
+        alpha = extra if setup.estimator == "mixed" else []
         alphas.extend(float(a) for a in alpha)
+        if hard is not None:  # ranked at the gains the step started from
+            hard = hardest_rigs(rigs, keys, extra[0], setup.hard_rigs)
         gnorm = float(jnp.linalg.norm(grad))
         # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
         grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
@@ -892,15 +959,19 @@ def tune(
         if retreat and scored and not score <= retreat * best[0]:  # over a cliff (or diverged)
             x = x0 if best[1] is None else jnp.asarray(History.from_rows(history, x0.size).log_gains[best[1]])
             opt_state = retreated(opt, opt_state, x)
-        return (x, opt_state, best), f"cost {float(cost):.5g}, |grad| {gnorm:.3g}" + (f", α {alphas[-1]:.2f}" if alpha else "")
+        postfix = f"cost {float(cost):.5g}, |grad| {gnorm:.3g}" + (f", α {alphas[-1]:.2f}" if alpha else "")
+        if hard is not None:
+            postfix += f", hardest {float(np.max(np.where(np.isfinite(extra[0]), extra[0], -np.inf))):.3g}"
+        return (x, opt_state, best, hard), postfix
 
-    def save(state, done, spent):  # the iterate, optimiser state and history after ``done`` steps
-        x, opt_state, _ = state
-        _save_checkpoint(checkpoint, done, x, opt_state, history, key, json.dumps(settings or {}, sort_keys=True), spent)
+    def save(state, done, spent):  # the iterate, optimiser state, history and memory after ``done`` steps
+        x, opt_state, _, hard = state
+        settings_text = json.dumps(settings or {}, sort_keys=True)
+        _save_checkpoint(checkpoint, done, x, opt_state, history, key, settings_text, spent, hard)
 
-    (x, opt_state, best), times, step_count = optimise(
+    (x, opt_state, best, _), times, step_count = optimise(
         Optimiser(step, save if checkpoint is not None and write_checkpoint else None, "tune", "step"),
-        (x, opt_state, best),
+        (x, opt_state, best, hard),
         setup=setup,
         key=key,
         start=start,
