@@ -229,6 +229,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(default 0: off)",
     )
     t.add_argument(
+        "--hard-rank",
+        choices=("cost", "slope"),
+        help="gradient: what the --hard-rigs memory ranks rigs by: cost (their cost at the step's gains, default) or "
+        "slope (the norm of their own gradient: a rig near a cliff, still cheap, has a steep cost)",
+    )
+    t.add_argument(
         "--outlier-skip",
         type=float,
         help="gradient: skip a step whose gradient norm exceeds this factor × the median of the earlier steps' norms "

@@ -692,13 +692,14 @@ def test_the_per_rig_cap_is_the_mean_of_each_rigs_own_capped_gradient(rig):
     assert norms.max() > 1.05 * np.median(norms)  # the cap at 1 × the median has something to cut
     capped = grads * np.minimum(1.0, np.median(norms) / norms)[:, None]
     for mode in ("reverse", "forward"):
-        v, g, each = T.value_and_grad_fn(setup_for(1, mode))(x, rigs, keys)
+        v, g, each, each_norm = T.value_and_grad_fn(setup_for(1, mode))(x, rigs, keys)
         assert float(v) == pytest.approx(values.mean(), rel=1e-12)
         np.testing.assert_allclose(np.asarray(each), values, rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(each_norm), norms, rtol=1e-9)  # before the cap
         np.testing.assert_allclose(np.asarray(g), capped.mean(axis=0), rtol=1e-9)
         assert np.linalg.norm(capped.mean(axis=0) - grads.mean(axis=0)) > 1e-3 * np.linalg.norm(grads.mean(axis=0))
     # the batch's gradient of the mean cost is the mean of the rigs' own (the rollouts are independent)
-    v, g, _ = T.value_and_grad_fn(setup_for(100, "reverse"))(x, rigs, keys)
+    v, g, _, _ = T.value_and_grad_fn(setup_for(100, "reverse"))(x, rigs, keys)
     np.testing.assert_allclose(np.asarray(g), grads.mean(axis=0), rtol=1e-9)
     assert float(v) == pytest.approx(values.mean(), rel=1e-12)
     with pytest.raises(pj.InputError, match="does not combine with --margin"):
@@ -718,36 +719,51 @@ def test_hardest_rigs_keeps_the_costliest_rows_first_and_ranks_a_diverged_rig_la
 def test_hard_rig_memory_runs_the_kept_rigs_beside_each_minibatch_and_resumes_exactly(tmp_path):
     """``hard_rigs`` M: step i's cost is the mean over its fresh minibatch and the memory's M
     rigs (the first M from their own draw), and the memory after it holds the M of those rows
-    costliest at the step's starting gains; recomputed here by hand from each rig's own cost.
-    Its gradient is the batch's (a cost of the mean over all rows). Cut and resumed from a
-    checkpoint, the run makes the same steps as one that ran through."""
+    costliest at the step's starting gains (``hard_rank`` "cost") or with the longest own
+    gradients ("slope"); recomputed here by hand from each rig's own cost and forward-mode
+    gradient. The step's gradient is the batch objective's. Cut and resumed from a checkpoint,
+    the run makes the same steps as one that ran through."""
     import dataclasses
 
-    setup = dataclasses.replace(_setup(duration=0.2), hard_rigs=2)
     key = jax.random.PRNGKey(7)
     kw = dict(key=key, lr=0.2, select_every=0, progress=False)
-    res = T.tune(setup, steps=4, **kw)
-    costs = jax.jit(T.rollout_costs_fn(setup, T.differentiated_config(setup)))
-    hard = T.minibatch(setup, jax.random.fold_in(key, T.HARD_STREAM), 0, 2)
-    x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
-    plain = jax.jit(jax.value_and_grad(T.batch_cost_fn(setup, T.differentiated_config(setup), perturb=True)))
-    for i in range(4):
-        rigs, keys = T.joined(T.minibatch(setup, key, i), hard)
-        each = np.asarray(costs(jnp.broadcast_to(x, (4, x.size)), rigs, keys))
-        assert res.history.cost[i] == pytest.approx(each.mean(), rel=1e-10)
-        if i == 0:  # the per-rig step's gradient is the plain batch objective's
-            v, g, _ = T.value_and_grad_fn(setup)(x, rigs, keys)
-            v2, g2 = plain(x, rigs, keys)
-            assert float(v) == pytest.approx(float(v2), rel=1e-12)
-            np.testing.assert_allclose(np.asarray(g), np.asarray(g2), rtol=1e-9)
-        rows = np.argsort(-each, kind="stable")[:2]
-        hard = jax.tree.map(lambda a: a[rows], rigs), keys[rows]
-        x = jnp.asarray(res.history.log_gains[i])
+    for rank in ("cost", "slope"):
+        setup = dataclasses.replace(_setup(duration=0.2), hard_rigs=2, hard_rank=rank)
+        res = T.tune(setup, steps=3, **kw)
+        costs = T.rollout_costs_fn(setup, T.differentiated_config(setup))
+        own = jax.jit(
+            lambda x, r, k: (
+                costs(jnp.broadcast_to(x, (4, x.size)), r, k),
+                jax.jacfwd(lambda y: costs(jnp.broadcast_to(y, (4, y.size)), r, k))(x),
+            )
+        )  # noqa: E731, B023
+        hard = T.minibatch(setup, jax.random.fold_in(key, T.HARD_STREAM), 0, 2)
+        x = jnp.log(jnp.asarray(T.flat_gains(setup.base_gains, setup.names)))
+        plain = jax.jit(jax.value_and_grad(T.batch_cost_fn(setup, T.differentiated_config(setup), perturb=True)))
+        kept_other = False  # the two ranks kept different rigs at some step
+        for i in range(3):
+            rigs, keys = T.joined(T.minibatch(setup, key, i), hard)
+            each, grads = (np.asarray(a) for a in own(x, rigs, keys))
+            assert res.history.cost[i] == pytest.approx(each.mean(), rel=1e-10)
+            if i == 0:  # the per-rig step's gradient is the plain batch objective's
+                v, g, _, norms = T.value_and_grad_fn(setup)(x, rigs, keys)
+                v2, g2 = plain(x, rigs, keys)
+                assert float(v) == pytest.approx(float(v2), rel=1e-12)
+                np.testing.assert_allclose(np.asarray(g), np.asarray(g2), rtol=1e-9)
+                np.testing.assert_allclose(np.asarray(norms), np.linalg.norm(grads, axis=1), rtol=1e-9)
+            score = each if rank == "cost" else np.linalg.norm(grads, axis=1)
+            rows = np.argsort(-score, kind="stable")[:2]
+            kept_other |= set(rows) != set(np.argsort(-each, kind="stable")[:2])
+            hard = jax.tree.map(lambda a: a[rows], rigs), keys[rows]  # noqa: B023
+            x = jnp.asarray(res.history.log_gains[i])
+        assert kept_other == (rank == "slope")  # the slope ranking is not the cost's in disguise
     assert np.ptp(res.history.log_gains[:, 0]) > 0  # it really moved
+    setup = dataclasses.replace(_setup(duration=0.2), hard_rigs=2)
     ckpt = tmp_path / "checkpoint.npz"
+    full = T.tune(setup, steps=4, **kw)
     T.tune(setup, steps=2, checkpoint=ckpt, checkpoint_every=2, **kw)
     resumed = T.tune(setup, steps=4, checkpoint=ckpt, resume=True, **kw)
-    np.testing.assert_allclose(resumed.history.to_array(), res.history.to_array(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(resumed.history.to_array(), full.history.to_array(), rtol=0, atol=1e-12)
     T.tune(_setup(duration=0.2), steps=2, checkpoint=ckpt, checkpoint_every=2, **kw)
     with pytest.raises(CheckpointError, match="no hard-rig memory"):
         T.tune(setup, steps=4, checkpoint=ckpt, resume=True, **kw)
@@ -762,6 +778,7 @@ def test_hard_rig_memory_runs_the_kept_rigs_beside_each_minibatch_and_resumes_ex
             "--hard-rigs ranks each rig's own cost of the mean: it does not combine with --margin",
         ),
         (["--method", "cmaes", "--hard-rigs", "8"], "--hard-rigs: a gradient option"),
+        (["--hard-rank", "slope"], "--hard-rank ranks the rigs of the --hard-rigs memory: give --hard-rigs M > 0"),
     ],
 )
 def test_hard_rigs_refusals_name_the_flag_and_exit_2(tmp_path, capsys, flags, message):

@@ -148,6 +148,7 @@ class TuneOptions:
     clip_median: float | None = None  # gradient only: the norm cap's factor (default DEFAULT_CLIP_MEDIAN; 0: off)
     rig_clip: float | None = None  # gradient only: the per-rig gradient cap's factor (default DEFAULT_RIG_CLIP; 0: off)
     hard_rigs: int | None = None  # gradient only: rigs of the hard-rig memory each step also runs (default DEFAULT_HARD_RIGS)
+    hard_rank: str | None = None  # gradient only: what the memory ranks rigs by, cost or slope (default "cost")
     outlier_skip: float | None = None  # gradient only: the skip's factor (default DEFAULT_OUTLIER_SKIP; 0: never)
     lr_factor: str | None = None  # gradient only: "NAME=F,...", Adam's step for those gains × F (default DEFAULT_LR_FACTOR)
     select_path: str | None = None  # gradient only: smooth or exact (default DEFAULT_SELECT_PATH)
@@ -186,6 +187,7 @@ class TuneOptions:
             "--clip-median": self.clip_median,
             "--rig-clip": self.rig_clip,
             "--hard-rigs": self.hard_rigs,
+            "--hard-rank": self.hard_rank,
             "--lr-factor": self.lr_factor,
             "--outlier-skip": self.outlier_skip,
             "--select-path": self.select_path,
@@ -268,6 +270,12 @@ class TuneOptions:
         conflict = self.hard_rigs and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
         if conflict:
             raise UsageError(f"--hard-rigs ranks each rig's own cost of the mean: it does not combine with {conflict}")
+        if self.hard_rank is not None and not self.hard_rigs:
+            raise UsageError("--hard-rank ranks the rigs of the --hard-rigs memory: give --hard-rigs M > 0 as well")
+        if self.hard_rank is None:
+            put("hard_rank", "cost")
+        if self.hard_rank not in ("cost", "slope"):
+            raise UsageError(f"--hard-rank {self.hard_rank!r}: allowed: cost, slope")
         if not (self.outlier_skip == 0 or (math.isfinite(self.outlier_skip) and 1 <= self.outlier_skip <= 1e6)):
             raise UsageError(f"--outlier-skip {self.outlier_skip}: must be 0 (never) or a factor in [1, 1e6]")
         if self.estimator not in ("first", "mixed"):
@@ -466,6 +474,7 @@ def prepare(options: TuneOptions, base, overrides: inputs.Overrides, model: str 
         smoothing=o.smoothing if o.method == "gradient" else 0.0,
         rig_clip=o.rig_clip if o.method == "gradient" else 0.0,
         hard_rigs=o.hard_rigs if o.method == "gradient" else 0,
+        hard_rank=o.hard_rank,
         margin=o.margin if o.method == "gradient" else 0.0,
         estimator=o.estimator if o.method == "gradient" else "first",
         base_rig=base,
@@ -521,6 +530,7 @@ def _step_settings(o: TuneOptions) -> dict:
         "clip_median": o.clip_median,
         "rig_clip": o.rig_clip,
         "hard_rigs": o.hard_rigs,
+        **({"hard_rank": o.hard_rank} if o.hard_rigs else {}),
         "lr_factor": o.lr_factors,
         "outlier_skip": o.outlier_skip,
         "select_path": o.select_path,

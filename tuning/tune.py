@@ -135,6 +135,9 @@ class TuneSetup:
     # rigs of the hard-rig memory (0: none): every gradient step also runs the costliest rigs the
     # tuner has met, re-scored at the current gains (:func:`tune`, :func:`hardest_rigs`)
     hard_rigs: int = 0
+    # what the memory ranks rigs by: "cost" (their cost at the step's gains) or "slope" (the norm
+    # of their own gradient in the log-gains: how fast their cost moves with the gains)
+    hard_rank: str = "cost"
 
 
 def flat_gains(gains, names) -> np.ndarray:
@@ -432,7 +435,7 @@ def _make_value_and_grad(setup: TuneSetup):
         return compiler.jit(vg, reverse=setup.mode == "reverse")
     if setup.estimator != "first":
         raise ValueError(f"estimator = {setup.estimator!r}; allowed: first, mixed")
-    if setup.rig_clip > 0 or setup.hard_rigs > 0:  # (cost, gradient, every rig's cost)
+    if setup.rig_clip > 0 or setup.hard_rigs > 0:  # (cost, gradient, every rig's cost and slope)
         return compiler.jit(per_rig_value_and_grad(setup), reverse=setup.mode == "reverse")
     f = batch_cost_fn(setup, differentiated_config(setup), perturb=True)
     if setup.mode == "reverse":
@@ -458,20 +461,22 @@ def per_rig_conflict(margin: float, smoothing: float, estimator: str, aggregate:
 
 
 def per_rig_value_and_grad(setup: TuneSetup) -> Callable:
-    """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient, every rig's cost (B,)).
+    """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient, every rig's cost (B,),
+        the norm of every rig's own gradient (B,)).
 
-    With ``setup.rig_clip`` = F > 0 the gradient is the mean of the rigs' own gradients, each
-    scaled down to F × the batch's median per-rig norm where it is longer; a rig whose gradient
-    is not finite counts zero. Without, it is the gradient of the mean cost.
+        With ``setup.rig_clip`` = F > 0 the gradient is the mean of the rigs' own gradients, each
+        scaled down to F × the batch's median per-rig norm where it is longer; a rig whose gradient
+        is not finite counts zero. Without, it is the gradient of the mean cost (the mean of the
+    rigs' own gradients, which the rigs' norms are taken from).
 
-    Why the cap: a rig near a stability cliff or in a limit cycle can have a gradient hundreds of times
-    the others' (docs/results.md, "What a window cuts"), and in the plain mean it alone sets the
-    step's direction; the cap keeps its sign and its say bounded. Measured with the plant cut on
-    three seeds it did not close the tails (same section), so it is off by default. The per-rig
-    costs are what the hard-rig memory ranks (:func:`tune`). Per-rig gradients cost no more
-    than the batch's: the rollouts are independent, so one reverse pass over the rows of
-    :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of them. Needs the
-    mean aggregate and one rollout per rig (no margin, smoothing or mixed estimator)."""
+        Why the cap: a rig near a stability cliff or in a limit cycle can have a gradient hundreds of times
+        the others' (docs/results.md, "What a window cuts"), and in the plain mean it alone sets the
+        step's direction; the cap keeps its sign and its say bounded. Measured with the plant cut on
+        three seeds it did not close the tails (same section), so it is off by default. The per-rig
+        costs are what the hard-rig memory ranks (:func:`tune`). Per-rig gradients cost no more
+        than the batch's: the rollouts are independent, so one reverse pass over the rows of
+        :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of them. Needs the
+        mean aggregate and one rollout per rig (no margin, smoothing or mixed estimator)."""
     conflict = per_rig_conflict(setup.margin, setup.smoothing, setup.estimator, setup.objective.aggregate)
     if conflict:
         flag = "--rig-clip takes each rig's own gradient" if setup.rig_clip > 0 else "--hard-rigs ranks each rig's own cost"
@@ -481,24 +486,18 @@ def per_rig_value_and_grad(setup: TuneSetup) -> Callable:
 
     def per_rig(x, rigs, keys):
         rows = lambda y: jnp.broadcast_to(y, (keys.shape[0],) + y.shape)  # noqa: E731
-        if factor <= 0:
-            mean = lambda y: (lambda v: (jnp.mean(v), v))(costs(rows(y), rigs, keys))  # noqa: E731
-            if setup.mode == "reverse":
-                (value, values), grad = jax.value_and_grad(mean, has_aux=True)(x)
-            else:
-                grad, (value, values) = jax.jacfwd(lambda y: (lambda m: (m[0], m))(mean(y)), has_aux=True)(x)
-            return value, grad, values
         if setup.mode == "reverse":
             summed = lambda xs: (lambda v: (jnp.sum(v), v))(costs(xs, rigs, keys))  # noqa: E731
             (_, values), grads = jax.value_and_grad(summed, has_aux=True)(rows(x))
         else:
             grads, values = jax.jacfwd(lambda y: (costs(rows(y), rigs, keys),) * 2, has_aux=True)(x)
         norms = jnp.linalg.norm(grads, axis=1)
-        finite = jnp.isfinite(norms) & jnp.all(jnp.isfinite(grads), axis=1)
-        cap = factor * jnp.nanmedian(jnp.where(finite, norms, jnp.nan))
-        scale = jnp.where(finite, jnp.minimum(1.0, cap / jnp.where(norms > 0, norms, 1.0)), 0.0)
-        grads = jnp.where(finite[:, None], grads, 0.0) * scale[:, None]
-        return jnp.mean(values), jnp.mean(grads, axis=0), values
+        if factor > 0:
+            finite = jnp.isfinite(norms) & jnp.all(jnp.isfinite(grads), axis=1)
+            cap = factor * jnp.nanmedian(jnp.where(finite, norms, jnp.nan))
+            scale = jnp.where(finite, jnp.minimum(1.0, cap / jnp.where(norms > 0, norms, 1.0)), 0.0)
+            grads = jnp.where(finite[:, None], grads, 0.0) * scale[:, None]
+        return jnp.mean(values), jnp.mean(grads, axis=0), values, norms
 
     return per_rig
 
@@ -512,11 +511,12 @@ def joined(batch, other):
     return jax.tree.map(cat, batch[0], other[0]), cat(batch[1], other[1])
 
 
-def hardest_rigs(rigs, keys, costs, m: int):
-    """The ``m`` rows of (rigs, keys) whose ``costs`` are highest, costliest first (ties: the
-    earlier row). A rig whose cost is not finite ranks last: its gradient is not finite, so kept
-    it would make the tuner skip every later step (:func:`skip_outliers`)."""
-    c = np.asarray(costs, float)
+def hardest_rigs(rigs, keys, scores, m: int):
+    """The ``m`` rows of (rigs, keys) whose ``scores`` (costs or gradient norms) are highest,
+    highest first (ties: the earlier row). A rig whose score is not finite ranks last: its
+    gradient is not finite, so kept it would make the tuner skip every later step
+    (:func:`skip_outliers`)."""
+    c = np.asarray(scores, float)
     order = np.argsort(-np.where(np.isfinite(c), c, -np.inf), kind="stable")[:m]
     return jax.tree.map(lambda a: a[order], rigs), keys[order]
 
@@ -851,7 +851,8 @@ def tune(
     With ``setup.hard_rigs`` = M > 0 each step runs its fresh minibatch and the M rigs of a
     *hard-rig memory* (with their noise keys), and its cost and gradient are the mean over all of
     them; after the step the memory keeps the M of those rigs whose costs were highest at the
-    step's gains (:func:`hardest_rigs`). It starts with M rigs of its own draw. Why: the tails
+    step's gains (``setup.hard_rank`` "cost"), or whose own gradients were longest ("slope":
+    a rig about to cross a cliff, still cheap, has a steep cost) (:func:`hardest_rigs`). It starts with M rigs of its own draw. Why: the tails
     the 2048-rig judge finds come from rare rigs near a stability cliff, which the 8 fresh rigs
     of a step meet now and then and forget at once (docs/results.md, "What a window cuts"); the
     memory keeps them in every step until other rigs cost more. The objective is tilted toward
@@ -932,7 +933,10 @@ def tune(
         alpha = extra if setup.estimator == "mixed" else []
         alphas.extend(float(a) for a in alpha)
         if hard is not None:  # ranked at the gains the step started from
-            hard = hardest_rigs(rigs, keys, extra[0], setup.hard_rigs)
+            ranked = extra[0] if setup.hard_rank == "cost" else extra[1]
+            # a rig whose gradient is not finite ranks last by either score
+            ranked = jnp.where(jnp.isfinite(extra[1]), ranked, jnp.nan)
+            hard = hardest_rigs(rigs, keys, ranked, setup.hard_rigs)
         gnorm = float(jnp.linalg.norm(grad))
         # a diverged rollout's cost is not finite: its gradient must not count (skip_outliers)
         grad = jnp.where(jnp.isfinite(cost), grad, jnp.nan)
@@ -961,7 +965,7 @@ def tune(
             opt_state = retreated(opt, opt_state, x)
         postfix = f"cost {float(cost):.5g}, |grad| {gnorm:.3g}" + (f", α {alphas[-1]:.2f}" if alpha else "")
         if hard is not None:
-            postfix += f", hardest {float(np.max(np.where(np.isfinite(extra[0]), extra[0], -np.inf))):.3g}"
+            postfix += f", hardest {float(np.nanmax(np.asarray(ranked, float), initial=-np.inf)):.3g}"
         return (x, opt_state, best, hard), postfix
 
     def save(state, done, spent):  # the iterate, optimiser state, history and memory after ``done`` steps
