@@ -775,7 +775,7 @@ def test_hard_rig_memory_runs_the_kept_rigs_beside_each_minibatch_and_resumes_ex
         (["--hard-rigs", "-1"], "--hard-rigs -1: must be a whole number of rigs in [0, 256]"),
         (
             ["--hard-rigs", "8", "--margin", "0.1"],
-            "--hard-rigs ranks each rig's own cost of the mean: it does not combine with --margin",
+            "--hard-rigs ranks each rig's own cost: it does not combine with --margin",
         ),
         (["--method", "cmaes", "--hard-rigs", "8"], "--hard-rigs: a gradient option"),
         (["--hard-rank", "slope"], "--hard-rank ranks the rigs of the --hard-rigs memory: give --hard-rigs M > 0"),

@@ -269,7 +269,7 @@ class TuneOptions:
             raise UsageError(f"--hard-rigs {self.hard_rigs}: must be a whole number of rigs in [0, {HARD_RIGS_MAX}] (0: off)")
         conflict = self.hard_rigs and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
         if conflict:
-            raise UsageError(f"--hard-rigs ranks each rig's own cost of the mean: it does not combine with {conflict}")
+            raise UsageError(f"--hard-rigs ranks each rig's own cost: it does not combine with {conflict}")
         if self.hard_rank is not None and not self.hard_rigs:
             raise UsageError("--hard-rank ranks the rigs of the --hard-rigs memory: give --hard-rigs M > 0 as well")
         if self.hard_rank is None:
@@ -696,9 +696,8 @@ def run(
     if n_rollouts is None:  # minibatch rollouts + selection rollouts (scored iterates, the final one and the start)
         scored = res.history.scored() + 2 + bool(o.retreat)  # a retreat also scores the start before step 1
         rows = o.batch + setup.hard_rigs  # a step's fresh rigs and the hard-rig memory's
-        n_rollouts = len(res.history) * rows * T.rollouts_per_rig(setup.margin, setup.estimator) + scored * o.select_batch * bool(
-            o.select_every
-        )
+        n_rollouts = len(res.history) * rows * T.rollouts_per_rig(setup.margin, setup.estimator)
+        n_rollouts += scored * o.select_batch * bool(o.select_every)
         if o.line_search_multipliers:  # each step's candidates, staying put among them
             n_rollouts += len(res.line_search_choices) * (len(o.line_search_multipliers) + 1) * rows
     worst = T.worst_rigs(after.costs, after.draws, [p.path for p in setup.uset.params])

@@ -461,26 +461,31 @@ def per_rig_conflict(margin: float, smoothing: float, estimator: str, aggregate:
 
 
 def per_rig_value_and_grad(setup: TuneSetup) -> Callable:
-    """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient, every rig's cost (B,),
-        the norm of every rig's own gradient (B,)).
+    """(log-gains x (P,), rigs batch (B), keys (B,)) → (mean cost, gradient, every rig's cost
+    (B,), the norm of every rig's own gradient (B,)).
 
-        With ``setup.rig_clip`` = F > 0 the gradient is the mean of the rigs' own gradients, each
-        scaled down to F × the batch's median per-rig norm where it is longer; a rig whose gradient
-        is not finite counts zero. Without, it is the gradient of the mean cost (the mean of the
-    rigs' own gradients, which the rigs' norms are taken from).
+    With ``setup.rig_clip`` = F > 0 the gradient is the mean of the rigs' own gradients, each
+    scaled down to F × the batch's median per-rig norm where it is longer; a rig whose gradient
+    is not finite counts zero. Without, it is the gradient of the mean cost (the mean of the
+    rigs' own gradients, whose norms are returned).
 
-        Why the cap: a rig near a stability cliff or in a limit cycle can have a gradient hundreds of times
-        the others' (docs/results.md, "What a window cuts"), and in the plain mean it alone sets the
-        step's direction; the cap keeps its sign and its say bounded. Measured with the plant cut on
-        three seeds it did not close the tails (same section), so it is off by default. The per-rig
-        costs are what the hard-rig memory ranks (:func:`tune`). Per-rig gradients cost no more
-        than the batch's: the rollouts are independent, so one reverse pass over the rows of
-        :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of them. Needs the
-        mean aggregate and one rollout per rig (no margin, smoothing or mixed estimator)."""
+    Why the cap: a rig near a stability cliff or in a limit cycle can have a gradient hundreds
+    of times the others' (docs/results.md, "What a window cuts"), and in the plain mean it alone
+    sets the step's direction; the cap keeps its sign and its say bounded. Measured with the
+    plant cut on three seeds it did not close the tails (same section), so it is off by default.
+    The per-rig costs and norms are what the hard-rig memory ranks (:func:`tune`). Per-rig
+    gradients cost no more than the batch's: the rollouts are independent, so one reverse pass
+    over the rows of :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of
+    them. Needs the mean aggregate and one rollout per rig (no margin, smoothing or mixed
+    estimator)."""
     conflict = per_rig_conflict(setup.margin, setup.smoothing, setup.estimator, setup.objective.aggregate)
     if conflict:
-        flag = "--rig-clip takes each rig's own gradient" if setup.rig_clip > 0 else "--hard-rigs ranks each rig's own cost"
-        raise InputError(f"{flag} of the mean: it does not combine with {conflict}")
+        flag = (
+            "--rig-clip takes each rig's own gradient of the mean"
+            if setup.rig_clip > 0
+            else "--hard-rigs ranks each rig's own cost"
+        )
+        raise InputError(f"{flag}: it does not combine with {conflict}")
     costs = rollout_costs_fn(setup, differentiated_config(setup))
     factor = setup.rig_clip
 
@@ -851,12 +856,13 @@ def tune(
     With ``setup.hard_rigs`` = M > 0 each step runs its fresh minibatch and the M rigs of a
     *hard-rig memory* (with their noise keys), and its cost and gradient are the mean over all of
     them; after the step the memory keeps the M of those rigs whose costs were highest at the
-    step's gains (``setup.hard_rank`` "cost"), or whose own gradients were longest ("slope":
-    a rig about to cross a cliff, still cheap, has a steep cost) (:func:`hardest_rigs`). It starts with M rigs of its own draw. Why: the tails
-    the 2048-rig judge finds come from rare rigs near a stability cliff, which the 8 fresh rigs
-    of a step meet now and then and forget at once (docs/results.md, "What a window cuts"); the
-    memory keeps them in every step until other rigs cost more. The objective is tilted toward
-    the costliest rigs met (mean of fresh and kept rows). The memory is checkpointed.
+    step's gains (``setup.hard_rank`` "cost"), or whose own gradients were longest ("slope": a
+    rig still cheap one step before a cliff has a steep cost) (:func:`hardest_rigs`). It starts
+    with M rigs of its own draw and is checkpointed. Why: the tails the 2048-rig judge finds come
+    from rare rigs near a stability cliff, which the 8 fresh rigs of a step meet now and then
+    and forget at the next (docs/results.md, "A memory of hard rigs"); the memory keeps them in
+    every step until others rank higher. The objective is tilted toward them (the mean of fresh
+    and kept rows).
 
     ``lr_factors`` ({gain name: F}; absent names 1): Adam's step for every number of that gain
     is F × ``lr`` (:func:`coordinate_factors`). Why: Adam moves each coordinate about ``lr`` a
@@ -886,6 +892,8 @@ def tune(
     )
     if retreat and not select_every:
         raise ValueError("retreat needs select_every > 0 (it watches the selection costs)")
+    if setup.hard_rank not in ("cost", "slope"):
+        raise ValueError(f"hard_rank {setup.hard_rank!r}: allowed: cost, slope")
     x, opt_state, history, start, spent_s = x0, opt.init(x0), [], 0, 0.0
     hard = minibatch(setup, jax.random.fold_in(key, HARD_STREAM), 0, setup.hard_rigs) if setup.hard_rigs > 0 else None
     if resume:
@@ -965,7 +973,8 @@ def tune(
             opt_state = retreated(opt, opt_state, x)
         postfix = f"cost {float(cost):.5g}, |grad| {gnorm:.3g}" + (f", α {alphas[-1]:.2f}" if alpha else "")
         if hard is not None:
-            postfix += f", hardest {float(np.nanmax(np.asarray(ranked, float), initial=-np.inf)):.3g}"
+            finite = np.asarray(ranked, float)[np.isfinite(np.asarray(ranked, float))]
+            postfix += f", hardest {finite.max():.3g}" if finite.size else ", hardest: none finite"
         return (x, opt_state, best, hard), postfix
 
     def save(state, done, spent):  # the iterate, optimiser state, history and memory after ``done`` steps
