@@ -262,14 +262,15 @@ class TuneOptions:
             raise UsageError(f"--clip-median {self.clip_median}: must be 0 (off) or a factor in [0.1, 100]")
         if not (self.rig_clip == 0 or (math.isfinite(self.rig_clip) and 1 <= self.rig_clip <= 100)):
             raise UsageError(f"--rig-clip {self.rig_clip}: must be 0 (off) or a factor in [1, 100]")
-        conflict = self.rig_clip and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
-        if conflict:
-            raise UsageError(f"--rig-clip takes each rig's own gradient of the mean: it does not combine with {conflict}")
         if not (isinstance(self.hard_rigs, int) and 0 <= self.hard_rigs <= HARD_RIGS_MAX):
             raise UsageError(f"--hard-rigs {self.hard_rigs}: must be a whole number of rigs in [0, {HARD_RIGS_MAX}] (0: off)")
-        conflict = self.hard_rigs and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
-        if conflict:
-            raise UsageError(f"--hard-rigs ranks each rig's own cost: it does not combine with {conflict}")
+        for flag, on, does in (
+            ("--rig-clip", self.rig_clip, "takes each rig's own gradient of the mean"),
+            ("--hard-rigs", self.hard_rigs, "ranks each rig's own cost"),
+        ):
+            conflict = on and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
+            if conflict:
+                raise UsageError(f"{flag} {does}: it does not combine with {conflict}")
         if self.hard_rank is not None and not self.hard_rigs:
             raise UsageError("--hard-rank ranks the rigs of the --hard-rigs memory: give --hard-rigs M > 0 as well")
         if self.hard_rank is None:
