@@ -264,13 +264,9 @@ class TuneOptions:
             raise UsageError(f"--rig-clip {self.rig_clip}: must be 0 (off) or a factor in [1, 100]")
         if not (isinstance(self.hard_rigs, int) and 0 <= self.hard_rigs <= HARD_RIGS_MAX):
             raise UsageError(f"--hard-rigs {self.hard_rigs}: must be a whole number of rigs in [0, {HARD_RIGS_MAX}] (0: off)")
-        for flag, on, does in (
-            ("--rig-clip", self.rig_clip, "takes each rig's own gradient of the mean"),
-            ("--hard-rigs", self.hard_rigs, "ranks each rig's own cost"),
-        ):
-            conflict = on and T.per_rig_conflict(self.margin, self.smoothing, self.estimator, self.aggregate)
-            if conflict:
-                raise UsageError(f"{flag} {does}: it does not combine with {conflict}")
+        refusal = T.per_rig_refusal(self.rig_clip, self.hard_rigs, self.margin, self.smoothing, self.estimator, self.aggregate)
+        if refusal:
+            raise UsageError(refusal)
         if self.hard_rank is not None and not self.hard_rigs:
             raise UsageError("--hard-rank ranks the rigs of the --hard-rigs memory: give --hard-rigs M > 0 as well")
         if self.hard_rank is None:

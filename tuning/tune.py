@@ -445,18 +445,32 @@ def _make_value_and_grad(setup: TuneSetup):
     raise ValueError(f"mode = {setup.mode!r}; allowed: reverse, forward")
 
 
-def per_rig_conflict(margin: float, smoothing: float, estimator: str, aggregate: str) -> str | None:
-    """The first option the per-rig step (:func:`per_rig_value_and_grad`: ``--rig-clip``,
-    ``--hard-rigs``) does not combine with, as its flag, or None: it needs one rollout per rig and
-    the mean of their costs."""
-    for what, on in (
-        ("--margin", margin > 0),
-        ("--smoothing", smoothing > 0),
-        ("--estimator mixed", estimator != "first"),
-        (f"--aggregate {aggregate}", aggregate != "mean"),
+def per_rig_refusal(
+    rig_clip: float, hard_rigs: int, margin: float, smoothing: float, estimator: str, aggregate: str
+) -> str | None:
+    """Why the per-rig step (:func:`per_rig_value_and_grad`, taken by ``--rig-clip`` and
+    ``--hard-rigs``) cannot run with these options, naming the first per-rig flag given and the
+    first option it does not combine with, or None: it needs one rollout per rig and the mean of
+    their costs. Shared by the command line's check and the library's."""
+    conflict = next(
+        (
+            what
+            for what, on in (
+                ("--margin", margin > 0),
+                ("--smoothing", smoothing > 0),
+                ("--estimator mixed", estimator != "first"),
+                (f"--aggregate {aggregate}", aggregate != "mean"),
+            )
+            if on
+        ),
+        None,
+    )
+    for flag, on, does in (
+        ("--rig-clip", rig_clip > 0, "takes each rig's own gradient of the mean"),
+        ("--hard-rigs", hard_rigs > 0, "ranks each rig's own cost"),
     ):
-        if on:
-            return what
+        if on and conflict:
+            return f"{flag} {does}: it does not combine with {conflict}"
     return None
 
 
@@ -478,14 +492,11 @@ def per_rig_value_and_grad(setup: TuneSetup) -> Callable:
     over the rows of :func:`rollout_costs_fn` (or one forward pass with P tangents) gives all of
     them. Needs the mean aggregate and one rollout per rig (no margin, smoothing or mixed
     estimator)."""
-    conflict = per_rig_conflict(setup.margin, setup.smoothing, setup.estimator, setup.objective.aggregate)
-    if conflict:
-        flag = (
-            "--rig-clip takes each rig's own gradient of the mean"
-            if setup.rig_clip > 0
-            else "--hard-rigs ranks each rig's own cost"
-        )
-        raise InputError(f"{flag}: it does not combine with {conflict}")
+    refusal = per_rig_refusal(
+        setup.rig_clip, setup.hard_rigs, setup.margin, setup.smoothing, setup.estimator, setup.objective.aggregate
+    )
+    if refusal:
+        raise InputError(refusal)
     costs = rollout_costs_fn(setup, differentiated_config(setup))
     factor = setup.rig_clip
 
@@ -529,8 +540,10 @@ def hardest_rigs(rigs, keys, scores, m: int):
 def _save_checkpoint(path: Path, step, x, opt_state, history, key, settings: str = "{}", spent_s: float = 0.0, hard=None):
     leaves = jax.tree_util.tree_leaves(opt_state)
     # the hard-rig memory (rigs, keys): its rigs' leaves as hard_0 … and their noise keys
-    kept = {} if hard is None else {f"hard_{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(hard[0]))}
-    kept.update({} if hard is None else {"hard_keys": np.asarray(hard[1])})
+    kept = {}
+    if hard is not None:
+        kept = {f"hard_{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(hard[0]))}
+        kept["hard_keys"] = np.asarray(hard[1])
     tmp = path.with_name(path.name + ".tmp.npz")
     record_run_state(path.parent, path.name, tmp.name)  # pamjax's own before it exists (outdir)
     np.savez(
