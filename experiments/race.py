@@ -20,11 +20,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
-import jax
+# one XLA host device per core, as ``pamjax tune`` has (pamjax.distributed.use_all_cores): with one
+# device the batches are not sharded, and the two methods' speeds differ from the command's
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -219,6 +224,8 @@ def main(argv=None) -> int:
     ap.add_argument("--estimator", help="the gradient's --estimator (default: the tuner's)")
     ap.add_argument("--batch", type=int, help="the gradient's --batch (default: the tuner's)")
     ap.add_argument("--window", type=float, help="the gradient's --window in seconds (default: none)")
+    ap.add_argument("--hard-rigs", type=int, help="the gradient's --hard-rigs (default: the tuner's)")
+    ap.add_argument("--hard-rank", help="the gradient's --hard-rank (default: the tuner's)")
     ap.add_argument(
         "--tag",
         action="append",
@@ -276,6 +283,8 @@ def main(argv=None) -> int:
                         ("estimator", a.estimator),
                         ("batch", a.batch),
                         ("window", a.window),
+                        ("hard_rigs", a.hard_rigs),
+                        ("hard_rank", a.hard_rank),
                     )
                     if v is not None and method == "gradient"
                 }

@@ -145,9 +145,10 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "gradient", "cmaes"],
         default="auto",
         help="gradient (adam on smooth-path gradients), cmaes (CMA-ES on the exact path, no gradients) or auto "
-        "(default): the race's winner at equal wall time, the gradient (level with CMA-ES at six shared gains, "
-        "a little ahead at per-muscle gains) except CMA-ES for six shared gains under poarc-aw; a gradient "
-        "option on the command line makes it the gradient (README, 'Gradient or CMA-ES?')",
+        "(default): the race's winner at equal wall time, the gradient for six shared gains (level with CMA-ES) "
+        "and CMA-ES for per-muscle gains (lower on fresh seeds), except CMA-ES for six shared gains and the "
+        "gradient for per-muscle gains under poarc-aw; a gradient option on the command line makes it the "
+        "gradient (README, 'Gradient or CMA-ES?')",
     )
     t.add_argument(
         "--steps", type=int, default=None, help="gradient steps or CMA-ES generations (default 50, or unlimited with --budget-s)"

@@ -122,13 +122,18 @@ def test_auto_method_runs_cmaes_for_the_held_beta3_at_shared_gains_unless_a_grad
     assert TuneOptions(budget_s=90, controller="poarc-aw", per_muscle=True).method == "gradient"
 
 
-def test_auto_method_is_the_gradient_at_both_widths_and_the_step_is_cosine():
+def test_auto_method_is_the_gradient_at_six_gains_cmaes_per_muscle_and_the_step_is_cosine():
     from pamjax.errors import UsageError
     from pamjax.tuning.session import DEFAULT_CLIP_MEDIAN, DEFAULT_LR, TuneOptions
 
-    # the race on 256 held-out rigs: level with CMA-ES at six gains, ahead at fifteen numbers
-    for opts in (dict(), dict(budget_s=60), dict(budget_s=90, per_muscle=True), dict(steps=5, per_muscle=True)):
+    # the races: level with CMA-ES at six gains (the gradient), behind it on fresh seeds at fifteen
+    # per-muscle numbers (CMA-ES), unless a gradient option asks for the gradient
+    for opts in (dict(), dict(budget_s=60), dict(steps=5)):
         assert TuneOptions(**opts).method == "gradient" and TuneOptions(**opts).checkpoint_name == "checkpoint.npz", opts
+    for opts in (dict(budget_s=90, per_muscle=True), dict(steps=5, per_muscle=True)):
+        assert TuneOptions(**opts).method == "cmaes" and TuneOptions(**opts).checkpoint_name == "checkpoint-cmaes.npz", opts
+        assert TuneOptions(**opts, batch=24).method == "cmaes"  # --batch is both methods' option
+        assert TuneOptions(**opts, hard_rigs=8).method == "gradient"
     assert TuneOptions(budget_s=60, per_muscle=True, method="cmaes").method == "cmaes"
     assert TuneOptions(budget_s=60, method="cmaes").checkpoint_name == "checkpoint-cmaes.npz"
     g = TuneOptions(method="gradient")

@@ -100,8 +100,8 @@ def heldout_key(seed: int):
     return jax.random.fold_in(jax.random.PRNGKey(seed), HELDOUT_STREAM)
 
 
-# controllers whose six-gain race CMA-ES wins, so ``--method auto`` runs CMA-ES for them
-AUTO_CMAES_CONTROLLERS = ("poarc-aw",)
+# the cases (controller, per muscle) whose race CMA-ES wins, so ``--method auto`` runs CMA-ES for them
+AUTO_CMAES_CASES = (("poarc-aw", False), ("poarc", True))
 
 
 def auto_method(controller: str, per_muscle: bool, gradient_asked: bool) -> str:
@@ -109,14 +109,17 @@ def auto_method(controller: str, per_muscle: bool, gradient_asked: bool) -> str:
     where the command line asked for a gradient option.
 
     Measured at equal wall time on the 2-core VM (docs/results.md): under the paper's ``poarc``
-    at six shared gains (60 s) a tie, the gradient lower on 6 seeds of 11 on 256 held-out rigs
-    ("Adam's moments and one rig"), and at fifteen per-muscle numbers (90 s) the gradient lower on
-    6 of 8: the gradient. Under ``poarc-aw`` at six shared gains CMA-ES lower on 6 of 8 seeds on
-    2048 fresh rigs against the gradient's best recipe and on 2 of 2 against its defaults
-    ("Conditional integration of β̂3"): CMA-ES; per-muscle under ``poarc-aw`` level (3 seeds:
-    the gradient lower on 1 of 3 on 2048 rigs, on 2 of 3 on 256, without tail rigs): the gradient.
+    at six shared gains (60 s) level, the gradient lower on 6 seeds of 11 on 256 held-out rigs
+    ("Adam's moments and one rig") and on 5 of the 11 fresh seeds 16-18, 21-28 on 2048 ("A memory
+    of hard rigs"): the gradient. At fifteen per-muscle numbers (90 s) the gradient was lower on 6
+    of the 8 seeds its step was chosen on, but CMA-ES lower on every fresh seed, 29-34 ("Fifteen
+    numbers on fresh seeds"): CMA-ES. Under ``poarc-aw`` at six shared gains CMA-ES lower on 6 of
+    8 seeds on 2048 fresh rigs against the gradient's best recipe and on 2 of 2 against its
+    defaults ("Conditional integration of β̂3"): CMA-ES; per-muscle under ``poarc-aw`` level (3
+    seeds: the gradient lower on 1 of 3 on 2048 rigs, on 2 of 3 on 256, without tail rigs): the
+    gradient.
     """
-    if controller in AUTO_CMAES_CONTROLLERS and not per_muscle and not gradient_asked:
+    if (controller, per_muscle) in AUTO_CMAES_CASES and not gradient_asked:
         return "cmaes"
     return "gradient"
 
